@@ -98,6 +98,8 @@ class DDIOR(SnowFilter):
         Which edge of a range bin is closed (default ``"left"``: r < 10 m gets 0.016).
     """
 
+    score_is_free = True  # the score comes out of the same pass as the mask
+
     card = FilterCard(
         name="ddior",
         title="DDIOR",

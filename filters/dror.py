@@ -120,6 +120,8 @@ class DROR(SnowFilter):
     squared comparison). Missing neighbours give float32 max.
     """
 
+    score_is_free = True  # the score comes out of the same pass as the mask
+
     card = FilterCard(
         name="dror",
         title="DROR",

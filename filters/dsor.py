@@ -84,6 +84,8 @@ class DSOR(SnowFilter):
     ``score_snow`` gives d_i / T_i: >= 1 means snow (the mask uses the exact comparison).
     """
 
+    score_is_free = True  # the score comes out of the same pass as the mask
+
     card = FilterCard(
         name="dsor",
         title="DSOR",

@@ -197,6 +197,8 @@ class LIOR(SnowFilter):
         (0.2° for WADS and VLP-32C); unused in ``"fixed"`` mode.
     """
 
+    score_is_free = True  # the score comes out of the same pass as the mask
+
     card = FilterCard(
         name="lior",
         title="LIOR",

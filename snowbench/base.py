@@ -122,6 +122,12 @@ class SnowFilter:
 
     card: ClassVar[FilterCard] = FilterCard(name="base", title="base")
 
+    #: True when ``_predict_and_score`` yields the score as a by-product of the mask, at about
+    #: the mask's cost. Runs then time ``predict_with_score`` as the one call per scan (the
+    #: timed figure includes the score); otherwise the mask call alone is timed and the score
+    #: is a second, untimed pass.
+    score_is_free: ClassVar[bool] = False
+
     # ---- parameters (scikit-learn style) -------------------------------------------------
     @classmethod
     def _param_names(cls) -> list[str]:

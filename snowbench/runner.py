@@ -164,13 +164,19 @@ def run_unit(unit: WorkUnit) -> UnitResult:
             scan = ds.load(int(idx))
             rec["scan_id"] = scan.source_id
             rec["n_points"] = len(scan)
+            want_score = unit.scores and filt.has_score
+            one_call = want_score and filt.score_is_free
+            call = filt.predict_with_score if one_call else filt.predict_snow
             if pos == 0:
                 for _ in range(max(int(unit.warmup), 0)):
-                    filt.predict_snow(scan)
+                    call(scan)
                 # Warm-up must not leak state into the timed pass of a stateful filter.
                 filt.reset()
-            mask, ms = timed_call(filt.predict_snow, scan, device=device)
-            score = filt.score_snow(scan) if (unit.scores and filt.has_score) else None
+            if one_call:
+                (mask, score), ms = timed_call(call, scan, device=device)
+            else:
+                mask, ms = timed_call(call, scan, device=device)
+                score = filt.score_snow(scan) if want_score else None
             rec["latency_ms"] = ms
             rec["n_pred_snow"] = int(mask.sum())
             label = scan.label
@@ -349,7 +355,8 @@ def run_benchmark(
         entry = filter_registry.entry(fs.name)
         fmeta[fkey] = {"name": fs.name, "class": f"{type(f).__module__}.{type(f).__qualname__}",
                        "params": f.get_params(), "overrides": dict(fs.params), "params_hash": f.params_hash(),
-                       "card": f.card.to_dict(), "origin": entry.origin, "distribution": entry.distribution}
+                       "card": f.card.to_dict(), "score_is_free": bool(f.has_score and f.score_is_free),
+                       "origin": entry.origin, "distribution": entry.distribution}
         fentries.append((fs, fkey))
     dentries, dmeta = [], {}
     for ds_spec in dspecs:
@@ -386,7 +393,10 @@ def run_benchmark(
             "git": git_info(), "versions": package_versions(), "machine": machine_info(),
             "threads": thread_info(), "executor": executor.describe(), "seed": seed,
             "timing": {"warmup_scans": warmup, "clock": "time.perf_counter", "cuda_sync": True,
-                       "timed": "predict_snow only, one scan at a time"},
+                       "timed": "predict_snow only, one scan at a time; for filters whose score is free "
+                                "(score_is_free) predict_with_score, mask and score together",
+                       "timed_call": {k: ("predict_with_score" if scores and v["score_is_free"] else "predict_snow")
+                                      for k, v in fmeta.items()}},
             "max_scans": max_scans, "keep_arrays": keep_arrays,
             "filters": fmeta, "datasets": dmeta,
         }
