@@ -33,11 +33,11 @@ def require_dir(path: Path, what: str) -> Path:
     return path
 
 
-def read_bin(path, columns: int = 4) -> np.ndarray:
-    """A KITTI-style point file: float32 x ``columns`` per point -> (N, columns) float32.
+def check_bin(path, columns: int = 4) -> int:
+    """The point count of a KITTI-style point file from its size alone (no read).
 
     Errors (one DatasetError naming the file): missing, empty, size not a multiple of
-    ``4 * columns`` bytes (truncated), NaN or inf anywhere.
+    ``4 * columns`` bytes (truncated).
     """
     path = Path(path)
     try:
@@ -51,16 +51,11 @@ def read_bin(path, columns: int = 4) -> np.ndarray:
         raise DatasetError(
             f"point file is truncated or not float32 x {columns}: {path} has {size} bytes, not a multiple of {rec}"
         )
-    pts = np.fromfile(path, dtype=np.float32).reshape(-1, columns)  # (N, columns) float32
-    finite = np.isfinite(pts)
-    if not finite.all():
-        bad = int(np.count_nonzero(~finite.all(axis=1)))
-        raise DatasetError(f"point file holds {bad} point(s) with NaN or inf: {path}")
-    return pts
+    return size // rec
 
 
-def read_label(path, n_points: int) -> np.ndarray:
-    """A SemanticKITTI label file: uint32 per point -> (N,) uint32; the count must match the points."""
+def check_label(path, n_points: int) -> None:
+    """A SemanticKITTI label file must exist and hold one uint32 per point (size only)."""
     path = Path(path)
     try:
         size = path.stat().st_size
@@ -72,6 +67,36 @@ def read_label(path, n_points: int) -> np.ndarray:
         raise DatasetError(
             f"label file has {size // 4} labels but its point file has {n_points} points: {path}"
         )
+
+
+def preflight_files(paths: Iterable[tuple], columns: int = 4) -> None:
+    """``check_bin`` (and ``check_label`` where a label path is given) for every pair."""
+    for pair in paths:
+        n = check_bin(pair[0], columns)
+        if len(pair) > 1 and pair[1] is not None:
+            check_label(pair[1], n)
+
+
+def read_bin(path, columns: int = 4) -> np.ndarray:
+    """A KITTI-style point file: float32 x ``columns`` per point -> (N, columns) float32.
+
+    Errors (one DatasetError naming the file): missing, empty, size not a multiple of
+    ``4 * columns`` bytes (truncated), NaN or inf anywhere.
+    """
+    path = Path(path)
+    check_bin(path, columns)
+    pts = np.fromfile(path, dtype=np.float32).reshape(-1, columns)  # (N, columns) float32
+    finite = np.isfinite(pts)
+    if not finite.all():
+        bad = int(np.count_nonzero(~finite.all(axis=1)))
+        raise DatasetError(f"point file holds {bad} point(s) with NaN or inf: {path}")
+    return pts
+
+
+def read_label(path, n_points: int) -> np.ndarray:
+    """A SemanticKITTI label file: uint32 per point -> (N,) uint32; the count must match the points."""
+    path = Path(path)
+    check_label(path, n_points)
     return np.fromfile(path, dtype=np.uint32)  # (N,) uint32
 
 

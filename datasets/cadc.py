@@ -23,7 +23,7 @@ from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
 from snowbench.sensors import SensorProfile, get_profile
 
-from ._io import build_scan, files_fingerprint, read_bin, select_frames
+from ._io import build_scan, files_fingerprint, preflight_files, read_bin, select_frames
 
 __all__ = ["CADCDataset", "CADC_SOURCES"]
 
@@ -154,6 +154,9 @@ class CADCDataset(Dataset):
         return build_scan(raw, dedup=self.dedup, profile=self._profile, intensity_scale="unit",
                           source_id=f"cadc/{q}/{s}",
                           meta={"dataset": "cadc", "sequence": q, "frame": s, "path": str(path)})
+
+    def preflight(self, indices) -> None:
+        preflight_files((self.paths(i) for i in indices), 4)
 
     def protocol(self) -> dict:
         return {

@@ -30,6 +30,7 @@ from ._io import (
     build_scan,
     files_fingerprint,
     load_label_map,
+    preflight_files,
     read_bin,
     read_label,
     select_frames,
@@ -183,6 +184,9 @@ class KittiStyleDataset(Dataset):
         return build_scan(raw[:, :4] if raw.shape[1] > 4 else raw, dedup=self.dedup, profile=profile,
                           intensity_scale=scale, source_id=f"kitti/{q}/{s}", label_raw=sem, label=label,
                           meta={"dataset": "kitti", "sequence": q, "frame": s, "path": str(bin_path)})
+
+    def preflight(self, indices) -> None:
+        preflight_files((self.paths(i) for i in indices), self._columns)
 
     def protocol(self) -> dict:
         return {

@@ -24,6 +24,22 @@ __all__ = ["PointFileDataset", "read_point_file"]
 SUFFIXES = (".pcd", ".ply")
 
 
+def check_point_file_header(path) -> None:
+    """Cheap check before a run: the file exists, is not empty and starts like a PCD or PLY."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"point file not found: {path}")
+    if path.stat().st_size == 0:
+        raise DatasetError(f"point file is empty (0 bytes): {path}")
+    with open(path, "rb") as fh:
+        head = fh.read(256).lstrip()
+    suffix = path.suffix.lower()
+    if suffix == ".ply" and not head.startswith(b"ply"):
+        raise DatasetError(f"not a PLY file (no 'ply' magic line): {path}")
+    if suffix == ".pcd" and not (head.startswith(b"#") or head.startswith(b"VERSION") or head.startswith(b"FIELDS")):
+        raise DatasetError(f"not a PCD file (no PCD header): {path}")
+
+
 def read_point_file(path, intensity_field: str | None = "intensity", label_field: str | None = None):
     """(xyz (N, 3) float32, intensity (N,) float32 or None, labels (N,) uint32 or None) of a PCD/PLY file."""
     path = Path(path)
@@ -161,6 +177,10 @@ class PointFileDataset(Dataset):
         return build_scan(raw, dedup=self.dedup, profile=self._profile, intensity_scale=scale,
                           source_id=f"pointfiles/{q}/{s}", label_raw=labels, label=label,
                           meta={"dataset": "pointfiles", "sequence": q, "frame": s, "path": str(path)})
+
+    def preflight(self, indices) -> None:
+        for i in indices:
+            check_point_file_header(self.paths(i)[0])
 
     def protocol(self) -> dict:
         return {"dataset": "pointfiles", "dedup": bool(self.dedup),

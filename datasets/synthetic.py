@@ -96,6 +96,7 @@ import numpy as np
 
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
+from snowbench.results import atomic_path, atomic_write_text
 from snowbench.scan import NOT_SNOW, SNOW, Scan
 from snowbench.sensors import PROFILES, WADS64, SensorProfile
 
@@ -401,14 +402,17 @@ def write_semantickitti(out_dir, n_scans: int, snowfall_mmh=DEFAULT_SNOWFALL_MMH
         for i in range(int(n_scans)):
             pts, sem, _ = generate_points(scan_seed(seed, i), rate, prof, dual_returns, cfg)
             b = seq / "velodyne" / f"{i:06d}.bin"
-            pts.astype(np.float32).tofile(b)
-            sem.astype(np.uint32).tofile(seq / "labels" / f"{i:06d}.label")
+            # Atomic: a full disk never leaves a half file whose size still passes the reader.
+            with atomic_path(b) as tmp:
+                pts.astype(np.float32).tofile(tmp)
+            with atomic_path(seq / "labels" / f"{i:06d}.label") as tmp:
+                sem.astype(np.uint32).tofile(tmp)
             written.append(b)
     manifest = {"generator": "snowbench.datasets.synthetic", "generator_version": GENERATOR_VERSION,
                 "n_scans": int(n_scans), "snowfall_mmh": rates,
                 "sensor": prof.name, "seed": int(seed), "dual_returns": dual_returns,
                 "first_sequence": int(first_sequence), "config": asdict(cfg)}
-    (out / "synthetic.json").write_text(json.dumps(manifest, indent=1))
+    atomic_write_text(out / "synthetic.json", json.dumps(manifest, indent=1))
     return written
 
 

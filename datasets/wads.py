@@ -34,7 +34,7 @@ from snowbench.registry import register_dataset
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW, Scan
 from snowbench.sensors import SensorProfile, get_profile, ring_from_elevation
 
-from ._io import dedup_points, files_fingerprint, read_bin, read_label, select_frames
+from ._io import dedup_points, files_fingerprint, preflight_files, read_bin, read_label, select_frames
 
 __all__ = ["WADSDataset", "WADS_SEQUENCES", "WADS_SPLITS", "SNOW_ID", "ACCUMULATED_SNOW_ID", "resolve_sequences_root"]
 
@@ -228,6 +228,9 @@ class WADSDataset(Dataset):
         }
         return Scan(xyz=xyz, intensity=intensity, intensity_scale="raw255", ring=ring, label=label,
                     profile=self._profile, source_id=f"wads/{q}/{s}", meta=meta)
+
+    def preflight(self, indices) -> None:
+        preflight_files((self.paths(i) for i in indices), 4)
 
     def protocol(self) -> dict:
         return {

@@ -47,6 +47,21 @@ import numpy as np
 #: Environment variable that forces the kNN backend of :func:`knn_self` ("pykdtree" or "numba").
 BACKEND_ENV = "SNOWBENCH_KNN"
 
+#: Upper bound on a neighbour count (k) that any filter accepts. A k-nearest-neighbour query
+#: holds N x k distances and indices: on a 125 k-point WADS scan k = 1000 already takes about
+#: 1 GB, and the published defaults are single digits (DSOR k = 5, DROR k_min = 3). A stated
+#: cap of this project, not of any paper; raise it here if you really need more.
+MAX_NEIGHBORS = 1000
+
+
+def check_neighbor_count(filter_name: str, param: str, k) -> None:
+    """FilterParamError for a neighbour count above :data:`MAX_NEIGHBORS`."""
+    from snowbench.base import FilterParamError
+
+    if k > MAX_NEIGHBORS:
+        raise FilterParamError(f"{filter_name}: {param}={k} is above the cap of {MAX_NEIGHBORS} neighbours "
+                               "(a kNN query holds N x k distances; see filters/_neighbors.py MAX_NEIGHBORS)")
+
 __all__ = ["as_points", "build_tree", "knn", "knn_self", "knn_backend", "count_within"]
 
 

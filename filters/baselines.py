@@ -70,8 +70,8 @@ class RandomFilter(SnowFilter):
         p = self.snow_probability
         if not isinstance(p, (int, float)) or not 0.0 <= float(p) <= 1.0:
             raise FilterParamError(f"random: snow_probability must be in [0, 1], got {p!r}")
-        if not isinstance(self.seed, (int, np.integer)):
-            raise FilterParamError(f"random: seed must be an integer, got {self.seed!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise FilterParamError(f"random: seed must be an integer >= 0 (numpy seeds are non-negative), got {self.seed!r}")
 
     def _rng(self, scan):
         return np.random.default_rng([int(self.seed), zlib.crc32(scan.source_id.encode())])

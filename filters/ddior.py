@@ -49,7 +49,7 @@ import numpy as np
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
 from snowbench.registry import register_filter
 
-from ._neighbors import knn_self
+from ._neighbors import check_neighbor_count, knn_self
 
 __all__ = ["DDIOR", "ddior_alpha"]
 
@@ -126,6 +126,7 @@ class DDIOR(SnowFilter):
         k = self.k_neighbors
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise FilterParamError(f"ddior: k_neighbors must be an integer >= 1, got {k!r}")
+        check_neighbor_count("ddior", "k_neighbors", k)
         for name, strict in (("alpha_base", False), ("alpha_step", False), ("range_bin_m", True),
                              ("alpha_max", False), ("intensity_coefficient", False)):
             v = getattr(self, name)

@@ -49,7 +49,7 @@ import numpy as np
 from snowbench.base import FilterCard, FilterParamError, MissingInputError, SnowFilter
 from snowbench.registry import register_filter
 
-from ._neighbors import knn_self
+from ._neighbors import check_neighbor_count, knn_self
 
 __all__ = ["DROR", "dror_search_radius"]
 
@@ -158,6 +158,7 @@ class DROR(SnowFilter):
         k = self.min_neighbors
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise FilterParamError(f"dror: min_neighbors must be an integer >= 1 (the point itself counts), got {k!r}")
+        check_neighbor_count("dror", "min_neighbors", k)
         if self.radius_formula not in RADIUS_FORMULAS:
             raise FilterParamError(f"dror: radius_formula must be one of {RADIUS_FORMULAS}, got {self.radius_formula!r}")
         if self.range_for_radius not in RANGES:

@@ -37,7 +37,7 @@ import numpy as np
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
 from snowbench.registry import register_filter
 
-from ._neighbors import knn, knn_self
+from ._neighbors import check_neighbor_count, knn, knn_self
 
 __all__ = ["DSOR", "dsor_mean_distance"]
 
@@ -107,6 +107,7 @@ class DSOR(SnowFilter):
         k = self.k
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 2:
             raise FilterParamError(f"dsor: k must be an integer >= 2 (it includes the point itself), got {k!r}")
+        check_neighbor_count("dsor", "k", k)
         for name in ("std_multiplier", "range_multiplier"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):

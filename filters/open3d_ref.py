@@ -20,8 +20,11 @@ Open3D's conventions (read from ``PointCloud.cpp`` and checked by brute force in
   it). μ = mean, σ = sample std over the scan; kept iff 0 < avg < μ + std_ratio·σ. A point
   whose neighbours are all exact duplicates (avg = 0) is therefore removed.
 
-Open3D is an optional dependency (``pip install open3d-cpu``); it is imported only when a
-filter runs, so ``import snowbench`` never loads it.
+Open3D is an optional dependency (``pip install open3d-cpu``), imported only by
+``check_available`` (``snowbench list``, the pre-flight of a run) and when a filter runs, never
+on ``import snowbench``. Where it cannot be imported, ``snowbench list`` shows both filters as
+unavailable with the install hint, a plain ``snowbench run`` skips them, and a run that names
+them is refused before any work.
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
 from snowbench.registry import register_filter
+
+from ._neighbors import check_neighbor_count
 
 __all__ = ["ROR", "SOR", "import_open3d", "to_open3d"]
 
@@ -85,6 +90,10 @@ class ROR(SnowFilter):
         notes="needs open3d (optional extra); nb_points counts other points, not the point itself",
     )
 
+    @classmethod
+    def check_available(cls) -> None:
+        import_open3d()
+
     def __init__(self, nb_points: int = 3, radius_m: float = 0.08) -> None:
         self.nb_points = nb_points
         self.radius_m = radius_m
@@ -93,6 +102,7 @@ class ROR(SnowFilter):
         k = self.nb_points
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise FilterParamError(f"ror: nb_points must be an integer >= 1 (Open3D rejects 0), got {k!r}")
+        check_neighbor_count("ror", "nb_points", k)
         r = self.radius_m
         if isinstance(r, bool) or not isinstance(r, (int, float, np.integer, np.floating)) or not (math.isfinite(r) and r > 0):
             raise FilterParamError(f"ror: radius_m must be a finite number > 0, got {r!r}")
@@ -130,6 +140,10 @@ class SOR(SnowFilter):
         notes="needs open3d (optional extra); nb_neighbors includes the point itself",
     )
 
+    @classmethod
+    def check_available(cls) -> None:
+        import_open3d()
+
     def __init__(self, nb_neighbors: int = 51, std_ratio: float = 0.3) -> None:
         self.nb_neighbors = nb_neighbors
         self.std_ratio = std_ratio
@@ -138,6 +152,7 @@ class SOR(SnowFilter):
         k = self.nb_neighbors
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 2:
             raise FilterParamError(f"sor: nb_neighbors must be an integer >= 2 (it includes the point itself), got {k!r}")
+        check_neighbor_count("sor", "nb_neighbors", k)
         s = self.std_ratio
         if isinstance(s, bool) or not isinstance(s, (int, float, np.integer, np.floating)) or not (math.isfinite(s) and s > 0):
             raise FilterParamError(f"sor: std_ratio must be a finite number > 0 (Open3D rejects <= 0), got {s!r}")

@@ -107,10 +107,14 @@ def save_refinement_figure(scan, pl, path, extent_m: float = 25.0) -> Path:
         ax.set_yticks([])
     fig.suptitle(f"LIORNet pseudo-label refinement, {scan.source_id}", fontsize=10)
     fig.tight_layout()
+    from snowbench.results import atomic_path
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format=path.suffix.lstrip(".") or "png", dpi=130)
+    finally:
+        plt.close(fig)
     return path
 
 

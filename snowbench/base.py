@@ -240,7 +240,14 @@ class SnowFilter:
     def _predict_and_score(self, scan: Scan) -> tuple[np.ndarray, np.ndarray | None]:
         return self._predict(scan), (self._score(scan) if self.has_score else None)
 
-    # ---- lifecycle hooks for learned filters ----------------------------------------------
+    # ---- lifecycle hooks ------------------------------------------------------------------
+    @classmethod
+    def check_available(cls) -> None:
+        """Raise ImportError (saying how to install it) when a runtime dependency is missing.
+
+        Called by ``snowbench list`` and before a run, not on import, so that listing stays
+        light; a filter that needs an optional library (Open3D) overrides it."""
+
     def prepare(self) -> None:
         """Load weights or other heavy state before timing starts (default: nothing)."""
 

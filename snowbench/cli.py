@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -19,6 +21,15 @@ EPILOG = """examples:
   snowbench run --filters dror,dsor --dataset wads --data-root ../shared/data/wads-mini
   snowbench run --filters dror --set dror.radius_multiplier=2.5 --max-scans 4
   snowbench show results/runs/<run-id>
+"""
+
+RUN_EPILOG = """exit status:
+  0    every scan of every work unit succeeded
+  1    the environment failed (unwritable or full disk, closed output pipe)
+  2    bad input found before any work (usage, names, parameters, data files, checkpoints,
+       a run directory that is in use or cannot be resumed)
+  3    the run completed but some scans or units failed (named on stderr; --allow-errors: 0)
+  130  interrupted: finished units are kept, and the resume command is printed
 """
 
 # Subcommands implemented next to their feature; dispatched lazily so that `snowbench list`
@@ -48,35 +59,45 @@ def _load(target: str):
         raise CLIError(f"this command is unavailable: {mod}.{fn} could not be loaded ({exc})") from None
 
 
-def _parse_value(text: str):
-    import yaml
-
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
-
-
 def parse_overrides(items: list[str]) -> dict[str, dict]:
     """``["dror.radius_multiplier=2.5", ...]`` → ``{"dror": {"radius_multiplier": 2.5}}``."""
-    out: dict[str, dict] = {}
-    for item in items:
-        key, eq, value = item.partition("=")
-        name, dot, param = key.partition(".")
-        if not eq or not dot or not name or not param or not value.strip():
-            raise CLIError(f"malformed parameter {item!r}: expected FILTER.PARAM=VALUE, e.g. dror.radius_multiplier=2.5")
-        out.setdefault(name, {})[param] = _parse_value(value)
-    return out
+    from snowbench.params import parse_overrides as _parse
+
+    try:
+        return _parse(items, option="--set")
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
 
 
 def parse_kv(items: list[str], what: str) -> dict:
-    out = {}
-    for item in items:
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            raise CLIError(f"malformed {what} {item!r}: expected KEY=VALUE")
-        out[key] = _parse_value(value)
-    return out
+    from snowbench.params import parse_key_values
+
+    try:
+        return parse_key_values(items, option=what)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
+        return v
+    return parse
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds >= 0 (0: no limit), got {text}")
+    return v
 
 
 def _progress(quiet: bool):
@@ -97,7 +118,10 @@ def cmd_list(args) -> int:
         reg = filters if kind == "filters" else datasets
         print(f"{kind}:")
         for e in reg.list(args.pattern):
-            if e.available:
+            missing = _missing_dependency(e) if kind == "filters" else None
+            if e.available and missing:
+                print(f"  {e.name:<18} UNAVAILABLE  {missing}")
+            elif e.available:
                 card = getattr(e.target, "card", None)
                 title = getattr(card, "title", "")
                 extra = []
@@ -115,21 +139,53 @@ def cmd_list(args) -> int:
     return 0
 
 
-def _filter_specs(args):
+def _missing_dependency(entry) -> str | None:
+    """The install hint of a loaded filter whose runtime dependency is missing, else None."""
+    check = getattr(entry.target, "check_available", None)
+    if check is None:
+        return None
+    try:
+        check()
+    except ImportError as exc:
+        return str(exc)
+    return None
+
+
+def _filter_specs(args, stored_names: list[str] | None = None):
     from snowbench.registry import filters as reg
     from snowbench.runner import FilterSpec
 
     overrides = parse_overrides(args.set or [])
     if args.filters:
         names = [n.strip() for n in args.filters.split(",") if n.strip()]
+        if names == ["all-installed"]:
+            names = [e.name for e in reg.list() if e.available]
+        seen: list[str] = []
         for n in names:
+            if n in seen:
+                print(f"warning: filter {n!r} is named twice in --filters; running it once", file=sys.stderr)
+                continue
+            seen.append(n)
             reg.entry(n)  # unknown name → suggestion
             reg.get(n)    # unavailable → its import error
+            missing = _missing_dependency(reg.entry(n))
+            if missing:
+                raise CLIError(f"filter {n!r} is unavailable: {missing}")
+        names = seen
+    elif stored_names is not None:
+        names = list(stored_names)
     else:
-        names = [e.name for e in reg.list() if e.available]
-        skipped = [e for e in reg.list() if not e.available]
-        for e in skipped:
-            print(f"note: skipping unavailable filter {e.name}: {e.error}", file=sys.stderr)
+        # The default set is the project's own filters: a third-party plugin runs only when
+        # named (or with --filters all-installed), so a broken plugin never blocks a plain run.
+        names = []
+        for e in reg.list():
+            if not reg.is_builtin(e.name):
+                continue
+            why = (e.conflict or e.error) if not e.available else _missing_dependency(e)
+            if why:
+                print(f"note: skipping unavailable filter {e.name}: {why}", file=sys.stderr)
+            else:
+                names.append(e.name)
     unknown = set(overrides) - set(names)
     if unknown:
         raise CLIError(f"--set names filter(s) not in this run: {', '.join(sorted(unknown))} (run has: {', '.join(names)})")
@@ -150,6 +206,8 @@ def _dataset_specs(args):
     names = [n.strip() for n in (args.dataset or "").split(",") if n.strip()]
     if not names:
         names = ["synthetic-default" if "synthetic-default" in reg else "toy"]
+    if len(set(names)) != len(names):
+        raise CLIError(f"--dataset names a dataset twice: {args.dataset}")
     params = parse_kv(args.dataset_param or [], "dataset parameter")
     if args.data_root is not None:
         root = Path(args.data_root)
@@ -170,32 +228,86 @@ def _dataset_specs(args):
     return specs
 
 
+# Flags that define what a run computes (stored in its manifest); with --resume they may be
+# left out, and any that is given must agree with the stored run.
+_INVOCATION_FLAGS = {"filters": "--filters", "set": "--set", "dataset": "--dataset", "data_root": "--data-root",
+                     "dataset_param": "--dataset-param", "no_dedup": "--no-dedup", "max_scans": "--max-scans",
+                     "keep_arrays": "--keep-arrays", "warmup": "--warmup", "no_scores": "--no-scores",
+                     "seed": "--seed"}
+RUN_DEFAULTS = {"max_scans": None, "keep_arrays": 1, "warmup": 1, "seed": 0}
+EXIT_OK, EXIT_ENV, EXIT_USAGE, EXIT_SCAN_ERRORS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+def _resolved_invocation(args) -> dict:
+    """Specs and settings of the run to start, or of the run to resume (stored values for every
+    flag left out)."""
+    given = {k for k in _INVOCATION_FLAGS if getattr(args, k, None) not in (None, False, [])}
+    if not args.resume:
+        inv = {k: (getattr(args, k) if getattr(args, k) is not None else d) for k, d in RUN_DEFAULTS.items()}
+        inv["scores"] = not args.no_scores
+        inv["filters"], inv["datasets"] = _filter_specs(args), _dataset_specs(args)
+        return inv
+    from snowbench.runner import read_invocation
+
+    inv = read_invocation(args.resume)
+    for k in RUN_DEFAULTS:
+        if k in given:
+            inv[k] = getattr(args, k)
+    if "no_scores" in given:
+        inv["scores"] = False
+    if given & {"filters", "set"} or ("seed" in given):
+        inv["filters"] = _filter_specs(args, stored_names=[f.name for f in inv["filters"]])
+    if given & {"dataset", "data_root", "dataset_param", "no_dedup"}:
+        inv["datasets"] = _dataset_specs(args)
+    return inv
+
+
 def cmd_run(args) -> int:
+    from snowbench.executors import make_executor
     from snowbench.results import load_run
-    from snowbench.runner import make_executor, run_benchmark
+    from snowbench.runner import RunInterrupted, run_benchmark
     from snowbench.tables import format_summary
 
-    run_dir = args.resume or args.out
-    fspecs = _filter_specs(args)
-    dspecs = _dataset_specs(args)
+    if args.resume and args.out:
+        raise CLIError("give either --out (a new run) or --resume RUN_DIR (continue one), not both")
+    inv = _resolved_invocation(args)
+    executor = make_executor(args.jobs, kind=args.executor, timeout_s=args.timeout_s or None)
     try:
         path = run_benchmark(
-            fspecs, dspecs, runs_dir=args.runs_dir, run_dir=run_dir, executor=make_executor(args.jobs),
-            max_scans=args.max_scans, keep_arrays=args.keep_arrays, warmup=args.warmup,
-            scores=not args.no_scores, seed=args.seed or 0, progress=_progress(args.quiet),
+            inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,
+            resume=bool(args.resume), executor=executor, max_scans=inv["max_scans"],
+            keep_arrays=inv["keep_arrays"], warmup=inv["warmup"], scores=inv["scores"], seed=inv["seed"],
+            progress=_progress(args.quiet),
         )
-    except KeyboardInterrupt:
-        print("snowbench: interrupted; finished work units are kept — rerun with --resume RUN_DIR", file=sys.stderr)
-        return 130
+    except RunInterrupted as exc:
+        print(f"snowbench: interrupted; {exc.n_done} of {exc.n_units} work units are kept. Continue with:\n"
+              f"  snowbench run --resume {shlex.quote(str(exc.run_dir))}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     run = load_run(path)
     print(format_summary(run.summary()))
-    errs = run.manifest.get("n_errors", 0)
+    errs = int(run.manifest.get("n_errors", 0))
     if errs:
-        print(f"\nwarning: {errs} scan(s) failed; see the 'error' column of {path / 'records.csv'}", file=sys.stderr)
-        for unit, msg in list(run.manifest.get("failed_units", {}).items())[:5]:
-            print(f"  {unit}: {msg}", file=sys.stderr)
-    print(f"\nrun directory: {path}")
-    return 1 if errs and args.strict else 0
+        print(_error_summary(run, path), file=sys.stderr)
+    print(f"\nrun directory: {path}  ({run.manifest.get('status')})")
+    return EXIT_SCAN_ERRORS if errs and not args.allow_errors else EXIT_OK
+
+
+def _error_summary(run, path, limit: int = 8) -> str:
+    """Which filter failed on which scan, and why (the first ``limit`` rows)."""
+    rec = run.records
+    bad = rec[rec["status"] == "error"]
+    lines = [f"\nerror: {len(bad)} of {len(rec)} scan result(s) failed "
+             f"(the 'error' column of {path / 'records.csv'}):"]
+    for _, r in bad.head(limit).iterrows():
+        scan = r["scan_id"] if isinstance(r["scan_id"], str) and r["scan_id"] else None
+        if scan is None:  # failed before the scan was read: name it by the dataset's scan id
+            ids = run.manifest.get("datasets", {}).get(r["dataset_key"], {}).get("scan_ids", [])
+            idx = int(r["scan_index"])
+            scan = ids[idx] if idx < len(ids) else f"scan index {idx}"
+        lines.append(f"  {r['filter']} on {scan}: {str(r['error']).splitlines()[0] if r['error'] else '?'}")
+    if len(bad) > limit:
+        lines.append(f"  ... and {len(bad) - limit} more")
+    return "\n".join(lines)
 
 
 def cmd_show(args) -> int:
@@ -204,9 +316,13 @@ def cmd_show(args) -> int:
 
     run = load_run(args.run, runs_dir=args.runs_dir)
     m = run.manifest
-    print(f"run {run.run_id} ({m.get('status')}), started {m.get('started_at')}, git {str((m.get('git') or {}).get('commit'))[:10]}"
+    errs = int(m.get("n_errors", 0) or 0)
+    print(f"run {run.run_id} ({m.get('status')}{f', {errs} failed scan result(s)' if errs else ''}), "
+          f"started {m.get('started_at')}, git {str((m.get('git') or {}).get('commit'))[:10]}"
           f"{' (dirty)' if (m.get('git') or {}).get('dirty') else ''}")
     print(format_summary(run.summary()))
+    if errs:
+        print(_error_summary(run, run.path))
     return 0
 
 
@@ -245,23 +361,31 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_list)
 
     sp = sub.add_parser("run", help="run filters on datasets and print the table",
-                        description="Run filters × datasets; write results/runs/<run-id>/ and print the table.")
-    sp.add_argument("--filters", help="comma-separated filter names (default: every available filter)")
+                        description="Run filters × datasets; write results/runs/<run-id>/ and print the table.",
+                        epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sp.add_argument("--filters", help="comma-separated filter names (default: every available built-in filter; "
+                                      "'all-installed' adds third-party plugins)")
     sp.add_argument("--dataset", help="comma-separated dataset names (default: synthetic-default)")
     sp.add_argument("--data-root", help="dataset root folder (passed as root=...)")
     sp.add_argument("--dataset-param", action="append", metavar="KEY=VALUE", help="dataset parameter, repeatable")
     sp.add_argument("--set", action="append", metavar="FILTER.PARAM=VALUE", help="filter parameter override, repeatable")
-    sp.add_argument("--max-scans", type=int, help="use only the first N scans of each dataset")
+    sp.add_argument("--max-scans", type=_int_at_least(1), help="use only the first N scans of each dataset")
     sp.add_argument("--no-dedup", action="store_true", help="protocol: keep exact duplicate points (default: de-duplicate)")
-    sp.add_argument("--out", help="run directory (default: results/runs/<run-id>)")
-    sp.add_argument("--resume", metavar="RUN_DIR", help="resume an interrupted run (same filters and datasets)")
+    sp.add_argument("--out", help="directory of a new run (default: results/runs/<run-id>); must not hold a run")
+    sp.add_argument("--resume", metavar="RUN_DIR", help="continue an interrupted run as stored (no other flag needed)")
     sp.add_argument("--runs-dir", default="results/runs", help="where new run directories go")
-    sp.add_argument("--jobs", type=int, default=1, help="worker processes (timings: use 1)")
-    sp.add_argument("--warmup", type=int, default=1, help="untimed calls per work unit before timing")
-    sp.add_argument("--keep-arrays", type=int, default=1, help="store masks/scores of the first K scans")
+    sp.add_argument("--executor", choices=["process", "serial"], default="process",
+                    help="process (default): supervised worker processes, a crash or hang fails one unit only; "
+                         "serial: in this process, no isolation or timeout")
+    sp.add_argument("--jobs", type=_int_at_least(1), default=1, help="worker processes (timings you publish: use 1)")
+    sp.add_argument("--timeout-s", type=_positive_seconds, default=600.0,
+                    help="process executor: kill a worker that makes no progress on one scan for this long "
+                         "(default 600; 0 = no limit)")
+    sp.add_argument("--warmup", type=_int_at_least(0), help="untimed calls per work unit before timing (default 1)")
+    sp.add_argument("--keep-arrays", type=_int_at_least(0), help="store masks/scores of the first K scans (default 1)")
     sp.add_argument("--no-scores", action="store_true", help="do not compute per-point scores")
-    sp.add_argument("--seed", type=int, help="seed for seeded filters (recorded in the manifest)")
-    sp.add_argument("--strict", action="store_true", help="exit 1 if any scan failed")
+    sp.add_argument("--seed", type=_int_at_least(0), help="seed for seeded filters (recorded in the manifest)")
+    sp.add_argument("--allow-errors", action="store_true", help="exit 0 even if scans failed (default: exit 3)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_run)
 
@@ -293,41 +417,66 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = bool(argv) and argv[0] in ("-v", "--verbose")
+    cmd = argv[1:] if verbose else argv
     parser = build_parser()
     # Delegated commands parse their own arguments (and their own --help).
-    if argv and argv[0] in DELEGATED:
-        return _guard(lambda: int(_load(DELEGATED[argv[0]][0])(argv[1:]) or 0))
-    if argv and argv[0] in ("train", "study"):
-        if len(argv) < 2 or argv[1] in ("-h", "--help"):
-            table = TRAINERS if argv[0] == "train" else STUDIES
-            print(f"usage: snowbench {argv[0]} METHOD [options]  (METHOD: {', '.join(table)}; "
-                  f"`snowbench {argv[0]} METHOD --help` for options)")
-            return 0 if len(argv) >= 2 else 2
-        ns = argparse.Namespace(method=argv[1])
-        fn = cmd_train if argv[0] == "train" else cmd_study
-        return _guard(lambda: fn(ns, argv[2:]))
+    if cmd and cmd[0] in DELEGATED:
+        return _guard(lambda: int(_load(DELEGATED[cmd[0]][0])(cmd[1:]) or 0), verbose)
+    if cmd and cmd[0] in ("train", "study"):
+        if len(cmd) < 2 or cmd[1] in ("-h", "--help"):
+            table = TRAINERS if cmd[0] == "train" else STUDIES
+            print(f"usage: snowbench {cmd[0]} METHOD [options]  (METHOD: {', '.join(table)}; "
+                  f"`snowbench {cmd[0]} METHOD --help` for options)")
+            return 0 if len(cmd) >= 2 else 2
+        ns = argparse.Namespace(method=cmd[1])
+        fn = cmd_train if cmd[0] == "train" else cmd_study
+        return _guard(lambda: fn(ns, cmd[2:]), verbose)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return _guard(lambda: args.func(args))
+    return _guard(lambda: args.func(args), args.verbose)
 
 
-def _guard(fn) -> int:
+def _guard(fn, verbose: bool = False) -> int:
+    """Run a command; any expected failure becomes one line on stderr and an exit status."""
     from snowbench.base import FilterParamError, MissingInputError
     from snowbench.registry import DuplicateNameError, UnknownNameError
 
+    code = EXIT_USAGE
     try:
         return fn()
+    except BrokenPipeError:
+        # The reader of our output went away (`snowbench show RUN | head`): nothing to report
+        # there; stop quietly and keep Python from complaining again at exit.
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return EXIT_ENV
     except CLIError as exc:
         msg = str(exc)
     except (UnknownNameError, DuplicateNameError, FilterParamError, MissingInputError) as exc:
         msg = str(exc)
-    except (ValueError, TypeError, KeyError, ImportError, FileNotFoundError, NotADirectoryError, PermissionError, RuntimeError) as exc:
+    except OSError as exc:
+        # Unwritable/full disk, not a directory, missing file: the environment, not the input.
+        code = EXIT_USAGE if isinstance(exc, (FileNotFoundError, NotADirectoryError)) else EXIT_ENV
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) and str(exc.filename) not in str(exc) else ""
+        msg = f"{exc}{where}"
+    except MemoryError as exc:
+        code, msg = EXIT_ENV, f"out of memory{f': {exc}' if str(exc) else ''}"
+    except (ValueError, TypeError, KeyError, IndexError, ImportError, RuntimeError) as exc:
         msg = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+        if not msg:
+            msg = type(exc).__name__
+    if verbose:
+        import traceback
+
+        traceback.print_exc()
     print(f"snowbench: error: {msg.splitlines()[0] if msg else 'failed'}", file=sys.stderr)
-    return 2
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover

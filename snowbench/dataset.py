@@ -55,6 +55,11 @@ class Dataset:
     def load(self, index: int) -> Scan:
         raise NotImplementedError
 
+    def preflight(self, indices) -> None:
+        """Cheap checks of the files behind scans ``indices`` before a run starts (sizes, label
+        counts, headers: no full read). Raise :class:`DatasetError` naming the file. Content
+        errors found only by reading (NaN) stay per-scan errors. Default: nothing to check."""
+
     def protocol(self) -> dict:
         """Protocol flags that change scores (recorded in every run manifest)."""
         return {}

@@ -215,6 +215,15 @@ class Registry:
             out.append(entry)
         return out
 
+    def is_builtin(self, name: str) -> bool:
+        """True for the project's own entries: the built-in table, and entry points of the
+        snowbench distribution itself (LIORNet registers through one). Third-party plugins are
+        not built-in: a plain ``snowbench run`` leaves them out."""
+        entry = self.entry(name)
+        if entry.distribution is None:
+            return not entry.origin.startswith("entry point")
+        return entry.distribution.split("==")[0].lower().replace("_", "-") == "snowbench"
+
     def __contains__(self, name: str) -> bool:
         self.load_entry_points()
         return name in self._entries
@@ -259,19 +268,9 @@ _BUILTIN_DATASETS = {
 }
 
 
-def _module_exists(placeholder: str) -> bool:
-    import importlib.util
-
-    mod = placeholder.partition(":")[0]
-    try:
-        return importlib.util.find_spec(mod) is not None
-    except ModuleNotFoundError:
-        return False
-
-
+# Every built-in is registered; one whose module is missing or fails to import is listed as
+# unavailable with its error (never silently dropped).
 for _n, _t in _BUILTIN_FILTERS.items():
-    if _module_exists(_t):  # modules land issue by issue; list only what exists
-        filters.register(_n, _t)
+    filters.register(_n, _t)
 for _n, _t in _BUILTIN_DATASETS.items():
-    if _module_exists(_t):
-        datasets.register(_n, _t)
+    datasets.register(_n, _t)

@@ -17,11 +17,14 @@ an interrupted run never leaves a half-written file, and finished work units are
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import io
 import json
 import math
 import os
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +39,9 @@ __all__ = [
     "atomic_write_text",
     "atomic_write_bytes",
     "atomic_save_npz",
+    "atomic_path",
+    "RunLock",
+    "RunLockedError",
     "load_run",
     "list_runs",
     "summarize",
@@ -57,15 +63,36 @@ COUNT_COLUMNS = ["tp", "fp", "fn", "tn", "ignored"]
 
 
 # ---- atomic writes ------------------------------------------------------------------------
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path next to ``path``; on success it is fsynced and renamed onto
+    ``path``, so readers see the old file or the whole new one (never a half-written file,
+    also on a full disk). On any error the temporary file is removed and ``path`` is untouched.
+
+    For writers that want a file name (``savefig``, ``torch.save``, ``ndarray.tofile``)::
+
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, format="png")
+    """
     path = Path(path)
+    for parent in (path.parent, *path.parent.parents):
+        if parent.exists():
+            if not parent.is_dir():  # clearer than mkdir's "File exists"
+                raise NotADirectoryError(errno.ENOTDIR, "Not a directory", str(parent))
+            break
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
+        yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; use the user's umask
+        with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -74,6 +101,68 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+
+
+class RunLockedError(RuntimeError):
+    """Another process writes this run directory."""
+
+
+class RunLock:
+    """An OS-level exclusive lock on a run directory, held for the life of a run.
+
+    ``fcntl.flock`` (POSIX) or ``msvcrt.locking`` (Windows) on ``<run>/.lock``; the kernel
+    drops it when the holder exits, also on ``kill -9``, so a stale lock file never blocks a
+    resume. The file records the holder's pid and start time for the error message.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike) -> None:
+        self.path = Path(run_dir) / ".lock"
+        self._fh = None
+
+    def acquire(self) -> RunLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(self.path, "a+")
+        try:
+            if os.name == "nt":  # pragma: no cover - exercised on Windows only
+                import msvcrt
+
+                fh.seek(0)
+                msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
+            else:
+                import fcntl
+
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown pid"
+            fh.close()
+            raise RunLockedError(
+                f"run directory {self.path.parent} is being written by another snowbench process "
+                f"({holder}); wait for it to finish, or choose another --out"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n")
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def release(self) -> None:
+        if self._fh is not None:
+            self._fh.close()  # closing drops the lock
+            self._fh = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

@@ -14,12 +14,10 @@ that you will publish use ``jobs=1`` (the default): parallel units share the cor
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import datetime as _dt
 import hashlib
 import json
 import logging
-import multiprocessing
 import os
 import shlex
 import shutil
@@ -35,11 +33,14 @@ import numpy as np
 
 from snowbench import metrics as M
 from snowbench.base import SnowFilter
+from snowbench.executors import DEFAULT_TIMEOUT_S, Executor, ProcessExecutor, SerialExecutor, make_executor
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.registry import datasets as dataset_registry
 from snowbench.registry import filters as filter_registry
 from snowbench.results import (
     DEFAULT_RUNS_DIR,
+    RunLock,
+    RunLockedError,
     RANGE_BINS,
     RECORD_COLUMNS,
     atomic_save_npz,
@@ -51,7 +52,8 @@ from snowbench.timing import timed_call
 
 __all__ = [
     "FilterSpec", "DatasetSpec", "WorkUnit", "UnitResult", "Executor", "SerialExecutor",
-    "ProcessExecutor", "run_benchmark", "run_unit", "RunError", "make_executor",
+    "ProcessExecutor", "run_benchmark", "run_unit", "RunError", "RunLockedError", "RunInterrupted",
+    "make_executor", "preflight", "read_invocation", "DEFAULT_TIMEOUT_S",
 ]
 
 log = logging.getLogger("snowbench.runner")
@@ -141,8 +143,19 @@ def _range_bin_rows(mask: np.ndarray, label, rng_m: np.ndarray) -> list[dict]:
     return rows
 
 
-def run_unit(unit: WorkUnit) -> UnitResult:
-    """Run one work unit; never raises for a failing scan (it is recorded as an error)."""
+def _describe_exc(exc: BaseException) -> str:
+    if isinstance(exc, SystemExit):
+        return f"SystemExit: the filter called sys.exit({exc.code!r})"
+    return f"{type(exc).__name__}: {exc}"
+
+
+def run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None = None) -> UnitResult:
+    """Run one work unit; never raises for a failing scan (it is recorded as an error).
+
+    ``on_scan(scan_index)`` is called before each scan (supervising executors use it to know
+    what a worker is doing). A filter that raises, or calls ``sys.exit``, fails its scan only;
+    Ctrl-C still stops the run.
+    """
     res = UnitResult(unit.unit_id)
     try:
         filt = unit.filter.build()
@@ -150,8 +163,8 @@ def run_unit(unit: WorkUnit) -> UnitResult:
         ds = unit.dataset.build()
         filt.prepare()
         filt.reset()
-    except Exception as exc:  # noqa: BLE001 - reported per unit
-        res.error = f"{type(exc).__name__}: {exc}"
+    except (Exception, SystemExit) as exc:  # noqa: BLE001 - reported per unit
+        res.error = _describe_exc(exc)
         return res
     device = getattr(filt, "device", "cpu") or "cpu"
     samples = []
@@ -161,6 +174,8 @@ def run_unit(unit: WorkUnit) -> UnitResult:
                    params_hash=filt.params_hash(), dataset_key=unit.dataset_key, dataset=unit.dataset.name,
                    scan_index=int(idx), sequence=unit.sequence, device=device)
         try:
+            if on_scan is not None:
+                on_scan(int(idx))
             scan = ds.load(int(idx))
             rec["scan_id"] = scan.source_id
             rec["n_points"] = len(scan)
@@ -207,61 +222,14 @@ def run_unit(unit: WorkUnit) -> UnitResult:
                                 "weight": np.full(take.size, scored.size / max(take.size, 1), np.float32)})
             rec["status"] = "ok"
             rec["error"] = ""
-        except Exception as exc:  # noqa: BLE001 - a failing scan is data, not a crash
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - a failing scan is data, not a crash
             rec["status"] = "error"
-            rec["error"] = f"{type(exc).__name__}: {exc}"
+            rec["error"] = _describe_exc(exc)
             log.warning("%s on %s[%s]: %s", unit.filter_key, unit.dataset_key, idx, rec["error"])
         res.records.append(rec)
     if samples:
         res.score_sample = {k: np.concatenate([s[k] for s in samples]) for k in samples[0]}
     return res
-
-
-# ---- executors ----------------------------------------------------------------------------
-class Executor:
-    """Runs work units and yields their results as they finish (any order)."""
-
-    kind = "abstract"
-    jobs = 1
-
-    def map_unordered(self, fn: Callable[[WorkUnit], UnitResult], units: list[WorkUnit]) -> Iterator[UnitResult]:
-        raise NotImplementedError
-
-    def describe(self) -> dict:
-        return {"kind": self.kind, "jobs": self.jobs}
-
-
-class SerialExecutor(Executor):
-    kind = "serial"
-
-    def map_unordered(self, fn, units):
-        for u in units:
-            yield fn(u)
-
-
-class ProcessExecutor(Executor):
-    """A local process pool (spawned workers: safe with torch and OpenMP thread pools)."""
-
-    kind = "process"
-
-    def __init__(self, jobs: int = 2) -> None:
-        self.jobs = max(1, int(jobs))
-
-    def map_unordered(self, fn, units):
-        ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx) as pool:
-            futures = [pool.submit(fn, u) for u in units]
-            try:
-                for fut in cf.as_completed(futures):
-                    yield fut.result()
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
-
-
-def make_executor(jobs: int = 1) -> Executor:
-    return SerialExecutor() if jobs <= 1 else ProcessExecutor(jobs)
 
 
 # ---- coordination --------------------------------------------------------------------------
@@ -319,12 +287,155 @@ def plan_units(filters: list[tuple[FilterSpec, str]], dsets: list[tuple[DatasetS
     return units
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a run; ``run_dir`` holds the finished units (resume from it)."""
+
+    def __init__(self, run_dir: Path, n_done: int, n_units: int) -> None:
+        super().__init__(f"interrupted: {n_done} of {n_units} work units are kept in {run_dir}")
+        self.run_dir, self.n_done, self.n_units = run_dir, n_done, n_units
+
+
+# What a run's results depend on; stored in the manifest so `--resume RUN_DIR` needs nothing else.
+INVOCATION_KEYS = ("max_scans", "keep_arrays", "warmup", "scores", "seed")
+
+
+def _check_count(name: str, value, lo: int, *, none_ok: bool = False) -> None:
+    if value is None and none_ok:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise RunError(f"{name} must be an integer >= {lo}, got {value!r}")
+
+
+def _data_stamp(ds, n: int) -> str:
+    """(name, size, mtime) of the files behind the first ``n`` scans: catches a file rewritten
+    with the same size, which the size-based fingerprint cannot."""
+    if not hasattr(ds, "paths"):
+        return ds.fingerprint()
+    h = hashlib.sha256()
+    for i in range(n):
+        for p in ds.paths(i):
+            if p is None:
+                continue
+            try:
+                st = os.stat(p)
+                h.update(f"{p}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
+            except OSError:
+                h.update(f"{p}\t-1\n".encode())
+    return h.hexdigest()[:16]
+
+
+def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans: int | None,
+              prepare: bool = True) -> tuple[list, dict, list, dict]:
+    """Everything that can doom a run, checked before any work or file: build and validate
+    every filter, refuse duplicate configurations, build every dataset and check its files
+    cheaply (``Dataset.preflight``: sizes, label counts, headers), then ``prepare()`` every
+    filter here in the coordinator (checkpoints load and are checked, devices must exist).
+
+    Returns ``(filter_entries, filter_meta, dataset_entries, dataset_meta)``.
+    """
+    if not fspecs:
+        raise RunError("no filters to run")
+    if not dspecs:
+        raise RunError("no datasets to run")
+    fentries, fmeta, built = [], {}, []
+    for fs in fspecs:
+        f = fs.build()
+        f.validate_params()
+        try:
+            type(f).check_available()
+        except ImportError as exc:
+            raise RunError(f"filter {fs.name!r} is unavailable: {exc}") from None
+        fkey = f"{fs.name}-{f.params_hash()[:8]}"
+        if fkey in fmeta:
+            raise RunError(f"filter {fs.name!r} is given twice with the same parameters ({fkey}); name it once")
+        entry = filter_registry.entry(fs.name)
+        fmeta[fkey] = {"name": fs.name, "class": f"{type(f).__module__}.{type(f).__qualname__}",
+                       "params": f.get_params(), "overrides": dict(fs.params), "params_hash": f.params_hash(),
+                       "card": f.card.to_dict(), "score_is_free": bool(f.has_score and f.score_is_free),
+                       "origin": entry.origin, "distribution": entry.distribution}
+        fentries.append((fs, fkey))
+        built.append((fkey, f))
+    dentries, dmeta = [], {}
+    for ds_spec in dspecs:
+        ds = ds_spec.build()
+        dkey = ds_spec.key
+        if dkey in dmeta:
+            raise RunError(f"dataset {ds_spec.name!r} is given twice with the same parameters; name it once")
+        ids = ds.scan_ids()
+        if len(ids) == 0:
+            raise RunError(f"dataset {ds_spec.name!r} has no scans")
+        n = len(ids) if max_scans is None else min(len(ids), int(max_scans))
+        ds.preflight(range(n))
+        dmeta[dkey] = {"name": ds_spec.name, "params": ds.get_params(), "protocol": ds.protocol(),
+                       "card": ds.card.to_dict(), "n_scans": n, "scan_ids": list(ids[:n]),
+                       "fingerprint": ds.fingerprint(), "data_stamp": _data_stamp(ds, n),
+                       "has_labels": ds.has_labels}
+        dentries.append((ds_spec, dkey, ds))
+    if prepare:
+        for fkey, f in built:
+            try:
+                f.prepare()
+            except (Exception, SystemExit) as exc:  # noqa: BLE001 - one line naming the filter
+                msg = _describe_exc(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                raise RunError(f"filter {f.card.name!r} ({fkey}) cannot be prepared: {msg}") from exc
+    return fentries, fmeta, dentries, dmeta
+
+
+def read_invocation(run_dir: str | os.PathLike) -> dict:
+    """The stored invocation of a run: ``{"filters": [FilterSpec], "datasets": [DatasetSpec],
+    "max_scans", "keep_arrays", "warmup", "scores", "seed"}`` — what ``--resume RUN_DIR`` reruns."""
+    manifest = _read_manifest(Path(run_dir))
+    inv = manifest.get("invocation")
+    if not inv:
+        raise RunError(f"{run_dir} was written by an older snowbench that did not store its invocation; "
+                       "resume it by repeating its original flags with --resume")
+    out = {k: inv.get(k) for k in INVOCATION_KEYS}
+    out["filters"] = [FilterSpec.of(f["name"], **f["params"]) for f in inv["filters"]]
+    out["datasets"] = [DatasetSpec.of(d["name"], **d["params"]) for d in inv["datasets"]]
+    return out
+
+
+def _read_manifest(run_dir: Path) -> dict:
+    p = run_dir / "manifest.json"
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir} does not exist; --resume takes the directory of an earlier run")
+    if not p.is_file():
+        raise RunError(f"{run_dir} is not a snowbench run (it has no manifest.json)")
+    try:
+        return json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RunError(f"{p} is unreadable ({exc}); this run cannot be resumed") from None
+
+
+def _check_resume(run_dir: Path, manifest: dict, invocation: dict, fmeta: dict, dmeta: dict) -> None:
+    stored = manifest.get("invocation") or {}
+    diffs = []
+    if sorted(manifest.get("filters", {})) != sorted(fmeta):
+        diffs.append(f"filters (stored {', '.join(sorted(manifest.get('filters', {})))}; given {', '.join(sorted(fmeta))})")
+    if sorted(manifest.get("datasets", {})) != sorted(dmeta):
+        diffs.append(f"datasets (stored {', '.join(sorted(manifest.get('datasets', {})))}; given {', '.join(sorted(dmeta))})")
+    for k in INVOCATION_KEYS:
+        if k in stored and stored[k] != invocation[k]:
+            diffs.append(f"{k} (stored {stored[k]!r}, given {invocation[k]!r})")
+    if diffs:
+        raise RunError(f"cannot resume {run_dir}: this invocation differs from the stored run in "
+                       f"{'; '.join(diffs)}. Run `snowbench run --resume {run_dir}` with no other flags "
+                       "to continue it as stored")
+    for dkey, meta in dmeta.items():
+        old = manifest["datasets"][dkey]
+        for field_ in ("fingerprint", "data_stamp", "scan_ids"):
+            if field_ in old and old[field_] != meta[field_]:
+                raise RunError(f"cannot resume {run_dir}: the data of dataset {meta['name']!r} changed since the "
+                               f"run started ({field_} differs); start a new run")
+
+
 def run_benchmark(
     filters: Iterable[FilterSpec],
     datasets: Iterable[DatasetSpec],
     *,
     runs_dir: str | os.PathLike = DEFAULT_RUNS_DIR,
     run_dir: str | os.PathLike | None = None,
+    resume: bool = False,
     executor: Executor | None = None,
     max_scans: int | None = None,
     keep_arrays: int = 1,
@@ -336,87 +447,100 @@ def run_benchmark(
 ) -> Path:
     """Run every filter on every dataset; return the run directory.
 
-    ``run_dir`` of an existing (interrupted) run resumes it: finished units are kept and
-    skipped. The specs must match the stored manifest.
+    A new run goes to ``run_dir`` (which must not hold a run already) or to
+    ``runs_dir/<run-id>``. ``resume=True`` continues the interrupted run in ``run_dir``: the
+    invocation must match the stored one (see :func:`read_invocation`) and the data must be
+    unchanged; finished units are kept and skipped. One process at a time writes a run
+    directory (:class:`~snowbench.results.RunLock`); a second gets :class:`RunLockedError`.
+
+    Everything that can doom the run is checked first (:func:`preflight`); a failing scan or
+    unit is recorded and the run goes on. The manifest's ``status`` is ``complete`` (every scan
+    ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C raises :class:`RunInterrupted`.
     """
     executor = executor or SerialExecutor()
     fspecs = list(filters)
     dspecs = list(datasets)
-    if not fspecs:
-        raise RunError("no filters to run")
-    if not dspecs:
-        raise RunError("no datasets to run")
-    # Build every filter and dataset once here, so bad names/parameters fail before any work.
-    fentries, fmeta = [], {}
-    for fs in fspecs:
-        f = fs.build()
-        f.validate_params()
-        fkey = f"{fs.name}-{f.params_hash()[:8]}"
-        entry = filter_registry.entry(fs.name)
-        fmeta[fkey] = {"name": fs.name, "class": f"{type(f).__module__}.{type(f).__qualname__}",
-                       "params": f.get_params(), "overrides": dict(fs.params), "params_hash": f.params_hash(),
-                       "card": f.card.to_dict(), "score_is_free": bool(f.has_score and f.score_is_free),
-                       "origin": entry.origin, "distribution": entry.distribution}
-        fentries.append((fs, fkey))
-    dentries, dmeta = [], {}
-    for ds_spec in dspecs:
-        ds = ds_spec.build()
-        dkey = ds_spec.key
-        ids = ds.scan_ids()
-        if len(ids) == 0:
-            raise RunError(f"dataset {ds_spec.name!r} has no scans")
-        dmeta[dkey] = {"name": ds_spec.name, "params": ds.get_params(), "protocol": ds.protocol(),
-                       "card": ds.card.to_dict(), "n_scans": len(ids) if max_scans is None else min(len(ids), max_scans),
-                       "scan_ids": ids[: max_scans] if max_scans else ids, "fingerprint": ds.fingerprint(),
-                       "has_labels": ds.has_labels}
-        dentries.append((ds_spec, dkey, ds))
-
-    if run_dir is not None and (Path(run_dir) / "manifest.json").exists():
+    _check_count("max_scans", max_scans, 1, none_ok=True)
+    _check_count("keep_arrays", keep_arrays, 0)
+    _check_count("warmup", warmup, 0)
+    _check_count("seed", seed, 0)
+    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans)
+    invocation = {"filters": [{"name": fs.name, "params": dict(fs.params)} for fs in fspecs],
+                  "datasets": [{"name": d.name, "params": dict(d.params)} for d in dspecs],
+                  "max_scans": max_scans, "keep_arrays": keep_arrays, "warmup": warmup,
+                  "scores": bool(scores), "seed": seed}
+    if resume:
+        if run_dir is None:
+            raise RunError("resume needs the run directory")
         run_dir = Path(run_dir)
-        manifest = json.loads((run_dir / "manifest.json").read_text())
-        if set(manifest.get("filters", {})) != set(fmeta) or set(manifest.get("datasets", {})) != set(dmeta):
-            raise RunError(f"cannot resume {run_dir}: its filters/datasets differ from this invocation "
-                           f"(stored {sorted(manifest.get('filters', {}))} on {sorted(manifest.get('datasets', {}))})")
-        if manifest.get("status") == "complete":
-            raise RunError(f"run {run_dir} is already complete; nothing to resume (start a new run instead)")
-        run_id = manifest["run_id"]
-        manifest.setdefault("resumed_at", []).append(_now())
+        _read_manifest(run_dir)  # a clear error for a path that is not a run
     else:
         run_id = _new_run_id([sorted(fmeta), sorted(dmeta)])
         run_dir = Path(run_dir) if run_dir is not None else Path(runs_dir) / run_id
-        if run_dir.exists() and any(run_dir.iterdir()):
-            raise RunError(f"output directory {run_dir} exists and is not a snowbench run; choose another --out")
-        manifest = {
-            "run_id": run_id, "status": "incomplete", "started_at": _now(), "finished_at": None,
-            "snowbench_version": package_versions().get("snowbench"),
-            "command": command or " ".join(shlex.quote(a) for a in sys.argv),
-            "git": git_info(), "versions": package_versions(), "machine": machine_info(),
-            "threads": thread_info(), "executor": executor.describe(), "seed": seed,
-            "timing": {"warmup_scans": warmup, "clock": "time.perf_counter", "cuda_sync": True,
-                       "timed": "predict_snow only, one scan at a time; for filters whose score is free "
-                                "(score_is_free) predict_with_score, mask and score together",
-                       "timed_call": {k: ("predict_with_score" if scores and v["score_is_free"] else "predict_snow")
-                                      for k, v in fmeta.items()}},
-            "max_scans": max_scans, "keep_arrays": keep_arrays,
-            "filters": fmeta, "datasets": dmeta,
-        }
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_json(run_dir / "manifest.json", manifest)
+        if not (run_dir / "manifest.json").exists():
+            _refuse_existing(run_dir)  # a folder that is not a run: refused without touching it
+    # An existing run that another process is writing is reported as such (with its pid).
+    lock = RunLock(run_dir).acquire()
+    try:
+        if resume:
+            manifest = _read_manifest(run_dir)
+            if manifest.get("status") in ("complete", "complete_with_errors"):
+                raise RunError(f"run {run_dir} is already {manifest['status']}; nothing to resume (start a new run instead)")
+            _check_resume(run_dir, manifest, invocation, fmeta, dmeta)
+            run_id = manifest["run_id"]
+            manifest.setdefault("resumed_at", []).append(
+                {"at": _now(), "executor": executor.describe(), "command": command or _argv_command()})
+        else:
+            _refuse_existing(run_dir)  # again, now that we hold the lock
+            manifest = {
+                "run_id": run_id, "status": "incomplete", "started_at": _now(), "finished_at": None,
+                "snowbench_version": package_versions().get("snowbench"),
+                "command": command or _argv_command(), "invocation": invocation,
+                "git": git_info(), "versions": package_versions(), "machine": machine_info(),
+                "threads": thread_info(), "executor": executor.describe(), "seed": seed,
+                "timing": {"warmup_scans": warmup, "clock": "time.perf_counter", "cuda_sync": True,
+                           "timed": "predict_snow only, one scan at a time; for filters whose score is free "
+                                    "(score_is_free) predict_with_score, mask and score together",
+                           "timed_call": {k: ("predict_with_score" if scores and v["score_is_free"] else "predict_snow")
+                                          for k, v in fmeta.items()}},
+                "max_scans": max_scans, "keep_arrays": keep_arrays,
+                "filters": fmeta, "datasets": dmeta,
+            }
+        write_json(run_dir / "manifest.json", manifest)
 
-    units = plan_units(fentries, dentries, max_scans=max_scans, keep_arrays=keep_arrays,
-                       warmup=warmup, scores=scores, run_id=run_id)
-    done = _load_parts(run_dir)
-    todo = [u for u in units if u.unit_id not in done]
-    log.info("run %s: %d units (%d already done)", run_id, len(units), len(units) - len(todo))
-    it = executor.map_unordered(run_unit, todo)
-    if progress is not None:
-        it = progress(it, total=len(todo), desc="snowbench run")
-    for res in it:
-        _write_part(run_dir, res)
-        if res.error:
-            log.warning("unit %s failed: %s", res.unit_id, res.error)
-    _finalize(run_dir, manifest, units)
+        units = plan_units(fentries, dentries, max_scans=max_scans, keep_arrays=keep_arrays,
+                           warmup=warmup, scores=scores, run_id=run_id)
+        done = _load_parts(run_dir)
+        todo = [u for u in units if u.unit_id not in done]
+        log.info("run %s: %d units (%d already done)", run_id, len(units), len(units) - len(todo))
+        n_done = len(units) - len(todo)
+        try:
+            it = executor.map_unordered(run_unit, todo)
+            if progress is not None:
+                it = progress(it, total=len(todo), desc="snowbench run")
+            for res in it:
+                _write_part(run_dir, res)
+                n_done += 1
+                if res.error:
+                    log.warning("unit %s failed: %s", res.unit_id, res.error)
+        except KeyboardInterrupt:
+            raise RunInterrupted(run_dir, n_done, len(units)) from None
+        _finalize(run_dir, manifest, units)
+    finally:
+        lock.release()
     return run_dir
+
+
+def _argv_command() -> str:
+    return " ".join(shlex.quote(a) for a in sys.argv)
+
+
+def _refuse_existing(run_dir: Path) -> None:
+    if (run_dir / "manifest.json").exists():
+        raise RunError(f"{run_dir} already holds a run; continue it with `snowbench run --resume {run_dir}`, "
+                       "or choose another --out")
+    if run_dir.exists() and (not run_dir.is_dir() or any(p.name != ".lock" for p in run_dir.iterdir())):
+        raise RunError(f"output directory {run_dir} exists and is not a snowbench run; choose another --out")
 
 
 def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
@@ -430,11 +554,14 @@ def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
             continue
         if part.get("error"):
             failed[u.unit_id] = part["error"]
+            scan_ids = manifest["datasets"].get(u.dataset_key, {}).get("scan_ids", [])
             for idx in u.scan_indices:
                 rec = {c: None for c in RECORD_COLUMNS}
                 rec.update(run_id=manifest["run_id"], filter_key=u.filter_key, filter=u.filter.name,
+                           params_hash=manifest["filters"].get(u.filter_key, {}).get("params_hash"),
                            dataset_key=u.dataset_key, dataset=u.dataset.name, scan_index=idx,
-                           sequence=u.sequence, status="error", error=part["error"])
+                           scan_id=scan_ids[idx] if idx < len(scan_ids) else None,
+                           sequence=u.sequence, status="error", error=f"unit failed: {part['error']}")
                 records.append(rec)
         records.extend(part["records"])
         bins.extend(part["range_bins"])
@@ -458,12 +585,17 @@ def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
     summary = summarize(rec_df) if len(rec_df) else pd.DataFrame()
     atomic_write_text(run_dir / "summary.csv", summary.to_csv(index=False))
     complete = all(u.unit_id in parts for u in units)
-    manifest["status"] = "complete" if complete else "incomplete"
+    n_errors = int((rec_df["status"] == "error").sum()) if len(rec_df) else 0
+    if not complete:
+        manifest["status"] = "incomplete"
+    else:
+        manifest["status"] = "complete_with_errors" if n_errors else "complete"
     manifest["finished_at"] = _now() if complete else None
     manifest["failed_units"] = failed
     # Thread settings again at the end: learned filters load torch (and set its threads) lazily.
     manifest["threads_at_end"] = thread_info()
-    manifest["n_errors"] = int((rec_df["status"] == "error").sum()) if len(rec_df) else 0
+    manifest["n_errors"] = n_errors
+    manifest["n_scan_results"] = int(len(rec_df))
     write_json(run_dir / "manifest.json", manifest)
     if complete:
         # Every part is now in records.csv / range_bins.csv / scores/: the resume area is

@@ -60,13 +60,13 @@ def test_interrupted_run_keeps_finished_units_and_resumes(tmp_path):
     for p in out.rglob("*"):
         assert not p.name.endswith(".tmp"), f"temporary file left: {p}"
     counting = _Counting()
-    run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out, executor=counting)
+    run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out, resume=True, executor=counting)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "complete" and manifest["resumed_at"]
     assert counting.n == 3 - 2, "finished units must not be run again"
     assert not (out / "parts").exists(), "the resume area is removed once the run is complete"
     with pytest.raises(RunError, match="already complete"):
-        run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out)
+        run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out, resume=True)
     resumed = pd.read_csv(out / "records.csv")
 
     fresh_dir = run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=tmp_path / "fresh")
@@ -76,9 +76,11 @@ def test_interrupted_run_keeps_finished_units_and_resumes(tmp_path):
 
 
 def test_resume_with_other_filters_is_refused(tmp_path):
-    out = run_benchmark(FILTERS[:1], [DatasetSpec.of("toy")], run_dir=tmp_path / "r")
-    with pytest.raises(RunError, match="cannot resume"):
-        run_benchmark(FILTERS[1:], [DatasetSpec.of("toy")], run_dir=out)
+    out = tmp_path / "r"
+    with pytest.raises(KeyboardInterrupt):
+        run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out, executor=_InterruptAfter(1))
+    with pytest.raises(RunError, match="cannot resume .* differs from the stored run in filters"):
+        run_benchmark(FILTERS[1:], [DatasetSpec.of("toy")], run_dir=out, resume=True)
 
 
 def test_run_directory_contents_and_provenance(tmp_path):
@@ -141,4 +143,5 @@ def test_process_pool_gives_the_serial_results(tmp_path):
     a = pd.read_csv(serial / "records.csv")[cols]
     b = pd.read_csv(pooled / "records.csv")[cols]
     pd.testing.assert_frame_equal(a, b)
-    assert json.loads((pooled / "manifest.json").read_text())["executor"] == {"kind": "process", "jobs": 2}
+    executor = json.loads((pooled / "manifest.json").read_text())["executor"]
+    assert executor == {"kind": "process", "jobs": 2, "isolated": True, "timeout_s": 600.0}

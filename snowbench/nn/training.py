@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from snowbench.nn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from snowbench.params import parse_key_values  # the one KEY=VALUE parser, re-exported for trainers
 from snowbench.progress import progress
 from snowbench.scan import Scan
 
@@ -289,41 +290,3 @@ def strip_labels(scan: Scan) -> Scan:
 
 
 # ---- CLI helpers ---------------------------------------------------------------------------
-def _parse_value(text: str) -> Any:
-    low = text.strip().lower()
-    if low in ("true", "yes", "on"):
-        return True
-    if low in ("false", "no", "off"):
-        return False
-    if low in ("none", "null"):
-        return None
-    t = text.strip()
-    digits = t.lstrip("+-")
-    # Zero-padded ids ("042223") are names, not numbers: keep them as strings.
-    if digits.isdigit():
-        return t if (len(digits) > 1 and digits.startswith("0")) else int(t)
-    if any(ch in low for ch in ".e"):
-        try:
-            return float(t)
-        except ValueError:
-            pass
-    return text
-
-
-def parse_key_values(items: Sequence[str] | None, *, option: str = "--dataset-param") -> dict:
-    """``["root=/data", "frames=042223,042224", "n=3"]`` -> ``{"root": "/data", "frames": "042223,042224", "n": 3}``.
-
-    Values become int/float/bool/None where they plainly are one; zero-padded ids and anything
-    else stay strings (the receiving dataset parses lists). Raises ``ValueError`` naming the
-    option for an item without ``=`` or a repeated key.
-    """
-    out: dict[str, Any] = {}
-    for item in items or ():
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"{option} {item!r}: expected key=value")
-        if key in out:
-            raise ValueError(f"{option} {item!r}: {key!r} given twice")
-        out[key] = _parse_value(value)
-    return out

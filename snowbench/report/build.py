@@ -26,6 +26,7 @@ from snowbench.progress import progress
 from snowbench.report import plots
 from snowbench.report.data import Comparison, ReportError, load_comparison
 from snowbench.report.render import Col, Doc, Table, fmt, fmt_ci, fmt_pm
+from snowbench.results import atomic_write_text
 from snowbench.report.stats import (
     DEFAULT_RESAMPLES,
     bootstrap_metric,
@@ -300,8 +301,8 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
         doc.h(3, "Per-frame (seed-paper format)")
         doc.table(pf)
         for t, name in ((pf, "per_frame"),):
-            (tab_dir / f"{slug}_{name}.csv").write_text(t.csv())
-            (tab_dir / f"{slug}_{name}.tex").write_text(t.latex(label=f"tab:{slug}_{name}"))
+            atomic_write_text(tab_dir / f"{slug}_{name}.csv", t.csv())
+            atomic_write_text(tab_dir / f"{slug}_{name}.tex", t.latex(label=f"tab:{slug}_{name}"))
             tables += [tab_dir / f"{slug}_{name}.csv", tab_dir / f"{slug}_{name}.tex"]
         methods = list(summ["method"])
         labels = list(summ["label"])
@@ -309,8 +310,8 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
             pt = _pooled_table(summ, level, beta, dkey)
             doc.h(3, "Pooled with bootstrap confidence intervals")
             doc.table(pt)
-            (tab_dir / f"{slug}_pooled.csv").write_text(pt.csv())
-            (tab_dir / f"{slug}_pooled.tex").write_text(pt.latex(label=f"tab:{slug}_pooled"))
+            atomic_write_text(tab_dir / f"{slug}_pooled.csv", pt.csv())
+            atomic_write_text(tab_dir / f"{slug}_pooled.tex", pt.latex(label=f"tab:{slug}_pooled"))
             tables += [tab_dir / f"{slug}_pooled.csv", tab_dir / f"{slug}_pooled.tex"]
             rows = _paired(comp, dkey, summ, beta, level, n_resamples, seed)
             if rows:
@@ -373,11 +374,11 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
                         "e.g. extra range/height/intensity conditions)")
                 figures.append(f)
     md = out / "report.md"
-    md.write_text(doc.markdown(out))
+    atomic_write_text(md, doc.markdown(out))
     res = {"dir": out, "markdown": md, "figures": figures, "tables": tables, "html": None}
     if html:
         hp = out / "report.html"
-        hp.write_text(doc.html())
+        atomic_write_text(hp, doc.html())
         res["html"] = hp
     return res
 

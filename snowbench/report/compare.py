@@ -284,7 +284,9 @@ def compare_main(argv=None) -> int:
     print(format_checks(checks, show_all=not args.failures_only))
     fails = [c for c in checks if c.result == FAIL]
     if args.json:
-        Path(args.json).write_text(json.dumps([asdict(c) for c in checks], indent=2) + "\n")
+        from snowbench.results import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps([asdict(c) for c in checks], indent=2) + "\n")
     notes = [c for c in checks if c.result == INFO and c.detail]
     if notes:
         print("\nnotes:")

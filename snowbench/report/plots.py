@@ -29,8 +29,14 @@ def _plt():
 def _save(fig, path: Path, dpi: int | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi or DPI, bbox_inches="tight", pil_kwargs={"optimize": True})
-    _plt().close(fig)
+    from snowbench.results import atomic_path
+
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format=path.suffix.lstrip(".") or "png", dpi=dpi or DPI, bbox_inches="tight",
+                        pil_kwargs={"optimize": True})
+    finally:
+        _plt().close(fig)
     return path
 
 
