@@ -263,7 +263,6 @@ def _resolved_invocation(args) -> dict:
 
 
 def cmd_run(args) -> int:
-    from snowbench.executors import make_executor
     from snowbench.results import load_run
     from snowbench.runner import RunInterrupted, run_benchmark
     from snowbench.tables import format_summary
@@ -271,14 +270,16 @@ def cmd_run(args) -> int:
     if args.resume and args.out:
         raise CLIError("give either --out (a new run) or --resume RUN_DIR (continue one), not both")
     inv = _resolved_invocation(args)
-    executor = make_executor(args.jobs, kind=args.executor, timeout_s=args.timeout_s or None)
+    executor = _executor(args)
     try:
-        path = run_benchmark(
-            inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,
-            resume=bool(args.resume), executor=executor, max_scans=inv["max_scans"],
-            keep_arrays=inv["keep_arrays"], warmup=inv["warmup"], scores=inv["scores"], seed=inv["seed"],
-            progress=_progress(args.quiet),
-        )
+        executor.check_specs(inv["filters"], inv["datasets"])  # before anything is written or started
+        with executor:
+            path = run_benchmark(
+                inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,
+                resume=bool(args.resume), executor=executor, max_scans=inv["max_scans"],
+                keep_arrays=inv["keep_arrays"], warmup=inv["warmup"], scores=inv["scores"], seed=inv["seed"],
+                progress=_progress(args.quiet),
+            )
     except RunInterrupted as exc:
         print(f"snowbench: interrupted; {exc.n_done} of {exc.n_units} work units are kept. Continue with:\n"
               f"  snowbench run --resume {shlex.quote(str(exc.run_dir))}", file=sys.stderr)
@@ -290,6 +291,32 @@ def cmd_run(args) -> int:
         print(_error_summary(run, path), file=sys.stderr)
     print(f"\nrun directory: {path}  ({run.manifest.get('status')})")
     return EXIT_SCAN_ERRORS if errs and not args.allow_errors else EXIT_OK
+
+
+def _executor(args):
+    from snowbench.executors import make_executor
+
+    return make_executor(args.jobs, kind=args.executor, timeout_s=args.timeout_s or None,
+                         dask_scheduler=args.dask_scheduler, dask_workers=args.dask_workers,
+                         dask_retries=args.dask_retries)
+
+
+def add_executor_options(sp) -> None:
+    """--executor, --jobs, --timeout-s and the Dask options (shared by run and sweep)."""
+    sp.add_argument("--executor", choices=["process", "serial", "dask"], default="process",
+                    help="process (default): supervised worker processes, a crash or hang fails one unit only; "
+                         "serial: in this process, no isolation or timeout; dask: one task per unit on a Dask "
+                         "cluster (pip install 'snowbench[dask]')")
+    sp.add_argument("--jobs", type=_int_at_least(1), default=1, help="worker processes (timings you publish: use 1)")
+    sp.add_argument("--timeout-s", type=_positive_seconds, default=600.0,
+                    help="process and dask executors: stop a unit that makes no progress on one scan for this long "
+                         "(default 600; 0 = no limit)")
+    sp.add_argument("--dask-scheduler", metavar="tcp://HOST:PORT", help="dask: use this running scheduler")
+    sp.add_argument("--dask-workers", type=_int_at_least(1), metavar="N",
+                    help="dask: start a local cluster of N worker processes, 1 thread each (default 2)")
+    sp.add_argument("--dask-retries", type=_int_at_least(0), metavar="R",
+                    help="dask, local cluster: rerun a unit whose worker died up to R times, then record it as "
+                         "failed (default 2)")
 
 
 def _error_summary(run, path, limit: int = 8) -> str:
@@ -374,13 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", help="directory of a new run (default: results/runs/<run-id>); must not hold a run")
     sp.add_argument("--resume", metavar="RUN_DIR", help="continue an interrupted run as stored (no other flag needed)")
     sp.add_argument("--runs-dir", default="results/runs", help="where new run directories go")
-    sp.add_argument("--executor", choices=["process", "serial"], default="process",
-                    help="process (default): supervised worker processes, a crash or hang fails one unit only; "
-                         "serial: in this process, no isolation or timeout")
-    sp.add_argument("--jobs", type=_int_at_least(1), default=1, help="worker processes (timings you publish: use 1)")
-    sp.add_argument("--timeout-s", type=_positive_seconds, default=600.0,
-                    help="process executor: kill a worker that makes no progress on one scan for this long "
-                         "(default 600; 0 = no limit)")
+    add_executor_options(sp)
     sp.add_argument("--warmup", type=_int_at_least(0), help="untimed calls per work unit before timing (default 1)")
     sp.add_argument("--keep-arrays", type=_int_at_least(0), help="store masks/scores of the first K scans (default 1)")
     sp.add_argument("--no-scores", action="store_true", help="do not compute per-point scores")

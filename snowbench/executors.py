@@ -7,7 +7,12 @@ One interface, :meth:`Executor.map_unordered`, behind which
 - :class:`ProcessExecutor` runs them in supervised worker processes (``spawn``): a unit whose
   worker hangs past the per-scan timeout, calls ``os._exit``, segfaults or is killed for
   memory is reported as that unit's failure (filter, scan, signal or exit code named), the
-  worker is replaced, and every other unit still runs. This is the default of ``snowbench run``.
+  worker is replaced, and every other unit still runs. This is the default of ``snowbench run``;
+- :class:`DaskExecutor` runs each unit as one task on a Dask cluster (a ``LocalCluster`` it
+  starts, or an existing scheduler): results stream back with ``as_completed``, a unit whose
+  worker died is rerun by the scheduler up to a stated number of times, and workers refuse to
+  run when their snowbench code or their view of the data differs from the coordinator's.
+  Needs the extra ``snowbench[dask]``; ``distributed`` is imported only when it is used.
 
 Workers never write files: they *return* :class:`~snowbench.runner.UnitResult` objects and the
 coordinator alone writes the run directory. A unit function takes ``(unit, on_scan=None)`` and
@@ -17,17 +22,23 @@ is doing when it has to be stopped.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import multiprocessing
 import os
+import platform
+import re
 import signal
+import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from multiprocessing.connection import wait
 from typing import Any
 
-__all__ = ["Executor", "SerialExecutor", "ProcessExecutor", "make_executor", "WORKERS_ENV",
-           "DEFAULT_TIMEOUT_S", "describe_exit"]
+__all__ = ["Executor", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "WORKERS_ENV",
+           "DEFAULT_TIMEOUT_S", "DEFAULT_DASK_RETRIES", "describe_exit", "code_identity", "WorkerMismatchError"]
 
 #: Environment variable that tells a unit how many units run at once on this machine (learned
 #: filters size their thread pools by it). Set by every executor for the code it runs.
@@ -66,6 +77,16 @@ class Executor:
 
     def describe(self) -> dict:
         return {"kind": self.kind, "jobs": self.jobs, "isolated": self.isolated, "timeout_s": self.timeout_s}
+
+    def check_specs(self, filters, datasets) -> None:
+        """Raise ``ValueError`` for filter or dataset specs this executor cannot run (e.g. a
+        relative data root that remote workers cannot resolve); called before anything is written."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
 
 
 class SerialExecutor(Executor):
@@ -248,12 +269,413 @@ class ProcessExecutor(Executor):
         return None
 
 
-def make_executor(jobs: int = 1, *, kind: str = "process", timeout_s: float | None = DEFAULT_TIMEOUT_S) -> Executor:
-    """``"serial"`` (in-process) or ``"process"`` (supervised workers)."""
+# ---- Dask ------------------------------------------------------------------------------------
+DEFAULT_DASK_RETRIES = 2
+
+# Parameters that name files: a remote worker resolves a relative one against its own working
+# directory, so it would read other files (or none) than the coordinator did.
+_PATH_PARAM = re.compile(r"(?:^|_)(?:root|path|dir|file|weights|checkpoint)$")
+
+
+class WorkerMismatchError(RuntimeError):
+    """A Dask worker runs other snowbench code, or sees other data, than the coordinator."""
+
+
+def _hash_package_sources(names=("snowbench", "snowbench.filters", "snowbench.datasets", "liornet")) -> str:
+    h = hashlib.sha256()
+    for name in names:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError):
+            spec = None
+        if spec is None or not spec.submodule_search_locations:
+            h.update(f"{name}\tabsent\n".encode())
+            continue
+        for loc in spec.submodule_search_locations:
+            base = os.path.abspath(loc)
+            files = []
+            for dirpath, dirnames, filenames in os.walk(base):
+                dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+                files += [os.path.join(dirpath, f) for f in filenames if f.endswith(".py")]
+            for f in sorted(files):
+                rel = os.path.relpath(f, base).replace(os.sep, "/")
+                with open(f, "rb") as fh:
+                    h.update(f"{name}/{rel}\t".encode() + hashlib.sha256(fh.read()).digest())
+    return h.hexdigest()[:16]
+
+
+_CODE_IDENTITY: dict | None = None
+
+
+def code_identity() -> dict:
+    """``{"version": snowbench.__version__, "code": hash of the .py sources}`` of this process.
+
+    The hash covers ``snowbench``, its built-in filters and datasets and ``liornet`` (relative
+    path and bytes of every ``.py`` file), so two installs of one version with different local
+    edits differ. Cached per process; the version is read each call (tests change it)."""
+    global _CODE_IDENTITY
+    import snowbench
+
+    if _CODE_IDENTITY is None:
+        _CODE_IDENTITY = {"code": _hash_package_sources()}
+    return {"version": snowbench.__version__, "code": _CODE_IDENTITY["code"]}
+
+
+# Per worker process: the verdict of each expected identity (token -> reason or None), so the
+# dataset fingerprints are computed once per worker, not once per unit.
+_WORKER_VERDICTS: dict[str, str | None] = {}
+
+
+def _worker_mismatch(expected: dict) -> str | None:
+    """On a worker: why it must not run the coordinator's units (None: it may)."""
+    token = expected["token"]
+    if token in _WORKER_VERDICTS:
+        return _WORKER_VERDICTS[token]
+    mine = code_identity()
+    why = None
+    if mine["version"] != expected["version"]:
+        why = (f"runs snowbench {mine['version']}, the coordinator runs {expected['version']}; "
+               "install the same snowbench on every machine")
+    elif mine["code"] != expected["code"]:
+        why = (f"runs snowbench {mine['version']} from other source files than the coordinator (code hash "
+               f"{mine['code']} vs {expected['code']}); install the same snowbench on every machine")
+    else:
+        for dkey, (spec, fp) in expected["datasets"].items():
+            try:
+                got = spec.build().fingerprint()
+            except Exception as exc:  # noqa: BLE001 - reported as the reason
+                why = f"cannot open dataset {spec.name!r} ({dkey}): {type(exc).__name__}: {exc}"
+                break
+            if got != fp:
+                why = (f"sees dataset {spec.name!r} ({dkey}) with fingerprint {got}, the coordinator {fp}: the "
+                       "workers must read the same files (a shared filesystem, same paths)")
+                break
+    _WORKER_VERDICTS[token] = why
+    return why
+
+
+def _worker_address() -> tuple[str, str]:
+    try:
+        from distributed import get_worker
+
+        w = get_worker()
+        return w.address, str(w.ip)
+    except (ImportError, ValueError):
+        return f"pid {os.getpid()}", "127.0.0.1"
+
+
+def _where(unit, scan) -> str:
+    at = "while setting up" if scan is None else f"on scan index {scan}"
+    return f"filter {unit.filter.name!r} ({unit.filter_key}) {at} of {unit.dataset_key}"
+
+
+def _run_watched(fn, unit, timeout_s: float | None):
+    """``(result, None)``, or ``(None, reason)`` when the unit raised or made no progress for
+    ``timeout_s`` (a thread cannot be killed: the caller restarts the worker process)."""
+    if timeout_s is None:
+        try:
+            return fn(unit), None
+        except BaseException as exc:  # noqa: BLE001 - the unit's failure
+            return None, f"{type(exc).__name__}: {exc}"
+    state: dict = {"scan": None, "since": time.monotonic()}
+    box: dict = {}
+
+    def on_scan(idx) -> None:
+        state["scan"], state["since"] = int(idx), time.monotonic()
+
+    def target() -> None:
+        try:
+            box["res"] = fn(unit, on_scan=on_scan)
+        except BaseException as exc:  # noqa: BLE001 - the unit's failure
+            box["err"] = f"{type(exc).__name__}: {exc}"
+
+    t = threading.Thread(target=target, name=f"snowbench-{unit.unit_id}", daemon=True)
+    t.start()
+    while True:
+        t.join(min(1.0, timeout_s))
+        if not t.is_alive():
+            break
+        if time.monotonic() - state["since"] > timeout_s:
+            return None, (f"TimeoutError: {_where(unit, state['scan'])} made no progress for {timeout_s:g} s "
+                          "(--timeout-s); its Dask worker is restarted")
+    if "err" in box:
+        return None, box["err"]
+    return box["res"], None
+
+
+def _dask_task(fn, unit, expected: dict, timeout_s: float | None):
+    """One work unit as one Dask task: ``(kind, payload, worker address)`` with kind ``done``
+    (payload: the UnitResult), ``failed``, ``timeout`` (reason) or ``mismatch`` (reason)."""
+    addr, host = _worker_address()
+    why = _worker_mismatch(expected)
+    if why:
+        return "mismatch", f"Dask worker {addr} on {platform.node()} {why}", addr
+    os.environ[WORKERS_ENV] = str(expected["jobs_by_host"].get(host) or 1)
+    res, err = _run_watched(fn, unit, timeout_s)
+    if err is not None:
+        return ("timeout" if err.startswith("TimeoutError") else "failed"), err, addr
+    for rec in res.records:
+        rec["worker"] = addr  # per-scan latency is attributed to the worker (and its machine id)
+    return "done", res, addr
+
+
+class DaskExecutor(Executor):
+    """Each work unit is one task on a Dask cluster; the coordinator alone writes the run.
+
+    Parameters
+    ----------
+    scheduler : str or None
+        Address of a running scheduler (``tcp://HOST:8786``). ``None``: start a
+        ``LocalCluster`` of ``n_workers`` processes with one thread each.
+    n_workers : int
+        Worker processes of the ``LocalCluster`` (ignored with ``scheduler``).
+    timeout_s : float or None
+        A unit that makes no progress for this long (its setup, or one scan with its warm-up)
+        is recorded as failed and its worker restarted. ``None``: no limit.
+    retries : int
+        ``LocalCluster`` only: a unit whose worker dies (segfault, ``os._exit``, out of memory,
+        machine lost) is rerun up to this many times on another worker, then recorded as failed
+        (Dask's ``distributed.scheduler.allowed-failures``; a unit waiting on the dead worker
+        counts too). With ``scheduler`` the scheduler's own setting applies (default 3) and is
+        read back into :meth:`describe`.
+    connect_timeout_s : float
+        How long to wait for the scheduler and for its first worker.
+
+    Workers check, before their first unit, that they run the same snowbench version and source
+    (:func:`code_identity`) and see every dataset with the coordinator's fingerprint; otherwise
+    the run stops with :class:`WorkerMismatchError`. Units carry dataset *specs*, so every worker
+    must read the same files: relative paths in specs are made absolute for a ``LocalCluster``
+    (same machine) and refused for a remote scheduler (:meth:`check_specs`).
+
+    Use as a context manager to keep one cluster across several runs (a sweep's two phases).
+    """
+
+    kind = "dask"
+    isolated = True
+
+    def __init__(self, scheduler: str | None = None, n_workers: int = 2, *,
+                 timeout_s: float | None = DEFAULT_TIMEOUT_S, retries: int = DEFAULT_DASK_RETRIES,
+                 connect_timeout_s: float = 60.0) -> None:
+        if scheduler is None and int(n_workers) < 1:
+            raise ValueError(f"n_workers must be >= 1, got {n_workers}")
+        if timeout_s is not None and not float(timeout_s) > 0:
+            raise ValueError(f"timeout_s must be > 0 seconds (or None), got {timeout_s}")
+        if isinstance(retries, bool) or int(retries) != retries or int(retries) < 0:
+            raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+        if scheduler is not None and not re.match(r"^[a-z][a-z0-9+]*://", str(scheduler)):
+            raise ValueError(f"Dask scheduler address {scheduler!r} must look like tcp://HOST:PORT")
+        self.scheduler = None if scheduler is None else str(scheduler)
+        self.n_workers = int(n_workers)
+        self.jobs = self.n_workers if scheduler is None else 0
+        self.timeout_s = None if timeout_s is None else float(timeout_s)
+        self.retries = int(retries)
+        self.connect_timeout_s = float(connect_timeout_s)
+        self.client_ = None
+        self.cluster_ = None
+        self.allowed_failures_: int | None = None
+        self.workers_: dict = {}
+        self._held = 0
+
+    # -- connection -----------------------------------------------------------------------------
+    def __enter__(self) -> DaskExecutor:
+        self._connect()
+        self._held += 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._held -= 1
+        if self._held <= 0:
+            self.close()
+
+    def _connect(self):
+        if self.client_ is not None:
+            return self.client_
+        try:
+            import dask
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise ImportError("the Dask executor needs the extra: pip install 'snowbench[dask]'") from None
+        import logging
+
+        if not logging.getLogger().isEnabledFor(logging.INFO):
+            # Dask logs every worker start and stop at INFO; outside -v only its errors are shown
+            # (a lost unit is recorded and reported by the run itself).
+            logging.getLogger("distributed").setLevel(logging.ERROR)
+        if self.scheduler is None:
+            with dask.config.set({"distributed.scheduler.allowed-failures": self.retries,
+                                  # one unit per worker thread at a time: a unit queued behind a
+                                  # running one would be charged for that one's crash
+                                  "distributed.scheduler.worker-saturation": 1.0}):
+                self.cluster_ = LocalCluster(n_workers=self.n_workers, threads_per_worker=1, processes=True,
+                                             dashboard_address=None, silence_logs=logging.ERROR)
+            self.client_ = Client(self.cluster_)
+        else:
+            try:
+                self.client_ = Client(self.scheduler, timeout=self.connect_timeout_s)
+            except (OSError, TimeoutError) as exc:
+                raise OSError(f"cannot reach the Dask scheduler at {self.scheduler}: {exc}") from None
+            try:
+                self.client_.wait_for_workers(1, timeout=self.connect_timeout_s)
+            except (TimeoutError, OSError):
+                self.close()
+                raise RuntimeError(f"no Dask worker joined the scheduler {self.scheduler} within "
+                                   f"{self.connect_timeout_s:g} s; start some with "
+                                   f"`dask worker {self.scheduler} --nthreads 1 --nworkers K`") from None
+        self.allowed_failures_ = int(self.client_.run_on_scheduler(_scheduler_allowed_failures))
+        self._refresh_workers()
+        return self.client_
+
+    def _refresh_workers(self) -> None:
+        info = self.client_.scheduler_info(n_workers=-1)["workers"] if self.client_ is not None else {}
+        self.workers_ = {a: {"host": w.get("host"), "nthreads": w.get("nthreads")} for a, w in info.items()}
+        if self.scheduler is not None:
+            self.jobs = sum(int(w["nthreads"] or 1) for w in self.workers_.values())
+
+    def close(self) -> None:
+        client, cluster = self.client_, self.cluster_
+        self.client_ = self.cluster_ = None
+        for thing in (client, cluster):
+            if thing is not None:
+                try:
+                    thing.close()
+                except Exception:  # noqa: BLE001 - shutting down; nothing left to report
+                    pass
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d.update(scheduler=self.scheduler or "LocalCluster", threads_per_worker=1 if self.scheduler is None else None,
+                 allowed_failures=self.retries if self.scheduler is None else self.allowed_failures_)
+        if self.workers_:
+            d["workers"] = self.workers_
+            d["threads_per_worker"] = sorted({w["nthreads"] for w in self.workers_.values()})
+        return d
+
+    # -- specs ----------------------------------------------------------------------------------
+    def check_specs(self, filters, datasets) -> None:
+        """Refuse, with one line, a relative file path in a spec when the workers are remote."""
+        if self.scheduler is None:
+            return
+        for what, specs in (("filter", filters), ("dataset", datasets)):
+            for spec in specs:
+                for k, v in spec.params:
+                    if _PATH_PARAM.search(k) and isinstance(v, str) and v and not os.path.isabs(v):
+                        raise ValueError(
+                            f"{what} {spec.name!r}: {k}={v!r} is a relative path, which a worker of the Dask scheduler "
+                            f"{self.scheduler} resolves against its own working directory; give an absolute path on a "
+                            f"filesystem every worker mounts at the same place (here: {os.path.abspath(v)})")
+
+    def _for_workers(self, unit):
+        """The unit as workers get it: relative dataset paths made absolute (LocalCluster: same
+        machine, so the same files). Its id and keys are unchanged, so results still match."""
+        import dataclasses
+
+        params = tuple((k, os.path.abspath(v) if _PATH_PARAM.search(k) and isinstance(v, str) and v
+                        and not os.path.isabs(v) else v) for k, v in unit.dataset.params)
+        if params == unit.dataset.params:
+            return unit
+        return dataclasses.replace(unit, dataset=dataclasses.replace(unit.dataset, params=params))
+
+    def _expected(self, units) -> dict:
+        datasets = {}
+        for u in units:
+            if u.dataset_key not in datasets:
+                datasets[u.dataset_key] = (u.dataset, u.dataset.build().fingerprint())
+        jobs_by_host: dict[str, int] = {}
+        for w in self.workers_.values():
+            jobs_by_host[w["host"]] = jobs_by_host.get(w["host"], 0) + int(w["nthreads"] or 1)
+        ident = code_identity()
+        token = hashlib.sha256(repr((ident, sorted((k, v[1]) for k, v in datasets.items()))).encode()).hexdigest()[:16]
+        return {**ident, "datasets": datasets, "jobs_by_host": jobs_by_host, "token": f"{token}-{uuid.uuid4().hex[:6]}"}
+
+    # -- running --------------------------------------------------------------------------------
+    def map_unordered(self, fn, units):
+        units = list(units)
+        if not units:
+            return
+        self.check_specs({u.filter_key: u.filter for u in units}.values(), {u.dataset_key: u.dataset for u in units}.values())
+        from distributed import as_completed
+        from distributed.scheduler import KilledWorker
+
+        client = self._connect()
+        held_here = self._held == 0
+        futures: dict = {}
+        try:
+            sent = [self._for_workers(u) for u in units]
+            expected = self._expected(sent)
+            # Every connected worker checks itself before any unit is sent; a worker that joins
+            # later checks itself before its first unit (_dask_task).
+            verdicts = client.run(_worker_mismatch, expected)
+            bad = [f"Dask worker {a} {why}" for a, why in sorted(verdicts.items()) if why]
+            if bad:
+                raise WorkerMismatchError(bad[0] + (f" (and {len(bad) - 1} more worker(s))" if len(bad) > 1 else ""))
+            batch = uuid.uuid4().hex[:8]
+            for u, s in zip(units, sent):
+                f = client.submit(_dask_task, fn, s, expected, self.timeout_s, key=f"snowbench-{u.unit_id}-{batch}",
+                                  pure=False, retries=0)
+                futures[f] = u
+            for f in as_completed(list(futures)):
+                u = futures.pop(f)
+                if f.status == "finished":
+                    kind, payload, addr = f.result()
+                    if kind == "mismatch":
+                        raise WorkerMismatchError(payload)
+                    if kind == "done":
+                        yield payload
+                    else:
+                        if kind == "timeout":
+                            try:
+                                client.restart_workers([addr], raise_for_error=False)
+                            except Exception:  # noqa: BLE001 - a worker without nanny keeps its thread
+                                pass
+                        yield self._failure(u, payload)
+                else:
+                    exc = f.exception()
+                    if isinstance(exc, KilledWorker):
+                        n = self.allowed_failures_ if self.allowed_failures_ is not None else self.retries
+                        why = (f"WorkerDied: the Dask worker running {_where(u, None).replace(' while setting up', '')} "
+                               f"died {n + 1} time(s) (rerun {n} time(s), the limit; --dask-retries): {exc}")
+                    else:
+                        why = f"{type(exc).__name__}: {exc}"
+                    yield self._failure(u, why)
+                f.release()
+        finally:
+            for f in futures:
+                f.cancel()
+            if held_here:
+                self.close()
+
+    @staticmethod
+    def _failure(unit, why: str):
+        from snowbench.runner import UnitResult
+
+        return UnitResult(unit.unit_id, error=why)
+
+
+def _scheduler_allowed_failures(dask_scheduler) -> int:
+    return dask_scheduler.allowed_failures
+
+
+def make_executor(jobs: int = 1, *, kind: str = "process", timeout_s: float | None = DEFAULT_TIMEOUT_S,
+                  dask_scheduler: str | None = None, dask_workers: int | None = None,
+                  dask_retries: int | None = None) -> Executor:
+    """``"serial"`` (in-process), ``"process"`` (supervised workers) or ``"dask"`` (a
+    ``LocalCluster`` of ``dask_workers`` processes, or the scheduler at ``dask_scheduler``)."""
+    if kind != "dask" and (dask_scheduler or dask_workers or dask_retries is not None):
+        raise ValueError("--dask-scheduler, --dask-workers and --dask-retries need --executor dask")
+    if kind == "dask":
+        if dask_scheduler and dask_workers:
+            raise ValueError("give either --dask-scheduler (an existing cluster) or --dask-workers (a local one), not both")
+        if dask_scheduler and dask_retries is not None:
+            raise ValueError("--dask-retries sets the retry limit of a local cluster; with --dask-scheduler the "
+                             "scheduler's distributed.scheduler.allowed-failures applies (set it where it starts)")
+        if int(jobs) != 1:
+            raise ValueError("--jobs is for the process executor; with --executor dask use --dask-workers N")
+        return DaskExecutor(dask_scheduler, dask_workers or 2, timeout_s=timeout_s,
+                            retries=DEFAULT_DASK_RETRIES if dask_retries is None else dask_retries)
     if kind == "serial":
         if int(jobs) != 1:
             raise ValueError("the serial executor runs one unit at a time: use --jobs 1, or --executor process")
         return SerialExecutor()
     if kind == "process":
         return ProcessExecutor(jobs, timeout_s)
-    raise ValueError(f"unknown executor {kind!r}; choose serial or process")
+    raise ValueError(f"unknown executor {kind!r}; choose serial, process or dask")

@@ -58,6 +58,8 @@ RECORD_COLUMNS = [
     "run_id", "filter_key", "filter", "params_hash", "dataset_key", "dataset", "scan_index", "scan_id",
     "sequence", "n_points", "n_pred_snow", "n_label_snow", "tp", "fp", "fn", "tn", "ignored",
     "latency_ms", "device", "status", "error",
+    # where the scan ran: per-scan latency is comparable only between rows of one machine_id
+    "host", "machine_id", "worker",
 ]
 COUNT_COLUMNS = ["tp", "fp", "fn", "tn", "ignored"]
 

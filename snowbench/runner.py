@@ -149,6 +149,19 @@ def _describe_exc(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+_MACHINE: dict | None = None
+
+
+def _this_machine() -> dict:
+    """``host``, ``machine_id`` and ``worker`` of this process, for each record (executors that
+    know a better worker name, e.g. a Dask address, overwrite ``worker``)."""
+    global _MACHINE
+    if _MACHINE is None:
+        m = machine_info()
+        _MACHINE = {"host": m["node"], "machine_id": m["machine_id"]}
+    return {**_MACHINE, "worker": f"pid {os.getpid()}"}
+
+
 def run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None = None) -> UnitResult:
     """Run one work unit; never raises for a failing scan (it is recorded as an error).
 
@@ -167,12 +180,13 @@ def run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None = None) -> Un
         res.error = _describe_exc(exc)
         return res
     device = getattr(filt, "device", "cpu") or "cpu"
+    where = _this_machine()
     samples = []
     for pos, idx in enumerate(unit.scan_indices):
         rec = {c: None for c in RECORD_COLUMNS}
         rec.update(run_id=unit.run_id, filter_key=unit.filter_key, filter=unit.filter.name,
                    params_hash=filt.params_hash(), dataset_key=unit.dataset_key, dataset=unit.dataset.name,
-                   scan_index=int(idx), sequence=unit.sequence, device=device)
+                   scan_index=int(idx), sequence=unit.sequence, device=device, **where)
         try:
             if on_scan is not None:
                 on_scan(int(idx))
@@ -465,6 +479,7 @@ def run_benchmark(
     _check_count("warmup", warmup, 0)
     _check_count("seed", seed, 0)
     fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans)
+    executor.check_specs(fspecs, dspecs)  # e.g. a relative data root that remote workers cannot read
     invocation = {"filters": [{"name": fs.name, "params": dict(fs.params)} for fs in fspecs],
                   "datasets": [{"name": d.name, "params": dict(d.params)} for d in dspecs],
                   "max_scans": max_scans, "keep_arrays": keep_arrays, "warmup": warmup,
