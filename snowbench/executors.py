@@ -507,7 +507,9 @@ class DaskExecutor(Executor):
                                   # running one would be charged for that one's crash
                                   "distributed.scheduler.worker-saturation": 1.0}):
                 self.cluster_ = LocalCluster(n_workers=self.n_workers, threads_per_worker=1, processes=True,
-                                             dashboard_address=None, silence_logs=logging.ERROR)
+                                             dashboard_address=None, silence_logs=logging.ERROR,
+                                             # no dashboard; its HTTP endpoint on any free port
+                                             scheduler_kwargs={"dashboard_address": ":0"})
             self.client_ = Client(self.cluster_)
         else:
             try:

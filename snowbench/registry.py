@@ -143,7 +143,9 @@ class Registry:
         if entry.loaded:
             return entry.target
         try:
-            if isinstance(entry.target, metadata.EntryPoint):
+            # Duck-typed: where the importlib_metadata backport is loaded (Dask workers), its
+            # distribution finder hands out EntryPoint objects of its own class.
+            if not isinstance(entry.target, str) and callable(getattr(entry.target, "load", None)):
                 obj = entry.target.load()
             else:
                 mod, _, attr = str(entry.target).partition(":")

@@ -1,0 +1,217 @@
+"""The Dask executor: same counts as the serial executor, worker loss, timeouts, identity checks
+and resume. Each test starts a LocalCluster of real worker processes (a few seconds each)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+distributed = pytest.importorskip("distributed", reason="the Dask executor needs the extra snowbench[dask]")
+
+from snowbench.executors import DaskExecutor, WorkerMismatchError, _worker_mismatch, code_identity  # noqa: E402
+from snowbench.registry import filters as filter_registry  # noqa: E402
+from snowbench.runner import DatasetSpec, FilterSpec, RunInterrupted, SerialExecutor, run_benchmark  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+WADS = ROOT.parent / "shared" / "data" / "wads-mini"
+FAULTY_SRC = Path(__file__).parent / "faulty_plugin_dist"
+COUNTS = ["filter_key", "dataset_key", "scan_index", "scan_id", "n_points", "n_pred_snow", "tp", "fp", "fn", "tn",
+          "ignored", "status"]
+
+pytestmark = pytest.mark.slow
+
+
+def records(run_dir: Path) -> pd.DataFrame:
+    df = pd.read_csv(run_dir / "records.csv", dtype={"scan_id": str})
+    return df.sort_values(["filter_key", "dataset_key", "scan_index"]).reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def faulty_site(tmp_path_factory):
+    """The misbehaving test plugins, installed into a temporary folder."""
+    build = tmp_path_factory.mktemp("faulty")
+    shutil.copytree(FAULTY_SRC, build / "src")
+    target = build / "site"
+    proc = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                           "--target", str(target), str(build / "src")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    return target
+
+
+@pytest.fixture
+def faulty_plugins(faulty_site, monkeypatch):
+    """Plugins visible here (sys.path) and in the cluster's worker processes (PYTHONPATH)."""
+    import importlib
+
+    monkeypatch.syspath_prepend(str(faulty_site))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(faulty_site), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    mod = importlib.import_module("snowbench_faulty_plugin")
+    classes = {"faulty_sleepy": mod.Sleepy, "faulty_hang": mod.Hang, "faulty_segfault": mod.Segfault}
+    filter_registry.names()  # entry points found so far, then ours by class (workers find them by entry point)
+    for name, cls in classes.items():
+        filter_registry.unregister(name)
+        filter_registry.register(name, cls)
+    yield
+    for name in classes:
+        filter_registry.unregister(name)
+
+
+@pytest.mark.skipif(not WADS.is_dir(), reason=f"real WADS scans not found at {WADS}")
+def test_local_cluster_reproduces_the_serial_run_exactly(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)  # a relative data root, as on the command line
+    fs = [FilterSpec.of("dror"), FilterSpec.of("dror", radius_multiplier=2.0), FilterSpec.of("dsor")]
+    ds = [DatasetSpec.of("wads", root="../shared/data/wads-mini", frames=["042223", "042231"])]
+    serial = run_benchmark(fs, ds, run_dir=tmp_path / "serial", executor=SerialExecutor())
+    dask = run_benchmark(fs, ds, run_dir=tmp_path / "dask", executor=DaskExecutor(n_workers=2))
+    a, b = records(serial), records(dask)
+    assert len(a) == 6 and (a["status"] == "ok").all()
+    pd.testing.assert_frame_equal(a[COUNTS], b[COUNTS])
+    # counts per range bin and the sampled scores of the PR curves are identical too
+    pd.testing.assert_frame_equal(pd.read_csv(serial / "range_bins.csv").sort_values(["filter_key", "scan_index", "bin"]).reset_index(drop=True),
+                                  pd.read_csv(dask / "range_bins.csv").sort_values(["filter_key", "scan_index", "bin"]).reset_index(drop=True))
+    import numpy as np
+
+    for p in (serial / "scores").rglob("*.npz"):
+        with np.load(p) as x, np.load(dask / p.relative_to(serial)) as y:
+            for k in x.files:
+                assert np.array_equal(np.sort(x[k]), np.sort(y[k])), (p, k)
+    # every record says where it ran: two Dask workers of this machine
+    assert b["worker"].str.startswith("tcp://").all() and b["machine_id"].nunique() == 1
+    man = json.loads((dask / "manifest.json").read_text())
+    assert man["executor"]["kind"] == "dask" and man["executor"]["allowed_failures"] == 2
+    assert man["status"] == "complete"
+
+
+def test_worker_killed_mid_run_every_unit_still_completes_once(tmp_path, faulty_plugins):
+    import dask
+    from distributed import Client, LocalCluster
+
+    with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None, silence_logs=40)
+    killed: dict = {}
+    c = Client(cluster.scheduler_address, set_as_default=False)
+
+    def killer():
+        if True:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                busy = {a: ks for a, ks in c.processing().items() if any(str(k).startswith("snowbench-") for k in ks)}
+                if busy:
+                    time.sleep(0.6)  # well inside the unit (4 scans of 0.4 s and a warm-up)
+                    addr, keys = next(iter(busy.items()))
+                    killed["addr"], killed["keys"] = addr, [str(k) for k in keys]
+                    try:
+                        c.run(os._exit, 1, workers=[addr])
+                    except Exception:  # noqa: BLE001 - the worker dies before it answers
+                        pass
+                    return
+                time.sleep(0.05)
+
+    try:
+        fs = [FilterSpec.of("faulty_sleepy", seconds_per_scan=0.4 + i / 1000) for i in range(4)]
+        ds = [DatasetSpec.of("toy", n_scans=4)]
+        t = threading.Thread(target=killer)
+        t.start()
+        out = run_benchmark(fs, ds, run_dir=tmp_path / "run", executor=DaskExecutor(cluster.scheduler_address))
+        t.join()
+    finally:
+        c.close()
+        cluster.close()
+    assert killed, "no unit was seen running"
+    rec = records(out)
+    assert len(rec) == 16 and (rec["status"] == "ok").all()
+    assert not rec.duplicated(["filter_key", "scan_index"]).any()
+    assert json.loads((out / "manifest.json").read_text())["status"] == "complete"
+    # the unit that was running on the killed worker finished on another worker
+    killed_units = [k.split("__")[0].removeprefix("snowbench-") for k in killed["keys"]]
+    again = rec[rec["filter_key"].isin(killed_units)]
+    assert len(again) and (again["worker"] != killed["addr"]).all()
+
+
+def test_hang_is_timed_out_and_a_crash_is_retried_then_recorded(tmp_path, faulty_plugins):
+    # "none" (keeps every point) is the healthy unit: no JIT warm-up that a 3 s limit could catch
+    fs = [FilterSpec.of("faulty_hang"), FilterSpec.of("faulty_segfault"), FilterSpec.of("none")]
+    ds = [DatasetSpec.of("toy", n_scans=2)]
+    ex = DaskExecutor(n_workers=1, timeout_s=3, retries=1)
+    out = run_benchmark(fs, ds, run_dir=tmp_path / "run", executor=ex)
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["status"] == "complete_with_errors"
+    failed = man["failed_units"]
+    hang = [v for k, v in failed.items() if k.startswith("faulty_hang")]
+    seg = [v for k, v in failed.items() if k.startswith("faulty_segfault")]
+    assert len(hang) == 1 and hang[0].startswith("TimeoutError") and "no progress for 3 s" in hang[0]
+    assert len(seg) == 1 and seg[0].startswith("WorkerDied") and "died 2 time(s)" in seg[0]
+    rec = records(out)
+    healthy = rec[rec["filter"] == "none"]
+    assert len(healthy) == 2 and (healthy["status"] == "ok").all()  # on the one worker, after a restart
+
+
+def test_a_worker_with_another_snowbench_version_is_refused(tmp_path, monkeypatch, capsys):
+    import snowbench
+    from snowbench.cli import main
+
+    monkeypatch.setattr(snowbench, "__version__", "9.9.9")  # the coordinator's; workers import 0.1.0
+    code = main(["run", "--filters", "dror", "--dataset", "toy", "--executor", "dask", "--dask-workers", "1",
+                 "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("snowbench: error:")]
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert "the coordinator runs 9.9.9" in lines[0] and "install the same snowbench" in lines[0]
+    assert not list((tmp_path / "run").glob("parts/*.json"))  # no unit ran
+
+
+def test_worker_identity_check_names_code_and_data_differences():
+    ds = DatasetSpec.of("toy", n_scans=2)
+    ident = code_identity()
+    ok = {**ident, "datasets": {"toy": (ds, ds.build().fingerprint())}, "token": "t-ok"}
+    assert _worker_mismatch(ok) is None
+    other_code = {**ok, "code": "0" * 16, "token": "t-code"}
+    assert "other source files" in _worker_mismatch(other_code)
+    other_data = {**ok, "datasets": {"toy": (ds, "feedface")}, "token": "t-data"}
+    assert "fingerprint" in _worker_mismatch(other_data) and "same files" in _worker_mismatch(other_data)
+
+
+def test_relative_paths_are_refused_for_a_remote_scheduler(capsys):
+    from snowbench.cli import main
+
+    code = main(["run", "--filters", "dror", "--dataset", "wads", "--data-root", str(Path(os.path.relpath(ROOT))),
+                 "--executor", "dask", "--dask-scheduler", "tcp://127.0.0.1:9"])
+    err = capsys.readouterr().err
+    assert code == 2 and "is a relative path" in err and "absolute path" in err
+    ex = DaskExecutor("tcp://10.0.0.1:8786")
+    ex.check_specs([FilterSpec.of("dror")], [DatasetSpec.of("wads", root="/abs/wads")])  # absolute: fine
+    with pytest.raises(ValueError, match="weights='w.pt' is a relative path"):
+        ex.check_specs([FilterSpec.of("lisnownet", weights="w.pt")], [])
+
+
+def test_dask_run_resumes_to_the_serial_counts(tmp_path):
+    fs = [FilterSpec.of("dror", radius_multiplier=r) for r in (2.0, 2.5, 3.0)]
+    ds = [DatasetSpec.of("toy", n_scans=3)]
+
+    def stop_after_one(it, total, desc):
+        for i, res in enumerate(it):
+            yield res
+            if i == 0:
+                raise KeyboardInterrupt
+
+    with pytest.raises(RunInterrupted) as exc:
+        run_benchmark(fs, ds, run_dir=tmp_path / "run", executor=DaskExecutor(n_workers=2), progress=stop_after_one)
+    assert exc.value.n_done == 1
+    out = run_benchmark(fs, ds, run_dir=tmp_path / "run", resume=True, executor=DaskExecutor(n_workers=2))
+    serial = run_benchmark(fs, ds, run_dir=tmp_path / "serial", executor=SerialExecutor())
+    pd.testing.assert_frame_equal(records(out)[COUNTS], records(serial)[COUNTS])
+
+
+def test_import_snowbench_does_not_import_dask():
+    code = "import sys, snowbench, snowbench.executors, snowbench.runner; print('distributed' in sys.modules or 'dask' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
