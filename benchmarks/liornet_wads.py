@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     from liornet.filter import LIORNetFilter
     from liornet.pseudolabels import cascade
-    from liornet.train import TrainConfig, train
+    from liornet.train import TrainConfig, train, training_provenance
     from snowbench.nn.training import strip_labels
 
     train_ds = snowbench.create_dataset("wads", root=str(DATA), frames=TRAIN_FRAMES)
@@ -105,7 +105,8 @@ def main(argv=None) -> int:
                           seed=args.seed, threads=args.threads)
         res = train(train_scans, cfg, out=args.out, resume=True, quiet=False,
                     extra={"command": "benchmarks/liornet_wads.py " + " ".join(argv or sys.argv[1:]),
-                           "dataset": {"name": "wads", "frames": TRAIN_FRAMES}})
+                           "dataset": {"name": "wads", "frames": TRAIN_FRAMES}},
+                    provenance=training_provenance(train_ds))
         out["train_seconds"] = res.seconds
         out["train_history_last"] = res.history[-1]
         ckpt = args.out

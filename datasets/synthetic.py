@@ -97,6 +97,7 @@ import numpy as np
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
 from snowbench.scan import NOT_SNOW, SNOW, Scan
+from snowbench.seen import WADS_MINI_ALL, WADS_MINI_FINGERPRINT, SeenData
 from snowbench.sensors import PROFILES, WADS64, SensorProfile
 
 from .synth_scene import SEMANTIC, cast_rays, make_street_scene
@@ -430,6 +431,18 @@ def read_semantickitti(bin_path) -> tuple[np.ndarray, np.ndarray]:
 
 # ---- datasets ------------------------------------------------------------------------------
 
+#: What the generator's TUNED constants were fitted to: aggregate label statistics (snow fraction,
+#: snow range and height distribution, snow and non-snow intensity) of all 12 labelled wads-mini
+#: frames, as ``benchmarks/synth_stats.py`` prints them beside the synthetic ones. No per-point
+#: label is copied into a generated scan, but a model trained on generated scans learned from
+#: those statistics, so it inherits this record (:func:`snowbench.seen.expand_transitive`).
+GENERATOR_CALIBRATION = (
+    SeenData("wads", WADS_MINI_ALL, "label_statistics", "calibrated",
+             "synthetic generator's TUNED constants (rho_particle, overlap_m/overlap_power, p_threshold, "
+             "incidence_exponent, intensity_gain; datasets/synthetic.py) fitted to wads-mini label statistics "
+             "(benchmarks/synth_stats.py)", WADS_MINI_FINGERPRINT),
+)
+
 @register_dataset("synthetic")
 class SyntheticDataset(Dataset):
     """Synthetic snowfall scans generated lazily per index (deterministic by ``seed``).
@@ -455,7 +468,8 @@ class SyntheticDataset(Dataset):
 
     card = DatasetCard(name="synthetic", title="Synthetic snowfall (physically based, seeded)",
                        citation="snowbench synthetic generator", has_labels=True, sensor="wads64",
-                       license="MIT", notes="110 = falling snow; 111 = accumulated snow (not snow)")
+                       license="MIT", notes="110 = falling snow; 111 = accumulated snow (not snow)",
+                       seen_data=GENERATOR_CALIBRATION)
 
     def __init__(self, n_scans: int = 10, snowfall_mmh=DEFAULT_SNOWFALL_MMH, sensor: str = "wads64",
                  seed: int = 0, dual_returns: bool | None = None, dedup: bool = True,
@@ -568,7 +582,8 @@ class DefaultSyntheticDataset(Dataset):
 
     card = DatasetCard(name="synthetic-default", title="Synthetic snowfall, fixed default set (24 scans)",
                        citation="snowbench synthetic generator", has_labels=True, sensor="wads64",
-                       license="MIT", notes="8 streets x snowfall 0.5 / 1.0 / 2.0 mm/h")
+                       license="MIT", notes="8 streets x snowfall 0.5 / 1.0 / 2.0 mm/h",
+                       seen_data=GENERATOR_CALIBRATION)
 
     def __init__(self, cache_dir: str | None = None, dedup: bool = True) -> None:
         self.cache_dir = cache_dir

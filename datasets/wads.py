@@ -36,7 +36,7 @@ from snowbench.sensors import SensorProfile, get_profile, ring_from_elevation
 
 from ._io import dedup_points, files_fingerprint, read_bin, read_label, select_frames
 
-__all__ = ["WADSDataset", "WADS_SEQUENCES", "WADS_SPLITS", "SNOW_ID", "ACCUMULATED_SNOW_ID", "resolve_sequences_root"]
+__all__ = ["WADSDataset", "WADS_SEQUENCES", "WADS_SPLITS", "WADS_ROLE_SPLITS", "SNOW_ID", "ACCUMULATED_SNOW_ID", "resolve_sequences_root"]
 
 SNOW_ID = 110
 ACCUMULATED_SNOW_ID = 111
@@ -58,6 +58,17 @@ WADS_SPLITS: dict[str, dict[str, tuple[str, ...]]] = {
         "val": ("11", "16"),
         "test": ("12", "13", "17", "22", "23", "26", "30", "35", "76"),
     },
+}
+
+
+# Frame-level role splits of the wads-mini frames (sequence 36, 042223-042234), selected by name
+# (``split="train"`` / ``"val"``, CLI ``--split``). ``val`` frames are validation frames: the
+# recipe changes and defaults declared in the filters' cards were chosen while looking at them
+# (docs/liornet.md, docs/classical-lior.md). There is no test split in the repository: a test set
+# is what a user brings (any other WADS frames).
+WADS_ROLE_SPLITS: dict[str, tuple[str, ...]] = {
+    "train": ("36/042223-042230",),
+    "val": ("36/042231-042234",),
 }
 
 
@@ -85,10 +96,13 @@ class WADSDataset(Dataset):
     ----------
     root : str or Path
         Folder holding ``sequences/`` (or the sequence folders directly).
-    split : {None, "lisnownet", "outdet"}
-        Split preset; ``None`` takes every sequence found under ``root``.
+    split : {None, "lisnownet", "outdet", "train", "val"}
+        ``"lisnownet"`` / ``"outdet"``: a papers' sequence-level preset, part chosen by
+        ``subset``. ``"train"`` / ``"val"``: the frame-level role splits of the wads-mini
+        frames (:data:`WADS_ROLE_SPLITS`: 36/042223-042230 and 36/042231-042234; ``subset`` is
+        ignored). ``None`` takes every sequence found under ``root``.
     subset : {"train", "val", "test"}
-        Part of the preset (default ``"test"``); ignored without a preset. ``lisnownet`` has no
+        Part of a paper preset (default ``"test"``); ignored otherwise. ``lisnownet`` has no
         ``val``.
     sequences : list of str/int, optional
         Explicit sequence selection (cannot be combined with ``split``).
@@ -133,12 +147,27 @@ class WADSDataset(Dataset):
         self._items = self._discover()  # list of (sequence, stem)
 
     # ---- discovery -------------------------------------------------------------------------
+    def _role_frames(self) -> tuple[str, ...] | None:
+        return WADS_ROLE_SPLITS.get(self.split) if isinstance(self.split, str) else None
+
     def _wanted_sequences(self, present: list[str]) -> list[str]:
         if self.split is not None and self.sequences is not None:
             raise DatasetError("wads: give either split= or sequences=, not both")
+        role = self._role_frames()
+        if role is not None:
+            if self.frames is not None:
+                raise DatasetError(f"wads: split {self.split!r} already selects frames {', '.join(role)}; "
+                                   f"give either split= or frames=, not both")
+            want = sorted({f.split("/")[0] for f in role})
+            missing = [q for q in want if q not in present]
+            if missing:
+                raise DatasetError(f"wads: split {self.split!r} is the wads-mini frames {', '.join(role)}; "
+                                   f"sequence {', '.join(missing)} not found under {self._seq_root}")
+            return want
         if self.split is not None:
             if self.split not in WADS_SPLITS:
-                raise DatasetError(f"wads: unknown split {self.split!r}; known: {', '.join(WADS_SPLITS)}")
+                raise DatasetError(f"wads: unknown split {self.split!r}; known: {', '.join(WADS_SPLITS)} "
+                                   f"(sequence presets, with subset=) or {', '.join(WADS_ROLE_SPLITS)} (wads-mini frames)")
             parts = WADS_SPLITS[self.split]
             if self.subset not in parts:
                 raise DatasetError(
@@ -182,6 +211,17 @@ class WADSDataset(Dataset):
             if not stems:
                 raise DatasetError(f"wads: no .bin files in {vel}")
             items += [(seq, s) for s in stems]
+        role = self._role_frames()
+        if role is not None:
+            try:
+                chosen = select_frames(items, list(role), str(self._seq_root))
+            except DatasetError as exc:
+                raise DatasetError(f"wads: split {self.split!r} needs the wads-mini frames {', '.join(role)}: {exc}") from None
+            want = sum(int(hi) - int(lo) + 1 for lo, hi in (f.split("/")[1].split("-") for f in role))
+            if len(chosen) != want:
+                raise DatasetError(f"wads: split {self.split!r} needs all {want} wads-mini frames {', '.join(role)}; "
+                                   f"found {len(chosen)} under {self._seq_root}")
+            return chosen
         return select_frames(items, self.frames, str(self._seq_root))
 
     # ---- Dataset API -------------------------------------------------------------------------
@@ -239,7 +279,8 @@ class WADSDataset(Dataset):
             if self.dedup else "none (raw files, duplicates kept)",
             "lisnownet_relabel": bool(self.lisnownet_relabel),
             "relabel_rule": "110 with raw intensity > 1 -> ignored" if self.lisnownet_relabel else "none",
-            "split": self.split, "subset": self.subset if self.split else None,
+            "split": self.split,
+            "subset": self.subset if self.split in WADS_SPLITS else None,
             "sequences": sorted({q for q, _ in self._items}),
             "missing_sequences": list(self._missing),
             "frames": None if self.frames is None else str(self.frames),

@@ -77,6 +77,7 @@ import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError
 from snowbench.registry import register_filter
+from snowbench.seen import WADS_MINI_ALL, WADS_MINI_FINGERPRINT, SeenData, defaults_in_use, wads_frames
 
 from ._neighbors import build_tree, knn
 from .lior import (
@@ -88,7 +89,28 @@ from .lior import (
     lior_threshold,
 )
 
-__all__ = ["DLIOR", "fit_envelope", "coordinate_sample"]
+__all__ = ["DLIOR", "fit_envelope", "coordinate_sample", "DLIOR_DEFAULTS_SEEN"]
+
+# Defaults justified with wads-mini / cadc-mini data (docs/classical-lior.md): (param, default, record).
+# A record applies only while its parameter keeps that default.
+_CADC_MINI = tuple(f"2019_02_27/0009/{i:010d}" for i in range(7))
+DLIOR_DEFAULTS_SEEN = (
+    ("sample_isolation_factor", 5.0,
+     SeenData("wads", wads_frames("36", 42223, 42223), "labels", "tuned",
+              "sample_isolation_factor κ = 5: the confident-snow sample is ~87 % snow (label 110) on this frame")),
+    ("ris_radius_mode", "range",
+     SeenData("wads", WADS_MINI_ALL, "labels", "selected",
+              "ris_radius_mode='range' default (card v2) chosen over 'fixed' by pooled precision on these "
+              "12 frames (0.901 vs 0.795)", WADS_MINI_FINGERPRINT)),
+    ("ris_radius_mode", "range",
+     SeenData("cadc", _CADC_MINI, "points", "selected",
+              "ris_radius_mode='range' default: flagged-point counts and ranges on cadc-mini compared with "
+              "'fixed' (~1,700 vs ~7,900 points per frame; no labels)")),
+    ("ris_radius_multiplier", 3.0,
+     SeenData("wads", WADS_MINI_ALL, "labels", "validated",
+              "ris_radius_multiplier β = 3 (DROR's published value) kept; β = 2 was also scored (P 0.855)",
+              WADS_MINI_FINGERPRINT)),
+)
 
 
 def coordinate_sample(pts: np.ndarray, stride: int) -> np.ndarray:
@@ -192,8 +214,13 @@ class DLIOR(LIOR):
         inputs=("intensity",),
         family="classical",
         notes="log-log binned-quantile fit of snow intensity vs range, EMA across frames, reset per sequence; range-scaled RIS",
+        seen_data=tuple(r for _, _, r in DLIOR_DEFAULTS_SEEN),
         version="2",  # v2: range-scaled RIS radius by default
     )
+
+    def seen_data(self) -> tuple:
+        """The card's records whose parameter keeps its default (see ``DLIOR_DEFAULTS_SEEN``)."""
+        return defaults_in_use(self, DLIOR_DEFAULTS_SEEN)
 
     def __init__(self, snow_detection_range_m: float = SNOW_DETECTION_RANGE_M, ris_radius_m: float = 0.1,
                  ris_min_neighbors: int = 3, ris_count_self: bool = True, ris_radius_mode: str = "range",

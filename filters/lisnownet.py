@@ -220,12 +220,18 @@ class LiSnowNet(SnowFilter):
         self.model_ = model
         self.checkpoint_info_ = {"path": str(path), "arch": dict(arch), "epoch": ckpt.epoch,
                                  "dataset": ckpt.extra.get("dataset")}
+        self.checkpoint_seen_ = ckpt.seen_data()
         self._loaded_key_ = key
+
+    def seen_data(self) -> tuple:
+        """The card's records plus the loaded checkpoint's ``provenance["seen"]`` (what the
+        weights were trained on; known after :meth:`prepare`)."""
+        return tuple(self.card.seen_data) + tuple(getattr(self, "checkpoint_seen_", ()))
 
     def __getstate__(self):
         # Copies and pickles carry the parameters only; the weights are reloaded by prepare().
         state = dict(self.__dict__)
-        for k in ("model_", "checkpoint_info_", "_loaded_key_", "_last_score_"):
+        for k in ("model_", "checkpoint_info_", "checkpoint_seen_", "_loaded_key_", "_last_score_"):
             state.pop(k, None)
         return state
 

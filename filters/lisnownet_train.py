@@ -29,11 +29,27 @@ import time
 
 import numpy as np
 
-__all__ = ["build_parser", "train_main", "ALPHA_BY_PROFILE"]
+__all__ = ["build_parser", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
 
 # alpha per sensor profile (official logs/wads_alpha=5.5, logs/cadc_alpha=5.0); other sensors 5.5 (unverified).
 ALPHA_BY_PROFILE = {"wads64": 5.5, "vlp32c": 5.0}
 _ALPHA_FALLBACK = 5.5
+
+
+def shipped_provenance() -> dict:
+    """What ``filters/weights/lisnownet-synthetic.pt`` was trained on, as recorded in it: the
+    points of all 24 synthetic-default scans (labels stripped), transitively the label statistics
+    of the 12 wads-mini frames the generator was calibrated from, and the recipe choice made
+    after the earlier weights had been scored on wads-mini 042231-042234."""
+    from snowbench.datasets.synthetic import DEFAULT_SET_FINGERPRINT, DefaultSyntheticDataset
+    from snowbench.seen import WADS_MINI_VAL, SeenData, dataset_seen_data, expand_transitive
+
+    direct = SeenData("synthetic-default", tuple(DefaultSyntheticDataset().scan_ids()), "points", "trained",
+                      "shipped LiSnowNet weights, self-supervised (labels stripped)", DEFAULT_SET_FINGERPRINT)
+    recipe = SeenData("wads", WADS_MINI_VAL, "labels", "selected",
+                      "720-step recipe of the shipped weights, replacing a 480-step one after those weights had "
+                      "been scored on these frames (whether the scores drove the change is not recorded)")
+    return {"seen": [r.to_dict() for r in expand_transitive([direct, recipe], dataset_seen_data)]}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", required=True, help="dataset registry name (e.g. synthetic-default, wads)")
     p.add_argument("--dataset-param", action="append", default=[], metavar="KEY=VALUE",
                    help="dataset parameter, repeatable (e.g. root=../shared/data/wads-mini)")
+    p.add_argument("--split", default=None, help="named split of the dataset (dataset parameter split=, e.g. wads: train, val)")
     p.add_argument("--epochs", type=int, default=20, help="number of epochs (default 20, official)")
     p.add_argument("--out", required=True, help="checkpoint written after every epoch (resumable)")
     p.add_argument("--export", default=None, help="also write a weights-only checkpoint here at the end (to ship)")
@@ -90,6 +107,7 @@ def train_main(argv: list[str] | None = None) -> int:
     import snowbench
     from snowbench.nn.checkpoint import CheckpointError, save_checkpoint
     from snowbench.nn.rangeimage import scan_to_range_image
+    from snowbench.seen import provenance_of
     from snowbench.nn.training import (
         collate_range_images,
         make_adam,
@@ -110,6 +128,8 @@ def train_main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     try:
         params = parse_key_values(args.dataset_param)
+        if args.split:
+            params["split"] = args.split
         ds = snowbench.create_dataset(args.dataset, **params)
         n = len(ds)
         if args.max_scans is not None:
@@ -119,9 +139,11 @@ def train_main(argv: list[str] | None = None) -> int:
         # Labels are dropped the moment a scan is loaded: training only ever sees unlabelled scans.
         scans = [strip_labels(ds.load(i)) for i in range(n)]
         fingerprint = str(ds.fingerprint())
+        provenance = provenance_of(ds, ds.scan_ids()[:n], read="points", role="trained", name=args.dataset,
+                                   what="LiSnowNet weights, self-supervised (labels stripped)")
     except (ValueError, KeyError, TypeError, ImportError, OSError) as exc:
         return _fail(f"dataset {args.dataset!r}: {exc}")
-    assert all(s.label is None for s in scans), "labels reached the training loop"
+    assert all(s.label is None and "semantic" not in s.meta for s in scans), "labels reached the training loop"
     bad = [s.source_id for s in scans if s.intensity is None or s.profile is None]
     if bad:
         return _fail(f"LiSnowNet needs intensity and a sensor profile; scan {bad[0]!r} lacks one")
@@ -179,11 +201,13 @@ def train_main(argv: list[str] | None = None) -> int:
 
     history = run_epochs(model=model, optimizer=optimizer, scheduler=scheduler, epochs=args.epochs, batches=batches,
                          step=step, seed=args.seed, n_batches=n_batches, start_epoch=start, history=history,
-                         checkpoint_path=args.out, arch=arch, extra=extra, quiet=args.quiet, desc="lisnownet")
+                         checkpoint_path=args.out, arch=arch, extra=extra, quiet=args.quiet, desc="lisnownet",
+                         provenance=provenance)
     seconds = time.perf_counter() - t_start
     if args.export:
         save_checkpoint(args.export, model, arch=arch, epoch=args.epochs,
-                        extra={**extra, "seed": args.seed, "history": history, "seconds_this_run": round(seconds, 1)})
+                        extra={**extra, "seed": args.seed, "history": history, "seconds_this_run": round(seconds, 1)},
+                        provenance=provenance)
     if history:
         h = history[-1]
         print(f"lisnownet: {len(history)} epoch(s) on {n} scan(s) of {args.dataset}; last epoch loss {h['loss']:.5f} "

@@ -35,8 +35,23 @@ from pathlib import Path
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
+from snowbench.seen import WADS_MINI_VAL, SeenData, defaults_in_use, wads_frames
 
-__all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES"]
+__all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES",
+           "LIORNET_DEFAULTS_SEEN"]
+
+# Inference defaults chosen while looking at wads-mini data (docs/liornet.md, "Model selection"):
+# (param, default, record); a record applies only while its parameter keeps that default.
+LIORNET_DEFAULTS_SEEN = (
+    ("collision", "second_pass",
+     SeenData("wads", WADS_MINI_VAL, "labels", "selected",
+              "collision='second_pass' default, chosen after the first model's false positives on these "
+              "validation frames were binned by range (95 % beyond 20 m)")),
+    ("collision", "second_pass",
+     SeenData("wads", wads_frames("36", 42223, 42223), "points", "selected",
+              "collision='second_pass' default: the network's far 'snow' points on this frame were inspected "
+              "(no labels): 7 of 2,008 were the chosen point of their pixel")),
+)
 
 COLLISION_MODES = ("second_pass", "pixel")
 
@@ -160,6 +175,7 @@ class LIORNetFilter(SnowFilter):
         permutation_equivariant=False,
         devices=("cpu", "cuda"),
         training_datasets=("synthetic-default",),
+        seen_data=tuple(r for _, _, r in LIORNET_DEFAULTS_SEEN),
         version="1",
         notes="self-supervised on Algorithm 1 pseudo-labels; per-point decisions via range-image back-projection",
     )
@@ -215,6 +231,12 @@ class LIORNetFilter(SnowFilter):
         self.net_ = net.to(self.device)
         self.loaded_from_ = self.weights_path()
         self.checkpoint_extra_ = ckpt.extra
+        self.checkpoint_seen_ = ckpt.seen_data()
+
+    def seen_data(self) -> tuple:
+        """Records of the defaults in use, plus the loaded checkpoint's ``provenance["seen"]``
+        (what the weights were trained on; known after :meth:`prepare`)."""
+        return defaults_in_use(self, LIORNET_DEFAULTS_SEEN) + tuple(getattr(self, "checkpoint_seen_", ()))
 
     # ---- inference ----------------------------------------------------------------------
     def _probabilities(self, scan) -> np.ndarray:

@@ -38,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TrainConfig", "train", "export_weights", "train_main", "build_parser", "ARCH_VERSION", "make_arch", "LIORNetModule"]
+__all__ = ["TrainConfig", "train", "export_weights", "train_main", "build_parser", "ARCH_VERSION", "make_arch", "LIORNetModule",
+           "training_provenance", "recipe_provenance"]
 
 ARCH_VERSION = 1
 UW_MODES = ("none", "last20", "all")
@@ -171,13 +172,15 @@ class TrainResult:
 
 def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None, resume: bool = False,
           quiet: bool = True, extra: dict | None = None, desc: str = "liornet",
-          stop_after_epochs: int | None = None) -> TrainResult:
+          stop_after_epochs: int | None = None, provenance: dict | None = None) -> TrainResult:
     """Train LIORNet on ``scans`` (labels stripped) or on pre-built ``samples`` tensors.
 
     ``out``: checkpoint path written after every epoch (atomic). ``resume``: continue from
     ``out`` when it exists. ``stop_after_epochs``: run at most this many epochs in this call
     (time-boxed sessions; the schedule still spans ``cfg.epochs``, resume later). Returns the module (``.net``, ``.criterion``), the per-epoch history
-    (loss, each term, log sigma) and the record stored in the checkpoint.
+    (loss, each term, log sigma) and the record stored in the checkpoint. ``provenance``
+    (``{"seen": [...]}``, see :func:`training_provenance`) is stored in every checkpoint; the
+    recipe's own record (``second_pass_training``) is added to it here.
     """
     import torch
 
@@ -234,9 +237,51 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     end = cfg.epochs if stop_after_epochs is None else min(cfg.epochs, start + int(stop_after_epochs))
     history = run_epochs(model=module, optimizer=opt, scheduler=sched, epochs=end, batches=batches,
                          step=step, seed=cfg.seed, n_batches=(n * int(cfg.crops_per_scan) + bs - 1) // bs, start_epoch=start,
-                         history=history, checkpoint_path=out, arch=arch, extra=record, quiet=quiet, desc=desc)
+                         history=history, checkpoint_path=out, arch=arch, extra=record, quiet=quiet, desc=desc,
+                         provenance=recipe_provenance(cfg, provenance))
     module.eval()
     return TrainResult(model=module, history=history, extra=record, seconds=time.perf_counter() - t0)
+
+
+def training_provenance(dataset, scan_ids=None, name: str | None = None) -> dict:
+    """Provenance of weights trained on ``scan_ids`` (default: all) of ``dataset``: their
+    points, labels stripped, plus what the dataset's generator was calibrated from."""
+    from snowbench.seen import provenance_of
+
+    return provenance_of(dataset, scan_ids, read="points", role="trained", name=name,
+                         what="LIORNet weights, self-supervised on pseudo-labels (ground-truth labels stripped)")
+
+
+def recipe_provenance(cfg: TrainConfig, provenance: dict | None) -> dict:
+    """``provenance`` plus the record of a recipe default chosen on wads-mini validation labels."""
+    from snowbench.seen import WADS_MINI_VAL, SeenData
+
+    prov = dict(provenance or {})
+    seen = list(prov.get("seen", []))
+    if cfg.second_pass_training:
+        rec = SeenData("wads", WADS_MINI_VAL, "labels", "selected",
+                       "second_pass_training=True recipe, chosen after two seeds' false positives on these "
+                       "validation frames were traced to collided points").to_dict()
+        if rec not in seen:
+            seen.append(rec)
+    prov["seen"] = seen
+    return prov
+
+
+def shipped_provenance() -> dict:
+    """What ``liornet/weights/liornet-unetpp-synthetic.pt`` was trained on, as recorded in it:
+    the points of all 24 synthetic-default scans (labels stripped), transitively the label
+    statistics of the 12 wads-mini frames the generator was calibrated from, and the
+    second-pass-training recipe chosen on the validation frames 042231-042234."""
+    from snowbench.datasets.synthetic import DEFAULT_SET_FINGERPRINT, DefaultSyntheticDataset
+    from snowbench.seen import SeenData, dataset_seen_data, expand_transitive
+
+    ids = tuple(DefaultSyntheticDataset().scan_ids())
+    direct = SeenData("synthetic-default", ids, "points", "trained",
+                      "shipped LIORNet weights, self-supervised on pseudo-labels (ground-truth labels stripped)",
+                      DEFAULT_SET_FINGERPRINT)
+    prov = {"seen": [r.to_dict() for r in expand_transitive([direct], dataset_seen_data)]}
+    return recipe_provenance(TrainConfig(second_pass_training=True), prov)
 
 
 def export_weights(src, dst) -> Path:
@@ -248,7 +293,7 @@ def export_weights(src, dst) -> Path:
     net, ckpt = load_model(src)  # validates the file and its architecture
     module = LIORNetModule(ckpt.arch)
     module.load_state_dict(ckpt.state_dict)
-    return save_checkpoint(dst, module, arch=ckpt.arch, epoch=ckpt.epoch, extra=ckpt.extra)
+    return save_checkpoint(dst, module, arch=ckpt.arch, epoch=ckpt.epoch, extra=ckpt.extra, provenance=ckpt.provenance)
 
 
 # ---- command line ---------------------------------------------------------------------------
@@ -261,6 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", help="registered dataset name (e.g. synthetic-default, wads)")
     p.add_argument("--dataset-param", action="append", default=[], metavar="KEY=VALUE",
                    help="dataset constructor parameter (repeatable)")
+    p.add_argument("--split", help="named split of the dataset (dataset parameter split=, e.g. wads: train, val)")
     p.add_argument("--scans", type=int, help="use only the first N scans of the dataset")
     p.add_argument("--backbone", choices=("unet", "unetpp"))
     p.add_argument("--base-channels", type=int)
@@ -314,7 +360,8 @@ def config_from_args(args) -> tuple[TrainConfig, dict]:
     pseudo = dict(data.pop("pseudo", {}) or {})
     pseudo.update(parse_key_values(args.pseudo_param, option="--pseudo-param"))
     ds = {"name": args.dataset or data.pop("dataset", None),
-          "params": {**(data.pop("dataset_params", {}) or {}), **parse_key_values(args.dataset_param)},
+          "params": {**(data.pop("dataset_params", {}) or {}), **parse_key_values(args.dataset_param),
+                     **({"split": args.split} if args.split else {})},
           "scans": args.scans if args.scans is not None else data.pop("scans", None)}
     data.pop("dataset", None)
     data.pop("scans", None)
@@ -326,13 +373,15 @@ def config_from_args(args) -> tuple[TrainConfig, dict]:
 
 
 def load_scans(ds: dict) -> list:
+    """(scans without labels, dataset): labels and label-bearing meta are stripped on load."""
     import snowbench
+    from snowbench.nn.training import strip_labels
 
     if not ds["name"]:
         raise ValueError("snowbench train liornet: --dataset is required (e.g. --dataset synthetic-default)")
     dataset = snowbench.create_dataset(ds["name"], **ds["params"])
     n = len(dataset) if ds["scans"] is None else min(int(ds["scans"]), len(dataset))
-    return [dataset.load(i) for i in range(n)], dataset
+    return [strip_labels(dataset.load(i)) for i in range(n)], dataset
 
 
 def train_main(argv: list[str] | None = None) -> int:
@@ -349,7 +398,8 @@ def train_main(argv: list[str] | None = None) -> int:
               "dataset": {"name": ds["name"], "params": ds["params"], "scans": len(scans),
                           "repr": repr(dataset), "fingerprint": dataset.fingerprint()}}
     res = train(scans, cfg, out=args.out, resume=args.resume, quiet=args.quiet, extra=record,
-                stop_after_epochs=args.stop_after_epochs)
+                stop_after_epochs=args.stop_after_epochs,
+                provenance=training_provenance(dataset, dataset.scan_ids()[:len(scans)], name=ds["name"]))
     last = res.history[-1] if res.history else {}
     print(json.dumps({"out": str(args.out), "epochs": len(res.history), "seconds": round(res.seconds, 1),
                       "final_loss": last.get("loss"), "pseudo_label_counts": res.extra.get("pseudo_label_counts")}))

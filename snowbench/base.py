@@ -79,6 +79,9 @@ class FilterCard:
         Where it can run (``("cpu",)``, ``("cpu", "cuda")``).
     training_datasets : tuple of str
         What the shipped weights saw (marks in-domain scores).
+    seen_data : tuple of snowbench.seen.SeenData
+        Labelled or unlabelled scans that justified a default (which parameter, which scans,
+        what was read); runs mark rows evaluated on them (:mod:`snowbench.seen`).
     version : str
         Bump when outputs change on purpose; goldens are keyed by it.
     """
@@ -94,11 +97,14 @@ class FilterCard:
     permutation_equivariant: bool = True
     devices: tuple[str, ...] = ("cpu",)
     training_datasets: tuple[str, ...] = ()
+    seen_data: tuple = ()
     version: str = "1"
     notes: str = ""
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["seen_data"] = [r.to_dict() for r in self.seen_data]
+        return d
 
 
 def _jsonable(v: Any) -> Any:
@@ -246,6 +252,11 @@ class SnowFilter:
 
     def reset(self) -> None:
         """Forget state carried across frames (D-LIOR); called at each new sequence."""
+
+    def seen_data(self) -> tuple:
+        """Scans this configuration saw (:class:`snowbench.seen.SeenData`): the card's records;
+        learned filters add their checkpoint's ``provenance["seen"]`` once ``prepare()`` ran."""
+        return tuple(self.card.seen_data)
 
     @property
     def device(self) -> str:

@@ -158,6 +158,8 @@ def _dataset_specs(args):
         params["root"] = str(root)
     if args.no_dedup:
         params["dedup"] = False
+    if args.split:
+        params["split"] = args.split
     specs = []
     for n in names:
         reg.entry(n)
@@ -250,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--dataset", help="comma-separated dataset names (default: synthetic-default)")
     sp.add_argument("--data-root", help="dataset root folder (passed as root=...)")
     sp.add_argument("--dataset-param", action="append", metavar="KEY=VALUE", help="dataset parameter, repeatable")
+    sp.add_argument("--split", help="named split (dataset parameter split=), e.g. wads: train, val")
     sp.add_argument("--set", action="append", metavar="FILTER.PARAM=VALUE", help="filter parameter override, repeatable")
     sp.add_argument("--max-scans", type=int, help="use only the first N scans of each dataset")
     sp.add_argument("--no-dedup", action="store_true", help="protocol: keep exact duplicate points (default: de-duplicate)")

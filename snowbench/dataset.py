@@ -31,9 +31,14 @@ class DatasetCard:
     sensor: str = ""
     license: str = ""
     notes: str = ""
+    #: What a generator's constants were calibrated from (:class:`snowbench.seen.SeenData`);
+    #: models trained on this dataset inherit it (:func:`snowbench.seen.expand_transitive`).
+    seen_data: tuple = ()
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["seen_data"] = [r.to_dict() for r in self.seen_data]
+        return d
 
 
 class Dataset:

@@ -8,6 +8,12 @@ pure function of counts. Two aggregations, always labelled:
 - **per-frame** ("macro"): compute the metric per scan, then mean ± std over scans
   (LiSnowNet, CRFOR and the LIORNet paper report mean ± std per frame).
 
+Two per-frame F-scores exist, and each has one name everywhere (summary.csv, tables, reports):
+
+- ``mean_f1`` (:func:`mean_f`): the mean of the per-frame F1 values;
+- ``f1_of_means`` (:func:`f_of_means`): F computed from the mean precision and the mean recall,
+  what the seed paper's per-frame table prints (its DROR row, P 0.764 R 0.745 -> F1 0.754).
+
 Zero-division policy
 --------------------
 A ratio whose denominator is 0 (precision of a filter that flags nothing, recall of a scan
@@ -39,6 +45,8 @@ __all__ = [
     "metric_value",
     "pooled",
     "per_frame",
+    "f_of_means",
+    "mean_f",
     "DEFAULT_METRICS",
 ]
 
@@ -168,3 +176,22 @@ def per_frame(counts: list[Counts], metrics=DEFAULT_METRICS, zero_division="nan"
             "n_scans": int(vals.size),
         }
     return out
+
+
+def f_of_means(mean_precision: float, mean_recall: float, beta: float = 1.0) -> float:
+    """F-beta of the mean precision and mean recall (``f1_of_means``, the seed paper's per-frame
+    F); NaN when either mean is undefined or both are 0 (zero division, see the module policy)."""
+    try:
+        p, r = float(mean_precision), float(mean_recall)
+    except (TypeError, ValueError):
+        return math.nan
+    b2 = float(beta) ** 2
+    den = b2 * p + r
+    if math.isnan(den) or den == 0:
+        return math.nan
+    return (1 + b2) * p * r / den
+
+
+def mean_f(counts: list[Counts], beta: float = 1.0, zero_division="nan") -> float:
+    """Mean over scans of the per-frame F-beta (``mean_f1``); undefined scans are skipped."""
+    return per_frame(counts, (f"f{beta:g}",), zero_division)[f"f{beta:g}"]["mean"]

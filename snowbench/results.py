@@ -39,6 +39,7 @@ __all__ = [
     "load_run",
     "list_runs",
     "summarize",
+    "in_sample_columns",
     "DEFAULT_RUNS_DIR",
 ]
 
@@ -107,11 +108,27 @@ def _counts_rows(df) -> list[M.Counts]:
     return [M.Counts(*(int(r[c]) for c in COUNT_COLUMNS)) for _, r in df[COUNT_COLUMNS].iterrows()]
 
 
-def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan"):
+def _is_f(m: str) -> bool:
+    return m.startswith("f") and m[1:].replace(".", "", 1).isdigit()
+
+
+def _mean_col(m: str) -> str:
+    """Column of the per-frame mean of metric ``m``: ``mean_f1`` for F-scores (kept apart from
+    ``f1_of_means``), ``precision_mean`` etc. otherwise."""
+    return f"mean_{m}" if _is_f(m) else f"{m}_mean"
+
+
+def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan", in_sample: dict | None = None):
     """Summary table (one row per filter config × dataset) derived from per-scan records.
 
+    Per metric m: ``m_pooled`` (one confusion matrix), the per-frame mean (``precision_mean``,
+    ``recall_mean``, ``iou_mean``...; for F-scores ``mean_f1``, the mean of per-frame F1),
+    ``m_std`` and ``m_n_defined``; for F-scores also ``f1_of_means`` (F from the mean P and
+    mean R, the seed paper's per-frame table; :func:`snowbench.metrics.f_of_means`).
     Label metrics are NaN ("unavailable") for unlabelled datasets, never 0. ``ms_median`` and
-    ``hz`` come from the per-scan latencies (Hz = 1000 / median ms).
+    ``hz`` come from the per-scan latencies (Hz = 1000 / median ms). With ``in_sample`` (a run
+    manifest's entry) the rows get ``in_sample_marker``, ``in_sample_scans``,
+    ``in_sample_kind`` and ``in_sample_detail`` (:mod:`snowbench.seen`).
     """
     import pandas as pd
 
@@ -131,21 +148,35 @@ def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan"):
             frame = M.per_frame(counts, metrics, zero_division)
             for m in metrics:
                 row[f"{m}_pooled"] = pool[m]
-                row[f"{m}_mean"] = frame[m]["mean"]
+                row[_mean_col(m)] = frame[m]["mean"]
                 row[f"{m}_std"] = frame[m]["std"]
                 row[f"{m}_n_defined"] = frame[m]["n_defined"]
+            for m in metrics:
+                if _is_f(m):
+                    row[f"{m}_of_means"] = M.f_of_means(frame["precision"]["mean"], frame["recall"]["mean"], float(m[1:])) \
+                        if "precision" in frame and "recall" in frame else math.nan
         else:
             for m in metrics:
-                for suf in ("pooled", "mean", "std"):
-                    row[f"{m}_{suf}"] = math.nan
+                row[f"{m}_pooled"] = row[_mean_col(m)] = row[f"{m}_std"] = math.nan
                 row[f"{m}_n_defined"] = 0
+                if _is_f(m):
+                    row[f"{m}_of_means"] = math.nan
         lat = g["latency_ms"].to_numpy(dtype=float)
         lat = lat[np.isfinite(lat)]
         row["ms_median"] = float(np.median(lat)) if lat.size else math.nan
         row["ms_p95"] = float(np.percentile(lat, 95)) if lat.size else math.nan
         row["hz"] = 1000.0 / row["ms_median"] if lat.size and row["ms_median"] > 0 else math.nan
+        if in_sample is not None:
+            row.update(in_sample_columns(in_sample, fkey, dkey))
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def in_sample_columns(in_sample: dict, filter_key: str, dataset_key: str) -> dict:
+    """CSV columns of a manifest's ``in_sample[filter_key][dataset_key]`` (empty when absent)."""
+    e = ((in_sample or {}).get(filter_key) or {}).get(dataset_key) or {}
+    return {"in_sample_marker": e.get("marker", "") or "", "in_sample_scans": int(e.get("n_overlap", 0) or 0),
+            "in_sample_kind": "; ".join(e.get("kinds", []) or []), "in_sample_detail": e.get("detail", "") or ""}
 
 
 # ---- reading runs --------------------------------------------------------------------------
@@ -177,7 +208,8 @@ class RunResult:
         return pd.read_csv(p) if p.exists() else pd.DataFrame()
 
     def summary(self, metrics=M.DEFAULT_METRICS, zero_division="nan"):
-        return summarize(self.records, metrics, zero_division)
+        """:func:`summarize` of the records, with the manifest's in-sample columns."""
+        return summarize(self.records, metrics, zero_division, in_sample=self.manifest.get("in_sample", {}))
 
     def arrays(self, dataset_key: str, scan_index: int) -> dict:
         p = self.path / "arrays" / dataset_key / f"{int(scan_index)}.npz"

@@ -38,6 +38,7 @@ from snowbench.base import SnowFilter
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.registry import datasets as dataset_registry
 from snowbench.registry import filters as filter_registry
+from snowbench.seen import in_sample_table
 from snowbench.results import (
     DEFAULT_RUNS_DIR,
     RANGE_BINS,
@@ -347,11 +348,12 @@ def run_benchmark(
     if not dspecs:
         raise RunError("no datasets to run")
     # Build every filter and dataset once here, so bad names/parameters fail before any work.
-    fentries, fmeta = [], {}
+    fentries, fmeta, fbuilt = [], {}, {}
     for fs in fspecs:
         f = fs.build()
         f.validate_params()
         fkey = f"{fs.name}-{f.params_hash()[:8]}"
+        fbuilt[fkey] = f
         entry = filter_registry.entry(fs.name)
         fmeta[fkey] = {"name": fs.name, "class": f"{type(f).__module__}.{type(f).__qualname__}",
                        "params": f.get_params(), "overrides": dict(fs.params), "params_hash": f.params_hash(),
@@ -400,6 +402,9 @@ def run_benchmark(
             "max_scans": max_scans, "keep_arrays": keep_arrays,
             "filters": fmeta, "datasets": dmeta,
         }
+    # Which filters saw the evaluated scans (trained, tuned, calibrated): see snowbench.seen.
+    manifest["in_sample"], manifest["seen_data"] = in_sample_table(
+        fbuilt, {k: (v["name"], v["scan_ids"]) for k, v in dmeta.items()})
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "manifest.json", manifest)
 
@@ -455,7 +460,7 @@ def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
                 chunks.append({k: z[k] for k in z.files})
         atomic_save_npz(run_dir / "scores" / dkey / f"{fkey}.npz",
                         **{k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]})
-    summary = summarize(rec_df) if len(rec_df) else pd.DataFrame()
+    summary = summarize(rec_df, in_sample=manifest.get("in_sample", {})) if len(rec_df) else pd.DataFrame()
     atomic_write_text(run_dir / "summary.csv", summary.to_csv(index=False))
     complete = all(u.unit_id in parts for u in units)
     manifest["status"] = "complete" if complete else "incomplete"

@@ -8,13 +8,16 @@ A checkpoint is one ``torch.save`` file holding a plain dict::
      "optimizer": {...}|None,  # optimizer.state_dict(), for resuming
      "scheduler": {...}|None,  # lr_scheduler.state_dict(), for resuming
      "epoch": int,             # epochs completed
-     "extra": {...}}           # JSON-like facts (seed, loss history, command, dataset, ...)
+     "extra": {...},           # JSON-like facts (seed, loss history, command, dataset, ...)
+     "provenance": {"seen": [...]}}  # what it was trained on: snowbench.seen.SeenData dicts
 
 Files are read with ``torch.load(weights_only=True)``, so a checkpoint can never run code, and
 ``arch``/``extra`` must therefore hold only plain Python values (dict, list, tuple, str, int,
 float, bool, None). Every failure (missing, truncated, corrupt, not a snowbench checkpoint,
 wrong architecture, wrong tensor keys or shapes) raises :class:`CheckpointError`, a
-``ValueError`` with a one-line message that names the file.
+``ValueError`` with a one-line message that names the file. ``provenance`` is optional
+(files written before it existed read back with ``{}``); when present every ``seen`` entry must
+be a valid :class:`snowbench.seen.SeenData` dict.
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ from typing import Any
 
 import torch
 
-__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError", "save_checkpoint", "load_checkpoint", "load_state_into"]
+__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError", "save_checkpoint", "load_checkpoint", "load_state_into",
+           "state_dict_digest", "rewrite_provenance"]
 
 CHECKPOINT_FORMAT = "snowbench-checkpoint/1"
 _REQUIRED = ("format", "arch", "state_dict", "epoch")
@@ -48,6 +52,24 @@ class Checkpoint:
     optimizer: dict | None = None
     scheduler: dict | None = None
     extra: dict = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+
+    def seen_data(self) -> tuple:
+        """The training data this checkpoint records (:class:`snowbench.seen.SeenData`)."""
+        from snowbench.seen import seen_from_provenance
+
+        return seen_from_provenance(self.provenance)
+
+
+def _check_provenance(provenance: dict | None, where: str) -> dict:
+    from snowbench.seen import SeenData
+
+    prov = _plain(dict(provenance or {}))
+    try:
+        prov["seen"] = [SeenData.from_dict(d).to_dict() for d in prov.get("seen", []) or []]
+    except (ValueError, TypeError) as exc:
+        raise CheckpointError(f"checkpoint {where}: bad provenance ({exc})") from None
+    return prov
 
 
 def _plain(v: Any) -> Any:
@@ -73,13 +95,15 @@ def save_checkpoint(
     scheduler: Any = None,
     epoch: int = 0,
     extra: dict | None = None,
+    provenance: dict | None = None,
 ) -> Path:
     """Write ``model`` (and optionally optimizer/scheduler state) to ``path`` atomically.
 
     The file is written to a temporary file in the same folder and moved into place with
     ``os.replace``, so a crash mid-write never leaves a truncated checkpoint under ``path``.
     ``arch`` and ``extra`` must hold only plain Python values (they are read back with
-    ``weights_only=True``). Returns the path written.
+    ``weights_only=True``). ``provenance`` = ``{"seen": [SeenData.to_dict(), ...]}``, what the
+    weights were trained on (validated). Returns the path written.
     """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -91,6 +115,7 @@ def save_checkpoint(
         "scheduler": None if scheduler is None else scheduler.state_dict(),
         "epoch": int(epoch),
         "extra": _plain(dict(extra or {})),
+        "provenance": _check_provenance(provenance, str(p)),
     }
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
     try:
@@ -175,6 +200,7 @@ def load_checkpoint(path, expected_arch: dict | None = None, *, model: torch.nn.
     ckpt = Checkpoint(
         path=p, arch=obj["arch"], state_dict=obj["state_dict"], epoch=int(obj["epoch"]),
         optimizer=obj.get("optimizer"), scheduler=obj.get("scheduler"), extra=obj.get("extra") or {},
+        provenance=_check_provenance(obj.get("provenance"), str(p)),
     )
     if model is not None:
         load_state_into(model, ckpt)
@@ -203,3 +229,42 @@ def load_state_into(model: torch.nn.Module, ckpt: Checkpoint) -> None:
     if problems:
         raise CheckpointError(f"checkpoint {ckpt.path}: weights do not fit {type(model).__name__}: {'; '.join(problems)}")
     model.load_state_dict(have, strict=True)
+
+
+def state_dict_digest(state_dict: dict) -> str:
+    """SHA-256 over every tensor's name, dtype, shape and bytes (sorted by name)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k in sorted(state_dict):
+        t = state_dict[k].detach().cpu().contiguous().reshape(-1)
+        h.update(f"{k}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def rewrite_provenance(path, provenance: dict) -> str:
+    """Replace the ``provenance`` of an existing checkpoint file, keeping every other field
+    (weights included) unchanged; the file is rewritten atomically and read back. Returns the
+    state-dict digest, checked equal before and after (:class:`CheckpointError` otherwise)."""
+    p = Path(path)
+    before = load_checkpoint(p)
+    digest = state_dict_digest(before.state_dict)
+    obj = torch.load(p, map_location="cpu", weights_only=True)
+    obj["provenance"] = _check_provenance(provenance, str(p))
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, os.stat(p).st_mode & 0o777)
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    after = load_checkpoint(p)
+    if state_dict_digest(after.state_dict) != digest:
+        raise CheckpointError(f"checkpoint {p}: weights changed while rewriting provenance")
+    return digest

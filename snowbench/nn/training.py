@@ -120,6 +120,7 @@ def run_epochs(
     checkpoint_path: str | Path | None = None,
     arch: dict | None = None,
     extra: dict | None = None,
+    provenance: dict | None = None,
     quiet: bool = False,
     desc: str = "train",
 ) -> list[dict]:
@@ -143,7 +144,8 @@ def run_epochs(
     checkpoint_path, arch, extra
         When ``checkpoint_path`` is given, after every epoch a checkpoint with ``arch``, the
         optimizer and scheduler states, ``epoch`` = epochs completed and
-        ``extra | {"seed", "history"}`` is written atomically.
+        ``extra | {"seed", "history"}`` is written atomically, with ``provenance`` (what the
+        model is trained on, see :mod:`snowbench.seen`).
     quiet : bool
         Silence the progress bar (it is also silent off a TTY and when ``CI`` is set).
 
@@ -191,7 +193,8 @@ def run_epochs(
         history.append(rec)
         if checkpoint_path is not None:
             save_checkpoint(checkpoint_path, model, arch=arch, optimizer=optimizer, scheduler=scheduler,
-                            epoch=epoch + 1, extra={**(extra or {}), "seed": int(seed), "history": history})
+                            epoch=epoch + 1, extra={**(extra or {}), "seed": int(seed), "history": history},
+                            provenance=provenance)
     return history
 
 
@@ -281,10 +284,16 @@ def random_sign_flip(scan: Scan, rng: np.random.Generator) -> Scan:
     return scan.with_(xyz=xyz)
 
 
+#: ``scan.meta`` keys that carry ground truth (readers put per-point semantic ids there).
+LABEL_META_KEYS = ("semantic", "label", "labels", "instance")
+
+
 def strip_labels(scan: Scan) -> Scan:
-    """The scan without ground truth: what self-supervised training is allowed to see."""
-    out = scan.without("label")
-    assert out.label is None
+    """The scan without ground truth (``label`` and the label-bearing ``meta`` keys,
+    :data:`LABEL_META_KEYS`): what self-supervised training is allowed to see."""
+    meta = {k: v for k, v in scan.meta.items() if k not in LABEL_META_KEYS}
+    out = scan.with_(label=None, meta=meta)
+    assert out.label is None and not set(LABEL_META_KEYS) & set(out.meta)
     return out
 
 
