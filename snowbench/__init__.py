@@ -20,6 +20,7 @@ from snowbench.registry import datasets as dataset_registry
 from snowbench.registry import filters as filter_registry
 from snowbench.registry import register_dataset, register_filter
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW, Scan, ScanError
+from snowbench.seen import SeenData
 from snowbench.sensors import SensorProfile, get_profile
 
 __version__ = "0.1.0"
@@ -27,7 +28,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Scan", "ScanError", "SNOW", "NOT_SNOW", "IGNORED", "SensorProfile", "get_profile",
     "SnowFilter", "FilterCard", "MissingInputError", "FilterParamError", "NotFittedError",
-    "Dataset", "DatasetCard", "DatasetError", "Counts", "confusion_counts",
+    "Dataset", "DatasetCard", "DatasetError", "Counts", "confusion_counts", "SeenData",
     "filter_registry", "dataset_registry", "register_filter", "register_dataset",
     "list_filters", "get_filter", "create_filter", "list_datasets", "create_dataset",
 ]

@@ -106,3 +106,26 @@ def test_cli_lists_plugin_and_survives_broken_one(plugin_site, tmp_path):
                           capture_output=True, text=True, env=env, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "demo_low_intensity" in proc.stdout and "demo_points: 2 scans" in proc.stdout
+    assert "†" not in proc.stdout and "‡" not in proc.stdout
+
+
+def test_plugin_declares_seen_data_through_public_api(plugin_site, tmp_path):
+    """A third-party filter's FilterCard.seen_data and seen_data() override mark its rows."""
+    import json
+
+    env = {"PYTHONPATH": str(plugin_site), "PATH": "/usr/bin:/bin"}
+    proc = subprocess.run([sys.executable, "-m", "snowbench.cli", "run", "--filters", "demo_tuned,demo_low_intensity",
+                           "--dataset", "demo_points", "--dataset-param", "n_scans=3", "--out", str(tmp_path / "run"),
+                           "--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    rows = {ln.split()[0]: ln for ln in proc.stdout.splitlines() if ln.startswith("demo_")}
+    assert "demo_tuned†" in rows and "demo_low_intensity" in rows
+    assert "tuned with labels of 1 evaluated scan(s) (demo/0)" in proc.stdout
+    assert "trained on points of 1 evaluated scan(s) (demo/1)" in proc.stdout
+    man = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    (dkey,) = man["datasets"]
+    tuned = next(v for k, v in man["in_sample"].items() if k.startswith("demo_tuned"))[dkey]
+    assert tuned["n_overlap"] == 2 and tuned["marker"] == "†"
+    assert tuned["kinds"] == ["tuned with labels", "trained on points"]
+    plain = next(v for k, v in man["in_sample"].items() if k.startswith("demo_low"))[dkey]
+    assert plain == {"n_overlap": 0, "kinds": [], "marker": "", "detail": ""}

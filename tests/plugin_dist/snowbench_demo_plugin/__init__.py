@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from snowbench import Dataset, DatasetCard, FilterCard, FilterParamError, Scan, SnowFilter
+from snowbench import Dataset, DatasetCard, FilterCard, FilterParamError, Scan, SeenData, SnowFilter
 
 
 class LowIntensity(SnowFilter):
@@ -24,6 +24,21 @@ class LowIntensity(SnowFilter):
 
     def _predict(self, scan):
         return (scan.intensity_as("raw255") < self.max_intensity) & (scan.range < self.max_range_m)
+
+
+class TunedLowIntensity(LowIntensity):
+    """The same rule with a default "tuned" on the labels of demo/0, declared on the card, and
+    "trained" on demo/1's points through ``seen_data()`` (as a learned plugin would report its
+    checkpoint's training data)."""
+
+    card = FilterCard(name="demo_tuned", title="Tuned low intensity", inputs=("intensity",),
+                      citation="example plugin",
+                      seen_data=(SeenData("demo_points", ("demo/0",), "labels", "tuned",
+                                          "max_intensity chosen on this scan's labels"),))
+
+    def seen_data(self):
+        return super().seen_data() + (SeenData("demo_points", ("demo/1",), "points", "trained",
+                                               "plugin weights"),)
 
 
 class DemoDataset(Dataset):
