@@ -77,7 +77,13 @@ import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError
 from snowbench.registry import register_filter
-from snowbench.seen import WADS_MINI_ALL, WADS_MINI_FINGERPRINT, SeenData, defaults_in_use, wads_frames
+from snowbench.seen import (
+    WADS_MINI_ALL,
+    WADS_MINI_FINGERPRINT,
+    SeenData,
+    defaults_in_use,
+    wads_frames,
+)
 
 from ._neighbors import build_tree, knn
 from .lior import (

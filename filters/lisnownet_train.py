@@ -42,6 +42,7 @@ def shipped_provenance() -> dict:
     of the 12 wads-mini frames the generator was calibrated from, and the recipe choice made
     after the earlier weights had been scored on wads-mini 042231-042234."""
     from snowbench.datasets.synthetic import DEFAULT_SET_FINGERPRINT, DefaultSyntheticDataset
+
     from snowbench.seen import WADS_MINI_VAL, SeenData, dataset_seen_data, expand_transitive
 
     direct = SeenData("synthetic-default", tuple(DefaultSyntheticDataset().scan_ids()), "points", "trained",
@@ -107,7 +108,6 @@ def train_main(argv: list[str] | None = None) -> int:
     import snowbench
     from snowbench.nn.checkpoint import CheckpointError, save_checkpoint
     from snowbench.nn.rangeimage import scan_to_range_image
-    from snowbench.seen import provenance_of
     from snowbench.nn.training import (
         collate_range_images,
         make_adam,
@@ -121,6 +121,7 @@ def train_main(argv: list[str] | None = None) -> int:
         seed_everything,
         strip_labels,
     )
+    from snowbench.seen import provenance_of
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -274,6 +274,7 @@ def shipped_provenance() -> dict:
     statistics of the 12 wads-mini frames the generator was calibrated from, and the
     second-pass-training recipe chosen on the validation frames 042231-042234."""
     from snowbench.datasets.synthetic import DEFAULT_SET_FINGERPRINT, DefaultSyntheticDataset
+
     from snowbench.seen import SeenData, dataset_seen_data, expand_transitive
 
     ids = tuple(DefaultSyntheticDataset().scan_ids())

@@ -38,7 +38,6 @@ from snowbench.base import SnowFilter
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.registry import datasets as dataset_registry
 from snowbench.registry import filters as filter_registry
-from snowbench.seen import in_sample_table
 from snowbench.results import (
     DEFAULT_RUNS_DIR,
     RANGE_BINS,
@@ -48,6 +47,7 @@ from snowbench.results import (
     summarize,
     write_json,
 )
+from snowbench.seen import in_sample_table
 from snowbench.timing import timed_call
 
 __all__ = [

@@ -18,11 +18,12 @@ SYNTH_IDS = [f"synthetic-default/{k:02d}/{i:06d}" for k in range(3) for i in ran
 
 
 def test_shipped_weights_record_their_provenance_truthfully():
-    from liornet.filter import SHIPPED_WEIGHTS
-    from liornet.train import shipped_provenance as liornet_prov
+    from snowbench.datasets.synthetic import DEFAULT_SET_FINGERPRINT
     from snowbench.filters.lisnownet import DEFAULT_WEIGHTS
     from snowbench.filters.lisnownet_train import shipped_provenance as lisnownet_prov
-    from snowbench.datasets.synthetic import DEFAULT_SET_FINGERPRINT
+
+    from liornet.filter import SHIPPED_WEIGHTS
+    from liornet.train import shipped_provenance as liornet_prov
     from snowbench.nn.checkpoint import load_checkpoint, state_dict_digest
 
     # Digests of the weights before the provenance was re-recorded (unchanged tensors).
@@ -113,9 +114,10 @@ def test_user_checkpoint_with_recipe_defaults_is_marked_for_them(tmp_path, wads_
 def test_liornet_training_is_label_independent(tmp_path, monkeypatch):
     """Scrambled labels (and meta["semantic"]) give bit-identical weights, and no scan reaching
     the training code carries either."""
+    from snowbench.datasets import toy
+
     import liornet.data
     from liornet.train import train_main
-    from snowbench.datasets import toy
     from snowbench.nn.checkpoint import load_checkpoint
 
     reached = []
