@@ -75,7 +75,7 @@ def test_numbers_match_an_independent_computation_and_best_is_bold(run, tmp_path
 def test_unlabelled_dataset_reports_unavailable_not_zero(run, tmp_path):
     build_report([run], tmp_path / "r", n_resamples=50, quiet=True)
     t = pd.read_csv(tmp_path / "r/tables/blind_per_frame.csv", keep_default_na=False)
-    for col in ("Precision ± std", "Recall ± std", "F1", "F3", "F5", "IoU"):
+    for col in ("Precision ± std", "Recall ± std", "F1 of means", "F3 of means", "F5 of means", "Mean F1 ± std", "IoU"):
         assert set(t[col]) == {"n/a"}
     rec = pd.read_csv(run / "records.csv")
     b = rec[(rec.dataset_key == "blind") & (rec["filter"] == "lowint")]
@@ -96,7 +96,7 @@ def test_two_runs_on_different_machines_flag_timings(tmp_path):
     t = pd.read_csv(tmp_path / "r/tables/toy_per_frame.csv", keep_default_na=False)
     assert len(t) == 6 and t["Method"].is_unique  # same filters in two runs get run-id labels
     assert all("ms" not in b.split(";") and "Hz" not in b.split(";") for b in t["best"])
-    assert t["ms"].str.endswith("†").all()
+    assert t["ms"].str.endswith("§").all()
 
 
 def test_same_machine_timings_ranked(tmp_path):
@@ -178,3 +178,27 @@ def test_paired_bootstrap_only_pairs_the_same_scans(tmp_path):
     assert cross and all(r["n_scans"] == 2 for r in cross)
     same_run = [r for r in rows if r["a"].endswith("[r1]") and r["b"].endswith("[r1]")]
     assert all(r["n_scans"] == 4 for r in same_run)
+
+
+def test_in_sample_rows_marked_in_every_format(tmp_path):
+    import json
+
+    path = reportkit.write_run(tmp_path / "a", unlabelled=False)
+    man = json.loads((path / "manifest.json").read_text())
+    fkeys = list(man["filters"])
+    man["in_sample"] = {fkeys[0]: {"toy": {"n_overlap": 2, "kinds": ["calibrated from label statistics"],
+                                           "marker": "‡", "detail": "calibrated from label statistics of 2 scans"}}}
+    (path / "manifest.json").write_text(json.dumps(man))
+    res = build_report([path], tmp_path / "r", n_resamples=50, quiet=True, html=True)
+    md = res["markdown"].read_text()
+    summ = pd.read_csv(tmp_path / "r/tables/toy_summary.csv", keep_default_na=False)
+    label = summ.loc[summ["method"].str.endswith(fkeys[0]), "label"].iloc[0]
+    assert f"{label} ‡" in md and f"‡ **{label}**: calibrated from label statistics of 2 scans" in md
+    assert "‡ = calibrated from the evaluated scans' label statistics" in md
+    marked = summ.set_index("method")["in_sample_marker"]
+    assert sorted(marked) == sorted(["‡"] + [""] * (len(marked) - 1))
+    assert set(summ["in_sample_scans"]) == {0, 2}
+    pf = pd.read_csv(tmp_path / "r/tables/toy_per_frame.csv", keep_default_na=False)
+    assert (pf["In-sample"] == "‡ 2 scans").sum() == 1 and (pf["In-sample"] == "none").sum() == len(pf) - 1
+    assert r"$^\ddagger$" in (tmp_path / "r/tables/toy_per_frame.tex").read_text()
+    assert "‡" in (tmp_path / "r/report.html").read_text()

@@ -70,34 +70,64 @@ def _runs_section(doc: Doc, comp: Comparison) -> None:
     doc.items([f"**Warning:** {w}" for w in comp.warnings])
 
 
+def _marked(r) -> str:
+    m = r.get("in_sample_marker", "")
+    return f"{r.label} {m}" if isinstance(m, str) and m else str(r.label)
+
+
+def _in_sample_cell(r) -> tuple:
+    m = r.get("in_sample_marker", "")
+    m = m if isinstance(m, str) else ""
+    n = int(r.get("in_sample_scans", 0) or 0)
+    return (f"{m} {n} scans" if m else (f"{n} scans (validation only)" if n else "none"), None)
+
+
+def _in_sample_notes(t: Table, summ) -> None:
+    """Footnotes of marked rows (marker, method, what overlaps), after a legend line."""
+    from snowbench.seen import MARKER_LEGEND
+
+    lines = []
+    for _, r in summ.iterrows():
+        m = r.get("in_sample_marker", "")
+        if isinstance(m, str) and m:
+            lines.append((m, f"{m} **{r.label}**: {r.get('in_sample_detail', '')}"))
+    if lines:
+        used = set("".join(m for m, _ in lines))
+        t.notes.append("In-sample rows (from the filters' declared seen data, see snowbench.seen): "
+                       + "; ".join(f"{k} = {v}" for k, v in MARKER_LEGEND.items() if k in used) + ".")
+        t.notes += [line for _, line in lines]
+
+
 def _per_frame_table(summ, labelled: bool, comparable: bool, dkey: str, n_scans: int) -> Table:
     ms_best = "min" if comparable else None
     hz_best = "max" if comparable else None
     lb = "max" if labelled else None
-    t = Table([Col("Method"), Col("Precision ± std", lb), Col("Recall ± std", lb), Col("F1", lb, "F1-score"),
-               Col("F3", lb, "F3-score"), Col("F5", lb, "F5-score"), Col("IoU", lb), Col("Removed %"),
-               Col("ms", ms_best), Col("Hz", hz_best)],
+    t = Table([Col("Method"), Col("Precision ± std", lb), Col("Recall ± std", lb),
+               Col("F1 of means", lb, "F1 of means"), Col("F3 of means", lb, "F3 of means"),
+               Col("F5 of means", lb, "F5 of means"), Col("Mean F1 ± std", lb), Col("IoU", lb), Col("Removed %"),
+               Col("ms", ms_best), Col("Hz", hz_best), Col("In-sample")],
               caption=f"{dkey}: {n_scans} scans — per-frame (macro) metrics, seed-paper format")
-    dag = "" if comparable else " †"
+    dag = "" if comparable else " §"
     for _, r in summ.iterrows():
         if labelled:
             cells = [(fmt_pm(r.precision_mean, r.precision_std), r.precision_mean),
                      (fmt_pm(r.recall_mean, r.recall_std), r.recall_mean)]
             cells += [(fmt(r[f"f{b}_of_means"]), r[f"f{b}_of_means"]) for b in (1, 3, 5)]
-            cells += [(fmt(r.iou_mean), r.iou_mean)]
+            cells += [(fmt_pm(r.mean_f1, r.f1_std), r.mean_f1), (fmt(r.iou_mean), r.iou_mean)]
         else:
-            cells = [("n/a", None)] * 6
-        t.add([r.label, *cells, (fmt(100 * r.removed_fraction, 2), None),
-               (fmt(r.ms_median, 2) + dag, r.ms_median), (fmt(r.hz, 1) + dag, r.hz)])
-    t.notes.append("Per-frame (macro): precision and recall are mean ± sample std over scans; F1/F3/F5 are "
-                   "computed from the mean precision and mean recall, as in the seed paper's Table "
-                   "performance_compare; IoU is the per-frame mean. ms = median latency per scan, "
+            cells = [("n/a", None)] * 7
+        t.add([_marked(r), *cells, (fmt(100 * r.removed_fraction, 2), None),
+               (fmt(r.ms_median, 2) + dag, r.ms_median), (fmt(r.hz, 1) + dag, r.hz), _in_sample_cell(r)])
+    t.notes.append("Per-frame (macro): precision and recall are mean ± sample std over scans; \"F of means\" "
+                   "(f1_of_means) is F computed from the mean precision and mean recall, as in the seed paper's "
+                   "Table performance_compare; \"Mean F1\" (mean_f1) is the mean ± std of per-frame F1; IoU is "
+                   "the per-frame mean; undefined values are n/a. ms = median latency per scan, "
                    "Hz = 1000 / median ms. Best per column in **bold**.")
     if not labelled:
         t.notes.append("This dataset has **no labels**: label metrics are unavailable (n/a, not zero); "
                        "removed fraction and runtime are still reported.")
     if not comparable:
-        t.notes.append("† Timings come from different machines (different machine_id): **not comparable**, "
+        t.notes.append("§ Timings come from different machines (different machine_id): **not comparable**, "
                        "not ranked.")
     return t
 
@@ -110,17 +140,18 @@ def _pooled_table(summ, level: float, beta: float, dkey: str) -> Table:
     cols = [Col("Method")] + [Col(f"{names.get(m, m.capitalize())} [{pct} CI]",
                                   "min" if m == "fpr" else "max", None)
                               for m in ("precision", "recall", "f1", "f3", "f5", *extra, "iou", "fpr")]
-    cols += [Col("Scans"), Col("Errors")]
+    cols += [Col("Scans"), Col("Errors"), Col("In-sample")]
     t = Table(cols, caption=f"{dkey}: pooled (micro) metrics — one confusion matrix over all points")
     for _, r in summ.iterrows():
         cells = []
         for m in ("precision", "recall", "f1", "f3", "f5", *extra, "iou", "fpr"):
             v = r[f"{m}_pooled"]
             cells.append((fmt_ci(v, r.get(f"{m}_ci_lo"), r.get(f"{m}_ci_hi")), v))
-        t.add([r.label, *cells, str(int(r.n_scans)), str(int(r.n_errors))])
+        t.add([_marked(r), *cells, str(int(r.n_scans)), str(int(r.n_errors)), _in_sample_cell(r)])
     t.notes.append(f"Pooled: counts summed over all scans, then the metric. Brackets: {pct} percentile "
                    "bootstrap interval over scans (scans resampled with replacement, the pooled metric "
                    "recomputed from the summed counts; seeded).")
+    _in_sample_notes(t, summ)
     return t
 
 
@@ -289,6 +320,7 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
               + ("" if comparable else " — **timings are not comparable across these machines**") + ".")
         summ.to_csv(tab_dir / f"{slug}_summary.csv", index=False)
         pf = _per_frame_table(summ, labelled, comparable, dkey, n_scans)
+        _in_sample_notes(pf, summ)
         dr = comp.dataset_records(dkey)
         for m, g in dr.groupby("method", sort=False):
             bad = g[g["status"] != "ok"]

@@ -94,12 +94,13 @@ class Comparison:
         """Summary rows (one per method) with bootstrap CIs of pooled metrics.
 
         Built on :func:`snowbench.results.summarize` (same definitions as the run's
-        summary.csv), plus ``<m>_ci_lo``/``<m>_ci_hi``, the seed paper's F-from-mean-P-and-R
-        (``f<b>_of_means``) and error counts.
+        summary.csv: ``f<b>_of_means``, ``mean_f<b>``), plus ``<m>_ci_lo``/``<m>_ci_hi``, error
+        counts and the in-sample columns of each method's run (``in_sample_marker``,
+        ``in_sample_scans``, ``in_sample_kind``, ``in_sample_detail``; :mod:`snowbench.seen`).
         """
         import pandas as pd
 
-        from snowbench.results import summarize
+        from snowbench.results import in_sample_columns, summarize
 
         g = self.dataset_records(dkey).copy()
         g["filter_key"] = g["method"]  # summarize groups by filter_key; methods are unique
@@ -112,10 +113,10 @@ class Comparison:
         summ["machine_id"] = [self.methods[m].machine_id for m in summ["method"]]
         errs = g[g["status"] != "ok"].groupby("method").size()
         summ["n_errors"] = [int(errs.get(m, 0)) for m in summ["method"]]
-        for b in (1, 3, 5):
-            p, r = summ["precision_mean"].astype(float), summ["recall_mean"].astype(float)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                summ[f"f{b}_of_means"] = (1 + b * b) * p * r / (b * b * p + r)
+        cols = [in_sample_columns(self.methods[m].run.manifest.get("in_sample", {}), self.methods[m].filter_key, dkey)
+                for m in summ["method"]]
+        for k in ("in_sample_marker", "in_sample_scans", "in_sample_kind", "in_sample_detail"):
+            summ[k] = [c[k] for c in cols]
         labelled = self.labelled(dkey)
         for m in CI_METRICS:
             lo, hi = [], []

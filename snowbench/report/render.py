@@ -104,7 +104,8 @@ class Table:
         def esc(s: str) -> str:
             s = s.replace("\\", r"\textbackslash{}")
             for a, b in (("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#"), ("±", r"$\pm$"),
-                         ("†", r"$^\dagger$"), ("Δ", r"$\Delta$"), ("β", r"$\beta$")):
+                         ("†", r"$^\dagger$"), ("‡", r"$^\ddagger$"), ("§", r"\S{}"),
+                         ("Δ", r"$\Delta$"), ("β", r"$\beta$")):
                 s = s.replace(a, b)
             return s
 
