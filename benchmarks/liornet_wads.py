@@ -1,5 +1,5 @@
 """LIORNet acceptance on wads-mini: train on frames 042223-042230 (labels never read), evaluate
-on 042231-042234, report P/R/F1/F3/F5/IoU pooled and per frame beside the paper's numbers, the
+on the validation frames 042231-042234, report P/R/F1/F3/F5/IoU pooled and per frame beside the paper's numbers, the
 pseudo-labels alone, and the classical filters on the same frames; CPU inference ms per scan.
 
 Usage (from the repository root; the data lives in ../shared/data)::
@@ -7,8 +7,10 @@ Usage (from the repository root; the data lives in ../shared/data)::
     nice .venv/bin/python benchmarks/liornet_wads.py --epochs 100 --out results/liornet-wads.pt
     nice .venv/bin/python benchmarks/liornet_wads.py --checkpoint results/liornet-wads.pt  # evaluate only
 
-Hyperparameters are fixed before evaluation (pseudo-label constants from physics, see
-liornet/pseudolabels.py; fixed loss weights; threshold 0.5); the post-processing range is
+Hyperparameters: pseudo-label constants from physics (liornet/pseudolabels.py), fixed loss
+weights, threshold 0.5; two recipe defaults (``collision="second_pass"``,
+``second_pass_training=True``) were chosen after earlier runs of this script were scored on the
+evaluation frames, so those are validation frames (docs/liornet.md). The post-processing range is
 reported for the theoretical 71.235 m (primary), the paper's 20 m, and a label-free estimate
 (99th percentile of the range of pseudo-labelled snow on the *training* frames).
 """
@@ -138,7 +140,7 @@ def main(argv=None) -> int:
                 rows.append(row(f"{fname} (defaults)", counts))
             except Exception as exc:  # a filter still being written must not stop the report
                 print(f"note: {fname} unavailable: {type(exc).__name__}: {exc}")
-    print_table(rows, f"wads-mini seq 36, eval frames {EVAL_FRAMES} (de-duplicated, 110 = snow), trained on {TRAIN_FRAMES}")
+    print_table(rows, f"wads-mini seq 36, validation frames {EVAL_FRAMES} (de-duplicated, 110 = snow), trained on {TRAIN_FRAMES}")
     print("\nPaper (WADS, per-frame mean):")
     for k, v in PAPER.items():
         print(f"  {k}: " + ", ".join(f"{m} {x:.3f}" for m, x in v.items()))

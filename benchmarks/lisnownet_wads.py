@@ -8,7 +8,7 @@
 3. Beside it: the shipped synthetic-trained weights, the classical filters with their defaults
    on the same frames, and the published LiSnowNet row (P 0.951, R 0.842, seed paper).
    A tau sweep of the wads-trained model is printed as *sensitivity only* (it is computed on
-   the test frames, so it must not be used to pick tau).
+   the validation frames, so it must not be used to pick tau).
 
 Usage::
 
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
         for sid, v in r["frames"].items():
             lines.append(f"| {sid} | " + " | ".join(_fmt(v[m]) for m in METRICS) + f" | {v['tp']} | {v['fp']} | {v['fn']} |")
         if "tau_sensitivity_pooled" in r:
-            lines += ["", "tau sensitivity (pooled, on the TEST frames: for insight only, not for choosing tau):", "",
+            lines += ["", "tau sensitivity (pooled, on the validation frames 042231-042234: for insight only, not for choosing tau):", "",
                       "| tau | P | R | F1 | IoU |", "|---|---|---|---|---|"]
             for tau, v in r["tau_sensitivity_pooled"].items():
                 lines.append(f"| {tau} | {_fmt(v['precision'])} | {_fmt(v['recall'])} | {_fmt(v['f1'])} | {_fmt(v['iou'])} |")

@@ -49,8 +49,11 @@ incidence and 1 m gives 1)
 Constants of the ``wads-like`` profile and their origin
 -------------------------------------------------------
 (the fields of :class:`SynthConfig`; TUNED = chosen inside a physically plausible range so
-that generated scans match real WADS, ../shared/data/README.md; ``benchmarks/synth_stats.py``
-prints both side by side)
+that generated scans match the label statistics of all 12 labelled wads-mini frames
+042223–042234 — snow fraction, snow range and height, snow and non-snow intensity — as
+``benchmarks/synth_stats.py`` prints them side by side. No per-point label enters a generated
+scan, but models trained on generated scans inherit this calibration: it is declared as
+``GENERATOR_CALIBRATION`` on the dataset cards, and runs on those frames mark such models ‡)
 
 ==========================  ===========  ==================================================
 constant                    value        origin

@@ -57,11 +57,10 @@ its two parameters in log–log space by binned quantiles is linear, cheap, dete
 robust; exponential smoothing gives the "updated frame to frame" behaviour without storing
 past frames; the cap keeps the threshold physical when a fit is poor. On WADS, where 98 % of
 snow has raw intensity 0, the fit settles near a ≈ 0.15, b = 0 and T ≈ 0.7 (I = 0 only);
-on a sensor whose snow returns are brighter the envelope rises accordingly. Measured effect of
-the range-scaled RIS (wads-mini, 12 frames, pooled): P 0.901 / R 0.833 with it, P 0.795 /
-R 0.834 with the fixed R; on cadc-mini (unit intensity, T ≈ 6–9/255, no labels) it flags
-~1,700 of 45,300 points per frame instead of ~7,900 (70 % of which lay beyond 25 m). β = 3 is
-DROR's published multiplier, not tuned here (β = 2 gave P 0.855).
+on a sensor whose snow returns are brighter the envelope rises accordingly. κ = 5 and the
+range-scaled RIS default were chosen with labelled wads-mini frames (and cadc-mini point
+counts); the measurements are in docs/classical-lior.md, and the card declares them as seen
+data (``DLIOR_DEFAULTS_SEEN``), so runs on those frames mark D-LIOR rows in-sample.
 
 State and determinism: the same frames in the same order after ``reset()`` give identical
 masks. A scan processed twice in a row (e.g. ``predict_snow`` then ``score_snow`` on the same
@@ -187,7 +186,7 @@ class DLIOR(LIOR):
         ``scan.profile.azimuth_resolution_deg`` (0.2° for WADS and VLP-32C); without a profile
         the filter refuses to run.
     sample_isolation_factor : float
-        κ, unitless (default 5, design: at κ = 5 the sample is ~87 % snow on wads-mini 042223).
+        κ, unitless (default 5, tuned on the labels of wads-mini 042223: the sample is ~87 % snow there).
     sample_stride : int
         Use 1 in ``sample_stride`` pool points as samples (default 4, design: speed).
     n_range_bins : int

@@ -19,8 +19,8 @@ Nothing here reads ``scan.label``.
 Second-pass images: at inference, points that lost their pixel to a nearer point on another
 surface are re-projected into a second range image (:func:`liornet.filter.predict_points`).
 That image is sparse and looks unlike a first-pass one, and a network never trained on it
-over-predicts there (on training frame 042223, no labels needed: 2,783 second-pass points
-called snow by one seed's model where the pseudo-labels have 450). ``prepare_sample(...,
+over-predicts there (measurements, and how the validation frames' labels were involved in the
+decision, in docs/liornet.md). ``prepare_sample(...,
 second_pass=True)`` therefore also renders the second-pass image of the same scan with the
 same per-point pseudo-labels, so training sees both kinds of images.
 """

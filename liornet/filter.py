@@ -15,10 +15,9 @@ points set to 0 when ``postprocess`` is on, so thresholding the score reproduces
 
 Collided points (decision, ``collision``): about 17 % of WADS points lose their pixel to a
 nearer point. Handing them the pixel's decision (``"pixel"``) is wrong where the pixel's point
-is a snowflake *in front of* a surface: the surface point behind inherits "snow". On wads-mini
-training frame 042223 (no labels needed to see it) the network marked 2,008 points at 20-44 m
-as snow, of which only 7 were chosen pixels — the rest were surfaces behind near snow. The
-default ``"second_pass"`` keeps the pixel's decision only for collided points on the same
+is a snowflake *in front of* a surface: the surface point behind inherits "snow". The default
+was chosen after looking at wads-mini data, including the validation frames' labels (history in
+docs/liornet.md; declared as seen data in ``LIORNET_DEFAULTS_SEEN``). ``"second_pass"`` keeps the pixel's decision only for collided points on the same
 surface as the chosen one (``|log r - log r_pixel| < collision_tol_log``, 0.05 as the Cond3
 surface test) and re-projects the others into a new range image (nearest of *them* wins) for
 another forward pass, up to ``max_passes`` images; what remains after the last pass takes its
