@@ -216,6 +216,8 @@ def _dataset_specs(args):
         params["root"] = str(root)
     if args.no_dedup:
         params["dedup"] = False
+    if args.split:
+        params["split"] = args.split
     specs = []
     for n in names:
         reg.entry(n)
@@ -231,7 +233,7 @@ def _dataset_specs(args):
 # Flags that define what a run computes (stored in its manifest); with --resume they may be
 # left out, and any that is given must agree with the stored run.
 _INVOCATION_FLAGS = {"filters": "--filters", "set": "--set", "dataset": "--dataset", "data_root": "--data-root",
-                     "dataset_param": "--dataset-param", "no_dedup": "--no-dedup", "max_scans": "--max-scans",
+                     "dataset_param": "--dataset-param", "split": "--split", "no_dedup": "--no-dedup", "max_scans": "--max-scans",
                      "keep_arrays": "--keep-arrays", "warmup": "--warmup", "no_scores": "--no-scores",
                      "seed": "--seed"}
 RUN_DEFAULTS = {"max_scans": None, "keep_arrays": 1, "warmup": 1, "seed": 0}
@@ -257,7 +259,7 @@ def _resolved_invocation(args) -> dict:
         inv["scores"] = False
     if given & {"filters", "set"} or ("seed" in given):
         inv["filters"] = _filter_specs(args, stored_names=[f.name for f in inv["filters"]])
-    if given & {"dataset", "data_root", "dataset_param", "no_dedup"}:
+    if given & {"dataset", "data_root", "dataset_param", "split", "no_dedup"}:
         inv["datasets"] = _dataset_specs(args)
     return inv
 
@@ -395,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--dataset", help="comma-separated dataset names (default: synthetic-default)")
     sp.add_argument("--data-root", help="dataset root folder (passed as root=...)")
     sp.add_argument("--dataset-param", action="append", metavar="KEY=VALUE", help="dataset parameter, repeatable")
+    sp.add_argument("--split", help="named split (dataset parameter split=), e.g. wads: train, val")
     sp.add_argument("--set", action="append", metavar="FILTER.PARAM=VALUE", help="filter parameter override, repeatable")
     sp.add_argument("--max-scans", type=_int_at_least(1), help="use only the first N scans of each dataset")
     sp.add_argument("--no-dedup", action="store_true", help="protocol: keep exact duplicate points (default: de-duplicate)")

@@ -48,6 +48,7 @@ from snowbench.results import (
     summarize,
     write_json,
 )
+from snowbench.seen import in_sample_table
 from snowbench.timing import timed_call
 
 __all__ = [
@@ -339,19 +340,20 @@ def _data_stamp(ds, n: int) -> str:
 
 
 def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans: int | None,
-              prepare: bool = True) -> tuple[list, dict, list, dict]:
+              prepare: bool = True, built: dict | None = None) -> tuple[list, dict, list, dict]:
     """Everything that can doom a run, checked before any work or file: build and validate
     every filter, refuse duplicate configurations, build every dataset and check its files
     cheaply (``Dataset.preflight``: sizes, label counts, headers), then ``prepare()`` every
     filter here in the coordinator (checkpoints load and are checked, devices must exist).
 
-    Returns ``(filter_entries, filter_meta, dataset_entries, dataset_meta)``.
+    Returns ``(filter_entries, filter_meta, dataset_entries, dataset_meta)``; ``built``, when
+    given, receives the built (and prepared) filters by filter key.
     """
     if not fspecs:
         raise RunError("no filters to run")
     if not dspecs:
         raise RunError("no datasets to run")
-    fentries, fmeta, built = [], {}, []
+    fentries, fmeta, built_list = [], {}, []
     for fs in fspecs:
         f = fs.build()
         f.validate_params()
@@ -368,7 +370,7 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
                        "card": f.card.to_dict(), "score_is_free": bool(f.has_score and f.score_is_free),
                        "origin": entry.origin, "distribution": entry.distribution}
         fentries.append((fs, fkey))
-        built.append((fkey, f))
+        built_list.append((fkey, f))
     dentries, dmeta = [], {}
     for ds_spec in dspecs:
         ds = ds_spec.build()
@@ -386,12 +388,14 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
                        "has_labels": ds.has_labels}
         dentries.append((ds_spec, dkey, ds))
     if prepare:
-        for fkey, f in built:
+        for fkey, f in built_list:
             try:
                 f.prepare()
             except (Exception, SystemExit) as exc:  # noqa: BLE001 - one line naming the filter
                 msg = _describe_exc(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 raise RunError(f"filter {f.card.name!r} ({fkey}) cannot be prepared: {msg}") from exc
+    if built is not None:
+        built.update(built_list)
     return fentries, fmeta, dentries, dmeta
 
 
@@ -478,7 +482,8 @@ def run_benchmark(
     _check_count("keep_arrays", keep_arrays, 0)
     _check_count("warmup", warmup, 0)
     _check_count("seed", seed, 0)
-    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans)
+    fbuilt: dict = {}
+    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans, built=fbuilt)
     executor.check_specs(fspecs, dspecs)  # e.g. a relative data root that remote workers cannot read
     invocation = {"filters": [{"name": fs.name, "params": dict(fs.params)} for fs in fspecs],
                   "datasets": [{"name": d.name, "params": dict(d.params)} for d in dspecs],
@@ -521,6 +526,9 @@ def run_benchmark(
                 "max_scans": max_scans, "keep_arrays": keep_arrays,
                 "filters": fmeta, "datasets": dmeta,
             }
+        # Which filters saw the evaluated scans (trained, tuned, calibrated): see snowbench.seen.
+        manifest["in_sample"], manifest["seen_data"] = in_sample_table(
+            fbuilt, {k: (v["name"], v["scan_ids"]) for k, v in dmeta.items()})
         write_json(run_dir / "manifest.json", manifest)
 
         units = plan_units(fentries, dentries, max_scans=max_scans, keep_arrays=keep_arrays,
@@ -597,7 +605,7 @@ def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
                 chunks.append({k: z[k] for k in z.files})
         atomic_save_npz(run_dir / "scores" / dkey / f"{fkey}.npz",
                         **{k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]})
-    summary = summarize(rec_df) if len(rec_df) else pd.DataFrame()
+    summary = summarize(rec_df, in_sample=manifest.get("in_sample", {})) if len(rec_df) else pd.DataFrame()
     atomic_write_text(run_dir / "summary.csv", summary.to_csv(index=False))
     complete = all(u.unit_id in parts for u in units)
     n_errors = int((rec_df["status"] == "error").sum()) if len(rec_df) else 0
