@@ -339,6 +339,95 @@ def _error_summary(run, path, limit: int = 8) -> str:
     return "\n".join(lines)
 
 
+def cmd_sweep(args) -> int:
+    """Tune one filter on --tune-split, evaluate the choice on --eval-split (snowbench.sweep)."""
+    from snowbench.registry import filters as reg
+    from snowbench.results import load_run
+    from snowbench.runner import RunInterrupted
+    from snowbench.sweep import grid_configs, parse_axes, parse_objective, parse_ranges, random_configs, run_sweep
+    from snowbench.tables import format_summary
+
+    if args.resume and args.out:
+        raise CLIError("give either --out (a new sweep) or --resume SWEEP_DIR (continue one), not both")
+    kw = {}
+    if not args.resume:
+        if not args.filter:
+            raise CLIError("name the filter to tune, e.g. `snowbench sweep dror --grid dror.radius_multiplier=2:4:0.5 ...`")
+        if not (args.tune_split and args.eval_split):
+            raise CLIError("a sweep needs --tune-split and --eval-split (named splits of the dataset, e.g. train and val)")
+        reg.entry(args.filter)
+        cls = reg.get(args.filter)
+        names = cls._param_names()
+        try:
+            axes = parse_axes(args.grid, args.filter, names)
+            ranges = parse_ranges(args.range, args.filter, names)
+            objective = parse_objective(args.objective, average=args.average, min_recall=args.min_recall)
+        except ValueError as exc:
+            raise CLIError(str(exc)) from None
+        if args.trials is not None:
+            configs = random_configs(ranges, axes, args.trials, args.seed or 0)
+            search = {"kind": "random", "trials": args.trials, "seed": args.seed or 0,
+                      "ranges": {k: list(v) for k, v in ranges.items()}, "choices": {k: list(v) for k, v in axes.items()}}
+        else:
+            if ranges:
+                raise CLIError("--range needs --trials N (random search); a grid takes --grid START:STOP:STEP")
+            if not axes:
+                raise CLIError("give the search space: --grid FILTER.PARAM=START:STOP:STEP or =A,B,C (repeatable), "
+                               "or --range FILTER.PARAM=LO:HI with --trials N")
+            configs = grid_configs(axes)
+            search = {"kind": "grid", "axes": {k: list(v) for k, v in axes.items()}}
+        if args.dataset and "," in args.dataset:
+            raise CLIError("a sweep tunes on one dataset; --dataset takes one name")
+        if args.dataset_param and any(p.split("=", 1)[0].strip() == "split" for p in args.dataset_param):
+            raise CLIError("give the splits with --tune-split and --eval-split, not --dataset-param split=")
+        args.split = None
+        args.no_dedup = getattr(args, "no_dedup", False)
+        dataset = _dataset_specs(args)[0]
+        kw = dict(filter_name=args.filter, dataset=dataset, tune_split=args.tune_split, eval_split=args.eval_split,
+                  configs=configs, search=search, objective=objective, out=args.out or _default_sweep_dir(args),
+                  max_scans=args.max_scans, warmup=1 if args.warmup is None else args.warmup, seed=args.seed or 0)
+    elif args.filter or args.grid or args.range or args.trials or args.tune_split or args.eval_split:
+        raise CLIError("--resume continues a sweep as stored; give no filter, search space or splits with it")
+    executor = _executor(args)
+    try:
+        if kw:
+            executor.check_specs([], [kw["dataset"]])
+        with executor:
+            res = run_sweep(resume=args.resume, executor=executor, progress=_progress(args.quiet), **kw)
+    except RunInterrupted as exc:
+        sweep_dir = args.resume or kw.get("out")
+        print(f"snowbench: interrupted; {exc.n_done} of {exc.n_units} work units are kept. Continue with:\n"
+              f"  snowbench sweep --resume {shlex.quote(str(sweep_dir))}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    print((res.path / "frontier.txt").read_text())
+    if res.chosen is None:
+        why = f" with recall >= {res.spec['objective']['min_recall']:g}" if res.spec["objective"].get("min_recall") is not None else ""
+        print(f"snowbench: error: no configuration without failed scans{why} on the tuning split; nothing to "
+              f"evaluate (see {res.path / 'frontier.csv'})", file=sys.stderr)
+        return EXIT_SCAN_ERRORS
+    c = res.spec["chosen"]
+    print(f"chosen: {res.spec['filter']} {c['params'] or '(defaults)'} ({c['filter_key']}), "
+          f"objective {c['objective_on_tune']:.3f} on split {res.spec['tune_split']!r}")
+    dkey = res.spec["filter_keys"][res.spec["default_index"]]
+    who = f"{c['filter_key']} = chosen" + (f", {dkey} = defaults" if dkey != c["filter_key"] else " (= defaults)")
+    print(f"\nheld-out evaluation on split {res.spec['eval_split']!r} ({who}):")
+    run = load_run(res.eval_run)
+    print(format_summary(run.summary()))
+    print(f"\nsweep directory: {res.path}  (plots in {res.path / 'plots'})")
+    if res.n_errors and not args.allow_errors:
+        print(f"error: {res.n_errors} scan result(s) failed (see the records.csv of {res.path / 'tune'} and "
+              f"{res.path / 'eval'})", file=sys.stderr)
+        return EXIT_SCAN_ERRORS
+    return EXIT_OK
+
+
+def _default_sweep_dir(args) -> str:
+    import datetime as dt
+
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    return str(Path(args.runs_dir) / f"sweep-{args.filter}-{stamp}")
+
+
 def cmd_show(args) -> int:
     from snowbench.results import load_run
     from snowbench.tables import format_summary
@@ -412,6 +501,39 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--allow-errors", action="store_true", help="exit 0 even if scans failed (default: exit 3)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_run)
+
+    sp = sub.add_parser("sweep", help="tune one filter's parameters on one split, evaluate the choice on another",
+                        description="Grid or random search over one filter's parameters on --tune-split; the best "
+                                    "configuration by --objective is then run on --eval-split (disjoint scans).",
+                        epilog="example:\n  snowbench sweep dror --dataset wads --data-root ../shared/data/wads-mini "
+                               "--tune-split train --eval-split val \\\n      --grid dror.radius_multiplier=2:4:0.5 "
+                               "--grid dror.min_neighbors=2,3,4\n\n" + RUN_EPILOG,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    sp.add_argument("filter", nargs="?", help="registry name of the filter to tune")
+    sp.add_argument("--grid", action="append", metavar="FILTER.PARAM=START:STOP:STEP|A,B,C",
+                    help="grid axis (repeatable; STOP included when on the grid); with --trials: values to draw from")
+    sp.add_argument("--range", action="append", metavar="FILTER.PARAM=LO:HI",
+                    help="random search range (needs --trials; integers when LO and HI are integers)")
+    sp.add_argument("--trials", type=_int_at_least(1), help="random search: draw N configurations (seeded by --seed)")
+    sp.add_argument("--tune-split", help="named split to choose the configuration on (e.g. wads: train)")
+    sp.add_argument("--eval-split", help="named split to report the choice on (e.g. wads: val); disjoint from the tuning split")
+    sp.add_argument("--objective", default="f1", help="f1 (default), f3, f5, iou or f<beta> (e.g. f2, f0.5)")
+    sp.add_argument("--min-recall", type=float, help="only configurations with at least this recall on the tuning split")
+    sp.add_argument("--average", choices=["pooled", "per-frame"], default="pooled",
+                    help="objective over one confusion matrix of all points (default) or per frame")
+    sp.add_argument("--dataset", help="dataset name (default: synthetic-default)")
+    sp.add_argument("--data-root", help="dataset root folder (passed as root=...)")
+    sp.add_argument("--dataset-param", action="append", metavar="KEY=VALUE", help="dataset parameter, repeatable")
+    sp.add_argument("--max-scans", type=_int_at_least(1), help="use only the first N scans of each split")
+    sp.add_argument("--warmup", type=_int_at_least(0), help="untimed calls per work unit before timing (default 1)")
+    sp.add_argument("--seed", type=_int_at_least(0), help="seed of the random search (recorded)")
+    sp.add_argument("--out", help="directory of a new sweep (default: results/runs/sweep-FILTER-<time>)")
+    sp.add_argument("--resume", metavar="SWEEP_DIR", help="continue an interrupted sweep as stored")
+    sp.add_argument("--runs-dir", default="results/runs", help="where new sweep directories go")
+    add_executor_options(sp)
+    sp.add_argument("--allow-errors", action="store_true", help="exit 0 even if scans failed (default: exit 3)")
+    sp.add_argument("--quiet", action="store_true", help="no progress bar")
+    sp.set_defaults(func=cmd_sweep)
 
     sp = sub.add_parser("show", help="print a stored run's table")
     sp.add_argument("run", help="run directory or run id")

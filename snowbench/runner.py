@@ -48,7 +48,7 @@ from snowbench.results import (
     summarize,
     write_json,
 )
-from snowbench.seen import in_sample_table
+from snowbench.seen import SeenData, in_sample, in_sample_table
 from snowbench.timing import timed_call
 
 __all__ = [
@@ -462,6 +462,7 @@ def run_benchmark(
     seed: int = 0,
     command: str | None = None,
     progress: Callable | None = None,
+    seen_data: dict | None = None,
 ) -> Path:
     """Run every filter on every dataset; return the run directory.
 
@@ -474,6 +475,11 @@ def run_benchmark(
     Everything that can doom the run is checked first (:func:`preflight`); a failing scan or
     unit is recorded and the run goes on. The manifest's ``status`` is ``complete`` (every scan
     ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C raises :class:`RunInterrupted`.
+
+    ``seen_data`` maps filter specs (or filter keys) to :class:`~snowbench.seen.SeenData`
+    records added to those the filters declare, e.g. the scans a sweep tuned a configuration
+    on; they count in the in-sample table and are stored in the invocation (a resume without
+    ``seen_data`` keeps the stored ones).
     """
     executor = executor or SerialExecutor()
     fspecs = list(filters)
@@ -527,8 +533,12 @@ def run_benchmark(
                 "filters": fmeta, "datasets": dmeta,
             }
         # Which filters saw the evaluated scans (trained, tuned, calibrated): see snowbench.seen.
-        manifest["in_sample"], manifest["seen_data"] = in_sample_table(
-            fbuilt, {k: (v["name"], v["scan_ids"]) for k, v in dmeta.items()})
+        extra = _extra_seen(seen_data, fentries) if seen_data is not None else \
+            {k: [SeenData.from_dict(d) for d in v] for k, v in (manifest["invocation"].get("seen_data") or {}).items()}
+        if extra:
+            manifest["invocation"]["seen_data"] = {k: [r.to_dict() for r in v] for k, v in extra.items()}
+        manifest["in_sample"], manifest["seen_data"] = _in_sample_table(
+            fbuilt, {k: (v["name"], v["scan_ids"]) for k, v in dmeta.items()}, extra)
         write_json(run_dir / "manifest.json", manifest)
 
         units = plan_units(fentries, dentries, max_scans=max_scans, keep_arrays=keep_arrays,
@@ -552,6 +562,35 @@ def run_benchmark(
     finally:
         lock.release()
     return run_dir
+
+
+def _extra_seen(seen_data: dict, fentries: list) -> dict[str, list[SeenData]]:
+    by_spec = {fs: fkey for fs, fkey in fentries}
+    keys = set(by_spec.values())
+    out: dict[str, list[SeenData]] = {}
+    for k, recs in seen_data.items():
+        fkey = by_spec.get(k) if isinstance(k, FilterSpec) else k
+        if fkey not in keys:
+            raise RunError(f"seen_data names a filter that is not in this run: {k}")
+        recs = [r if isinstance(r, SeenData) else SeenData.from_dict(r) for r in recs]
+        out.setdefault(fkey, []).extend(recs)
+    return out
+
+
+def _in_sample_table(fbuilt: dict, dsets: dict, extra: dict[str, list[SeenData]]) -> tuple[dict, dict]:
+    """:func:`snowbench.seen.in_sample_table` with ``extra`` records added per filter key."""
+    table, seen = in_sample_table(fbuilt, dsets)
+    for fkey, recs in extra.items():
+        own = tuple(SeenData.from_dict(d) for d in seen.get(fkey, []))
+        allrecs = own + tuple(recs)
+        for dkey, (dname, ids) in dsets.items():
+            note = table.get(fkey, {}).get(dkey, {}).get("note")
+            entry = in_sample(allrecs, dname, ids).to_dict()
+            if note:
+                entry["note"] = note
+            table.setdefault(fkey, {})[dkey] = entry
+        seen[fkey] = [r.to_dict() for r in allrecs]
+    return table, seen
 
 
 def _argv_command() -> str:
