@@ -360,7 +360,7 @@ def cmd_sweep(args) -> int:
         names = cls._param_names()
         try:
             axes = parse_axes(args.grid, args.filter, names)
-            ranges = parse_ranges(args.range, args.filter, names)
+            ranges = parse_ranges(args.range, args.filter, names, defaults=reg.create(args.filter).get_params())
             objective = parse_objective(args.objective, average=args.average, min_recall=args.min_recall)
         except ValueError as exc:
             raise CLIError(str(exc)) from None

@@ -163,10 +163,11 @@ def parse_axes(items, filter_name: str, param_names, option: str = "--grid") -> 
     return out
 
 
-def parse_ranges(items, filter_name: str, param_names) -> dict[str, tuple]:
+def parse_ranges(items, filter_name: str, param_names, defaults: dict | None = None) -> dict[str, tuple]:
     """``["dror.radius_multiplier=2:4", "dror.min_neighbors=2:6"]`` → ``{param: (lo, hi)}``;
-    random search draws integers uniformly from LO..HI (both ends) when both are integers,
-    floats uniformly from [LO, HI) otherwise."""
+    random search draws integers uniformly from LO..HI (both ends) when both are written as
+    integers and the parameter's default (``defaults``) is not a float, floats uniformly from
+    [LO, HI) otherwise."""
     out: dict[str, tuple] = {}
     for item in items or ():
         param, value = _split_item(item, filter_name, "--range", param_names)
@@ -176,7 +177,8 @@ def parse_ranges(items, filter_name: str, param_names) -> dict[str, tuple]:
         lo, hi = (_decimal(p, item) for p in parts)
         if hi <= lo:
             raise ValueError(f"--range {item!r}: need LO < HI")
-        integral = all(p.strip().lstrip("+-").isdigit() for p in parts)
+        integral = all(p.strip().lstrip("+-").isdigit() for p in parts) and \
+            not isinstance((defaults or {}).get(param), float)
         if param in out:
             raise ValueError(f"--range: {filter_name}.{param} given twice")
         out[param] = (_num(lo, integral), _num(hi, integral))
