@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH_PIP)
-	$(PY) -m pip install -q -e '.[torch,open3d,dev]'
+	$(PY) -m pip install -q -e '.[torch,open3d,dask,dev]'
 	touch $(STAMP)
 
 # Open3D (open3d-cpu) needs the system library libusb-1.0 on Debian/Ubuntu.

@@ -257,6 +257,10 @@ def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan", in_sample
         row["ms_median"] = float(np.median(lat)) if lat.size else math.nan
         row["ms_p95"] = float(np.percentile(lat, 95)) if lat.size else math.nan
         row["hz"] = 1000.0 / row["ms_median"] if lat.size and row["ms_median"] > 0 else math.nan
+        # where the timed scans ran (records of runs before these columns existed: unknown)
+        ids = sorted(g["machine_id"].dropna().astype(str).unique()) if "machine_id" in g else []
+        row["machine_ids"] = ",".join(ids)
+        row["n_machines"] = len(ids)
         if in_sample is not None:
             row.update(in_sample_columns(in_sample, fkey, dkey))
         rows.append(row)

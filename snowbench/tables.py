@@ -17,7 +17,7 @@ import math
 from snowbench.metrics import f_of_means
 from snowbench.seen import MARKER_LEGEND
 
-__all__ = ["format_table", "format_summary", "in_sample_footnotes"]
+__all__ = ["format_table", "format_summary", "in_sample_footnotes", "mixed_machines_note"]
 
 
 def _num(x, digits=3) -> str:
@@ -91,6 +91,17 @@ def in_sample_footnotes(g) -> list[str]:
     return lines
 
 
+def mixed_machines_note(g) -> list[str]:
+    """A warning line when the rows' scans were timed on more than one kind of machine."""
+    if "machine_ids" not in g:
+        return []
+    ids = sorted({i for v in g["machine_ids"].dropna() for i in str(v).split(",") if i})
+    if len(ids) <= 1:
+        return []
+    return [f"! timings from {len(ids)} machines (machine ids {', '.join(ids)}): ms and Hz are not comparable "
+            "between rows, nor with single-machine runs (see the records' host and machine_id columns)"]
+
+
 def format_summary(summary) -> str:
     """Both views of every dataset in ``summary`` (a :func:`snowbench.results.summarize` table)."""
     if summary is None or len(summary) == 0:
@@ -113,7 +124,7 @@ def format_summary(summary) -> str:
                 title += " — no labels: label metrics unavailable; removed fraction and runtime only"
             block = title + "\n" + format_table(head, _rows(g, view))
             if view == views[-1]:
-                notes = in_sample_footnotes(g)
+                notes = in_sample_footnotes(g) + mixed_machines_note(g)
                 if notes:
                     block += "\n" + "\n".join(notes)
             blocks.append(block)

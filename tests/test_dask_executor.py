@@ -215,3 +215,19 @@ def test_import_snowbench_does_not_import_dask():
     code = "import sys, snowbench, snowbench.executors, snowbench.runner; print('distributed' in sys.modules or 'dask' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_tables_flag_timings_from_mixed_machines(tmp_path):
+    from snowbench.results import load_run
+    from snowbench.tables import format_summary
+
+    out = run_benchmark([FilterSpec.of("dror"), FilterSpec.of("none")], [DatasetSpec.of("toy", n_scans=2)],
+                        run_dir=tmp_path / "run", executor=SerialExecutor())
+    run = load_run(out)
+    assert "timings from" not in format_summary(run.summary())  # one machine: no flag
+    rec = run.records
+    rec.loc[rec["filter"] == "none", "machine_id"] = "othermachine"  # as if a second machine timed it
+    rec.to_csv(out / "records.csv", index=False)
+    s = load_run(out).summary()
+    assert sorted(s["n_machines"]) == [1, 1]
+    assert "! timings from 2 machines" in format_summary(s) and "othermachine" in format_summary(s)
