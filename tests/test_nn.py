@@ -179,7 +179,7 @@ def test_augmentations_and_label_stripping():
 def test_parse_key_values():
     got = parse_key_values(["root=/data/x", "frames=042223,042224", "n=3", "p=0.5", "flag=true", "id=042223"])
     assert got == {"root": "/data/x", "frames": "042223,042224", "n": 3, "p": 0.5, "flag": True, "id": "042223"}
-    with pytest.raises(ValueError, match="expected key=value"):
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
         parse_key_values(["oops"])
     with pytest.raises(ValueError, match="given twice"):
         parse_key_values(["a=1", "a=2"])

@@ -461,3 +461,14 @@ def test_open3d_filters_unavailable_without_open3d(monkeypatch, capsys, tmp_path
         assert "UNAVAILABLE" in line and "pip install open3d-cpu" in line
     assert main(["run", "--filters", "ror", "--dataset", "toy", "--out", str(tmp_path / "o")]) == 2
     assert "open3d" in one_line_error(capsys)
+
+
+@pytest.mark.torch
+def test_pseudolabels_bad_scan_and_unwritable_figure_are_one_line(tmp_path, capsys):
+    pytest.importorskip("torch")
+    assert main(["pseudolabels", "toy:99"]) == 2
+    assert "scan index 99 out of range" in one_line_error(capsys)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["pseudolabels", "toy:0", "--figure", str(blocker / "f.png")]) == 2
+    assert "Not a directory" in one_line_error(capsys)
