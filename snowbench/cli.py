@@ -344,7 +344,14 @@ def cmd_sweep(args) -> int:
     from snowbench.registry import filters as reg
     from snowbench.results import load_run
     from snowbench.runner import RunInterrupted
-    from snowbench.sweep import grid_configs, parse_axes, parse_objective, parse_ranges, random_configs, run_sweep
+    from snowbench.sweep import (
+        grid_configs,
+        parse_axes,
+        parse_objective,
+        parse_ranges,
+        random_configs,
+        run_sweep,
+    )
     from snowbench.tables import format_summary
 
     if args.resume and args.out:

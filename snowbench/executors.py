@@ -435,9 +435,10 @@ class DaskExecutor(Executor):
     retries : int
         ``LocalCluster`` only: a unit whose worker dies (segfault, ``os._exit``, out of memory,
         machine lost) is rerun up to this many times on another worker, then recorded as failed
-        (Dask's ``distributed.scheduler.allowed-failures``; a unit waiting on the dead worker
-        counts too). With ``scheduler`` the scheduler's own setting applies (default 3) and is
-        read back into :meth:`describe`.
+        (Dask's ``distributed.scheduler.allowed-failures``). The coordinator hands the cluster
+        at most one unit per worker thread, so only units running in the dead process are
+        charged. With ``scheduler`` the scheduler's own setting applies (default 3) and is read
+        back into :meth:`describe`.
     connect_timeout_s : float
         How long to wait for the scheduler and for its first worker.
 
@@ -503,8 +504,6 @@ class DaskExecutor(Executor):
             logging.getLogger("distributed").setLevel(logging.ERROR)
         if self.scheduler is None:
             with dask.config.set({"distributed.scheduler.allowed-failures": self.retries,
-                                  # one unit per worker thread at a time: a unit queued behind a
-                                  # running one would be charged for that one's crash
                                   "distributed.scheduler.worker-saturation": 1.0}):
                 self.cluster_ = LocalCluster(n_workers=self.n_workers, threads_per_worker=1, processes=True,
                                              dashboard_address=None, silence_logs=logging.ERROR,
@@ -611,11 +610,23 @@ class DaskExecutor(Executor):
             if bad:
                 raise WorkerMismatchError(bad[0] + (f" (and {len(bad) - 1} more worker(s))" if len(bad) > 1 else ""))
             batch = uuid.uuid4().hex[:8]
-            for u, s in zip(units, sent):
-                f = client.submit(_dask_task, fn, s, expected, self.timeout_s, key=f"snowbench-{u.unit_id}-{batch}",
-                                  pure=False, retries=0)
-                futures[f] = u
-            for f in as_completed(list(futures)):
+            pending = deque(zip(units, sent, strict=True))
+
+            def submit_up_to_capacity(ac=None) -> None:
+                # At most one unit per worker thread is with the cluster: a unit waiting on a
+                # worker behind one that crashes it would be charged for that crash.
+                capacity = max(1, sum(int(w["nthreads"] or 1) for w in self.workers_.values()))
+                while pending and len(futures) < capacity:
+                    u, s = pending.popleft()
+                    f = client.submit(_dask_task, fn, s, expected, self.timeout_s,
+                                      key=f"snowbench-{u.unit_id}-{batch}", pure=False, retries=0)
+                    futures[f] = u
+                    if ac is not None:
+                        ac.add(f)
+
+            submit_up_to_capacity()
+            done = as_completed(list(futures))
+            for f in done:
                 u = futures.pop(f)
                 if f.status == "finished":
                     kind, payload, addr = f.result()
@@ -640,6 +651,9 @@ class DaskExecutor(Executor):
                         why = f"{type(exc).__name__}: {exc}"
                     yield self._failure(u, why)
                 f.release()
+                if pending:
+                    self._refresh_workers()  # workers may have joined or left
+                    submit_up_to_capacity(done)
         finally:
             for f in futures:
                 f.cancel()

@@ -188,7 +188,7 @@ def parse_ranges(items, filter_name: str, param_names, defaults: dict | None = N
 def grid_configs(axes: dict[str, tuple]) -> list[dict]:
     """Every combination, the first axis varying slowest."""
     names = list(axes)
-    return [dict(zip(names, combo)) for combo in itertools.product(*(axes[n] for n in names))]
+    return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*(axes[n] for n in names))]
 
 
 def random_configs(ranges: dict[str, tuple], axes: dict[str, tuple], trials: int, seed: int) -> list[dict]:

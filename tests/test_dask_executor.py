@@ -17,7 +17,7 @@ import pytest
 
 distributed = pytest.importorskip("distributed", reason="the Dask executor needs the extra snowbench[dask]")
 
-from snowbench.executors import DaskExecutor, WorkerMismatchError, _worker_mismatch, code_identity  # noqa: E402
+from snowbench.executors import DaskExecutor, _worker_mismatch, code_identity  # noqa: E402
 from snowbench.registry import filters as filter_registry  # noqa: E402
 from snowbench.runner import DatasetSpec, FilterSpec, RunInterrupted, SerialExecutor, run_benchmark  # noqa: E402
 

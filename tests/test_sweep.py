@@ -72,8 +72,8 @@ def test_objectives_match_scikit_learn():
         assert got["objective"] == pytest.approx(ref, abs=1e-12)
         assert got["precision"] == pytest.approx(precision_score(y, p)) and got["recall"] == pytest.approx(recall_score(y, p))
     per = parse_objective("f3", average="per-frame").scores(counts)
-    mp = np.mean([precision_score(a, b) for a, b in zip(ys, ps)])
-    mr = np.mean([recall_score(a, b) for a, b in zip(ys, ps)])
+    mp = np.mean([precision_score(a, b) for a, b in zip(ys, ps, strict=True)])
+    mr = np.mean([recall_score(a, b) for a, b in zip(ys, ps, strict=True)])
     assert per["objective"] == pytest.approx(10 * mp * mr / (9 * mp + mr))
     assert parse_objective("F-beta=2").metric == "f2" and parse_objective("fbeta:3").metric == "f3"
     for bad in ("auc", "f0", "f-x"):
@@ -104,7 +104,7 @@ def _summary_markers(run_dir: Path) -> dict:
     from snowbench.results import load_run
 
     s = load_run(run_dir).summary()
-    return dict(zip(s["filter_key"], s["in_sample_marker"]))
+    return dict(zip(s["filter_key"], s["in_sample_marker"], strict=True))
 
 
 @needs_wads
@@ -124,7 +124,7 @@ def test_wads_sweep_chooses_on_train_reports_on_val_and_marks_tuning_rows(tmp_pa
     sums = rec.groupby("filter_key")[["tp", "fp", "fn"]].sum()
     f1 = 2 * sums["tp"] / (2 * sums["tp"] + sums["fp"] + sums["fn"])
     frontier = pd.read_csv(out / "frontier.csv")
-    assert dict(zip(frontier["filter_key"], frontier["objective"])) == pytest.approx(f1.to_dict())
+    assert dict(zip(frontier["filter_key"], frontier["objective"], strict=True)) == pytest.approx(f1.to_dict())
     assert spec["chosen"]["filter_key"] == f1.idxmax()
     assert "chosen: dror" in text and f"objective {f1.max():.3f}" in text and "held-out evaluation on split 'val'" in text
     # P/R frontier: exactly the configurations no other one dominates
@@ -163,7 +163,7 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path, capsys)
     assert main(["sweep", "--resume", str(tmp_path / "a"), "--executor", "serial", "--quiet"]) == 0
     with pytest.raises(RunError, match="already holds a sweep"):
         run_sweep(out=tmp_path / "a", executor=SerialExecutor(), **kw)
-    whole = run_sweep(out=tmp_path / "b", executor=SerialExecutor(), **kw)
+    run_sweep(out=tmp_path / "b", executor=SerialExecutor(), **kw)
     cols = ["filter_key", "scan_index", "tp", "fp", "fn", "tn", "status"]
     for phase in ("tune", "eval"):
         a = pd.read_csv(tmp_path / "a" / phase / "records.csv")[cols].sort_values(cols[:2]).reset_index(drop=True)
