@@ -64,6 +64,13 @@ class Executor:
     def map_unordered(self, fn: Callable, units: Iterable) -> Iterator:
         raise NotImplementedError
 
+    def start(self, fn: Callable, preload: Iterable[str] = ()) -> None:
+        """Optionally get workers ready (and ``preload`` modules imported there) while the
+        coordinator is still checking the run; ``map_unordered`` must work without it."""
+
+    def shutdown(self) -> None:
+        """Release whatever ``start`` or ``map_unordered`` left running (idempotent)."""
+
     def describe(self) -> dict:
         return {"kind": self.kind, "jobs": self.jobs, "isolated": self.isolated, "timeout_s": self.timeout_s}
 
@@ -90,11 +97,18 @@ class SerialExecutor(Executor):
                 os.environ[WORKERS_ENV] = old
 
 
-def _worker_main(conn, fn, jobs: int) -> None:
+def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
     """A supervised worker: receive a unit, run it, send the result; ``None`` ends it."""
     # The coordinator handles Ctrl-C (it stops the workers and keeps what finished).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ[WORKERS_ENV] = str(jobs)
+    import importlib
+
+    for mod in preload:  # the filters' modules, imported while the coordinator runs pre-flight
+        try:
+            importlib.import_module(mod)
+        except Exception:  # noqa: BLE001 - the unit itself will report the import error
+            pass
     while True:
         try:
             unit = conn.recv()
@@ -115,9 +129,10 @@ def _worker_main(conn, fn, jobs: int) -> None:
 
 
 class _Worker:
-    def __init__(self, ctx, fn, jobs: int) -> None:
+    def __init__(self, ctx, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
+        self.fn = fn
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, preload), daemon=True)
         self.proc.start()
         child.close()  # so that a dead worker reads as EOF here
         self.unit = None
@@ -169,6 +184,19 @@ class ProcessExecutor(Executor):
             raise ValueError(f"timeout_s must be > 0 seconds (or None), got {timeout_s}")
         self.jobs = int(jobs)
         self.timeout_s = None if timeout_s is None else float(timeout_s)
+        self._ready: list[_Worker] = []  # started by start(), not yet used
+
+    def start(self, fn, preload=()) -> None:
+        """Spawn the workers now: their start-up (interpreter, imports) overlaps the
+        coordinator's pre-flight instead of following it."""
+        ctx = multiprocessing.get_context("spawn")
+        while len(self._ready) < self.jobs:
+            self._ready.append(_Worker(ctx, fn, self.jobs, tuple(preload)))
+
+    def shutdown(self) -> None:
+        ready, self._ready = self._ready, []
+        for w in ready:
+            w.stop()
 
     def _failure(self, unit, why: str):
         from snowbench.runner import UnitResult
@@ -178,13 +206,17 @@ class ProcessExecutor(Executor):
     @staticmethod
     def _where(w: _Worker) -> str:
         u = w.unit
-        at = "while setting up" if w.scan is None else f"on scan index {w.scan}"
-        return f"filter {u.filter.name!r} ({u.filter_key}) {at} of {u.dataset_key}"
+        at = "while setting up its unit" if w.scan is None else f"on scan index {w.scan}"
+        return f"filter {u.filter.name!r} ({u.filter_key}) {at} (dataset {u.dataset_key})"
 
     def map_unordered(self, fn, units):
         ctx = multiprocessing.get_context("spawn")
         pending: deque = deque(units)
-        idle: list[_Worker] = []
+        idle: list[_Worker] = [w for w in self._ready if w.fn is fn and w.proc.is_alive()]
+        for w in self._ready:
+            if w not in idle:
+                w.stop()
+        self._ready = []
         busy: list[_Worker] = []
         try:
             while pending or busy:

@@ -325,7 +325,7 @@ def _data_stamp(ds, n: int) -> str:
 
 
 def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans: int | None,
-              prepare: bool = True) -> tuple[list, dict, list, dict]:
+              prepare: bool = True, executor: Executor | None = None) -> tuple[list, dict, list, dict]:
     """Everything that can doom a run, checked before any work or file: build and validate
     every filter, refuse duplicate configurations, build every dataset and check its files
     cheaply (``Dataset.preflight``: sizes, label counts, headers), then ``prepare()`` every
@@ -355,6 +355,8 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
                        "origin": entry.origin, "distribution": entry.distribution}
         fentries.append((fs, fkey))
         built.append((fkey, f))
+    if executor is not None:  # workers start (and import the filters) while the rest is checked
+        executor.start(run_unit, preload=sorted({type(f).__module__ for _, f in built}))
     dentries, dmeta = [], {}
     for ds_spec in dspecs:
         ds = ds_spec.build()
@@ -464,7 +466,17 @@ def run_benchmark(
     _check_count("keep_arrays", keep_arrays, 0)
     _check_count("warmup", warmup, 0)
     _check_count("seed", seed, 0)
-    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans)
+    try:
+        return _run(fspecs, dspecs, runs_dir=runs_dir, run_dir=run_dir, resume=resume, executor=executor,
+                    max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, scores=scores, seed=seed,
+                    command=command, progress=progress)
+    finally:
+        executor.shutdown()
+
+
+def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep_arrays, warmup, scores, seed,
+         command, progress) -> Path:
+    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans, executor=executor)
     invocation = {"filters": [{"name": fs.name, "params": dict(fs.params)} for fs in fspecs],
                   "datasets": [{"name": d.name, "params": dict(d.params)} for d in dspecs],
                   "max_scans": max_scans, "keep_arrays": keep_arrays, "warmup": warmup,
