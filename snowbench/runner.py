@@ -48,6 +48,7 @@ from snowbench.results import (
     summarize,
     write_json,
 )
+from snowbench.seen import filter_seen_records, in_sample_from_meta
 from snowbench.timing import timed_call
 
 __all__ = [
@@ -380,6 +381,10 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
             except (Exception, SystemExit) as exc:  # noqa: BLE001 - one line naming the filter
                 msg = _describe_exc(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 raise RunError(f"filter {f.card.name!r} ({fkey}) cannot be prepared: {msg}") from exc
+    for fkey, f in built:  # after prepare(): learned filters know their checkpoint's training data
+        fmeta[fkey]["seen_data"], note = filter_seen_records(f)
+        if note:
+            fmeta[fkey]["seen_data_note"] = note
     return fentries, fmeta, dentries, dmeta
 
 
@@ -517,6 +522,8 @@ def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep
                                           for k, v in fmeta.items()}},
                 "max_scans": max_scans, "keep_arrays": keep_arrays,
                 "filters": fmeta, "datasets": dmeta,
+                # Which filters saw the evaluated scans (trained, tuned, calibrated): snowbench.seen.
+                "in_sample": in_sample_from_meta(fmeta, dmeta),
             }
         write_json(run_dir / "manifest.json", manifest)
 
@@ -594,7 +601,7 @@ def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
                 chunks.append({k: z[k] for k in z.files})
         atomic_save_npz(run_dir / "scores" / dkey / f"{fkey}.npz",
                         **{k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]})
-    summary = summarize(rec_df) if len(rec_df) else pd.DataFrame()
+    summary = summarize(rec_df, in_sample=manifest.get("in_sample", {})) if len(rec_df) else pd.DataFrame()
     atomic_write_text(run_dir / "summary.csv", summary.to_csv(index=False))
     complete = all(u.unit_id in parts for u in units)
     n_errors = int((rec_df["status"] == "error").sum()) if len(rec_df) else 0
