@@ -48,7 +48,7 @@ from snowbench.results import (
     summarize,
     write_json,
 )
-from snowbench.seen import SeenData, in_sample, in_sample_table
+from snowbench.seen import SeenData, filter_seen_records, in_sample_from_meta
 from snowbench.timing import timed_call
 
 __all__ = [
@@ -340,20 +340,19 @@ def _data_stamp(ds, n: int) -> str:
 
 
 def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans: int | None,
-              prepare: bool = True, built: dict | None = None) -> tuple[list, dict, list, dict]:
+              prepare: bool = True, executor: Executor | None = None) -> tuple[list, dict, list, dict]:
     """Everything that can doom a run, checked before any work or file: build and validate
     every filter, refuse duplicate configurations, build every dataset and check its files
     cheaply (``Dataset.preflight``: sizes, label counts, headers), then ``prepare()`` every
     filter here in the coordinator (checkpoints load and are checked, devices must exist).
 
-    Returns ``(filter_entries, filter_meta, dataset_entries, dataset_meta)``; ``built``, when
-    given, receives the built (and prepared) filters by filter key.
+    Returns ``(filter_entries, filter_meta, dataset_entries, dataset_meta)``.
     """
     if not fspecs:
         raise RunError("no filters to run")
     if not dspecs:
         raise RunError("no datasets to run")
-    fentries, fmeta, built_list = [], {}, []
+    fentries, fmeta, built = [], {}, []
     for fs in fspecs:
         f = fs.build()
         f.validate_params()
@@ -370,7 +369,9 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
                        "card": f.card.to_dict(), "score_is_free": bool(f.has_score and f.score_is_free),
                        "origin": entry.origin, "distribution": entry.distribution}
         fentries.append((fs, fkey))
-        built_list.append((fkey, f))
+        built.append((fkey, f))
+    if executor is not None:  # workers start (and import the filters) while the rest is checked
+        executor.start(run_unit, preload=sorted({type(f).__module__ for _, f in built}))
     dentries, dmeta = [], {}
     for ds_spec in dspecs:
         ds = ds_spec.build()
@@ -388,14 +389,16 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
                        "has_labels": ds.has_labels}
         dentries.append((ds_spec, dkey, ds))
     if prepare:
-        for fkey, f in built_list:
+        for fkey, f in built:
             try:
                 f.prepare()
             except (Exception, SystemExit) as exc:  # noqa: BLE001 - one line naming the filter
                 msg = _describe_exc(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 raise RunError(f"filter {f.card.name!r} ({fkey}) cannot be prepared: {msg}") from exc
-    if built is not None:
-        built.update(built_list)
+    for fkey, f in built:  # after prepare(): learned filters know their checkpoint's training data
+        fmeta[fkey]["seen_data"], note = filter_seen_records(f)
+        if note:
+            fmeta[fkey]["seen_data_note"] = note
     return fentries, fmeta, dentries, dmeta
 
 
@@ -478,8 +481,7 @@ def run_benchmark(
 
     ``seen_data`` maps filter specs (or filter keys) to :class:`~snowbench.seen.SeenData`
     records added to those the filters declare, e.g. the scans a sweep tuned a configuration
-    on; they count in the in-sample table and are stored in the invocation (a resume without
-    ``seen_data`` keeps the stored ones).
+    on; they count in the manifest's in-sample table and are stored in the invocation.
     """
     executor = executor or SerialExecutor()
     fspecs = list(filters)
@@ -488,13 +490,27 @@ def run_benchmark(
     _check_count("keep_arrays", keep_arrays, 0)
     _check_count("warmup", warmup, 0)
     _check_count("seed", seed, 0)
-    fbuilt: dict = {}
-    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans, built=fbuilt)
+    try:
+        return _run(fspecs, dspecs, runs_dir=runs_dir, run_dir=run_dir, resume=resume, executor=executor,
+                    max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, scores=scores, seed=seed,
+                    command=command, progress=progress, seen_data=seen_data)
+    finally:
+        executor.shutdown()
+
+
+def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep_arrays, warmup, scores, seed,
+         command, progress, seen_data=None) -> Path:
+    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans, executor=executor)
     executor.check_specs(fspecs, dspecs)  # e.g. a relative data root that remote workers cannot read
     invocation = {"filters": [{"name": fs.name, "params": dict(fs.params)} for fs in fspecs],
                   "datasets": [{"name": d.name, "params": dict(d.params)} for d in dspecs],
                   "max_scans": max_scans, "keep_arrays": keep_arrays, "warmup": warmup,
                   "scores": bool(scores), "seed": seed}
+    if seen_data:
+        extra = _extra_seen(seen_data, fentries)
+        for fkey, recs in extra.items():  # counted in the in-sample table like the filter's own
+            fmeta[fkey]["seen_data"] = list(fmeta[fkey].get("seen_data") or []) + [r.to_dict() for r in recs]
+        invocation["seen_data"] = {k: [r.to_dict() for r in v] for k, v in extra.items()}
     if resume:
         if run_dir is None:
             raise RunError("resume needs the run directory")
@@ -531,14 +547,9 @@ def run_benchmark(
                                           for k, v in fmeta.items()}},
                 "max_scans": max_scans, "keep_arrays": keep_arrays,
                 "filters": fmeta, "datasets": dmeta,
+                # Which filters saw the evaluated scans (trained, tuned, calibrated): snowbench.seen.
+                "in_sample": in_sample_from_meta(fmeta, dmeta),
             }
-        # Which filters saw the evaluated scans (trained, tuned, calibrated): see snowbench.seen.
-        extra = _extra_seen(seen_data, fentries) if seen_data is not None else \
-            {k: [SeenData.from_dict(d) for d in v] for k, v in (manifest["invocation"].get("seen_data") or {}).items()}
-        if extra:
-            manifest["invocation"]["seen_data"] = {k: [r.to_dict() for r in v] for k, v in extra.items()}
-        manifest["in_sample"], manifest["seen_data"] = _in_sample_table(
-            fbuilt, {k: (v["name"], v["scan_ids"]) for k, v in dmeta.items()}, extra)
         write_json(run_dir / "manifest.json", manifest)
 
         units = plan_units(fentries, dentries, max_scans=max_scans, keep_arrays=keep_arrays,
@@ -572,25 +583,8 @@ def _extra_seen(seen_data: dict, fentries: list) -> dict[str, list[SeenData]]:
         fkey = by_spec.get(k) if isinstance(k, FilterSpec) else k
         if fkey not in keys:
             raise RunError(f"seen_data names a filter that is not in this run: {k}")
-        recs = [r if isinstance(r, SeenData) else SeenData.from_dict(r) for r in recs]
-        out.setdefault(fkey, []).extend(recs)
+        out.setdefault(fkey, []).extend(r if isinstance(r, SeenData) else SeenData.from_dict(r) for r in recs)
     return out
-
-
-def _in_sample_table(fbuilt: dict, dsets: dict, extra: dict[str, list[SeenData]]) -> tuple[dict, dict]:
-    """:func:`snowbench.seen.in_sample_table` with ``extra`` records added per filter key."""
-    table, seen = in_sample_table(fbuilt, dsets)
-    for fkey, recs in extra.items():
-        own = tuple(SeenData.from_dict(d) for d in seen.get(fkey, []))
-        allrecs = own + tuple(recs)
-        for dkey, (dname, ids) in dsets.items():
-            note = table.get(fkey, {}).get(dkey, {}).get("note")
-            entry = in_sample(allrecs, dname, ids).to_dict()
-            if note:
-                entry["note"] = note
-            table.setdefault(fkey, {})[dkey] = entry
-        seen[fkey] = [r.to_dict() for r in allrecs]
-    return table, seen
 
 
 def _argv_command() -> str:

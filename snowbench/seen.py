@@ -29,7 +29,7 @@ from dataclasses import dataclass
 __all__ = [
     "SeenData", "Overlap", "READS", "ROLES", "MARK_TRAINED", "MARK_CALIBRATED", "MARKER_LEGEND",
     "marker_of", "overlap_with", "expand_transitive", "in_sample", "filter_seen_data",
-    "dataset_seen_data", "in_sample_table", "seen_from_provenance", "provenance_of", "defaults_in_use",
+    "dataset_seen_data", "filter_seen_records", "in_sample_from_meta", "seen_from_provenance", "provenance_of", "defaults_in_use",
     "wads_frames", "WADS_MINI_TRAIN", "WADS_MINI_VAL", "WADS_MINI_ALL", "WADS_MINI_FINGERPRINT",
 ]
 
@@ -284,23 +284,25 @@ def filter_seen_data(filt) -> tuple[tuple[SeenData, ...], str]:
     return recs, note
 
 
-def in_sample_table(filters: dict, datasets: dict) -> tuple[dict, dict]:
-    """Manifest entries ``(in_sample, seen_data)`` of a run.
+def filter_seen_records(filt) -> tuple[list[dict], str]:
+    """(``SeenData.to_dict()`` list, note) of a built filter, for the run manifest's
+    ``filters[key]["seen_data"]`` (see :func:`filter_seen_data`)."""
+    recs, note = filter_seen_data(filt)
+    return [r.to_dict() for r in recs], note
 
-    ``filters`` maps filter keys to built filters; ``datasets`` maps dataset keys to
-    ``(registry name, evaluated scan ids)``. ``in_sample[filter_key][dataset_key]`` is
-    :meth:`Overlap.to_dict` (plus ``note`` when the records are incomplete);
-    ``seen_data[filter_key]`` lists the filter's own records.
-    """
+
+def in_sample_from_meta(filters_meta: dict, datasets_meta: dict) -> dict:
+    """Manifest entry ``in_sample[filter_key][dataset_key]`` = :meth:`Overlap.to_dict` (plus
+    ``note`` when the filter's records are incomplete), from the manifest's own
+    ``filters[key]["seen_data"]`` and ``datasets[key]`` (``name``, evaluated ``scan_ids``): a
+    stored run can always be re-checked from its manifest alone."""
     table: dict = {}
-    seen: dict = {}
-    for fkey, filt in filters.items():
-        recs, note = filter_seen_data(filt)
+    for fkey, fm in filters_meta.items():
+        recs = tuple(SeenData.from_dict(d) for d in fm.get("seen_data", []) or [])
         table[fkey] = {}
-        for dkey, (dname, ids) in datasets.items():
-            entry = in_sample(recs, dname, ids).to_dict()
-            if note:
-                entry["note"] = note
+        for dkey, dm in datasets_meta.items():
+            entry = in_sample(recs, dm["name"], dm.get("scan_ids", [])).to_dict()
+            if fm.get("seen_data_note"):
+                entry["note"] = fm["seen_data_note"]
             table[fkey][dkey] = entry
-        seen[fkey] = [r.to_dict() for r in recs]
-    return table, seen
+    return table
