@@ -139,7 +139,7 @@ def test_wads_sweep_chooses_on_train_reports_on_val_and_marks_tuning_rows(tmp_pa
     assert set(ev.values()) == {""}
     eval_ids = json.loads((out / "eval" / "manifest.json").read_text())["datasets"]
     assert [d["scan_ids"] for d in eval_ids.values()] == [["36/042231", "36/042232", "36/042233"]]
-    seen = json.loads((out / "eval" / "manifest.json").read_text())["seen_data"][spec["chosen"]["filter_key"]]
+    seen = json.loads((out / "eval" / "manifest.json").read_text())["filters"][spec["chosen"]["filter_key"]]["seen_data"]
     assert any(s["role"] == "tuned" and s["scan_ids"][:3] == ["36/042223", "36/042224", "36/042225"] for s in seen)
     for name in ("pr_frontier.png", "objective_vs_radius_multiplier.png", "objective_vs_min_neighbors.png"):
         assert (out / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
