@@ -82,15 +82,96 @@ def dedup_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     ``np.unique(points, axis=0, return_index=True, return_inverse=True)``: ``unique`` (M, C)
     the lexicographically sorted distinct rows (the order the published evaluations use),
     ``raw_index`` (M,) int64 the first raw row of each, ``raw_inverse`` (N,) int64 the unique row
-    of every raw row. A stable lexsort gives the same result about 2x faster than np.unique's
-    structured-dtype sort (tests/test_datasets_io.py checks the equality).
+    of every raw row. Rows compare as numbers, as in ``np.unique``: ``-0.0`` equals ``0.0`` (the
+    kept row is the first raw copy, sign included). Input must be NaN-free (``read_bin``
+    rejects NaN); a NaN is a ValueError here.
+
+    float32 rows of up to 4 columns (the point files) take :func:`_dedup_rank_keys`, about 5x
+    faster than ``np.unique`` on a WADS frame; anything else takes :func:`_dedup_lexsort`.
+    ``benchmarks/bench_runner.py`` times the three side by side; tests/test_datasets_io.py checks
+    the equality with ``np.unique`` on real frames.
     """
     points = np.asarray(points)
+    if points.ndim != 2:
+        raise ValueError(f"dedup_points: points must have shape (N, C), got {points.shape}")
     n = points.shape[0]
     if n == 0:
         return points.copy(), np.zeros(0, np.int64), np.zeros(0, np.int64)
-    order = np.lexsort(points.T[::-1])  # (N,) stable: first column is the primary key
-    srt = points[order]
+    if points.dtype.kind == "f" and np.isnan(points).any():
+        raise ValueError("dedup_points: points hold NaN (np.unique's order is undefined for NaN rows)")
+    if points.dtype == np.float32 and points.shape[1] <= 4 and n < (1 << 20):
+        order = _dedup_rank_keys(points)
+    else:
+        order = _dedup_lexsort(points)
+    return _dedup_from_order(points, order)
+
+
+def _dedup_lexsort(points: np.ndarray) -> np.ndarray:
+    """(N,) the stable lexicographic order of the rows (first column = primary key)."""
+    return np.lexsort(points.T[::-1])
+
+
+def _sortable_words(points: np.ndarray) -> list[np.ndarray]:
+    """float32 (N, C<=4) -> up to two (N,) uint64 words whose unsigned order is the rows' order.
+
+    Each float maps to a uint32 with the same order (sign bit flipped for positives, all bits
+    for negatives); adding 0.0 first folds -0.0 into +0.0 so that equal numbers get equal keys.
+    Two columns pack into one word, the earlier column in the high half.
+    """
+    bits = (points + np.float32(0.0)).view(np.uint32)  # (N, C) uint32
+    keys = bits ^ np.where(bits >> np.uint32(31), np.uint32(0xFFFFFFFF), np.uint32(0x80000000))
+    keys = keys.astype(np.uint64)
+    words = []
+    for c in range(0, keys.shape[1], 2):
+        w = keys[:, c] << np.uint64(32)
+        if c + 1 < keys.shape[1]:
+            w |= keys[:, c + 1]
+        words.append(w)
+    return words
+
+
+def _dense_rank(w: np.ndarray) -> tuple[np.ndarray, int]:
+    """(N,) uint64 dense ranks of ``w`` (equal values, equal ranks) and the number of ranks."""
+    o = np.argsort(w)  # not stable: ties get equal ranks, so their order does not matter
+    ws = w[o]
+    step = np.empty(w.shape[0], dtype=np.uint64)
+    step[0] = 0
+    np.not_equal(ws[1:], ws[:-1], out=step[1:], casting="unsafe")
+    rank = np.empty_like(step)
+    rank[o] = np.cumsum(step)
+    return rank, int(rank[o[-1]]) + 1
+
+
+def _dedup_rank_keys(points: np.ndarray) -> np.ndarray:
+    """(N,) the stable lexicographic row order of float32 (N, <=4) points via one 64-bit sort.
+
+    Each row becomes the unique integer ``((rank(word0) * n_ranks(word1) + rank(word1)) << b) |
+    row`` (b bits hold the row number); sorting these equals a stable sort by (row value, row
+    number), and the low bits give the order back. Falls back to the lexsort where the key
+    would not fit 64 bits.
+    """
+    n = points.shape[0]
+    words = _sortable_words(points)
+    ranks = [_dense_rank(w) for w in words]
+    bits = max(int(n - 1).bit_length(), 1)
+    span = 1
+    for _, d in ranks:
+        span *= d
+    if span << bits >= 1 << 64:
+        return _dedup_lexsort(points)
+    key = ranks[0][0]
+    for r, d in ranks[1:]:
+        key *= np.uint64(d)
+        key += r
+    key <<= np.uint64(bits)
+    key |= np.arange(n, dtype=np.uint64)
+    key.sort()
+    return (key & np.uint64((1 << bits) - 1)).astype(np.int64)
+
+
+def _dedup_from_order(points: np.ndarray, order: np.ndarray):
+    n = points.shape[0]
+    srt = points[order]  # (N, C) rows in sorted order
     new = np.empty(n, dtype=bool)  # (N,) True where a sorted row starts a new distinct value
     new[0] = True
     np.any(srt[1:] != srt[:-1], axis=1, out=new[1:])

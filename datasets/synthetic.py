@@ -318,8 +318,9 @@ _DEDUP_RULE = ("np.unique(points, axis=0) over (x, y, z, intensity); points in n
 
 
 def _dedup(points: np.ndarray):
-    uniq, idx, inv = np.unique(points, axis=0, return_index=True, return_inverse=True)
-    return uniq, idx.astype(np.int64), inv.reshape(-1).astype(np.int64)
+    from ._io import dedup_points  # np.unique(axis=0) results, faster (tests/test_datasets_io.py)
+
+    return dedup_points(points)
 
 
 def _make_scan(points, semantic, ring, profile, source_id, dedup, meta) -> Scan:

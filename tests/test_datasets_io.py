@@ -3,10 +3,28 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from snowbench.datasets import _io
 from snowbench.datasets._io import apply_label_map, dedup_points, parse_frames, select_frames
+
+
+def _np_unique(pts):
+    u, idx, inv = np.unique(pts, axis=0, return_index=True, return_inverse=True)
+    return u, idx, inv.reshape(-1)
+
+
+def _assert_same_as_np_unique(pts):
+    got = dedup_points(pts)
+    want = _np_unique(pts)
+    for name, g, w in zip(("unique", "raw_index", "raw_inverse"), got, want):
+        assert g.shape == w.shape and np.array_equal(g, w), name
+    # Same bits too: which copy of -0.0 / 0.0 is kept is part of "identical".
+    assert np.array_equal(np.signbit(got[0]), np.signbit(want[0]))
+    assert got[1].dtype == np.int64 and got[2].dtype == np.int64
+    return got
 
 
 @settings(max_examples=80, deadline=None)
@@ -17,6 +35,80 @@ def test_dedup_equals_np_unique(pts):
     ru, ridx, rinv = np.unique(pts, axis=0, return_index=True, return_inverse=True)
     assert np.array_equal(u, ru) and np.array_equal(idx, ridx) and np.array_equal(inv, rinv.reshape(-1))
     assert np.array_equal(u[inv], pts)
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float32, st.tuples(st.integers(1, 300), st.integers(1, 4)),
+              elements=st.sampled_from([0.0, -0.0, 1.0, -1.0, 3.5, -2.5e-38, 1e-45, -1e-45, 3e38, -3e38,
+                                        float("inf"), float("-inf")])))
+def test_dedup_rank_key_path_equals_np_unique(pts):
+    # float32 with <= 4 columns takes the 64-bit rank-key path: extremes, subnormals, +-inf, +-0.
+    _assert_same_as_np_unique(pts)
+
+
+def test_negative_zero_is_a_duplicate_of_zero_and_first_copy_kept():
+    # np.unique compares numbers: -0.0 == 0.0, so these rows are one point; the kept row is the
+    # first raw copy, sign bit included. Checked against np.unique, then stated literally.
+    a = np.array([[0.0, 1, 2, 3], [-0.0, 1, 2, 3], [5, -0.0, 0, 1], [5, 0.0, -0.0, 1]], np.float32)
+    u, idx, inv = _assert_same_as_np_unique(a)
+    assert idx.tolist() == [0, 2] and inv.tolist() == [0, 0, 1, 1]
+    assert not np.signbit(u[0, 0]) and np.signbit(u[1, 1])
+    b = a[[1, 0, 3, 2]]
+    u, idx, _ = _assert_same_as_np_unique(b)
+    assert np.signbit(u[0, 0]) and not np.signbit(u[1, 1])
+
+
+def test_dedup_ties_all_duplicates_and_empty():
+    rng = np.random.default_rng(3)
+    # Many rows share x and y (so the first word ties) and differ only in z or intensity.
+    ties = np.column_stack([np.repeat(rng.integers(0, 3, 50), 40), np.zeros(2000), rng.integers(0, 4, 2000),
+                            rng.integers(0, 3, 2000)]).astype(np.float32)
+    _assert_same_as_np_unique(ties)
+    same = np.tile(np.array([[1.5, -2.0, 0.25, 7.0]], np.float32), (1000, 1))
+    u, idx, inv = _assert_same_as_np_unique(same)
+    assert u.shape == (1, 4) and idx.tolist() == [0] and not inv.any()
+    u, idx, inv = dedup_points(np.zeros((0, 4), np.float32))
+    assert u.shape == (0, 4) and idx.shape == (0,) and inv.shape == (0,) and idx.dtype == np.int64
+
+
+def test_dedup_fallback_dtypes_and_widths_equal_np_unique():
+    rng = np.random.default_rng(4)
+    base = rng.integers(-3, 3, (500, 5)).astype(np.float64)
+    base[::7] = base[1::7][: len(base[::7])]  # duplicates
+    base[::11, 0] = -0.0
+    _assert_same_as_np_unique(base)                      # float64: lexsort path
+    _assert_same_as_np_unique(base.astype(np.float32))   # 5 columns: lexsort path
+    _assert_same_as_np_unique(base[:, :4].astype(np.int32))
+
+
+def test_dedup_rank_keys_falls_back_when_the_key_would_overflow(monkeypatch):
+    pts = np.random.default_rng(5).random((3000, 4)).astype(np.float32)
+    calls = []
+    real = _io._dedup_lexsort
+    monkeypatch.setattr(_io, "_dedup_lexsort", lambda p: calls.append(1) or real(p))
+    order = _io._dedup_rank_keys(pts)  # 3000^2 ranks << 12 bits fits: no fallback
+    assert not calls and np.array_equal(order, real(pts))
+    monkeypatch.setattr(_io, "_dense_rank", lambda w: (np.zeros(len(w), np.uint64), 1 << 40))
+    _io._dedup_rank_keys(pts)
+    assert calls
+
+
+def test_dedup_rejects_nan():
+    with pytest.raises(ValueError, match="NaN"):
+        dedup_points(np.array([[0, 1, np.nan, 2]], np.float32))
+
+
+def test_dedup_equals_np_unique_on_real_frames(wads_root, cadc_root):
+    from snowbench.datasets._io import read_bin
+
+    files = sorted(wads_root.glob("sequences/*/velodyne/*.bin")) + sorted(cadc_root.rglob("*.bin"))
+    assert len(files) == 19
+    n_dup = 0
+    for f in files:
+        raw = read_bin(f)
+        u, _, _ = _assert_same_as_np_unique(raw)
+        n_dup += raw.shape[0] - u.shape[0]
+    assert n_dup > 0  # the WADS frames hold dual-return copies
 
 
 def test_label_map_default_and_mask():
