@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
 from snowbench.sensors import SensorProfile, get_profile
@@ -143,6 +144,14 @@ class CADCDataset(Dataset):
         return (self._dirs[q] / f"{s}.bin",)
 
     def load(self, index: int):
+        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled."""
+        paths = self.paths(index)
+        protocol = {"dedup": bool(self.dedup), "profile": self._profile, "item": list(self._items[index]),
+                    "paths": [str(p) for p in paths]}
+        return cached_scan("cadc", paths, protocol, lambda: self._load_uncached(index), profile=self._profile,
+                           code_modules=(__name__,))
+
+    def _load_uncached(self, index: int):
         (path,) = self.paths(index)
         raw = read_bin(path)  # (N, 4) float32
         if raw[:, 3].min() < 0 or raw[:, 3].max() > 1:

@@ -94,6 +94,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
 from snowbench.scan import NOT_SNOW, SNOW, Scan
@@ -488,6 +489,15 @@ class SyntheticDataset(Dataset):
         return f"{index // int(self.n_scans):02d}"
 
     def load(self, index: int) -> Scan:
+        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled:
+        keyed by the parameters, the index, numpy's version and the generator's code."""
+        protocol = {"params": self.get_params(), "index": int(index), "numpy": np.__version__,
+                    "generator_version": GENERATOR_VERSION}
+        return cached_scan("synthetic", [], protocol, lambda: self._load_uncached(index),
+                           profile=PROFILES[self.sensor],
+                           code_modules=(__name__, "snowbench.datasets.synth_scene", "snowbench.datasets.synth_snow"))
+
+    def _load_uncached(self, index: int) -> Scan:
         k, i = divmod(int(index), int(self.n_scans))
         return generate_scan(scan_seed(self.seed, i), self._rates[k], PROFILES[self.sensor], self.dual_returns,
                              dedup=self.dedup, config=self.config, source_id=self.scan_ids()[index])
@@ -643,7 +653,15 @@ class DefaultSyntheticDataset(Dataset):
         return root
 
     def load(self, index: int) -> Scan:
+        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled."""
         self.ensure()
+        bin_path = self._path(index)
+        paths = [bin_path, bin_path.parent.parent / "labels" / (bin_path.stem + ".label")]
+        protocol = {"dedup": bool(self.dedup), "index": int(index), "paths": [str(p) for p in paths]}
+        return cached_scan("synthetic-default", paths, protocol, lambda: self._load_uncached(index),
+                           profile=WADS64, code_modules=(__name__,))
+
+    def _load_uncached(self, index: int) -> Scan:
         pts, sem = read_semantickitti(self._path(index))
         from snowbench.sensors import ring_from_elevation
         ring, _ = ring_from_elevation(pts[:, :3], WADS64.elevation_table())

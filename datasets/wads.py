@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW, Scan
@@ -197,6 +198,14 @@ class WADSDataset(Dataset):
         return (self._seq_root / q / "velodyne" / f"{s}.bin", self._seq_root / q / "labels" / f"{s}.label")
 
     def load(self, index: int) -> Scan:
+        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled."""
+        paths = self.paths(index)
+        protocol = {"dedup": bool(self.dedup), "lisnownet_relabel": bool(self.lisnownet_relabel),
+                    "profile": self._profile, "item": list(self._items[index]), "paths": [str(p) for p in paths]}
+        return cached_scan("wads", paths, protocol, lambda: self._load_uncached(index), profile=self._profile,
+                           code_modules=(__name__,))
+
+    def _load_uncached(self, index: int) -> Scan:
         bin_path, label_path = self.paths(index)
         raw = read_bin(bin_path)  # (N_raw, 4) float32
         raw_label = read_label(label_path, raw.shape[0])  # (N_raw,) uint32

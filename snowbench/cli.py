@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -176,6 +177,8 @@ def cmd_run(args) -> int:
     from snowbench.tables import format_summary
 
     run_dir = args.resume or args.out
+    if args.no_cache:
+        os.environ["SNOWBENCH_NO_CACHE"] = "1"  # read by snowbench.cache, inherited by worker processes
     fspecs = _filter_specs(args)
     dspecs = _dataset_specs(args)
     try:
@@ -253,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--set", action="append", metavar="FILTER.PARAM=VALUE", help="filter parameter override, repeatable")
     sp.add_argument("--max-scans", type=int, help="use only the first N scans of each dataset")
     sp.add_argument("--no-dedup", action="store_true", help="protocol: keep exact duplicate points (default: de-duplicate)")
+    sp.add_argument("--no-cache", action="store_true", help="read every scan from its source files (no on-disk scan cache)")
     sp.add_argument("--out", help="run directory (default: results/runs/<run-id>)")
     sp.add_argument("--resume", metavar="RUN_DIR", help="resume an interrupted run (same filters and datasets)")
     sp.add_argument("--runs-dir", default="results/runs", help="where new run directories go")

@@ -3,12 +3,30 @@ need them use the ``shared_data`` fixture, which skips with a clear reason when 
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_snowbench_cache():
+    """Every test (and every `snowbench` subprocess it starts) uses a fresh temporary cache,
+    so the suite never writes to the user's ~/.cache and never reads a stale entry."""
+    old = os.environ.get("SNOWBENCH_CACHE")
+    with tempfile.TemporaryDirectory(prefix="snowbench-test-cache-") as d:
+        os.environ["SNOWBENCH_CACHE"] = d
+        try:
+            yield Path(d)
+        finally:
+            if old is None:
+                os.environ.pop("SNOWBENCH_CACHE", None)
+            else:
+                os.environ["SNOWBENCH_CACHE"] = old
 
 
 @pytest.fixture(scope="session")

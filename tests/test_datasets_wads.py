@@ -138,6 +138,7 @@ def test_rebuild_pickle_and_laziness(monkeypatch):
         raise AssertionError("points read too early")
 
     monkeypatch.setattr(mod, "read_bin", boom)
+    monkeypatch.setenv("SNOWBENCH_NO_CACHE", "1")  # a scan-cache hit would not read the file at all
     lazy = WADSDataset(root=WADS)
     assert len(lazy) == 12 and lazy.scan_ids() and lazy.fingerprint() and lazy.protocol()
     with pytest.raises(AssertionError, match="too early"):

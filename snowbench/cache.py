@@ -1,0 +1,321 @@
+"""Content-addressed on-disk cache of decoded, de-duplicated scans.
+
+Reading a WADS frame is cheap; de-duplicating it and assigning rings is not, and a run loads
+every scan once per filter (one work unit per filter x sequence). The dataset layer therefore
+stores each loaded :class:`~snowbench.scan.Scan` once, as uncompressed ``.npy`` files that later
+units and later runs memory-map. Units still build their own Scan objects (per-filter
+isolation): they share the files, never memory.
+
+Where: ``$SNOWBENCH_CACHE/scans-v1/`` (default ``$XDG_CACHE_HOME/snowbench`` or
+``~/.cache/snowbench``). Delete that folder to clear the cache.
+
+Key (SHA-256 of): the dataset kind; every source file's resolved path, size and ``mtime_ns``
+(a stat, not a content hash: a hit must not read the sources, and a hash costs a full read of
+every file on every load); the protocol that shapes the arrays (de-dup on/off, label map,
+relabelling, sensor profile, ...); and a hash of the loader code (the dataset layer's modules),
+so editing a reader invalidates its entries.
+
+Entry: a folder ``<key[:2]>/<key>/`` with one ``.npy`` per array and ``entry.json`` (the key's
+inputs, every array's dtype, shape and CRC-32, the scalar metadata). Written into a temporary
+folder and renamed into place, so concurrent writers of one key never mix files (the loser of
+the race discards its copy). On read every array's dtype, shape and CRC-32 and the recorded
+source fingerprint are checked; an entry that fails is removed and rebuilt, never trusted.
+
+Size bound: ``SNOWBENCH_CACHE_SIZE`` (bytes, or with a K/M/G suffix; default 4G); after each
+write the least recently used entries (by the time of their last hit) are removed until the
+cache fits. ``SNOWBENCH_NO_CACHE=1`` (``snowbench run --no-cache``) disables the cache: scans
+are then built from the sources on every load, exactly as without this module.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import zlib
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["cache_root", "cache_enabled", "cache_max_bytes", "cached_scan", "scan_key", "source_fingerprint",
+           "clear_cache", "CACHE_FORMAT"]
+
+log = logging.getLogger("snowbench.cache")
+
+CACHE_FORMAT = "scans-v1"
+DEFAULT_MAX_BYTES = 4 << 30
+_SCAN_FIELDS = ("xyz", "intensity", "reflectivity", "ring", "label")
+# Modules whose code shapes a loaded scan; their bytes are part of every key.
+_CODE_MODULES = ("snowbench.scan", "snowbench.sensors", "snowbench.datasets._io")
+
+
+def cache_root() -> Path:
+    """``$SNOWBENCH_CACHE/scans-v1`` (default base: ``$XDG_CACHE_HOME/snowbench`` or ``~/.cache/snowbench``)."""
+    base = os.environ.get("SNOWBENCH_CACHE")
+    if not base:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        base = str(Path(xdg) / "snowbench") if xdg else str(Path.home() / ".cache" / "snowbench")
+    return Path(base).expanduser() / CACHE_FORMAT
+
+
+def cache_enabled() -> bool:
+    """False when ``SNOWBENCH_NO_CACHE`` is set to anything but ``""``/``0`` (``run --no-cache``)."""
+    return os.environ.get("SNOWBENCH_NO_CACHE", "").strip().lower() in ("", "0", "false", "no")
+
+
+def cache_max_bytes() -> int:
+    """The size bound from ``SNOWBENCH_CACHE_SIZE`` (``"500M"``, ``"4G"``, bytes); default 4 GiB."""
+    text = os.environ.get("SNOWBENCH_CACHE_SIZE", "").strip().upper()
+    if not text:
+        return DEFAULT_MAX_BYTES
+    mult = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+    try:
+        if text[-1] in mult:
+            return int(float(text[:-1]) * mult[text[-1]])
+        return int(float(text))
+    except ValueError:
+        raise ValueError(f"SNOWBENCH_CACHE_SIZE={text!r} is not a size; use bytes or a K/M/G suffix, e.g. 4G") from None
+
+
+@functools.lru_cache(maxsize=None)
+def _code_hash(modules: tuple[str, ...]) -> str:
+    import importlib
+
+    h = hashlib.sha256()
+    for name in modules:
+        path = getattr(importlib.import_module(name), "__file__", None)
+        h.update(name.encode() + b"\0")
+        if path:
+            h.update(Path(path).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def source_fingerprint(paths: Iterable[os.PathLike]) -> list[list]:
+    """``[[resolved path, size, mtime_ns], ...]`` of the source files (a stat each, no read)."""
+    out = []
+    for p in paths:
+        p = Path(p).resolve()
+        st = p.stat()
+        out.append([str(p), int(st.st_size), int(st.st_mtime_ns)])
+    return out
+
+
+def _jsonable(obj):
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return {"__class__": type(obj).__qualname__, **{k: _jsonable(v) for k, v in asdict(obj).items()}}
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.integer, np.floating, np.bool_)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def scan_key(kind: str, sources: list[list], protocol: dict, code_modules: tuple[str, ...] = ()) -> str:
+    blob = json.dumps({"format": CACHE_FORMAT, "kind": kind, "sources": sources, "protocol": _jsonable(protocol),
+                       "code": _code_hash(tuple(_CODE_MODULES) + tuple(code_modules))},
+                      sort_keys=True, default=repr)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+# ---- Scan <-> files ------------------------------------------------------------------------
+def _split_scan(scan) -> tuple[dict[str, np.ndarray], dict] | None:
+    """Arrays and JSON-able scalars of a Scan, or None when its metadata cannot be stored."""
+    arrays, meta_arrays, meta = {}, [], {}
+    for name in _SCAN_FIELDS:
+        a = getattr(scan, name)
+        if a is not None:
+            arrays[name] = np.ascontiguousarray(a)
+    for k, v in scan.meta.items():
+        if isinstance(v, np.ndarray):
+            if v.dtype.hasobject:
+                return None
+            arrays[f"meta.{k}"] = np.ascontiguousarray(v)
+            meta_arrays.append(k)
+        else:
+            try:
+                if json.loads(json.dumps(v)) != v:
+                    return None  # would not round-trip (tuples, NaN, numpy scalars): do not cache
+            except (TypeError, ValueError):
+                return None
+            meta[k] = v
+    info = {"intensity_scale": scan.intensity_scale, "source_id": scan.source_id, "meta": meta,
+            "meta_arrays": meta_arrays}
+    return arrays, info
+
+
+def _crc(a: np.ndarray) -> int:
+    return zlib.crc32(memoryview(np.ascontiguousarray(a)).cast("B"))
+
+
+def _write_entry(final: Path, key: str, sources: list[list], arrays: dict, info: dict) -> bool:
+    """Write an entry atomically (temporary folder + rename); False if another writer won."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=final.parent))
+    try:
+        listing = {}
+        for i, (name, a) in enumerate(arrays.items()):
+            fname = f"{i}.npy"
+            np.save(tmp / fname, a, allow_pickle=False)
+            listing[name] = {"file": fname, "dtype": a.dtype.str, "shape": list(a.shape), "crc32": _crc(a)}
+        entry = {"key": key, "sources": sources, "arrays": listing, **info}
+        (tmp / "entry.json").write_text(json.dumps(entry, sort_keys=True))
+        try:
+            os.rename(tmp, final)  # atomic; fails when the folder exists (not empty)
+        except OSError:
+            return False
+        return True
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _read_entry(final: Path, key: str, sources: list[list]) -> tuple[dict, dict] | None:
+    """Verified, memory-mapped arrays and info of an entry; None when absent or not trustworthy."""
+    if not final.exists():
+        return None
+    try:
+        entry = json.loads((final / "entry.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise _Corrupt(f"entry.json unreadable ({exc})") from None
+    if entry.get("key") != key or entry.get("sources") != sources:
+        raise _Corrupt("key or source fingerprint differs from the request")
+    arrays = {}
+    try:
+        for name, spec in entry["arrays"].items():
+            a = np.load(final / spec["file"], mmap_mode="r", allow_pickle=False)
+            if a.dtype.str != spec["dtype"] or list(a.shape) != spec["shape"]:
+                raise _Corrupt(f"array {name}: dtype/shape {a.dtype.str} {a.shape} != recorded {spec['dtype']} {spec['shape']}")
+            if _crc(a) != spec["crc32"]:
+                raise _Corrupt(f"array {name}: CRC-32 mismatch")
+            arrays[name] = a
+    except _Corrupt:
+        raise
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise _Corrupt(f"array files unreadable ({type(exc).__name__}: {exc})") from None
+    return arrays, entry
+
+
+class _Corrupt(Exception):
+    pass
+
+
+def _discard(final: Path) -> None:
+    """Move an entry aside, then delete it (readers holding its memory maps keep their data)."""
+    trash = final.with_name(f".{final.name}.{os.getpid()}.{os.urandom(4).hex()}.trash")
+    try:
+        os.rename(final, trash)
+    except OSError:
+        return  # already gone (another process discarded or replaced it)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+def _touch(final: Path) -> None:
+    try:
+        os.utime(final / "entry.json")  # last-use time for the LRU bound
+    except OSError:
+        pass
+
+
+def _entry_size(d: Path) -> int:
+    total = 0
+    try:
+        for f in os.scandir(d):
+            try:
+                total += f.stat().st_size
+            except OSError:
+                pass
+    except OSError:
+        pass
+    return total
+
+
+def evict(root: Path | None = None, max_bytes: int | None = None, keep: Path | None = None) -> int:
+    """Remove least recently used entries until the cache holds at most ``max_bytes``; return bytes freed."""
+    root = cache_root() if root is None else Path(root)
+    max_bytes = cache_max_bytes() if max_bytes is None else int(max_bytes)
+    entries = []
+    for sub in root.glob("??"):
+        for d in sub.iterdir():
+            if d.name.startswith("."):
+                continue
+            try:
+                used = (d / "entry.json").stat().st_mtime_ns
+            except OSError:
+                used = 0
+            entries.append((used, d, _entry_size(d)))
+    total = sum(s for _, _, s in entries)
+    freed = 0
+    for _, d, size in sorted(entries, key=lambda e: e[0]):
+        if total <= max_bytes:
+            break
+        if keep is not None and d == keep:
+            continue
+        _discard(d)
+        total -= size
+        freed += size
+    return freed
+
+
+def clear_cache(root: Path | None = None) -> None:
+    """Delete every cached scan (the folder ``cache_root()``)."""
+    shutil.rmtree(cache_root() if root is None else Path(root), ignore_errors=True)
+
+
+# ---- the load path -------------------------------------------------------------------------
+def cached_scan(kind: str, sources: Iterable[os.PathLike], protocol: dict, build: Callable[[], object], *,
+                profile=None, code_modules: tuple[str, ...] = ()):
+    """The Scan ``build()`` returns, from the cache when an entry for this key exists.
+
+    ``sources`` are the files ``build`` reads; ``protocol`` everything else that changes the
+    arrays (de-dup, label map, sensor profile, ...); ``profile`` the SensorProfile the scan
+    carries (put its identity in ``protocol``); ``code_modules`` the modules whose code builds
+    the scan. Errors of ``build`` (bad files) propagate unchanged; a cache that cannot be
+    written (read-only, full disk) only logs a warning.
+    """
+    if not cache_enabled():
+        return build()
+    from snowbench.scan import Scan
+
+    try:
+        srcs = source_fingerprint(sources)
+    except OSError:
+        return build()  # a missing source: the reader raises its own error naming the file
+    key = scan_key(kind, srcs, protocol, tuple(code_modules))
+    root = cache_root()
+    final = root / key[:2] / key
+    try:
+        got = _read_entry(final, key, srcs)
+    except _Corrupt as exc:
+        log.warning("scan cache: entry %s is corrupt (%s); rebuilding it", final, exc)
+        _discard(final)
+        got = None
+    if got is not None:
+        arrays, entry = got
+        _touch(final)
+        meta = dict(entry["meta"])
+        for k in entry["meta_arrays"]:
+            meta[k] = arrays[f"meta.{k}"]
+        return Scan(**{f: arrays.get(f) for f in _SCAN_FIELDS}, intensity_scale=entry["intensity_scale"],
+                    profile=profile, source_id=entry["source_id"], meta=meta)
+    scan = build()
+    parts = _split_scan(scan)
+    if parts is None:
+        return scan
+    try:
+        if _write_entry(final, key, srcs, *parts):
+            evict(root, keep=final)
+    except OSError as exc:
+        log.warning("scan cache: cannot write %s (%s); continuing without it", final, exc)
+    return scan

@@ -1,0 +1,235 @@
+"""The on-disk scan cache: hits, misses on changed files, corrupt entries, concurrent writers,
+the size bound and ``--no-cache``. Every test points SNOWBENCH_CACHE at its own folder."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from snowbench.datasets.wads import WADSDataset
+
+from snowbench import cache
+from snowbench.dataset import DatasetError
+
+
+@pytest.fixture()
+def cache_dir(tmp_path, monkeypatch) -> Path:
+    d = tmp_path / "cache"
+    monkeypatch.setenv("SNOWBENCH_CACHE", str(d))
+    monkeypatch.delenv("SNOWBENCH_NO_CACHE", raising=False)
+    monkeypatch.delenv("SNOWBENCH_CACHE_SIZE", raising=False)
+    return d / cache.CACHE_FORMAT
+
+
+@pytest.fixture()
+def wads_copy(tmp_path, wads_root) -> Path:
+    """Two real frames copied to a writable folder (tmp only; never into the repository)."""
+    root = tmp_path / "wads"
+    for sub in ("velodyne", "labels"):
+        (root / "sequences" / "36" / sub).mkdir(parents=True)
+    for stem in ("042223", "042224"):
+        shutil.copy(wads_root / "sequences/36/velodyne" / f"{stem}.bin", root / "sequences/36/velodyne")
+        shutil.copy(wads_root / "sequences/36/labels" / f"{stem}.label", root / "sequences/36/labels")
+    return root
+
+
+def _entries(d: Path) -> list[Path]:
+    return sorted(p for p in d.glob("??/*") if not p.name.startswith(".")) if d.exists() else []
+
+
+def _assert_same_scan(a, b):
+    assert a.source_id == b.source_id and a.intensity_scale == b.intensity_scale and a.profile == b.profile
+    for f in ("xyz", "intensity", "reflectivity", "ring", "label"):
+        x, y = getattr(a, f), getattr(b, f)
+        assert (x is None) == (y is None), f
+        if x is not None:
+            assert x.dtype == y.dtype and np.array_equal(x, y), f
+    assert a.meta.keys() == b.meta.keys()
+    for k in a.meta:
+        assert np.array_equal(a.meta[k], b.meta[k]), k
+
+
+def _uncached(ds, i):
+    return ds._load_uncached(i)
+
+
+def test_hit_is_memory_mapped_and_equal_to_a_fresh_load(cache_dir, wads_root, monkeypatch):
+    ds = WADSDataset(root=wads_root, frames="042223")
+    first = ds.load(0)  # miss: built and written
+    assert len(_entries(cache_dir)) == 1
+    monkeypatch.setattr(WADSDataset, "_load_uncached", lambda self, i: pytest.fail("a hit must not rebuild"))
+    hit = ds.load(0)
+    monkeypatch.undo()
+    _assert_same_scan(hit, first)
+    _assert_same_scan(hit, _uncached(WADSDataset(root=wads_root, frames="042223"), 0))
+    assert isinstance(hit.meta["raw_inverse"], np.memmap) and not hit.xyz.flags.writeable
+
+
+def test_protocol_changes_the_key(cache_dir, wads_root):
+    WADSDataset(root=wads_root, frames="042223").load(0)
+    raw = WADSDataset(root=wads_root, frames="042223", dedup=False).load(0)
+    relab = WADSDataset(root=wads_root, frames="042223", lisnownet_relabel=True).load(0)
+    assert len(_entries(cache_dir)) == 3
+    assert len(raw) == raw.meta["n_raw_points"] > len(relab)
+    assert (relab.label == -1).any()
+
+
+def test_changed_source_file_is_a_miss(cache_dir, wads_copy):
+    ds = WADSDataset(root=wads_copy, frames="042223")
+    before = ds.load(0)
+    b, lab = ds.paths(0)
+    # Drop the last raw point from both files: a new size, so a new key.
+    pts = np.fromfile(b, np.float32).reshape(-1, 4)[:-1]
+    pts.tofile(b)
+    np.fromfile(lab, np.uint32)[:-1].tofile(lab)
+    after = WADSDataset(root=wads_copy, frames="042223").load(0)
+    assert after.meta["n_raw_points"] == before.meta["n_raw_points"] - 1
+    _assert_same_scan(after, _uncached(ds, 0))
+    # Same size, new content and mtime: also a miss (mtime_ns is in the key).
+    pts[0, 3] += 1.0
+    pts.tofile(b)
+    st = os.stat(b)
+    os.utime(b, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    again = ds.load(0)
+    _assert_same_scan(again, _uncached(ds, 0))
+    assert len(_entries(cache_dir)) == 3
+
+
+@pytest.mark.parametrize("damage", ["flip_byte", "truncate_array", "garbage_json", "missing_json", "other_key"])
+def test_corrupt_entry_is_rebuilt_not_trusted(cache_dir, wads_root, damage):
+    ds = WADSDataset(root=wads_root, frames="042223")
+    good = ds.load(0)
+    (entry,) = _entries(cache_dir)
+    meta = json.loads((entry / "entry.json").read_text())
+    xyz_file = entry / meta["arrays"]["xyz"]["file"]
+    if damage == "flip_byte":
+        data = bytearray(xyz_file.read_bytes())
+        data[-5] ^= 0xFF
+        xyz_file.write_bytes(bytes(data))
+    elif damage == "truncate_array":
+        xyz_file.write_bytes(xyz_file.read_bytes()[:-16])
+    elif damage == "garbage_json":
+        (entry / "entry.json").write_text("{not json")
+    elif damage == "missing_json":
+        (entry / "entry.json").unlink()
+    else:
+        meta["key"] = "0" * 64
+        (entry / "entry.json").write_text(json.dumps(meta))
+    again = WADSDataset(root=wads_root, frames="042223").load(0)
+    _assert_same_scan(again, good)
+    # The entry was replaced by a good one: the next load is a verified hit.
+    (entry2,) = _entries(cache_dir)
+    assert entry2 == entry and cache._read_entry(entry, meta["key"] if damage != "other_key" else
+                                                 json.loads((entry / "entry.json").read_text())["key"],
+                                                 meta["sources"]) is not None
+
+
+def _load_in_child(args):
+    cache_env, root, barrier = args
+    os.environ["SNOWBENCH_CACHE"] = cache_env
+    barrier.wait()
+    s = WADSDataset(root=root, frames="042223").load(0)
+    return len(s), int(s.label.sum()), float(s.xyz.astype(np.float64).sum())
+
+
+def test_concurrent_writers_of_one_key(cache_dir, wads_root):
+    ctx = multiprocessing.get_context("spawn")
+    n = 3
+    with ctx.Manager() as mgr:
+        barrier = mgr.Barrier(n)
+        with ctx.Pool(n) as pool:
+            got = pool.map(_load_in_child, [(str(cache_dir.parent), str(wads_root), barrier)] * n)
+    want = _uncached(WADSDataset(root=wads_root, frames="042223"), 0)
+    assert set(got) == {(len(want), int(want.label.sum()), float(want.xyz.astype(np.float64).sum()))}
+    (entry,) = _entries(cache_dir)
+    assert not [p for p in entry.parent.iterdir() if p.name.startswith(".")]  # no temporary left over
+    _assert_same_scan(WADSDataset(root=wads_root, frames="042223").load(0), want)
+
+
+def test_lost_race_keeps_the_winner(cache_dir, wads_root, monkeypatch):
+    ds = WADSDataset(root=wads_root, frames="042223")
+    ds.load(0)
+    (entry,) = _entries(cache_dir)
+    before = (entry / "entry.json").stat().st_ino
+    # A writer that finds the folder taken (the other process renamed first) discards its copy.
+    assert cache._write_entry(entry, "k", [], {"a": np.arange(3)}, {}) is False
+    assert (entry / "entry.json").stat().st_ino == before
+    assert not [p for p in entry.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_size_bound_evicts_least_recently_used(cache_dir, wads_root, monkeypatch):
+    ds = WADSDataset(root=wads_root, frames="042223-042225")
+    ds.load(0)
+    one = cache._entry_size(_entries(cache_dir)[0])
+    monkeypatch.setenv("SNOWBENCH_CACHE_SIZE", str(int(2.5 * one)))
+    ds.load(1)
+    ds.load(0)  # a hit: scan 0 is now more recently used than scan 1
+    os.utime(_entries(cache_dir)[0] / "entry.json")  # noqa: keep mtimes apart on coarse clocks
+    ds.load(2)  # three entries exceed the bound: the least recently used (scan 1) goes
+    kept = {json.loads((e / "entry.json").read_text())["source_id"] for e in _entries(cache_dir)}
+    assert len(kept) == 2 and "wads/36/042224" not in kept
+    assert cache.cache_max_bytes() == int(2.5 * one)
+    monkeypatch.setenv("SNOWBENCH_CACHE_SIZE", "1.5G")
+    assert cache.cache_max_bytes() == int(1.5 * (1 << 30))
+    monkeypatch.setenv("SNOWBENCH_CACHE_SIZE", "lots")
+    with pytest.raises(ValueError, match="SNOWBENCH_CACHE_SIZE"):
+        cache.cache_max_bytes()
+
+
+def test_missing_source_still_raises_the_readers_error(cache_dir, wads_copy):
+    ds = WADSDataset(root=wads_copy, frames="042223")
+    ds.paths(0)[1].unlink()
+    with pytest.raises(DatasetError, match="label file not found"):
+        ds.load(0)
+
+
+def test_unwritable_cache_only_warns(tmp_path, monkeypatch, wads_root, caplog):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    monkeypatch.setenv("SNOWBENCH_CACHE", str(blocker))  # a file, so no folder can be made below it
+    monkeypatch.delenv("SNOWBENCH_NO_CACHE", raising=False)
+    s = WADSDataset(root=wads_root, frames="042223").load(0)
+    _assert_same_scan(s, _uncached(WADSDataset(root=wads_root, frames="042223"), 0))
+    assert "cannot write" in caplog.text
+
+
+def test_synthetic_scans_are_cached_too(cache_dir):
+    from snowbench.datasets.synthetic import SyntheticDataset
+
+    ds = SyntheticDataset(n_scans=1, seed=3)
+    a = ds.load(0)
+    b = SyntheticDataset(n_scans=1, seed=3).load(0)
+    assert len(_entries(cache_dir)) == 1
+    _assert_same_scan(a, b)
+    SyntheticDataset(n_scans=1, seed=4).load(0)
+    assert len(_entries(cache_dir)) == 2
+
+
+def _run(args, out):
+    from snowbench.cli import main
+
+    assert main(["run", "--filters", "dror,lior", "--dataset", "wads", "--max-scans", "2", "--quiet",
+                 "--out", str(out), *args]) == 0
+    return pd.read_csv(out / "records.csv")
+
+
+def test_no_cache_flag_reads_sources_and_counts_are_identical(cache_dir, wads_root, tmp_path, monkeypatch):
+    cols = ["filter_key", "scan_index", "n_points", "n_pred_snow", "n_label_snow", "tp", "fp", "fn", "tn", "ignored"]
+    off = _run(["--data-root", str(wads_root), "--no-cache"], tmp_path / "off")
+    assert os.environ.get("SNOWBENCH_NO_CACHE") == "1" and not _entries(cache_dir)
+    assert not cache.cache_enabled()
+    monkeypatch.delenv("SNOWBENCH_NO_CACHE")
+    on = _run(["--data-root", str(wads_root)], tmp_path / "on")
+    assert len(_entries(cache_dir)) == 2
+    hit = _run(["--data-root", str(wads_root)], tmp_path / "hit")
+    for df in (on, hit):
+        pd.testing.assert_frame_equal(off[cols], df[cols])
+    s_off = pd.read_csv(tmp_path / "off" / "summary.csv").drop(columns=["ms_median", "ms_p95", "hz"])
+    s_hit = pd.read_csv(tmp_path / "hit" / "summary.csv").drop(columns=["ms_median", "ms_p95", "hz"])
+    pd.testing.assert_frame_equal(s_off, s_hit)
