@@ -79,5 +79,11 @@ class RandomFilter(SnowFilter):
     def _score(self, scan):
         return self._rng(scan).random(len(scan)).astype(np.float32)
 
+    score_is_free = True  # the mask thresholds the score: one draw gives both
+
+    def _predict_and_score(self, scan):
+        score = self._score(scan)
+        return score >= np.float32(1.0 - float(self.snow_probability)), score
+
     def _predict(self, scan):
         return self._score(scan) >= np.float32(1.0 - float(self.snow_probability))

@@ -81,8 +81,10 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
+    """An ``.npz`` of ``arrays``, written atomically and uncompressed: compressing masks and
+    scores cost a run about as much as some filters (issue 16), and ``np.load`` reads either."""
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez(buf, **arrays)
     atomic_write_bytes(path, buf.getvalue())
 
 
