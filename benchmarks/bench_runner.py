@@ -1,0 +1,221 @@
+"""Runner throughput: wall time of a run against the sum of its timed filter calls, before and after
+issue 16, side by side in one process (ratios; the machine's load hits both alike).
+
+    nice .venv/bin/python benchmarks/bench_runner.py [--repeats 3] [--filters 1,5,12] [--datasets wads,synthetic-default]
+
+Variants, run back to back for every (dataset, filter set):
+
+- ``before``: scan cache off, de-duplication by ``np.unique(axis=0)`` (what the WADS issue text
+  measured), run arrays written with ``np.savez_compressed``;
+- ``after (cold)``: the scan cache on, starting empty (every scan is a miss in the first unit
+  and a hit in every later one), ``dedup_points``, uncompressed arrays;
+- ``after (warm)``: the same again with the cache the cold run filled (a second identical run).
+
+Every run is ``run_benchmark`` with the serial executor (in-process: imports are paid once per
+process, not per run; ``snowbench run`` adds them, see the README). Per stage, the seconds spent
+in: scan load (read, ring, cache; de-dup excluded), de-dup, the timed call (sum of
+``latency_ms``), the untimed score pass, counts (confusion counts and range bins), storage (unit
+parts and the final tables). ``other`` is the rest (warm-up calls, Scan checks, bookkeeping).
+Also times the three de-dup paths on one WADS frame. Counts of every variant are checked equal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+WADS = REPO.parent / "shared" / "data" / "wads-mini"
+FILTER_SETS = {1: ["dror"], 5: ["dror", "dsor", "lior", "dlior", "ddior"],
+               12: ["none", "all", "random", "dror", "dsor", "lior", "dlior", "ddior", "ror", "sor", "lisnownet", "liornet"]}
+STAGES = ("load", "dedup", "timed call", "score", "counts", "storage")
+COUNTS = ["filter_key", "scan_index", "n_points", "n_pred_snow", "n_label_snow", "tp", "fp", "fn", "tn", "ignored"]
+
+
+def np_unique_dedup(points):
+    """The de-dup before issue 16 measured in its text: np.unique over the rows."""
+    u, idx, inv = np.unique(points, axis=0, return_index=True, return_inverse=True)
+    return u, idx.astype(np.int64), inv.reshape(-1).astype(np.int64)
+
+
+def compressed_save(path, **arrays):
+    from snowbench.results import atomic_write_bytes
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+class Stages:
+    """Accumulates seconds per stage; nested calls of one stage count once (outermost)."""
+
+    def __init__(self):
+        self.sec = dict.fromkeys(STAGES, 0.0)
+        self.depth = dict.fromkeys(STAGES, 0)
+
+    def wrap(self, stage, fn):
+        def timed(*a, **k):
+            self.depth[stage] += 1
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.depth[stage] -= 1
+                if self.depth[stage] == 0:
+                    self.sec[stage] += time.perf_counter() - t
+        return timed
+
+
+@contextlib.contextmanager
+def patched(variant: str, stages: Stages, cache_dir: Path):
+    """Install the variant's code paths and the stage timers; undo everything afterwards."""
+    import snowbench.datasets._io as io_mod
+    import snowbench.datasets.synthetic as syn
+    import snowbench.datasets.wads as wads
+    import snowbench.metrics as metrics
+    import snowbench.runner as runner
+    from snowbench.base import SnowFilter
+
+    saved = []
+
+    def put(obj, name, value):
+        saved.append((obj, name, getattr(obj, name)))
+        setattr(obj, name, value)
+
+    env = {k: os.environ.get(k) for k in ("SNOWBENCH_NO_CACHE", "SNOWBENCH_CACHE")}
+    os.environ["SNOWBENCH_CACHE"] = str(cache_dir)
+    if variant == "before":
+        os.environ["SNOWBENCH_NO_CACHE"] = "1"
+        put(io_mod, "dedup_points", np_unique_dedup)
+        put(wads, "dedup_points", np_unique_dedup)
+        put(runner, "atomic_save_npz", compressed_save)
+    else:
+        os.environ.pop("SNOWBENCH_NO_CACHE", None)
+    put(io_mod, "dedup_points", stages.wrap("dedup", io_mod.dedup_points))
+    put(wads, "dedup_points", stages.wrap("dedup", wads.dedup_points))
+    for cls in (wads.WADSDataset, syn.DefaultSyntheticDataset):
+        put(cls, "load", stages.wrap("load", cls.load))
+    put(SnowFilter, "score_snow", stages.wrap("score", SnowFilter.score_snow))
+    put(metrics, "confusion_counts", stages.wrap("counts", metrics.confusion_counts))
+    put(runner, "_range_bin_rows", stages.wrap("counts", runner._range_bin_rows))
+    put(runner, "_write_part", stages.wrap("storage", runner._write_part))
+    put(runner, "_finalize", stages.wrap("storage", runner._finalize))
+    try:
+        yield
+    finally:
+        for obj, name, value in reversed(saved):
+            setattr(obj, name, value)
+        for k, v in env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def one_run(variant, dataset, filters, cache_dir, runs_dir):
+    import pandas as pd
+    from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark
+
+    dspec = DatasetSpec.of("wads", root=str(WADS)) if dataset == "wads" else DatasetSpec.of(dataset)
+    stages = Stages()
+    with patched(variant, stages, cache_dir):
+        t = time.perf_counter()
+        run_dir = run_benchmark([FilterSpec.of(f) for f in filters], [dspec], runs_dir=runs_dir, command="bench_runner")
+        wall = time.perf_counter() - t
+    rec = pd.read_csv(run_dir / "records.csv")
+    assert (rec["status"] == "ok").all(), rec.loc[rec["status"] != "ok", "error"].tolist()[:3]
+    stages.sec["timed call"] = float(rec["latency_ms"].sum()) / 1e3
+    stages.sec["load"] -= stages.sec["dedup"]  # de-dup runs inside load
+    return wall, dict(stages.sec), rec[COUNTS].sort_values(["filter_key", "scan_index"]).reset_index(drop=True)
+
+
+def bench_dedup(repeats: int) -> list[str]:
+    from snowbench.datasets import _io
+
+    pts = _io.read_bin(WADS / "sequences" / "36" / "velodyne" / "042223.bin")
+    cases = {"np.unique(axis=0) (before)": lambda: np_unique_dedup(pts),
+             "lexsort of 4 columns (main at 8de950f)": lambda: _io._dedup_from_order(pts, _io._dedup_lexsort(pts)),
+             "dedup_points: 64-bit rank keys (after)": lambda: _io.dedup_points(pts)}
+    t = {k: [] for k in cases}
+    for _ in range(max(repeats, 5)):
+        for k, f in cases.items():
+            t0 = time.perf_counter()
+            f()
+            t[k].append(time.perf_counter() - t0)
+    base = np.median(t["np.unique(axis=0) (before)"])
+    lines = [f"de-dup of frame 36/042223 ({pts.shape[0]:,} raw points), median of {max(repeats, 5)}:",
+             "| method | ms | speed-up vs np.unique |", "|---|---|---|"]
+    lines += [f"| {k} | {1e3 * np.median(v):.1f} | {base / np.median(v):.1f}x |" for k, v in t.items()]
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=1, help="runs of every variant (medians reported)")
+    ap.add_argument("--filters", default="1,5,12", help="filter-set sizes, from 1, 5, 12")
+    ap.add_argument("--datasets", default="wads,synthetic-default")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.filters.split(",")]
+    names = [d.strip() for d in args.datasets.split(",")]
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average "
+          f"{os.getloadavg()[0]:.1f} at start, numpy {np.__version__}, python {sys.version.split()[0]}")
+    for line in bench_dedup(args.repeats):
+        print(line)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-runner-"))
+    # synthetic-default's own file set lives under SNOWBENCH_CACHE too: make it once, share it.
+    os.environ["SNOWBENCH_CACHE"] = str(tmp / "shared")
+    from snowbench.registry import datasets as reg
+
+    reg.create("synthetic-default").ensure()
+    import snowbench.datasets.synthetic as syn
+
+    syn_root = reg.create("synthetic-default").root
+    # Imports, numba compilation and model loads once, before anything is timed.
+    import snowbench.runner as runner
+
+    for dataset in names:
+        dspec = runner.DatasetSpec.of("wads", root=str(WADS)) if dataset == "wads" else runner.DatasetSpec.of(dataset)
+        runner.run_benchmark([runner.FilterSpec.of(f) for f in FILTER_SETS[max(sizes)]], [dspec],
+                             runs_dir=tmp / "warmup", max_scans=1, command="bench_runner warm-up")
+    rows = []
+    for dataset in names:
+        for k in sizes:
+            filters = FILTER_SETS[k]
+            res = {"before": [], "after (cold)": [], "after (warm)": []}
+            for rep in range(args.repeats):
+                cdir = tmp / f"cache-{dataset}-{k}-{rep}"
+                cdir.mkdir()
+                if dataset == "synthetic-default":  # the file set, not the scan cache, is shared
+                    os.symlink(syn_root, cdir / syn_root.name)
+                counts = []
+                for variant in res:
+                    wall, st, cnt = one_run(variant.split(" ")[0], dataset, filters, cdir, tmp / "runs")
+                    res[variant].append((wall, st))
+                    counts.append(cnt)
+                for c in counts[1:]:
+                    assert c.equals(counts[0]), f"{dataset} {k} filters: counts differ between variants"
+            for variant, vals in res.items():
+                wall = float(np.median([w for w, _ in vals]))
+                st = {s: float(np.median([v[1][s] for v in vals])) for s in STAGES}
+                rows.append((dataset, k, variant, wall, st))
+    print(f"\nruns: median of {args.repeats}; seconds; ratio = wall / timed calls; counts equal across variants: yes")
+    print("| dataset | filters | variant | wall s | timed calls s | ratio | " + " | ".join(STAGES[:2] + STAGES[3:]) + " | other |")
+    print("|---|---|---|---|---|---|" + "---|" * (len(STAGES) - 1) + "---|")
+    for dataset, k, variant, wall, st in rows:
+        other = wall - sum(st.values())
+        print(f"| {dataset} | {k} | {variant} | {wall:.2f} | {st['timed call']:.2f} | {wall / st['timed call']:.2f} | "
+              + " | ".join(f"{st[s]:.2f}" for s in STAGES if s != "timed call") + f" | {other:.2f} |")
+    print(f"load average {os.getloadavg()[0]:.1f} at end")
+
+
+if __name__ == "__main__":
+    main()
