@@ -86,10 +86,11 @@ def dedup_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     kept row is the first raw copy, sign included). Input must be NaN-free (``read_bin``
     rejects NaN); a NaN is a ValueError here.
 
-    float32 rows of up to 4 columns (the point files) take :func:`_dedup_rank_keys`, about 5x
-    faster than ``np.unique`` on a WADS frame; anything else takes :func:`_dedup_lexsort`.
-    ``benchmarks/bench_runner.py`` times the three side by side; tests/test_datasets_io.py checks
-    the equality with ``np.unique`` on real frames.
+    float32 rows of up to 4 columns and fewer than 2**20 rows (the point files) take
+    :func:`_dedup_rank_keys`, 3-5x faster than ``np.unique`` on a WADS frame on the 2-core
+    development machine; anything else takes :func:`_dedup_lexsort`. ``benchmarks/bench_runner.py``
+    times np.unique, the lexsort and this path side by side; tests/test_datasets_io.py checks the
+    equality with ``np.unique`` on real frames.
     """
     points = np.asarray(points)
     if points.ndim != 2:
