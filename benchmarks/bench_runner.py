@@ -26,6 +26,7 @@ import contextlib
 import io
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -81,6 +82,7 @@ def patched(variant: str, stages: Stages, cache_dir: Path):
     import snowbench.datasets._io as io_mod
     import snowbench.datasets.synthetic as syn
     import snowbench.datasets.wads as wads
+
     import snowbench.metrics as metrics
     import snowbench.runner as runner
     from snowbench.base import SnowFilter
@@ -123,6 +125,7 @@ def patched(variant: str, stages: Stages, cache_dir: Path):
 
 def one_run(variant, dataset, filters, cache_dir, runs_dir):
     import pandas as pd
+
     from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark
 
     dspec = DatasetSpec.of("wads", root=str(WADS)) if dataset == "wads" else DatasetSpec.of(dataset)
@@ -176,8 +179,6 @@ def main() -> None:
     from snowbench.registry import datasets as reg
 
     reg.create("synthetic-default").ensure()
-    import snowbench.datasets.synthetic as syn
-
     syn_root = reg.create("synthetic-default").root
     # Imports, numba compilation and model loads once, before anything is timed.
     import snowbench.runner as runner
@@ -207,6 +208,8 @@ def main() -> None:
                 wall = float(np.median([w for w, _ in vals]))
                 st = {s: float(np.median([v[1][s] for v in vals])) for s in STAGES}
                 rows.append((dataset, k, variant, wall, st))
+                print(f"  done: {dataset}, {k} filter(s), {variant}: {wall:.2f} s wall", flush=True)
+    shutil.rmtree(tmp, ignore_errors=True)
     print(f"\nruns: median of {args.repeats}; seconds; ratio = wall / timed calls; counts equal across variants: yes")
     print("| dataset | filters | variant | wall s | timed calls s | ratio | " + " | ".join(STAGES[:2] + STAGES[3:]) + " | other |")
     print("|---|---|---|---|---|---|" + "---|" * (len(STAGES) - 1) + "---|")

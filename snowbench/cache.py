@@ -83,7 +83,7 @@ def cache_max_bytes() -> int:
         raise ValueError(f"SNOWBENCH_CACHE_SIZE={text!r} is not a size; use bytes or a K/M/G suffix, e.g. 4G") from None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _code_hash(modules: tuple[str, ...]) -> str:
     import importlib
 

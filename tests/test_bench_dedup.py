@@ -30,4 +30,4 @@ def test_bench_dedup(benchmark, frame, method):
     fn = _np_unique if method == "np.unique" else dedup_points
     got = benchmark(fn, frame)
     want = _np_unique(frame)
-    assert all(np.array_equal(g, w) for g, w in zip(got, want))
+    assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))

@@ -19,7 +19,7 @@ def _np_unique(pts):
 def _assert_same_as_np_unique(pts):
     got = dedup_points(pts)
     want = _np_unique(pts)
-    for name, g, w in zip(("unique", "raw_index", "raw_inverse"), got, want):
+    for name, g, w in zip(("unique", "raw_index", "raw_inverse"), got, want, strict=True):
         assert g.shape == w.shape and np.array_equal(g, w), name
     # Same bits too: which copy of -0.0 / 0.0 is kept is part of "identical".
     assert np.array_equal(np.signbit(got[0]), np.signbit(want[0]))
