@@ -187,7 +187,9 @@ def main() -> None:
         dspec = runner.DatasetSpec.of("wads", root=str(WADS)) if dataset == "wads" else runner.DatasetSpec.of(dataset)
         runner.run_benchmark([runner.FilterSpec.of(f) for f in FILTER_SETS[max(sizes)]], [dspec],
                              runs_dir=tmp / "warmup", max_scans=1, command="bench_runner warm-up")
-    rows = []
+    print(f"\nruns: median of {args.repeats}; seconds; ratio = wall / timed calls; each row printed when done")
+    print("| dataset | filters | variant | wall s | timed calls s | ratio | " + " | ".join(STAGES[:2] + STAGES[3:]) + " | other |")
+    print("|---|---|---|---|---|---|" + "---|" * (len(STAGES) - 1) + "---|", flush=True)
     for dataset in names:
         for k in sizes:
             filters = FILTER_SETS[k]
@@ -207,16 +209,11 @@ def main() -> None:
             for variant, vals in res.items():
                 wall = float(np.median([w for w, _ in vals]))
                 st = {s: float(np.median([v[1][s] for v in vals])) for s in STAGES}
-                rows.append((dataset, k, variant, wall, st))
-                print(f"  done: {dataset}, {k} filter(s), {variant}: {wall:.2f} s wall", flush=True)
+                other = wall - sum(st.values())
+                print(f"| {dataset} | {k} | {variant} | {wall:.2f} | {st['timed call']:.2f} | {wall / st['timed call']:.2f} | "
+                      + " | ".join(f"{st[s]:.2f}" for s in STAGES if s != "timed call") + f" | {other:.2f} |", flush=True)
     shutil.rmtree(tmp, ignore_errors=True)
-    print(f"\nruns: median of {args.repeats}; seconds; ratio = wall / timed calls; counts equal across variants: yes")
-    print("| dataset | filters | variant | wall s | timed calls s | ratio | " + " | ".join(STAGES[:2] + STAGES[3:]) + " | other |")
-    print("|---|---|---|---|---|---|" + "---|" * (len(STAGES) - 1) + "---|")
-    for dataset, k, variant, wall, st in rows:
-        other = wall - sum(st.values())
-        print(f"| {dataset} | {k} | {variant} | {wall:.2f} | {st['timed call']:.2f} | {wall / st['timed call']:.2f} | "
-              + " | ".join(f"{st[s]:.2f}" for s in STAGES if s != "timed call") + f" | {other:.2f} |")
+    print("counts (records.csv) equal across the variants of every row: yes (asserted)")
     print(f"load average {os.getloadavg()[0]:.1f} at end")
 
 
