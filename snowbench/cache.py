@@ -36,6 +36,7 @@ import logging
 import os
 import shutil
 import tempfile
+import time
 import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, is_dataclass
@@ -50,6 +51,7 @@ log = logging.getLogger("snowbench.cache")
 
 CACHE_FORMAT = "scans-v1"
 DEFAULT_MAX_BYTES = 4 << 30
+STALE_TEMP_S = 3600  # temporary folders older than this (a killed writer's) are removed on eviction
 _SCAN_FIELDS = ("xyz", "intensity", "reflectivity", "ring", "label")
 # Modules whose code shapes a loaded scan; their bytes are part of every key.
 _CODE_MODULES = ("snowbench.scan", "snowbench.sensors", "snowbench.datasets._io")
@@ -246,9 +248,16 @@ def evict(root: Path | None = None, max_bytes: int | None = None, keep: Path | N
     root = cache_root() if root is None else Path(root)
     max_bytes = cache_max_bytes() if max_bytes is None else int(max_bytes)
     entries = []
+    now = time.time()
     for sub in root.glob("??"):
         for d in sub.iterdir():
             if d.name.startswith("."):
+                # A temporary or discarded folder: left behind only by a killed writer once old.
+                try:
+                    if now - d.stat().st_mtime > STALE_TEMP_S:
+                        shutil.rmtree(d, ignore_errors=True)
+                except OSError:
+                    pass
                 continue
             try:
                 used = (d / "entry.json").stat().st_mtime_ns

@@ -170,7 +170,7 @@ def test_size_bound_evicts_least_recently_used(cache_dir, wads_root, monkeypatch
     monkeypatch.setenv("SNOWBENCH_CACHE_SIZE", str(int(2.5 * one)))
     ds.load(1)
     ds.load(0)  # a hit: scan 0 is now more recently used than scan 1
-    os.utime(_entries(cache_dir)[0] / "entry.json")  # noqa: keep mtimes apart on coarse clocks
+    os.utime(_entries(cache_dir)[0] / "entry.json")  # scan 0 is the most recent use, also on coarse clocks
     ds.load(2)  # three entries exceed the bound: the least recently used (scan 1) goes
     kept = {json.loads((e / "entry.json").read_text())["source_id"] for e in _entries(cache_dir)}
     assert len(kept) == 2 and "wads/36/042224" not in kept
@@ -180,6 +180,18 @@ def test_size_bound_evicts_least_recently_used(cache_dir, wads_root, monkeypatch
     monkeypatch.setenv("SNOWBENCH_CACHE_SIZE", "lots")
     with pytest.raises(ValueError, match="SNOWBENCH_CACHE_SIZE"):
         cache.cache_max_bytes()
+
+
+def test_eviction_removes_a_killed_writers_old_temporary(cache_dir, wads_root):
+    WADSDataset(root=wads_root, frames="042223").load(0)
+    (entry,) = _entries(cache_dir)
+    old = entry.parent / ".abandoned.tmp"
+    fresh = entry.parent / ".inflight.tmp"
+    old.mkdir()
+    fresh.mkdir()
+    os.utime(old, (0, 0))
+    cache.evict(cache_dir)
+    assert not old.exists() and fresh.exists() and entry.exists()
 
 
 def test_missing_source_still_raises_the_readers_error(cache_dir, wads_copy):
