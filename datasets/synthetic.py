@@ -49,8 +49,11 @@ incidence and 1 m gives 1)
 Constants of the ``wads-like`` profile and their origin
 -------------------------------------------------------
 (the fields of :class:`SynthConfig`; TUNED = chosen inside a physically plausible range so
-that generated scans match real WADS, ../shared/data/README.md; ``benchmarks/synth_stats.py``
-prints both side by side)
+that generated scans match the label statistics of all 12 labelled wads-mini frames
+042223–042234 — snow fraction, snow range and height, snow and non-snow intensity — as
+``benchmarks/synth_stats.py`` prints them side by side. No per-point label enters a generated
+scan, but models trained on generated scans inherit this calibration: it is declared as
+``GENERATOR_CALIBRATION`` on the dataset cards, and runs on those frames mark such models ‡)
 
 ==========================  ===========  ==================================================
 constant                    value        origin
@@ -97,7 +100,9 @@ import numpy as np
 from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
+from snowbench.results import atomic_path, atomic_write_text
 from snowbench.scan import NOT_SNOW, SNOW, Scan
+from snowbench.seen import WADS_MINI_ALL, WADS_MINI_FINGERPRINT, SeenData
 from snowbench.sensors import PROFILES, WADS64, SensorProfile
 
 from .synth_scene import SEMANTIC, cast_rays, make_street_scene
@@ -403,14 +408,17 @@ def write_semantickitti(out_dir, n_scans: int, snowfall_mmh=DEFAULT_SNOWFALL_MMH
         for i in range(int(n_scans)):
             pts, sem, _ = generate_points(scan_seed(seed, i), rate, prof, dual_returns, cfg)
             b = seq / "velodyne" / f"{i:06d}.bin"
-            pts.astype(np.float32).tofile(b)
-            sem.astype(np.uint32).tofile(seq / "labels" / f"{i:06d}.label")
+            # Atomic: a full disk never leaves a half file whose size still passes the reader.
+            with atomic_path(b) as tmp:
+                pts.astype(np.float32).tofile(tmp)
+            with atomic_path(seq / "labels" / f"{i:06d}.label") as tmp:
+                sem.astype(np.uint32).tofile(tmp)
             written.append(b)
     manifest = {"generator": "snowbench.datasets.synthetic", "generator_version": GENERATOR_VERSION,
                 "n_scans": int(n_scans), "snowfall_mmh": rates,
                 "sensor": prof.name, "seed": int(seed), "dual_returns": dual_returns,
                 "first_sequence": int(first_sequence), "config": asdict(cfg)}
-    (out / "synthetic.json").write_text(json.dumps(manifest, indent=1))
+    atomic_write_text(out / "synthetic.json", json.dumps(manifest, indent=1))
     return written
 
 
@@ -431,6 +439,18 @@ def read_semantickitti(bin_path) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---- datasets ------------------------------------------------------------------------------
+
+#: What the generator's TUNED constants were fitted to: aggregate label statistics (snow fraction,
+#: snow range and height distribution, snow and non-snow intensity) of all 12 labelled wads-mini
+#: frames, as ``benchmarks/synth_stats.py`` prints them beside the synthetic ones. No per-point
+#: label is copied into a generated scan, but a model trained on generated scans learned from
+#: those statistics, so it inherits this record (:func:`snowbench.seen.expand_transitive`).
+GENERATOR_CALIBRATION = (
+    SeenData("wads", WADS_MINI_ALL, "label_statistics", "calibrated",
+             "synthetic generator's TUNED constants (rho_particle, overlap_m/overlap_power, p_threshold, "
+             "incidence_exponent, intensity_gain; datasets/synthetic.py) fitted to wads-mini label statistics "
+             "(benchmarks/synth_stats.py)", WADS_MINI_FINGERPRINT),
+)
 
 @register_dataset("synthetic")
 class SyntheticDataset(Dataset):
@@ -457,7 +477,8 @@ class SyntheticDataset(Dataset):
 
     card = DatasetCard(name="synthetic", title="Synthetic snowfall (physically based, seeded)",
                        citation="snowbench synthetic generator", has_labels=True, sensor="wads64",
-                       license="MIT", notes="110 = falling snow; 111 = accumulated snow (not snow)")
+                       license="MIT", notes="110 = falling snow; 111 = accumulated snow (not snow)",
+                       seen_data=GENERATOR_CALIBRATION)
 
     def __init__(self, n_scans: int = 10, snowfall_mmh=DEFAULT_SNOWFALL_MMH, sensor: str = "wads64",
                  seed: int = 0, dual_returns: bool | None = None, dedup: bool = True,
@@ -579,7 +600,8 @@ class DefaultSyntheticDataset(Dataset):
 
     card = DatasetCard(name="synthetic-default", title="Synthetic snowfall, fixed default set (24 scans)",
                        citation="snowbench synthetic generator", has_labels=True, sensor="wads64",
-                       license="MIT", notes="8 streets x snowfall 0.5 / 1.0 / 2.0 mm/h")
+                       license="MIT", notes="8 streets x snowfall 0.5 / 1.0 / 2.0 mm/h",
+                       seen_data=GENERATOR_CALIBRATION)
 
     def __init__(self, cache_dir: str | None = None, dedup: bool = True) -> None:
         self.cache_dir = cache_dir

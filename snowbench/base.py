@@ -79,6 +79,9 @@ class FilterCard:
         Where it can run (``("cpu",)``, ``("cpu", "cuda")``).
     training_datasets : tuple of str
         What the shipped weights saw (marks in-domain scores).
+    seen_data : tuple of snowbench.seen.SeenData
+        Labelled or unlabelled scans that justified a default (which parameter, which scans,
+        what was read); runs mark rows evaluated on them (:mod:`snowbench.seen`).
     version : str
         Bump when outputs change on purpose; goldens are keyed by it.
     """
@@ -94,11 +97,14 @@ class FilterCard:
     permutation_equivariant: bool = True
     devices: tuple[str, ...] = ("cpu",)
     training_datasets: tuple[str, ...] = ()
+    seen_data: tuple = ()
     version: str = "1"
     notes: str = ""
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["seen_data"] = [r.to_dict() for r in self.seen_data]
+        return d
 
 
 def _jsonable(v: Any) -> Any:
@@ -240,12 +246,24 @@ class SnowFilter:
     def _predict_and_score(self, scan: Scan) -> tuple[np.ndarray, np.ndarray | None]:
         return self._predict(scan), (self._score(scan) if self.has_score else None)
 
-    # ---- lifecycle hooks for learned filters ----------------------------------------------
+    # ---- lifecycle hooks ------------------------------------------------------------------
+    @classmethod
+    def check_available(cls) -> None:
+        """Raise ImportError (saying how to install it) when a runtime dependency is missing.
+
+        Called by ``snowbench list`` and before a run, not on import, so that listing stays
+        light; a filter that needs an optional library (Open3D) overrides it."""
+
     def prepare(self) -> None:
         """Load weights or other heavy state before timing starts (default: nothing)."""
 
     def reset(self) -> None:
         """Forget state carried across frames (D-LIOR); called at each new sequence."""
+
+    def seen_data(self) -> tuple:
+        """Scans this configuration saw (:class:`snowbench.seen.SeenData`): the card's records;
+        learned filters add their checkpoint's ``provenance["seen"]`` once ``prepare()`` ran."""
+        return tuple(self.card.seen_data)
 
     @property
     def device(self) -> str:

@@ -31,9 +31,14 @@ class DatasetCard:
     sensor: str = ""
     license: str = ""
     notes: str = ""
+    #: What a generator's constants were calibrated from (:class:`snowbench.seen.SeenData`);
+    #: models trained on this dataset inherit it (:func:`snowbench.seen.expand_transitive`).
+    seen_data: tuple = ()
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["seen_data"] = [r.to_dict() for r in self.seen_data]
+        return d
 
 
 class Dataset:
@@ -54,6 +59,11 @@ class Dataset:
 
     def load(self, index: int) -> Scan:
         raise NotImplementedError
+
+    def preflight(self, indices) -> None:
+        """Cheap checks of the files behind scans ``indices`` before a run starts (sizes, label
+        counts, headers: no full read). Raise :class:`DatasetError` naming the file. Content
+        errors found only by reading (NaN) stay per-scan errors. Default: nothing to check."""
 
     def protocol(self) -> dict:
         """Protocol flags that change scores (recorded in every run manifest)."""

@@ -17,11 +17,14 @@ an interrupted run never leaves a half-written file, and finished work units are
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import io
 import json
 import math
 import os
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,9 +39,13 @@ __all__ = [
     "atomic_write_text",
     "atomic_write_bytes",
     "atomic_save_npz",
+    "atomic_path",
+    "RunLock",
+    "RunLockedError",
     "load_run",
     "list_runs",
     "summarize",
+    "in_sample_columns",
     "DEFAULT_RUNS_DIR",
 ]
 
@@ -57,15 +64,36 @@ COUNT_COLUMNS = ["tp", "fp", "fn", "tn", "ignored"]
 
 
 # ---- atomic writes ------------------------------------------------------------------------
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path next to ``path``; on success it is fsynced and renamed onto
+    ``path``, so readers see the old file or the whole new one (never a half-written file,
+    also on a full disk). On any error the temporary file is removed and ``path`` is untouched.
+
+    For writers that want a file name (``savefig``, ``torch.save``, ``ndarray.tofile``)::
+
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, format="png")
+    """
     path = Path(path)
+    for parent in (path.parent, *path.parent.parents):
+        if parent.exists():
+            if not parent.is_dir():  # clearer than mkdir's "File exists"
+                raise NotADirectoryError(errno.ENOTDIR, "Not a directory", str(parent))
+            break
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
+        yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; use the user's umask
+        with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -74,6 +102,68 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+
+
+class RunLockedError(RuntimeError):
+    """Another process writes this run directory."""
+
+
+class RunLock:
+    """An OS-level exclusive lock on a run directory, held for the life of a run.
+
+    ``fcntl.flock`` (POSIX) or ``msvcrt.locking`` (Windows) on ``<run>/.lock``; the kernel
+    drops it when the holder exits, also on ``kill -9``, so a stale lock file never blocks a
+    resume. The file records the holder's pid and start time for the error message.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike) -> None:
+        self.path = Path(run_dir) / ".lock"
+        self._fh = None
+
+    def acquire(self) -> RunLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(self.path, "a+")
+        try:
+            if os.name == "nt":  # pragma: no cover - exercised on Windows only
+                import msvcrt
+
+                fh.seek(0)
+                msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
+            else:
+                import fcntl
+
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown pid"
+            fh.close()
+            raise RunLockedError(
+                f"run directory {self.path.parent} is being written by another snowbench process "
+                f"({holder}); wait for it to finish, or choose another --out"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n")
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def release(self) -> None:
+        if self._fh is not None:
+            self._fh.close()  # closing drops the lock
+            self._fh = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -109,11 +199,27 @@ def _counts_rows(df) -> list[M.Counts]:
     return [M.Counts(*(int(r[c]) for c in COUNT_COLUMNS)) for _, r in df[COUNT_COLUMNS].iterrows()]
 
 
-def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan"):
+def _is_f(m: str) -> bool:
+    return m.startswith("f") and m[1:].replace(".", "", 1).isdigit()
+
+
+def _mean_col(m: str) -> str:
+    """Column of the per-frame mean of metric ``m``: ``mean_f1`` for F-scores (kept apart from
+    ``f1_of_means``), ``precision_mean`` etc. otherwise."""
+    return f"mean_{m}" if _is_f(m) else f"{m}_mean"
+
+
+def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan", in_sample: dict | None = None):
     """Summary table (one row per filter config × dataset) derived from per-scan records.
 
+    Per metric m: ``m_pooled`` (one confusion matrix), the per-frame mean (``precision_mean``,
+    ``recall_mean``, ``iou_mean``...; for F-scores ``mean_f1``, the mean of per-frame F1),
+    ``m_std`` and ``m_n_defined``; for F-scores also ``f1_of_means`` (F from the mean P and
+    mean R, the seed paper's per-frame table; :func:`snowbench.metrics.f_of_means`).
     Label metrics are NaN ("unavailable") for unlabelled datasets, never 0. ``ms_median`` and
-    ``hz`` come from the per-scan latencies (Hz = 1000 / median ms).
+    ``hz`` come from the per-scan latencies (Hz = 1000 / median ms). With ``in_sample`` (a run
+    manifest's entry) the rows get ``in_sample_marker``, ``in_sample_scans``,
+    ``in_sample_kind`` and ``in_sample_detail`` (:mod:`snowbench.seen`).
     """
     import pandas as pd
 
@@ -133,21 +239,35 @@ def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan"):
             frame = M.per_frame(counts, metrics, zero_division)
             for m in metrics:
                 row[f"{m}_pooled"] = pool[m]
-                row[f"{m}_mean"] = frame[m]["mean"]
+                row[_mean_col(m)] = frame[m]["mean"]
                 row[f"{m}_std"] = frame[m]["std"]
                 row[f"{m}_n_defined"] = frame[m]["n_defined"]
+            for m in metrics:
+                if _is_f(m):
+                    row[f"{m}_of_means"] = M.f_of_means(frame["precision"]["mean"], frame["recall"]["mean"], float(m[1:])) \
+                        if "precision" in frame and "recall" in frame else math.nan
         else:
             for m in metrics:
-                for suf in ("pooled", "mean", "std"):
-                    row[f"{m}_{suf}"] = math.nan
+                row[f"{m}_pooled"] = row[_mean_col(m)] = row[f"{m}_std"] = math.nan
                 row[f"{m}_n_defined"] = 0
+                if _is_f(m):
+                    row[f"{m}_of_means"] = math.nan
         lat = g["latency_ms"].to_numpy(dtype=float)
         lat = lat[np.isfinite(lat)]
         row["ms_median"] = float(np.median(lat)) if lat.size else math.nan
         row["ms_p95"] = float(np.percentile(lat, 95)) if lat.size else math.nan
         row["hz"] = 1000.0 / row["ms_median"] if lat.size and row["ms_median"] > 0 else math.nan
+        if in_sample is not None:
+            row.update(in_sample_columns(in_sample, fkey, dkey))
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def in_sample_columns(in_sample: dict, filter_key: str, dataset_key: str) -> dict:
+    """CSV columns of a manifest's ``in_sample[filter_key][dataset_key]`` (empty when absent)."""
+    e = ((in_sample or {}).get(filter_key) or {}).get(dataset_key) or {}
+    return {"in_sample_marker": e.get("marker", "") or "", "in_sample_scans": int(e.get("n_overlap", 0) or 0),
+            "in_sample_kind": "; ".join(e.get("kinds", []) or []), "in_sample_detail": e.get("detail", "") or ""}
 
 
 # ---- reading runs --------------------------------------------------------------------------
@@ -179,7 +299,8 @@ class RunResult:
         return pd.read_csv(p) if p.exists() else pd.DataFrame()
 
     def summary(self, metrics=M.DEFAULT_METRICS, zero_division="nan"):
-        return summarize(self.records, metrics, zero_division)
+        """:func:`summarize` of the records, with the manifest's in-sample columns."""
+        return summarize(self.records, metrics, zero_division, in_sample=self.manifest.get("in_sample", {}))
 
     def arrays(self, dataset_key: str, scan_index: int) -> dict:
         p = self.path / "arrays" / dataset_key / f"{int(scan_index)}.npz"

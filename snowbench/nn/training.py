@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from snowbench.nn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from snowbench.params import parse_key_values  # the one KEY=VALUE parser, re-exported for trainers
 from snowbench.progress import progress
 from snowbench.scan import Scan
 
@@ -120,6 +121,7 @@ def run_epochs(
     checkpoint_path: str | Path | None = None,
     arch: dict | None = None,
     extra: dict | None = None,
+    provenance: dict | None = None,
     quiet: bool = False,
     desc: str = "train",
 ) -> list[dict]:
@@ -143,7 +145,8 @@ def run_epochs(
     checkpoint_path, arch, extra
         When ``checkpoint_path`` is given, after every epoch a checkpoint with ``arch``, the
         optimizer and scheduler states, ``epoch`` = epochs completed and
-        ``extra | {"seed", "history"}`` is written atomically.
+        ``extra | {"seed", "history"}`` is written atomically, with ``provenance`` (what the
+        model is trained on, see :mod:`snowbench.seen`).
     quiet : bool
         Silence the progress bar (it is also silent off a TTY and when ``CI`` is set).
 
@@ -191,7 +194,8 @@ def run_epochs(
         history.append(rec)
         if checkpoint_path is not None:
             save_checkpoint(checkpoint_path, model, arch=arch, optimizer=optimizer, scheduler=scheduler,
-                            epoch=epoch + 1, extra={**(extra or {}), "seed": int(seed), "history": history})
+                            epoch=epoch + 1, extra={**(extra or {}), "seed": int(seed), "history": history},
+                            provenance=provenance)
     return history
 
 
@@ -281,49 +285,17 @@ def random_sign_flip(scan: Scan, rng: np.random.Generator) -> Scan:
     return scan.with_(xyz=xyz)
 
 
+#: ``scan.meta`` keys that carry ground truth (readers put per-point semantic ids there).
+LABEL_META_KEYS = ("semantic", "label", "labels", "instance")
+
+
 def strip_labels(scan: Scan) -> Scan:
-    """The scan without ground truth: what self-supervised training is allowed to see."""
-    out = scan.without("label")
-    assert out.label is None
+    """The scan without ground truth (``label`` and the label-bearing ``meta`` keys,
+    :data:`LABEL_META_KEYS`): what self-supervised training is allowed to see."""
+    meta = {k: v for k, v in scan.meta.items() if k not in LABEL_META_KEYS}
+    out = scan.with_(label=None, meta=meta)
+    assert out.label is None and not set(LABEL_META_KEYS) & set(out.meta)
     return out
 
 
 # ---- CLI helpers ---------------------------------------------------------------------------
-def _parse_value(text: str) -> Any:
-    low = text.strip().lower()
-    if low in ("true", "yes", "on"):
-        return True
-    if low in ("false", "no", "off"):
-        return False
-    if low in ("none", "null"):
-        return None
-    t = text.strip()
-    digits = t.lstrip("+-")
-    # Zero-padded ids ("042223") are names, not numbers: keep them as strings.
-    if digits.isdigit():
-        return t if (len(digits) > 1 and digits.startswith("0")) else int(t)
-    if any(ch in low for ch in ".e"):
-        try:
-            return float(t)
-        except ValueError:
-            pass
-    return text
-
-
-def parse_key_values(items: Sequence[str] | None, *, option: str = "--dataset-param") -> dict:
-    """``["root=/data", "frames=042223,042224", "n=3"]`` -> ``{"root": "/data", "frames": "042223,042224", "n": 3}``.
-
-    Values become int/float/bool/None where they plainly are one; zero-padded ids and anything
-    else stay strings (the receiving dataset parses lists). Raises ``ValueError`` naming the
-    option for an item without ``=`` or a repeated key.
-    """
-    out: dict[str, Any] = {}
-    for item in items or ():
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"{option} {item!r}: expected key=value")
-        if key in out:
-            raise ValueError(f"{option} {item!r}: {key!r} given twice")
-        out[key] = _parse_value(value)
-    return out
