@@ -5,11 +5,13 @@ as D-LIOR carry state across the frames of a sequence, so a sequence is never sp
 are plain, picklable specs (names and parameters, never live objects): a worker rebuilds the
 filter and the dataset from them, runs the scans in order and *returns* its results; only the
 coordinating process writes files. Nothing assumes one process or shared memory, so a
-distributed executor only has to implement :class:`Executor`.
+distributed executor only has to implement :class:`~snowbench.executors.Executor`.
 
 Timing protocol (see :mod:`snowbench.timing`): per unit, ``warmup`` untimed calls on the first
-scan, then every scan's ``predict_snow`` call is timed alone with ``perf_counter``. For timings
-that you will publish use ``jobs=1`` (the default): parallel units share the cores.
+scan, then every scan's call is timed alone with ``perf_counter``: ``predict_with_score`` (mask
+and score together) for filters that declare ``score_is_free`` when scores are wanted,
+``predict_snow`` otherwise (the score then comes from an untimed ``score_snow`` pass). For
+timings that you will publish use ``jobs=1`` (the default): parallel units share the cores.
 """
 
 from __future__ import annotations
