@@ -97,11 +97,10 @@ def main() -> None:
     try:
         import snowbench.filters._gridknn as g
     except ImportError as e:
-        raise SystemExit(f"needs numba ({e}); pip install numba")
-    from pykdtree.kdtree import KDTree
-
+        raise SystemExit(f"needs numba ({e}); pip install numba") from None
     from _wads import wads_scans
     from bench_classical import machine_info, time_round_robin
+    from pykdtree.kdtree import KDTree
 
     scan = wads_scans(frames=[args.frame], dedup=True)[0]
     xyz = np.ascontiguousarray(scan.xyz, dtype=np.float32)  # (N, 3) float32

@@ -35,7 +35,14 @@ from snowbench.registry import register_dataset
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW, Scan
 from snowbench.sensors import SensorProfile, get_profile, ring_from_elevation
 
-from ._io import dedup_points, files_fingerprint, preflight_files, read_bin, read_label, select_frames
+from ._io import (
+    dedup_points,
+    files_fingerprint,
+    preflight_files,
+    read_bin,
+    read_label,
+    select_frames,
+)
 
 __all__ = ["WADSDataset", "WADS_SEQUENCES", "WADS_SPLITS", "WADS_ROLE_SPLITS", "SNOW_ID", "ACCUMULATED_SNOW_ID", "resolve_sequences_root"]
 

@@ -1,8 +1,9 @@
 """One parser for ``KEY=VALUE`` options (``--set``, ``--dataset-param``, ``--train-param``).
 
 Values become bool/None/int/float where they plainly are one; zero-padded digit strings such as
-frame ids (``042231``) stay strings (YAML would read them as octal numbers), and ``[...]`` or
-``{...}`` is read as a YAML list or mapping. Everything else stays a string; the receiving
+frame ids (``042231``) stay strings (YAML would read them as octal numbers), a flat ``[a, b]``
+is a list of values read by the same rules, and other ``[...]`` or ``{...}`` text is read as
+YAML. Everything else stays a string; the receiving
 filter or dataset validates it.
 """
 
@@ -32,6 +33,10 @@ def parse_value(text: str) -> Any:
         return int(t)
     if _FLOAT.fullmatch(t) and not t.lstrip("+-").isdigit():
         return float(t)
+    if t.startswith("[") and t.endswith("]") and "[" not in t[1:-1]:
+        # A flat list: each item by these same rules (YAML would read 042231 as octal).
+        inner = t[1:-1].strip()
+        return [parse_value(x) for x in inner.split(",")] if inner else []
     if t[:1] in "[{":
         import yaml
 

@@ -26,7 +26,7 @@ import shutil
 import sys
 import time
 import zlib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,16 +35,22 @@ import numpy as np
 
 from snowbench import metrics as M
 from snowbench.base import SnowFilter
-from snowbench.executors import DEFAULT_TIMEOUT_S, Executor, ProcessExecutor, SerialExecutor, make_executor
+from snowbench.executors import (
+    DEFAULT_TIMEOUT_S,
+    Executor,
+    ProcessExecutor,
+    SerialExecutor,
+    make_executor,
+)
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.registry import datasets as dataset_registry
 from snowbench.registry import filters as filter_registry
 from snowbench.results import (
     DEFAULT_RUNS_DIR,
-    RunLock,
-    RunLockedError,
     RANGE_BINS,
     RECORD_COLUMNS,
+    RunLock,
+    RunLockedError,
     atomic_save_npz,
     atomic_write_text,
     summarize,

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from snowbench.filters._neighbors import build_tree, knn, knn_backend, knn_self
 
 numba = pytest.importorskip("numba", reason="numba not installed: only the pykdtree backend exists")

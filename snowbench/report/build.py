@@ -26,13 +26,13 @@ from snowbench.progress import progress
 from snowbench.report import plots
 from snowbench.report.data import Comparison, ReportError, load_comparison
 from snowbench.report.render import Col, Doc, Table, fmt, fmt_ci, fmt_pm
-from snowbench.results import atomic_write_text
 from snowbench.report.stats import (
     DEFAULT_RESAMPLES,
     bootstrap_metric,
     metric_from_counts,
     paired_difference,
 )
+from snowbench.results import atomic_write_text
 
 __all__ = ["build_report", "report_main"]
 

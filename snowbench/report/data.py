@@ -12,8 +12,6 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from snowbench.report.stats import (
     DEFAULT_RESAMPLES,
     DEFAULT_SEED,
