@@ -1,0 +1,61 @@
+"""Packaging: the wheel builds without setuptools warnings and ships the weights and configs.
+
+Built from this checkout with the environment's setuptools (``--no-build-isolation``, no
+network), into a temporary folder.
+"""
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory):
+    pytest.importorskip("setuptools")
+    out = tmp_path_factory.mktemp("wheel")
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation",
+         "--no-cache-dir", "-w", str(out)],
+        capture_output=True, text=True, cwd=out)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    wheels = list(out.glob("snowbench-*.whl"))
+    assert len(wheels) == 1, wheels
+    return wheels[0], proc.stdout + proc.stderr
+
+
+def test_build_prints_no_setuptools_warnings(wheel):
+    _, log = wheel
+    lines = [ln for ln in log.splitlines()
+             if "warning" in ln.lower() and "Location 'file://" not in ln]  # pip's index notes, not setuptools
+    assert not lines, "\n".join(lines[:20])
+
+
+def test_wheel_ships_weights_and_configs(wheel):
+    path, _ = wheel
+    names = set(zipfile.ZipFile(path).namelist())
+    shipped = {
+        "snowbench/filters/weights/lisnownet-synthetic.pt": ROOT / "filters/weights/lisnownet-synthetic.pt",
+        "liornet/weights/liornet-unetpp-synthetic.pt": ROOT / "liornet/weights/liornet-unetpp-synthetic.pt",
+    }
+    shipped.update({f"snowbench/datasets/configs/{p.name}": p for p in (ROOT / "datasets/configs").glob("*.yaml")})
+    assert len(shipped) >= 6
+    missing = sorted(k for k in shipped if k not in names)
+    assert not missing, missing
+    zf = zipfile.ZipFile(path)
+    for arc, src in shipped.items():
+        assert zf.getinfo(arc).file_size == src.stat().st_size, arc
+
+
+def test_installed_package_finds_its_data():
+    """Through the installed (editable) package: the built-in label maps and shipped weights load."""
+    from importlib import resources
+    cfg = resources.files("snowbench.datasets.configs")
+    assert {p.name for p in cfg.iterdir() if p.name.endswith(".yaml")} >= {"wads.yaml", "cadc.yaml"}
+    w = resources.files("snowbench.filters.weights")
+    assert (w / "lisnownet-synthetic.pt").is_file()
+    assert (resources.files("liornet.weights") / "liornet-unetpp-synthetic.pt").is_file()
