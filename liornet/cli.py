@@ -123,7 +123,7 @@ def pseudolabels_main(argv: list[str] | None = None) -> int:
     from liornet.pseudolabels import PseudoLabelConfig, cascade
     from snowbench.nn.training import parse_key_values
 
-    p = argparse.ArgumentParser(prog="snowbench pseudolabels SCAN",
+    p = argparse.ArgumentParser(prog="snowbench pseudolabels",
                                 description="LIORNet pseudo-labels (Algorithm 1) of one scan, stage by stage.")
     p.add_argument("scan", metavar="SCAN", help="a .bin file (labels beside in ../labels/ if present) or DATASET:INDEX")
     p.add_argument("--dataset-param", action="append", default=[], metavar="KEY=VALUE", help="for DATASET:INDEX")

@@ -209,11 +209,7 @@ def _dataset_specs(args):
     if len(set(names)) != len(names):
         raise CLIError(f"--dataset names a dataset twice: {args.dataset}")
     params = parse_kv(args.dataset_param or [], "dataset parameter")
-    if args.data_root is not None:
-        root = Path(args.data_root)
-        if not root.exists():
-            raise CLIError(f"dataset path {root} does not exist")
-        params["root"] = str(root)
+    roots = _data_roots(args.data_root, names, reg)
     if args.no_dedup:
         params["dedup"] = False
     if args.split:
@@ -223,11 +219,38 @@ def _dataset_specs(args):
         reg.entry(n)
         cls = reg.get(n)
         accepted = set(cls._param_names())
-        bad = set(params) - accepted
+        own = dict(params, root=roots[n]) if n in roots else params
+        bad = set(own) - accepted
         if bad:
             raise CLIError(f"dataset {n!r} takes no parameter(s) {', '.join(sorted(bad))}; it takes: {', '.join(sorted(accepted)) or '(none)'}")
-        specs.append(DatasetSpec.of(n, **params))
+        specs.append(DatasetSpec.of(n, **own))
     return specs
+
+
+def _data_roots(given, names: list[str], reg) -> dict[str, str]:
+    """``--data-root`` values → ``{dataset: root}``. ``NAME=PATH`` names the dataset (repeatable);
+    a plain ``PATH`` is the root of the run's only dataset."""
+    if given is None:
+        return {}
+    items = [given] if isinstance(given, str) else list(given)
+    roots: dict[str, str] = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if sep and (name in names or name in reg):
+            if name not in names:
+                raise CLIError(f"--data-root {item}: dataset {name!r} is not in this run (--dataset {','.join(names)})")
+        else:
+            if len(names) > 1:
+                raise CLIError(f"--data-root {item}: this run has several datasets ({', '.join(names)}); "
+                               f"give each its root as NAME=PATH, e.g. --data-root {names[0]}=PATH")
+            name, path = names[0], item
+        if name in roots:
+            raise CLIError(f"--data-root gives dataset {name!r} two roots ({roots[name]}, {path})")
+        root = Path(path)
+        if not root.exists():
+            raise CLIError(f"dataset path {root} does not exist")
+        roots[name] = str(root)
+    return roots
 
 
 # Flags that define what a run computes (stored in its manifest); with --resume they may be
@@ -480,6 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="snowbench", description="Benchmark LiDAR snow-removal filters.",
                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    p.add_argument("--version", action="version", version=_version_text())
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     sp = sub.add_parser("list", help="filters and datasets with availability")
@@ -493,7 +517,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--filters", help="comma-separated filter names (default: every available built-in filter; "
                                       "'all-installed' adds third-party plugins)")
     sp.add_argument("--dataset", help="comma-separated dataset names (default: synthetic-default)")
-    sp.add_argument("--data-root", help="dataset root folder (passed as root=...)")
+    sp.add_argument("--data-root", action="append", metavar="[NAME=]PATH",
+                    help="dataset root folder (passed as root=...); with several datasets give each as NAME=PATH "
+                         "(repeatable)")
     sp.add_argument("--dataset-param", action="append", metavar="KEY=VALUE", help="dataset parameter, repeatable")
     sp.add_argument("--split", help="named split (dataset parameter split=), e.g. wads: train, val")
     sp.add_argument("--set", action="append", metavar="FILTER.PARAM=VALUE", help="filter parameter override, repeatable")
@@ -532,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--average", choices=["pooled", "per-frame"], default="pooled",
                     help="objective over one confusion matrix of all points (default) or per frame")
     sp.add_argument("--dataset", help="dataset name (default: synthetic-default)")
-    sp.add_argument("--data-root", help="dataset root folder (passed as root=...)")
+    sp.add_argument("--data-root", action="append", metavar="[NAME=]PATH", help="dataset root folder (passed as root=...)")
     sp.add_argument("--dataset-param", action="append", metavar="KEY=VALUE", help="dataset parameter, repeatable")
     sp.add_argument("--max-scans", type=_int_at_least(1), help="use only the first N scans of each split")
     sp.add_argument("--warmup", type=_int_at_least(0), help="untimed calls per work unit before timing (default 1)")
@@ -571,6 +597,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _version_text() -> str:
+    from snowbench import __version__
+
+    return f"snowbench {__version__} (Python {sys.version.split()[0]})"
+
+
+def _method_help(command: str, table: dict) -> str:
+    """Help of ``snowbench train`` / ``study`` without a method: the methods and where their options are."""
+    what = {"train": "train a learned filter's weights and write a checkpoint",
+            "study": "run a paper study of a learned method"}[command]
+    lines = [f"usage: snowbench {command} METHOD [options]", "", f"{what[0].upper()}{what[1:]}.", "",
+             "methods:"]
+    lines += [f"  {name:<12} ({target.partition(':')[0]})" for name, target in table.items()]
+    lines += ["", f"Each method parses its own options: `snowbench {command} METHOD --help`."]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verbose = bool(argv) and argv[0] in ("-v", "--verbose")
@@ -582,8 +625,7 @@ def main(argv: list[str] | None = None) -> int:
     if cmd and cmd[0] in ("train", "study"):
         if len(cmd) < 2 or cmd[1] in ("-h", "--help"):
             table = TRAINERS if cmd[0] == "train" else STUDIES
-            print(f"usage: snowbench {cmd[0]} METHOD [options]  (METHOD: {', '.join(table)}; "
-                  f"`snowbench {cmd[0]} METHOD --help` for options)")
+            print(_method_help(cmd[0], table), file=sys.stdout if len(cmd) >= 2 else sys.stderr)
             return 0 if len(cmd) >= 2 else 2
         ns = argparse.Namespace(method=cmd[1])
         fn = cmd_train if cmd[0] == "train" else cmd_study

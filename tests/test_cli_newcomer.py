@@ -1,0 +1,89 @@
+"""The CLI explains itself: --version, method help, per-dataset --data-root (issue 15)."""
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import snowbench
+from snowbench.cli import CLIError, _dataset_specs, main
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _cli(*argv):
+    return subprocess.run([sys.executable, "-m", "snowbench.cli", *argv], capture_output=True, text=True)
+
+
+def test_version():
+    proc = _cli("--version")
+    assert proc.returncode == 0
+    assert proc.stdout.split()[:2] == ["snowbench", snowbench.__version__]
+
+
+@pytest.mark.parametrize("command", ["train", "study"])
+def test_method_help_lists_methods_on_several_lines(command, capsys):
+    from snowbench.cli import STUDIES, TRAINERS
+
+    assert main([command, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: snowbench {command} METHOD")
+    assert len(out.strip().splitlines()) >= 5
+    for name in (TRAINERS if command == "train" else STUDIES):
+        assert f"\n  {name} " in out
+    assert main([command]) == 2  # no method: usage on stderr, usage error
+    assert "METHOD" in capsys.readouterr().err
+
+
+def test_pseudolabels_usage_names_scan_once():
+    pytest.importorskip("torch")
+    proc = _cli("pseudolabels", "--help")
+    assert proc.returncode == 0, proc.stderr
+    usage = proc.stdout.split("\n\n")[0]
+    assert usage.startswith("usage: snowbench pseudolabels ")
+    assert usage.count("SCAN") == 1, usage
+
+
+def _args(dataset, roots, **kw):
+    return argparse.Namespace(dataset=dataset, data_root=roots, dataset_param=kw.get("dataset_param"),
+                              no_dedup=False, split=kw.get("split"))
+
+
+def test_plain_data_root_is_the_root_of_the_only_dataset(tmp_path):
+    (spec,) = _dataset_specs(_args("wads", [str(tmp_path)]))
+    assert dict(spec.params)["root"] == str(tmp_path)
+
+
+def test_data_root_per_dataset(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    specs = _dataset_specs(_args("wads,cadc", [f"cadc={b}", f"wads={a}"]))
+    assert [s.name for s in specs] == ["wads", "cadc"]
+    assert [dict(s.params)["root"] for s in specs] == [str(a), str(b)]
+
+
+@pytest.mark.parametrize("roots, needle", [
+    (["{p}"], "several datasets (wads, cadc); give each its root as NAME=PATH"),
+    (["kitti={p}"], "dataset 'kitti' is not in this run"),
+    (["wads={p}", "wads={p}"], "two roots"),
+    (["wads=/definitely/missing"], "dataset path /definitely/missing does not exist"),
+])
+def test_data_root_errors(roots, needle, tmp_path):
+    with pytest.raises(CLIError) as exc:
+        _dataset_specs(_args("wads,cadc", [r.format(p=tmp_path) for r in roots]))
+    assert needle in str(exc.value)
+
+
+def test_data_root_per_dataset_end_to_end(tmp_path, capsys):
+    wads, cadc = DATA / "wads-mini", DATA / "cadc-mini"
+    if not (wads.exists() and cadc.exists()):
+        pytest.skip(f"needs the real scans in {DATA} (wads-mini, cadc-mini)")
+    rc = main(["run", "--filters", "none", "--dataset", "wads,cadc", "--data-root", f"wads={wads}",
+               "--data-root", f"cadc={cadc}", "--max-scans", "1", "--quiet", "--out", str(tmp_path / "run"),
+               "--executor", "serial", "--no-scores"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "wads" in out and "cadc" in out
