@@ -290,7 +290,7 @@ def _resolved_invocation(args) -> dict:
 def cmd_run(args) -> int:
     from snowbench.results import load_run
     from snowbench.runner import RunInterrupted, run_benchmark
-    from snowbench.tables import format_summary
+    from snowbench.tables import dataset_titles, format_summary
 
     if args.no_cache:
         os.environ["SNOWBENCH_NO_CACHE"] = "1"  # read by snowbench.cache, inherited by worker processes
@@ -312,7 +312,7 @@ def cmd_run(args) -> int:
               f"  snowbench run --resume {shlex.quote(str(exc.run_dir))}", file=sys.stderr)
         return EXIT_INTERRUPTED
     run = load_run(path)
-    print(format_summary(run.summary()))
+    print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets"))))
     errs = int(run.manifest.get("n_errors", 0))
     if errs:
         print(_error_summary(run, path), file=sys.stderr)
@@ -377,7 +377,7 @@ def cmd_sweep(args) -> int:
         random_configs,
         run_sweep,
     )
-    from snowbench.tables import format_summary
+    from snowbench.tables import dataset_titles, format_summary
 
     if args.resume and args.out:
         raise CLIError("give either --out (a new sweep) or --resume SWEEP_DIR (continue one), not both")
@@ -444,7 +444,7 @@ def cmd_sweep(args) -> int:
     who = f"{c['filter_key']} = chosen" + (f", {dkey} = defaults" if dkey != c["filter_key"] else " (= defaults)")
     print(f"\nheld-out evaluation on split {res.spec['eval_split']!r} ({who}):")
     run = load_run(res.eval_run)
-    print(format_summary(run.summary()))
+    print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets"))))
     print(f"\nsweep directory: {res.path}  (plots in {res.path / 'plots'})")
     if res.n_errors and not args.allow_errors:
         print(f"error: {res.n_errors} scan result(s) failed (see the records.csv of {res.path / 'tune'} and "
@@ -462,7 +462,7 @@ def _default_sweep_dir(args) -> str:
 
 def cmd_show(args) -> int:
     from snowbench.results import load_run
-    from snowbench.tables import format_summary
+    from snowbench.tables import dataset_titles, format_summary
 
     run = load_run(args.run, runs_dir=args.runs_dir)
     m = run.manifest
@@ -470,7 +470,7 @@ def cmd_show(args) -> int:
     print(f"run {run.run_id} ({m.get('status')}{f', {errs} failed scan result(s)' if errs else ''}), "
           f"started {m.get('started_at')}, git {str((m.get('git') or {}).get('commit'))[:10]}"
           f"{' (dirty)' if (m.get('git') or {}).get('dirty') else ''}")
-    print(format_summary(run.summary()))
+    print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets"))))
     if errs:
         print(_error_summary(run, run.path))
     return 0

@@ -17,7 +17,7 @@ import math
 from snowbench.metrics import f_of_means
 from snowbench.seen import MARKER_LEGEND
 
-__all__ = ["format_table", "format_summary", "in_sample_footnotes", "mixed_machines_note"]
+__all__ = ["format_table", "format_summary", "dataset_title", "dataset_titles", "in_sample_footnotes", "mixed_machines_note"]
 
 
 def _num(x, digits=3) -> str:
@@ -102,12 +102,58 @@ def mixed_machines_note(g) -> list[str]:
             "between rows, nor with single-machine runs (see the records' host and machine_id columns)"]
 
 
-def format_summary(summary) -> str:
-    """Both views of every dataset in ``summary`` (a :func:`snowbench.results.summarize` table)."""
+def _dataset_defaults(name: str) -> dict:
+    """The dataset class's constructor defaults ({} when it cannot be loaded)."""
+    import inspect
+
+    from snowbench.registry import datasets
+
+    try:
+        sig = inspect.signature(datasets.get(name).__init__)
+    except Exception:  # unavailable plugin, odd class: the title then names every parameter
+        return {}
+    return {k: p.default for k, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
+
+
+def dataset_title(meta: dict, key: str) -> str:
+    """``wads (../shared/data/wads-mini, split val)`` from a manifest's ``datasets[key]`` entry:
+    the dataset's name, its root and every parameter that differs from the dataset's default.
+    The key (a hash of every parameter) stays in the CSV files and the manifest."""
+    if not meta or not meta.get("name"):
+        return key
+    params = dict(meta.get("params") or {})
+    defaults = _dataset_defaults(str(meta["name"]))
+    bits = [str(params.pop("root"))] if params.get("root") else []
+    params.pop("root", None)
+    for k, v in params.items():
+        if k in defaults and defaults[k] == v or (not defaults and v is None):
+            continue
+        if k == "dedup":
+            bits.append("dedup" if v else "no dedup")
+            continue
+        if isinstance(v, (list, tuple)):
+            v = ",".join(map(str, v)) if len(v) <= 4 else f"{v[0]}…{v[-1]} ({len(v)})"
+        bits.append(f"{k} {v}")
+    return f"{meta['name']} ({', '.join(bits)})" if bits else str(meta["name"])
+
+
+def dataset_titles(datasets: dict) -> dict[str, str]:
+    """``{key: title}`` for a manifest's ``datasets``; a title two keys would share gets its key."""
+    titles = {k: dataset_title(m, k) for k, m in (datasets or {}).items()}
+    counts: dict[str, int] = {}
+    for t in titles.values():
+        counts[t] = counts.get(t, 0) + 1
+    return {k: (t if counts[t] == 1 or t == k else f"{t} [{k}]") for k, t in titles.items()}
+
+
+def format_summary(summary, titles: dict[str, str] | None = None) -> str:
+    """Both views of every dataset in ``summary`` (a :func:`snowbench.results.summarize` table);
+    ``titles`` (e.g. :func:`dataset_titles` of the run's manifest) names each dataset key."""
     if summary is None or len(summary) == 0:
         return "(no results)"
     blocks = []
     for dkey, g in summary.groupby("dataset_key", sort=False):
+        name = (titles or {}).get(dkey, dkey)
         labelled = bool(g["labelled"].all())
         n = int(g["n_scans"].max())
         views = ("per-frame", "pooled") if labelled else ("per-frame",)
@@ -115,11 +161,11 @@ def format_summary(summary) -> str:
             if view == "per-frame":
                 head = ["Method", "Precision ± std", "Recall ± std", "F1 of means", "F3 of means", "F5 of means",
                         "IoU", "ms", "Hz", "removed", "mean F1 ± std"]
-                title = (f"{dkey}: {n} scans, per-frame (macro: P and R mean ± std over scans; 'F of means' = F from "
+                title = (f"{name}: {n} scans, per-frame (macro: P and R mean ± std over scans; 'F of means' = F from "
                          f"mean P and R as in the seed paper; mean F1 = mean of per-frame F1; IoU per-frame mean)")
             else:
                 head = ["Method", "Precision", "Recall", "F1", "F3", "F5", "IoU", "ms", "Hz", "removed"]
-                title = f"{dkey}: {n} scans, pooled (micro: one confusion matrix over all points)"
+                title = f"{name}: {n} scans, pooled (micro: one confusion matrix over all points)"
             if not labelled:
                 title += " — no labels: label metrics unavailable; removed fraction and runtime only"
             block = title + "\n" + format_table(head, _rows(g, view))

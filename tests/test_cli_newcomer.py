@@ -87,3 +87,32 @@ def test_data_root_per_dataset_end_to_end(tmp_path, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     assert "wads" in out and "cadc" in out
+
+
+# ---- table titles: the dataset's name and what picks its scans, not the hash key ----------
+def test_dataset_title_names_root_and_non_default_params():
+    from snowbench.tables import dataset_title, dataset_titles
+
+    meta = {"name": "wads", "params": {"root": "../shared/data/wads-mini", "split": "val", "subset": "test",
+                                       "dedup": True, "frames": None, "sequences": None}}
+    assert dataset_title(meta, "wads-123abc") == "wads (../shared/data/wads-mini, split val)"
+    meta2 = {"name": "wads", "params": dict(meta["params"], split=None, dedup=False)}
+    assert dataset_title(meta2, "wads-456def") == "wads (../shared/data/wads-mini, no dedup)"
+    assert dataset_title({}, "toy-1") == "toy-1"  # no manifest entry: the key
+    # two keys whose titles would coincide keep their keys
+    same = {"name": "toy", "params": {}}
+    assert dataset_titles({"toy-a": same, "toy-b": same}) == {"toy-a": "toy [toy-a]", "toy-b": "toy [toy-b]"}
+
+
+def test_run_table_titled_by_dataset_csv_keeps_key(tmp_path, capsys):
+    import pandas as pd
+
+    out = tmp_path / "run"
+    assert main(["run", "--filters", "none", "--dataset", "toy", "--dataset-param", "n_scans=5",
+                 "--out", str(out), "--quiet", "--executor", "serial"]) == 0
+    text = capsys.readouterr().out
+    key = pd.read_csv(out / "records.csv")["dataset_key"].iloc[0]
+    assert key.startswith("toy-") and key not in text
+    assert "toy (n_scans 5): 5 scans, per-frame" in text
+    assert main(["show", str(out)]) == 0
+    assert "toy (n_scans 5): 5 scans" in capsys.readouterr().out

@@ -33,6 +33,7 @@ from snowbench.report.stats import (
     paired_difference,
 )
 from snowbench.results import atomic_write_text
+from snowbench.tables import dataset_titles
 
 __all__ = ["build_report", "report_main"]
 
@@ -294,6 +295,7 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
     figures, tables = [], []
     fb = _fb(beta)
     dkeys = list(dict.fromkeys(comp.records["dataset_key"].dropna()))
+    titles = dataset_titles(comp.datasets)
     for dkey in progress(dkeys, desc="report", quiet=quiet):
         slug = _slug(dkey)
         summ = comp.summary(dkey, level=level, n_resamples=n_resamples, seed=seed)
@@ -313,9 +315,9 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
             summ[f"{fb}_pooled"], summ[f"{fb}_ci_lo"], summ[f"{fb}_ci_hi"] = vals, lo, hi
         meta = comp.datasets.get(dkey, {})
         n_scans = int(summ["n_scans"].max())
-        doc.h(2, f"Dataset {dkey}")
+        doc.h(2, f"Dataset {titles.get(dkey, dkey)}")
         proto = meta.get("protocol") or {}
-        doc.p(f"{n_scans} scans; labels: {'yes' if labelled else '**no** (label metrics unavailable)'}; "
+        doc.p(f"Key `{dkey}` (in the CSV files); {n_scans} scans; labels: {'yes' if labelled else '**no** (label metrics unavailable)'}; "
               f"protocol: {_protocol_text(proto)}; "
               f"machines: {', '.join(sorted(comp.machines(dkey)))}"
               + ("" if comparable else " — **timings are not comparable across these machines**") + ".")
