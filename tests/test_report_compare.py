@@ -177,3 +177,28 @@ def test_dispatch_through_the_snowbench_cli(base, tmp_path, capsys):
     assert main(["compare", str(base), str(run), "-q"]) == 0
     assert main(["report", str(run), "--out", str(tmp_path / "rep"), "--resamples", "20", "-q", "--no-html"]) == 0
     assert (tmp_path / "rep" / "report.md").is_file()
+
+
+def test_longer_run_says_which_scans_were_not_compared(tmp_path, capsys):
+    """A 6-scan run against a 3-scan baseline: the 3 extra scans are named as not compared, and
+    pooled metrics are computed on the 3 scans both have (equal to the baseline's exactly)."""
+    base = reportkit.write_run(tmp_path / "base", n_scans=3, unlabelled=False)
+    run = reportkit.write_run(tmp_path / "run", run_id="r2", n_scans=6, unlabelled=False)
+    checks = compare_runs(base, run)
+    assert not _fails(checks)
+    extra = [c for c in checks if c.check == "scans"]
+    assert extra and all("3 run scan(s) not in the baseline" in c.detail and "3 scan(s) both runs have" in c.detail
+                         for c in extra)
+    f1 = [c for c in checks if c.check == "f1"]
+    assert f1 and all(c.delta == "0.0000" or float(c.delta) == 0.0 for c in f1)
+    assert compare_main([str(base), str(run), "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "not in the baseline" in out and "not compared" in out.splitlines()[-1]
+
+
+def test_failures_only_prints_no_empty_table_marker(base, tmp_path, capsys):
+    run = reportkit.write_run(tmp_path / "run", run_id="r2", unlabelled=False)
+    assert compare_main([str(base), str(run), "-q", "--failures-only"]) == 0
+    out = capsys.readouterr().out
+    assert "nothing to compare" not in out
+    assert out.strip().splitlines()[-1].startswith("compare: ok — ")

@@ -22,7 +22,9 @@ read, 0 otherwise):
   so CI should opt in deliberately).
 - **Coverage**: a baseline filter, dataset or scan missing from the run, a scan that failed in
   the run but not in the baseline, a changed parameter set (matched by filter name) or a
-  changed dataset fingerprint is a failure. Filters only in the run are reported as new.
+  changed dataset fingerprint is a failure. Filters only in the run are reported as new, and
+  scans only in the run as not compared: every check of a filter and dataset (pooled metrics
+  included) uses the scans both runs have.
 """
 
 from __future__ import annotations
@@ -181,6 +183,12 @@ def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_t
                          detail=f"{len(recovered)} scan(s) failed in the baseline but succeed in the run "
                                 "(not compared; regenerate the baseline)"))
     common = sorted(set(bok.index) & set(rok.index))
+    extra = sorted(set(rg["scan_index"]) - set(bg["scan_index"]))
+    if extra:
+        out.append(Check(name, dk, "scans", str(len(bg)), str(len(rg)), result=INFO,
+                         detail=f"{len(extra)} run scan(s) not in the baseline (indices {extra[:5]}) are not "
+                                f"compared; every row of this filter and dataset uses the {len(common)} scan(s) "
+                                "both runs have"))
     if "scan_id" in bok and "scan_id" in rok and common:
         ids_b = bok.loc[common, "scan_id"].astype(str)
         ids_r = rok.loc[common, "scan_id"].astype(str)
@@ -189,7 +197,8 @@ def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_t
             out.append(Check(name, dk, "scan ids", result=FAIL,
                              detail=f"{len(bad)} scan index(es) hold different scans (first {bad.index[0]}: "
                                     f"{bad.iloc[0]} vs {ids_r.loc[bad.index[0]]})"))
-    pb, pr = _pooled(bok), _pooled(rok)
+    # Pooled over the scans both runs have, so that a longer run is not judged by its extra scans.
+    pb, pr = _pooled(bok.loc[common]), _pooled(rok.loc[common])
     if det:
         cols = [c for c in COUNT_COLUMNS if c in bok and c in rok]
         a = bok.loc[common, cols].astype(float).to_numpy()
@@ -203,7 +212,9 @@ def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_t
                              tolerance="exact", result=FAIL,
                              detail=f"deterministic filter: scan {common[i]}: {first}"))
         else:
-            out.append(Check(name, dk, "per-scan counts", f"{len(common)} scans", "identical", tolerance="exact"))
+            out.append(Check(name, dk, "per-scan counts", f"{len(common)} scans",
+                             "identical" + (f" ({len(common)} of {len(rg)})" if len(rg) != len(common) else ""),
+                             tolerance="exact"))
     for m in (*LABEL_METRICS, "removed_fraction"):
         vb, vr = pb[m], pr[m]
         if math.isnan(vb) and math.isnan(vr):
@@ -237,7 +248,7 @@ def format_checks(checks: list[Check], show_all: bool = True) -> str:
 
     rows = [asdict(c) for c in checks if show_all or c.result == FAIL]
     if not rows:
-        return "(nothing to compare)"
+        return "" if checks and not show_all else "(nothing to compare)"
     df = pd.DataFrame(rows).drop(columns=["detail"])  # details are listed below the table
     return df.to_string(index=False)
 
@@ -280,7 +291,9 @@ def compare_main(argv=None) -> int:
     except ReportError as exc:
         print(f"snowbench compare: error: {exc}", file=sys.stderr)
         return 2
-    print(format_checks(checks, show_all=not args.failures_only))
+    table = format_checks(checks, show_all=not args.failures_only)
+    if table:
+        print(table)
     fails = [c for c in checks if c.result == FAIL]
     if args.json:
         from snowbench.results import atomic_write_text
@@ -296,8 +309,20 @@ def compare_main(argv=None) -> int:
         for c in fails:
             print(f"  {c.filter} / {c.dataset} / {c.check}: {c.detail or f'{c.baseline} -> {c.run}'}")
         return 1
-    print(f"\ncompare: ok — {len(checks)} checks, no drift")
+    print(f"\ncompare: ok — {len(checks)} checks, no drift; {coverage_text(checks)}")
     return 0
+
+
+def coverage_text(checks: list[Check]) -> str:
+    """What the checks compared, and what they left out (scans only in the run, new filters)."""
+    pairs = {(c.filter, c.dataset) for c in checks if c.check == "removed_fraction"}
+    scans = [c for c in checks if c.check == "per-scan counts"]
+    n_scans = max((int(c.baseline.split()[0]) for c in scans if c.baseline.split()[0].isdigit()), default=None)
+    text = f"compared {len(pairs)} filter × dataset pair(s)" + (f" on up to {n_scans} scan(s) each" if n_scans else "")
+    left = [c for c in checks if c.result == INFO and c.check in ("scans", "present", "errors")]
+    if left:
+        text += f"; not compared: {len(left)} item(s) (see notes)"
+    return text
 
 
 if __name__ == "__main__":  # pragma: no cover
