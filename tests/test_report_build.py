@@ -2,6 +2,7 @@
 unlabelled datasets shown as unavailable, machines flagged."""
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -202,3 +203,26 @@ def test_in_sample_rows_marked_in_every_format(tmp_path):
     assert (pf["In-sample"] == "‡ 2 scans").sum() == 1 and (pf["In-sample"] == "none").sum() == len(pf) - 1
     assert r"$^\ddagger$" in (tmp_path / "r/tables/toy_per_frame.tex").read_text()
     assert "‡" in (tmp_path / "r/report.html").read_text()
+
+
+@pytest.mark.parametrize("relative_out", [True, False])
+def test_markdown_image_links_resolve_from_the_report_folder(run, tmp_path, monkeypatch, relative_out):
+    """Links work when report.md is opened from its own folder, whatever the cwd was."""
+    monkeypatch.chdir(tmp_path)
+    out = Path("nested/r") if relative_out else tmp_path / "nested" / "r"
+    res = build_report([run], out, n_resamples=50, quiet=True, html=False)
+    md = Path(res["markdown"]).resolve()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md.read_text())
+    assert links
+    for link in links:
+        assert not Path(link).is_absolute() and link.startswith("figures/"), link
+        assert (md.parent / link).is_file(), link
+
+
+def test_checked_in_example_report_links_resolve():
+    md = Path(__file__).resolve().parents[1] / "results" / "examples" / "all-filters" / "report.md"
+    if not md.exists():
+        pytest.skip(f"{md} is not checked out")
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md.read_text())
+    assert links and all((md.parent / link).is_file() for link in links), [
+        link for link in links if not (md.parent / link).is_file()]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import html
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -175,7 +176,9 @@ class Doc:
                 out += [t.markdown(), ""]
                 out += [f"> {n}" for n in t.notes] + ([""] if t.notes else [])
             elif b[0] == "img":
-                rel = b[1].relative_to(base) if b[1].is_absolute() and b[1].is_relative_to(base) else b[1]
+                # Relative to the report's folder (not the working directory), so the links work
+                # wherever the folder is opened or moved.
+                rel = Path(os.path.relpath(Path(b[1]).resolve(), Path(base).resolve()))
                 out += [f"![{b[2]}]({rel.as_posix()})", "", f"*{b[2]}*", ""]
         return "\n".join(out).rstrip() + "\n"
 
