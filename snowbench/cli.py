@@ -17,6 +17,7 @@ __all__ = ["main"]
 
 EPILOG = """examples:
   snowbench list
+  snowbench describe dror                        # parameters (default, unit, meaning) and card
   snowbench run                                  # every available filter on the synthetic default
   snowbench run --filters dror,dsor --dataset wads --data-root ../shared/data/wads-mini
   snowbench run --filters dror --set dror.radius_multiplier=2.5 --max-scans 4
@@ -510,6 +511,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("what", nargs="?", choices=["filters", "datasets", "all"], default="all")
     sp.add_argument("--pattern", default="*", help="fnmatch pattern on names, e.g. '*lior*'")
     sp.set_defaults(func=cmd_list)
+
+    sp = sub.add_parser("describe", help="a filter's or dataset's parameters (default, unit, meaning) and card",
+                        description="Every parameter with its default, type, unit and one-line meaning (from the "
+                                    "class docstring), and the card: citation, official code, inputs, training "
+                                    "data and the scans that chose its defaults (seen data).")
+    sp.add_argument("name", help="registry name of a filter or dataset (see `snowbench list`)")
+    sp.set_defaults(func=lambda a: _load("snowbench.describe:describe_main")(a))
 
     sp = sub.add_parser("run", help="run filters on datasets and print the table",
                         description="Run filters × datasets; write results/runs/<run-id>/ and print the table.",
