@@ -91,6 +91,7 @@ import os
 import shutil
 import sys
 import tempfile
+import time
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -648,6 +649,11 @@ class DefaultSyntheticDataset(Dataset):
             root.parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
             old = None
+            t0 = time.monotonic()
+            n_set = len(DEFAULT_SET["snowfall_mmh"]) * DEFAULT_SET["n_scans"]
+            # Said once per machine: the first run otherwise sits silent while the set is written.
+            print(f"synthetic-default: generating {n_set} scans into {root} (first use only; later runs "
+                  "read these files)...", file=sys.stderr, flush=True)
             try:
                 write_semantickitti(tmp, **DEFAULT_SET)
                 digest = _set_digest(tmp, len(DEFAULT_SET["snowfall_mmh"]), DEFAULT_SET["n_scans"])
@@ -667,6 +673,8 @@ class DefaultSyntheticDataset(Dataset):
                 except OSError:
                     if not self._manifest_ok(root):  # not a lost race with an equal set: a real failure
                         raise
+                print(f"synthetic-default: {n_set} scans written in {time.monotonic() - t0:.0f} s",
+                      file=sys.stderr, flush=True)
             finally:
                 for p in (tmp, old):
                     if p is not None and p.exists():

@@ -102,12 +102,11 @@ def _positive_seconds(text: str) -> float:
 
 
 def _progress(quiet: bool):
-    """The shared progress helper; ``--quiet`` silences it, CI and non-TTY output too."""
-    import functools
+    """Per-scan progress (snowbench.progress.RunProgress): a bar on a terminal, a line every
+    few seconds otherwise; ``--quiet`` silences it."""
+    from snowbench.progress import RunProgress
 
-    from snowbench.progress import progress
-
-    return functools.partial(progress, quiet=True if quiet else None)
+    return RunProgress(quiet=True if quiet else None)
 
 
 # ---- commands ------------------------------------------------------------------------------

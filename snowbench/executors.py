@@ -71,6 +71,9 @@ class Executor:
     jobs = 1
     isolated = False
     timeout_s: float | None = None
+    #: Optional ``on_scan(unit_id, scan_index)``, set by the caller: told when a unit starts a
+    #: scan, where the executor can see it (serial, process; Dask reports finished units only).
+    on_scan: Callable | None = None
 
     def map_unordered(self, fn: Callable, units: Iterable) -> Iterator:
         raise NotImplementedError
@@ -110,7 +113,8 @@ class SerialExecutor(Executor):
         os.environ[WORKERS_ENV] = "1"
         try:
             for u in units:
-                yield fn(u)
+                cb = self.on_scan
+                yield fn(u) if cb is None else fn(u, on_scan=lambda i, _uid=u.unit_id, _cb=cb: _cb(_uid, i))
         finally:
             if old is None:
                 os.environ.pop(WORKERS_ENV, None)
@@ -291,6 +295,8 @@ class ProcessExecutor(Executor):
             kind, _uid, payload = msg
             if kind == "scan":
                 w.scan, w.since = payload, time.monotonic()
+                if self.on_scan is not None:
+                    self.on_scan(_uid, payload)
             elif kind == "done":
                 return payload
             elif kind == "error":

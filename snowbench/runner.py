@@ -567,8 +567,13 @@ def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep
         log.info("run %s: %d units (%d already done)", run_id, len(units), len(units) - len(todo))
         n_done = len(units) - len(todo)
         try:
+            # Per-scan progress when the caller gave a RunProgress (snowbench.progress), else per unit.
+            tracker = progress.track(todo) if hasattr(progress, "track") else None
+            executor.on_scan = tracker.on_scan if tracker is not None else None
             it = executor.map_unordered(run_unit, todo)
-            if progress is not None:
+            if tracker is not None:
+                it = tracker.wrap(it)
+            elif progress is not None:
                 it = progress(it, total=len(todo), desc="snowbench run")
             for res in it:
                 _write_part(run_dir, res)
@@ -577,6 +582,8 @@ def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep
                     log.warning("unit %s failed: %s", res.unit_id, res.error)
         except KeyboardInterrupt:
             raise RunInterrupted(run_dir, n_done, len(units)) from None
+        finally:
+            executor.on_scan = None
         _finalize(run_dir, manifest, units)
     finally:
         lock.release()

@@ -116,3 +116,13 @@ def test_run_table_titled_by_dataset_csv_keeps_key(tmp_path, capsys):
     assert "toy (n_scans 5): 5 scans, per-frame" in text
     assert main(["show", str(out)]) == 0
     assert "toy (n_scans 5): 5 scans" in capsys.readouterr().out
+
+
+def test_building_the_synthetic_default_set_says_so(tmp_path, capsys):
+    from snowbench.registry import datasets
+
+    datasets.create("synthetic-default", cache_dir=str(tmp_path / "c")).ensure()
+    err = capsys.readouterr().err
+    assert "synthetic-default: generating" in err and str(tmp_path / "c") in err and "scans written in" in err
+    datasets.create("synthetic-default", cache_dir=str(tmp_path / "c")).ensure()
+    assert "generating" not in capsys.readouterr().err  # once: later uses read the files quietly

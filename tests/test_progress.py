@@ -47,3 +47,63 @@ def test_forced_bar_draws_to_stderr(capsys):
     assert out == [0, 1, 2]
     err = capsys.readouterr().err
     assert "scans" in err
+
+
+# ---- per-scan progress of a run (RunProgress) ----------------------------------------------
+def _run(kind, rp, tmp_path, n_scans=3):
+    from snowbench.executors import make_executor
+    from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark
+
+    ex = make_executor(1, kind=kind)
+    with ex:
+        run_benchmark([FilterSpec.of("none"), FilterSpec.of("random")], [DatasetSpec.of("toy", n_scans=n_scans)],
+                      run_dir=tmp_path / kind, executor=ex, progress=rp)
+    return ex
+
+
+@pytest.mark.parametrize("kind", ["serial", "process"])
+def test_run_progress_lines_off_a_terminal_name_filter_dataset_scan(kind, tmp_path, monkeypatch):
+    monkeypatch.setenv("CI", "1")  # no bar: the line mode
+    stream = io.StringIO()
+    ex = _run(kind, prog.RunProgress(interval_s=0, stream=stream), tmp_path)
+    lines = stream.getvalue().splitlines()
+    # every scan start of both units is seen (the process executor relays its workers' messages)
+    for f in ("none", "random"):
+        for i in (1, 2, 3):
+            assert any(f"now {f} on toy, scan {i}/3" in ln for ln in lines), (f, i, lines)
+    assert lines[-1].startswith("snowbench run: 6/6 scans (100%)")
+    done = [int(ln.split(": ")[1].split("/")[0]) for ln in lines]
+    assert done == sorted(done)
+    assert ex.on_scan is None  # the runner leaves the executor as it found it
+
+
+def test_run_progress_line_interval_limits_output(tmp_path, monkeypatch):
+    monkeypatch.setenv("CI", "1")
+    stream = io.StringIO()
+    _run("serial", prog.RunProgress(interval_s=3600, stream=stream), tmp_path)
+    assert stream.getvalue() == ""  # a run shorter than the interval prints nothing
+
+
+def test_run_progress_bar_counts_scans(tmp_path, capsys):
+    _run("serial", prog.RunProgress(quiet=False), tmp_path)
+    err = capsys.readouterr().err
+    assert "6/6" in err and "scan" in err
+
+
+def test_run_progress_quiet_prints_nothing(tmp_path, capsys):
+    stream = io.StringIO()
+    _run("serial", prog.RunProgress(quiet=True, interval_s=0, stream=stream), tmp_path)
+    assert stream.getvalue() == "" and capsys.readouterr().err == ""
+
+
+def test_eta_from_finished_scans():
+    class U:
+        def __init__(self, uid, n):
+            self.unit_id, self.scan_indices = uid, tuple(range(n))
+            self.filter = type("F", (), {"name": "dror"})
+            self.dataset = type("D", (), {"name": "wads"})
+
+    t = prog._RunTracker([U("a", 4), U("b", 4)], bar=False, interval_s=1e9, stream=io.StringIO(), desc="x")
+    t.t0, t._time = 0.0, lambda: 40.0
+    t.on_scan("a", 2)  # scans 0 and 1 of unit a finished in 40 s: 20 s per scan, 6 to go
+    assert t.line().startswith("x: 2/8 scans (25%), 40s elapsed, ETA 2m00s; now dror on wads, scan 3/4")
