@@ -17,6 +17,13 @@ Protocol flags (recorded by :meth:`WADSDataset.protocol`):
 - ``lisnownet_relabel`` (default False): LiSnowNet's evaluation marks 110 points with raw
   intensity > 1 as ignored (label -1) (umautobots/lisnownet ``tools/datasets/base.py``, "a dirty
   fix"). Opt-in only.
+- ``eval_protocol`` (default ``"points"``): what is scored, see :mod:`snowbench.protocols`.
+  ``"points"`` scores every point; ``"pixels_nearest"`` only the points that won their pixel
+  in snowbench's projection; ``"lisnownet_official"`` reproduces the official LiSnowNet
+  ``eval.py`` (range-image pixels, its pixel winner, 110 with intensity > 1 counted as
+  negatives, full 32-bit label compared with 110). It needs ``dedup=True`` and excludes
+  ``lisnownet_relabel`` (the official rule relabels on its own). ``scan.meta["raw_label"]``
+  keeps every point's full 32-bit label word for it.
 
 Citation: Kurup, A. and Bos, J., "DSOR: A scalable statistical filter for removing falling snow
 from LiDAR point clouds in severe winter weather", arXiv:2109.07078, 2021; Bos, J. et al.,
@@ -33,6 +40,8 @@ from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW, Scan
 from snowbench.sensors import SensorProfile, get_profile, ring_from_elevation
+
+from snowbench.protocols import check_eval_protocol
 
 from ._io import dedup_points, files_fingerprint, read_bin, read_label, select_frames
 
@@ -98,7 +107,10 @@ class WADSDataset(Dataset):
     dedup : bool
         Remove exact duplicate points (``np.unique`` semantics), default True.
     lisnownet_relabel : bool
-        Mark 110 points with raw intensity > 1 as ignored (LiSnowNet's evaluation), default False.
+        Mark 110 points with raw intensity > 1 as ignored (an approximation of LiSnowNet's
+        relabel; the official code counts them as negatives, see ``eval_protocol``), default False.
+    eval_protocol : {"points", "pixels_nearest", "lisnownet_official"}
+        What is scored (:mod:`snowbench.protocols`), default ``"points"`` (every point).
     allow_missing : bool
         With a preset, skip preset sequences absent under ``root`` instead of failing (the
         protocol then lists only the sequences read). Default False.
@@ -117,7 +129,8 @@ class WADSDataset(Dataset):
     )
 
     def __init__(self, root=None, split=None, subset="test", sequences=None, frames=None,
-                 dedup=True, lisnownet_relabel=False, allow_missing=False, profile="wads64") -> None:
+                 dedup=True, lisnownet_relabel=False, allow_missing=False, profile="wads64",
+                 eval_protocol="points") -> None:
         self.root = root
         self.split = split
         self.subset = subset
@@ -125,6 +138,14 @@ class WADSDataset(Dataset):
         self.frames = frames
         self.dedup = dedup
         self.lisnownet_relabel = lisnownet_relabel
+        self.eval_protocol = eval_protocol
+        try:
+            check_eval_protocol(eval_protocol, "wads")
+        except ValueError as exc:
+            raise DatasetError(str(exc)) from None
+        if eval_protocol == "lisnownet_official" and (not dedup or lisnownet_relabel):
+            raise DatasetError("wads: eval_protocol='lisnownet_official' needs dedup=True and lisnownet_relabel=False "
+                               "(the official evaluation de-duplicates and relabels on its own)")
         self.allow_missing = allow_missing
         self.profile = profile
         self._profile: SensorProfile = profile if isinstance(profile, SensorProfile) else get_profile(profile)
@@ -205,12 +226,14 @@ class WADSDataset(Dataset):
             pts, raw_index, raw_inverse = dedup_points(raw)  # (N, 4), (N,), (N_raw,)
             raw_sem = (raw_label & 0xFFFF).astype(np.uint16)
             sem = raw_sem[raw_index]
+            word = raw_label[raw_index]  # (N,) uint32 of the first raw copy, as np.unique(return_index=True)
             conflicts = int(np.count_nonzero(raw_sem != sem[raw_inverse]))
         else:
             pts = raw
             raw_index = np.arange(n_raw, dtype=np.int64)
             raw_inverse = raw_index
             sem = (raw_label & 0xFFFF).astype(np.uint16)
+            word = raw_label
             conflicts = 0
         xyz = pts[:, :3]  # (N, 3) float32
         intensity = pts[:, 3]  # (N,) float32, 0..255
@@ -222,7 +245,7 @@ class WADSDataset(Dataset):
         meta = {
             "dataset": "wads", "sequence": q, "frame": s, "path": str(bin_path),
             "n_raw_points": int(n_raw), "n_duplicates": int(n_raw - pts.shape[0]),
-            "raw_index": raw_index, "raw_inverse": raw_inverse, "semantic": sem,
+            "raw_index": raw_index, "raw_inverse": raw_inverse, "semantic": sem, "raw_label": word,
             "dedup_label_conflicts": conflicts,
             "ring_residual_max_deg": float(residual.max()) if residual.size else 0.0,
         }
@@ -239,6 +262,13 @@ class WADSDataset(Dataset):
             if self.dedup else "none (raw files, duplicates kept)",
             "lisnownet_relabel": bool(self.lisnownet_relabel),
             "relabel_rule": "110 with raw intensity > 1 -> ignored" if self.lisnownet_relabel else "none",
+            "eval_protocol": self.eval_protocol,
+            "scored": {"points": "every point",
+                       "pixels_nearest": "points that won their pixel in snowbench's projection (nearest wins)",
+                       "lisnownet_official": "range-image pixels as umautobots/lisnownet eval.py (far-to-near interleaved "
+                                             "writes, last wins; 110 with intensity/255 > 1/255 counted as negative; "
+                                             "full 32-bit label == 110; per-frame std ddof=0 in official_per_frame)",
+                       }[self.eval_protocol],
             "split": self.split, "subset": self.subset if self.split else None,
             "sequences": sorted({q for q, _ in self._items}),
             "missing_sequences": list(self._missing),

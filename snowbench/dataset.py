@@ -59,6 +59,15 @@ class Dataset:
         """Protocol flags that change scores (recorded in every run manifest)."""
         return {}
 
+    def scored_view(self, scan: Scan, mask, score=None):
+        """The elements this dataset's evaluation protocol scores (:func:`snowbench.protocols.scored_view`).
+
+        Datasets with an ``eval_protocol`` parameter use it; all others score every point.
+        """
+        from snowbench.protocols import scored_view
+
+        return scored_view(getattr(self, "eval_protocol", "points"), scan, mask, score)
+
     def sequence_of(self, index: int) -> str:
         """Sequence a scan belongs to (stateful filters reset at each new sequence)."""
         return ""

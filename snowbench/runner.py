@@ -179,12 +179,13 @@ def run_unit(unit: WorkUnit) -> UnitResult:
                 score = filt.score_snow(scan) if want_score else None
             rec["latency_ms"] = ms
             rec["n_pred_snow"] = int(mask.sum())
-            label = scan.label
+            # The dataset's protocol says what is scored (every point, or range-image pixels).
+            view = ds.scored_view(scan, mask, score)
+            label = view.label
             if label is not None:
-                rec.update(M.confusion_counts(mask, label).as_dict())
+                rec.update(M.confusion_counts(view.pred, label).as_dict())
                 rec["n_label_snow"] = int(np.count_nonzero(label == 1))
-            rng_m = scan.range
-            for row in _range_bin_rows(mask, label, rng_m):
+            for row in _range_bin_rows(view.pred, label, view.range_m):
                 row.update(filter_key=unit.filter_key, dataset_key=unit.dataset_key, scan_index=int(idx))
                 res.range_bins.append(row)
             if idx in unit.keep_arrays:
@@ -192,17 +193,17 @@ def run_unit(unit: WorkUnit) -> UnitResult:
                 if score is not None:
                     entry["score"] = score.astype(np.float32)
                 res.arrays[int(idx)] = entry
-                scene = {"xyz": np.asarray(scan.xyz), "range": rng_m}
-                if label is not None:
-                    scene["label"] = np.asarray(label)
+                scene = {"xyz": np.asarray(scan.xyz), "range": scan.range}
+                if scan.label is not None:
+                    scene["label"] = np.asarray(scan.label)
                 res.scene[int(idx)] = scene
-            if score is not None and label is not None:
+            if view.score is not None and label is not None:
                 scored = np.flatnonzero(label >= 0)
                 take = scored
                 if scored.size > SCORE_SAMPLE_PER_SCAN:
                     g = np.random.default_rng(zlib.crc32(f"{unit.filter_key}/{scan.source_id}".encode()))
                     take = np.sort(g.choice(scored, SCORE_SAMPLE_PER_SCAN, replace=False))
-                samples.append({"score": score[take], "label": label[take],
+                samples.append({"score": view.score[take], "label": label[take],
                                 "scan_index": np.full(take.size, idx, np.int32),
                                 "weight": np.full(take.size, scored.size / max(take.size, 1), np.float32)})
             rec["status"] = "ok"

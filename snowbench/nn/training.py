@@ -284,8 +284,15 @@ def random_sign_flip(scan: Scan, rng: np.random.Generator) -> Scan:
 def strip_labels(scan: Scan) -> Scan:
     """The scan without ground truth: what self-supervised training is allowed to see."""
     out = scan.without("label")
+    # Readers may keep label words in meta (WADS: "semantic", "raw_label"); drop those too.
+    leaked = [k for k in _LABEL_META_KEYS if k in out.meta]
+    if leaked:
+        out = out.with_(meta={k: v for k, v in out.meta.items() if k not in _LABEL_META_KEYS})
     assert out.label is None
     return out
+
+
+_LABEL_META_KEYS = ("semantic", "raw_label")
 
 
 # ---- CLI helpers ---------------------------------------------------------------------------
