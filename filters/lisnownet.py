@@ -93,7 +93,9 @@ class LiSnowNet(SnowFilter):
     near_range_m : float
         Every point closer than this is snow, metres (default 2.5, ``eval.py`` ``d_thresh``).
     weights : str or None
-        Checkpoint file (``snowbench train lisnownet --out``). ``None`` = the shipped
+        Checkpoint file: one written by ``snowbench train lisnownet --out``/``--export``, or
+        one written by the official ``train.py`` (e.g. ``logs/wads_alpha=5.5/0020.pth``,
+        converted on load, read with ``weights_only=True``). ``None`` = the shipped
         ``weights/lisnownet-synthetic.pt`` (self-supervised on ``synthetic-default``, so scores
         on real data are out of domain).
     width : int or None
@@ -198,16 +200,16 @@ class LiSnowNet(SnowFilter):
         key = (str(path), dev)
         if getattr(self, "_loaded_key_", None) == key:
             return
-        from snowbench.filters.lisnownet_model import build_model
+        from snowbench.filters.lisnownet_model import build_model, load_lisnownet_checkpoint
 
-        from snowbench.nn.checkpoint import CheckpointError, load_checkpoint, load_state_into
+        from snowbench.nn.checkpoint import CheckpointError, load_state_into
 
         if self.weights is None and not path.is_file():
             raise NotFittedError(
                 f"{self.card.name}: the shipped weights {path} are missing; train some with "
                 f"`snowbench train lisnownet --dataset synthetic-default --out ckpt.pt` and pass weights=ckpt.pt"
             )
-        ckpt = load_checkpoint(path)
+        ckpt = load_lisnownet_checkpoint(path)  # snowbench or official train.py file
         arch = ckpt.arch
         if arch.get("model") != "lisnownet" or int(arch.get("in_channels", -1)) != len(FEATURE_CHANNELS):
             raise CheckpointError(f"checkpoint {path}: architecture mismatch: {arch!r} is not a 2-channel LiSnowNet")

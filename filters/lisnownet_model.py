@@ -55,6 +55,9 @@ __all__ = [
     "lisnownet_loss",
     "loss_weight_w1",
     "residual_image",
+    "is_official_state_dict",
+    "official_to_snowbench_state",
+    "load_lisnownet_checkpoint",
 ]
 
 # Orthonormal 2-D Haar basis over the 2x2 block (a, b; c, d) in order (a, b, c, d):
@@ -344,3 +347,59 @@ def residual_image(model: LiSnowNetModel, image: np.ndarray, device: str | torch
         if res.is_cuda:
             torch.cuda.synchronize()
         return res.cpu().numpy()
+
+
+# ---- checkpoints of the official code ----------------------------------------------------
+# The official train.py (umautobots/lisnownet) saves ``torch.save(model.state_dict(), "NNNN.pth")``
+# of an ``nn.DataParallel(MWCNN())``: a flat dict of tensors with keys such as
+# ``module.enc0.0.main_block.0.conv.weight``. The modules are laid out as here, under other
+# names: ``encK``/``decK`` -> ``enc.K``/``dec.K`` and ``main_block`` -> ``main``.
+_OFFICIAL_FIRST_KEY = "enc0.0.main_block.0.conv.weight"
+
+
+def is_official_state_dict(obj) -> bool:
+    """True for a flat tensor dict in the key layout of the official ``train.py``."""
+    if not isinstance(obj, dict) or not obj or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        return False
+    return any(str(k).removeprefix("module.") == _OFFICIAL_FIRST_KEY for k in obj)
+
+
+def official_to_snowbench_state(state: dict) -> dict:
+    """Rename an official state dict's keys to :class:`LiSnowNetModel`'s (tensors unchanged)."""
+    import re
+
+    out = {}
+    for k, v in state.items():
+        k = str(k).removeprefix("module.")
+        k = re.sub(r"^(enc|dec)(\d)\.", r"\1.\2.", k)
+        out[k.replace(".main_block.", ".main.")] = v
+    return out
+
+
+def load_lisnownet_checkpoint(path):
+    """A :class:`snowbench.nn.checkpoint.Checkpoint` from a snowbench or an official checkpoint file.
+
+    Official files (``logs/wads_alpha=5.5/0020.pth`` of umautobots/lisnownet, a state dict) are
+    read with ``torch.load(weights_only=True)`` and converted: keys renamed, ``c0`` taken from
+    the first convolution, ``arch`` = :func:`model_arch` (2 input channels, dropout 0.5). Every
+    other file goes to :func:`snowbench.nn.checkpoint.load_checkpoint`, whose one-line
+    ``CheckpointError`` names the file for anything it cannot use.
+    """
+    from pathlib import Path
+
+    from snowbench.nn.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+
+    p = Path(path)
+    try:
+        obj = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - load_checkpoint below reports missing/corrupt/truncated files
+        return load_checkpoint(p)
+    if not is_official_state_dict(obj):
+        return load_checkpoint(p)
+    state = official_to_snowbench_state(obj)
+    w0 = state.get(_OFFICIAL_FIRST_KEY.replace("enc0.", "enc.0.").replace(".main_block.", ".main."))
+    if w0.ndim != 4 or w0.shape[1] != 3:
+        raise CheckpointError(f"checkpoint {p}: official LiSnowNet layout but its first convolution has shape "
+                              f"{tuple(w0.shape)}; expected (c0, 3, 3, 3) (2 input channels + validity)")
+    return Checkpoint(path=p, arch=model_arch(c0=int(w0.shape[0])), state_dict=state, epoch=0,
+                      extra={"source": "official train.py checkpoint (umautobots/lisnownet), converted on load"})

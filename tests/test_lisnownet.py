@@ -429,3 +429,97 @@ def test_score_after_predict_reuses_the_forward_pass_only_for_the_same_scan(weig
     assert len(calls) == 3 and np.array_equal(sc, sc2)
     f.score_snow(make_toy_scan(seed=3))  # an equal but different Scan object -> recomputed
     assert len(calls) == 4
+
+
+# ---- checkpoints of the official train.py --------------------------------------------------
+def _official_layout_names(c0=8):
+    """Parameter/buffer names of the official MWCNN under nn.DataParallel, written from its layer list.
+
+    Official tools/models.py: encK / decK are nn.Sequential; a ResidualBlock holds
+    ``main_block`` = (ConvBN2d, ReLU, Dropout2d, ConvBN2d) and, when channels change, a
+    ConvBN2d ``shortcut``; ConvBN2d = ``conv`` (no bias) + ``bn``.
+    """
+    def convbn(prefix):
+        return [f"{prefix}.conv.weight"] + [f"{prefix}.bn.{b}" for b in
+                                            ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")]
+
+    def block(prefix, ci, co):
+        names = convbn(f"{prefix}.main_block.0") + convbn(f"{prefix}.main_block.3")
+        return names + (convbn(f"{prefix}.shortcut") if ci != co else [])
+
+    ch = [c0 * 2**k for k in range(5)]
+    names = block("enc0.0", 3, ch[0]) + block("enc0.1", ch[0], ch[0])
+    for k in range(1, 5):  # index 0 is the parameter-free DWT2
+        names += block(f"enc{k}.1", 4 * ch[k - 1], ch[k]) + block(f"enc{k}.2", ch[k], ch[k])
+    names += convbn("dec4.0")
+    for k in (3, 2, 1):
+        names += block(f"dec{k}.0", ch[k], ch[k]) + block(f"dec{k}.1", ch[k], 4 * ch[k - 1])
+    names += block("dec0.0", ch[0], ch[0]) + block("dec0.1", ch[0], ch[0]) + ["dec0.2.weight", "dec0.2.bias"]
+    return ["module." + n for n in names]
+
+
+def _official_state(model, c0=8):
+    """Our model's tensors under the official names, matched by position (both follow the layer order)."""
+    sd = model.state_dict()
+    groups = [f"enc.{k}." for k in range(5)] + [f"dec.{k}." for k in (4, 3, 2, 1, 0)]  # official module order
+    ours = [(k, v) for g in groups for k, v in sd.items() if k.startswith(g)]
+    names = _official_layout_names(c0)
+    assert len(names) == len(ours) == len(sd)
+    out = {}
+    for name, (k, v) in zip(names, ours, strict=True):
+        assert k.split(".")[-1] == name.split(".")[-1], (k, name)
+        out[name] = v.clone()
+    return out
+
+
+def test_official_train_checkpoint_loads_and_predicts_like_the_same_weights(tmp_path, weights):
+    from collections import OrderedDict
+
+    torch.manual_seed(11)
+    m = M.LiSnowNetModel()
+    with torch.no_grad():  # non-trivial BatchNorm statistics, so that a wrong mapping shows
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.BatchNorm2d):
+                mod.running_mean.uniform_(-0.1, 0.1)
+                mod.running_var.uniform_(0.5, 1.5)
+    official = tmp_path / "0020.pth"
+    torch.save(OrderedDict(_official_state(m)), official)  # what torch.save(model.state_dict()) writes
+    ours = save_checkpoint(tmp_path / "ours.pt", m, arch=m.arch())
+    s = make_toy_scan(seed=2, n_surface=15000, n_snow=600)
+    a = LiSnowNet(weights=str(official), width=512)
+    b = LiSnowNet(weights=str(ours), width=512)
+    assert np.array_equal(a.score_snow(s), b.score_snow(s))
+    assert a.checkpoint_info_["arch"] == M.model_arch(c0=8)
+    assert not np.array_equal(a.score_snow(s), LiSnowNet(weights=str(weights), width=512).score_snow(s))
+    # without the DataParallel prefix too
+    bare = tmp_path / "bare.pth"
+    torch.save({k.removeprefix("module."): v for k, v in _official_state(m).items()}, bare)
+    assert np.array_equal(LiSnowNet(weights=str(bare), width=512).score_snow(s), a.score_snow(s))
+
+
+def test_official_checkpoint_errors_are_one_line(tmp_path):
+    m = M.LiSnowNetModel()
+    state = _official_state(m)
+    trunc = tmp_path / "trunc.pth"
+    torch.save(state, trunc)
+    trunc.write_bytes(trunc.read_bytes()[:5000])
+    with pytest.raises(CheckpointError, match="trunc.pth: cannot be read"):
+        LiSnowNet(weights=str(trunc)).prepare()
+    missing = dict(state)
+    missing.pop("module.dec0.2.bias")
+    torch.save(missing, tmp_path / "miss.pth")
+    with pytest.raises(CheckpointError, match="miss.pth: weights do not fit LiSnowNetModel: 1 missing"):
+        LiSnowNet(weights=str(tmp_path / "miss.pth")).prepare()
+    wide = dict(state)
+    wide["module.enc0.0.main_block.0.conv.weight"] = torch.zeros(8, 4, 3, 3)
+    torch.save(wide, tmp_path / "wide.pth")
+    with pytest.raises(CheckpointError, match="wide.pth: official LiSnowNet layout but"):
+        LiSnowNet(weights=str(tmp_path / "wide.pth")).prepare()
+    torch.save({"conv.weight": torch.zeros(3)}, tmp_path / "foreign.pth")
+    with pytest.raises(CheckpointError, match="foreign.pth: not a snowbench checkpoint"):
+        LiSnowNet(weights=str(tmp_path / "foreign.pth")).prepare()
+    for e in (CheckpointError,):
+        try:
+            LiSnowNet(weights=str(tmp_path / "miss.pth")).prepare()
+        except e as exc:
+            assert "\n" not in str(exc)
