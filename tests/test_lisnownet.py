@@ -523,3 +523,90 @@ def test_official_checkpoint_errors_are_one_line(tmp_path):
             LiSnowNet(weights=str(tmp_path / "miss.pth")).prepare()
         except e as exc:
             assert "\n" not in str(exc)
+
+
+# ---- streamed training: synthetic + real mix, validation ----------------------------------
+_STREAM = ["--dataset", "toy", "--dataset-param", "n_scans=2", "--synthetic-scans", "2",
+           "--synthetic-sensors", "wads64,vlp32c", "--shuffle-buffer", "3", "--val-dataset", "toy",
+           "--val-param", "n_scans=2", "--val-param", "seed=9", "--val-split", "val", "--val-taus", "1e-3",
+           "--epochs", "1", "--batch-size", "2", "--crop-width", "128", "--seed", "5", "--quiet", "--threads", "1"]
+
+
+def _stream(tmp_path, name, *more):
+    from snowbench.filters.lisnownet_train import train_main
+
+    out = tmp_path / name
+    assert train_main([*_STREAM, "--out", str(out), *more]) == 0
+    return _state(out)
+
+
+def test_randomised_synthetic_scans_are_seeded_and_varied():
+    from snowbench.filters.lisnownet_train import randomised_synthetic_scan
+
+    a, b = randomised_synthetic_scan(1, ("wads64", "vlp32c")), randomised_synthetic_scan(1, ("wads64", "vlp32c"))
+    assert np.array_equal(a.xyz, b.xyz) and np.array_equal(a.intensity, b.intensity) and a.label is None
+    scans = [randomised_synthetic_scan(k, ("wads64", "vlp32c")) for k in range(6)]
+    assert {s.profile.name for s in scans} == {"wads64", "vlp32c"}
+    assert len({round(float(np.median(s.intensity)), 3) for s in scans}) > 1  # intensity distribution varies
+    assert all("semantic" not in s.meta for s in scans)  # label words stripped with the labels
+
+
+def test_streamed_mix_is_reproducible_validated_and_label_free(tmp_path, monkeypatch):
+    a = _stream(tmp_path, "a.pt")
+    b = _stream(tmp_path, "b.pt")
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], b.state_dict[k]), k
+    h = a.extra["history"][-1]
+    assert h["scans_seen"] == 4 and a.extra["synthetic_scans_per_epoch"] == 2
+    assert {"val_precision", "val_recall", "val_tau0.001_recall"} <= set(h)
+    v = a.extra["validation"]
+    assert v["dataset"] == "toy" and v["split"] == "val" and v["scan_ids"] == ["toy/000", "toy/001"]
+    roles = {(s["role"], s["read"]) for s in a.extra["provenance"]["seen"]}
+    assert roles == {("trained", "points"), ("validated", "labels")}
+    assert a.extra["alpha"] == {"vlp32c": 5.0, "wads64": 5.5}
+    # scramble every label (training and validation scans): identical weights, other val figures
+    from snowbench.datasets import toy
+
+    orig = toy.make_toy_scan
+
+    def scrambled(*args, **kw):
+        s = orig(*args, **kw)
+        return s.with_(label=np.random.default_rng(0).permutation(1 - s.label).astype(np.int8))
+
+    monkeypatch.setattr(toy, "make_toy_scan", scrambled)
+    c = _stream(tmp_path, "c.pt")
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], c.state_dict[k]), k
+    assert c.extra["history"][-1]["val_recall"] != h["val_recall"]
+
+
+def test_streamed_training_resumes_to_the_same_weights(tmp_path):
+    from snowbench.filters.lisnownet_train import train_main
+
+    full = _stream(tmp_path, "full.pt", "--epochs", "2")
+    part = tmp_path / "part.pt"
+    import snowbench.nn.training as T
+
+    real = T.run_epochs
+    T.run_epochs = lambda **kw: real(**{**kw, "epochs": 1})
+    try:
+        assert train_main([*_STREAM, "--epochs", "2", "--out", str(part)]) == 0
+    finally:
+        T.run_epochs = real
+    assert _state(part).epoch == 1
+    assert train_main([*_STREAM, "--epochs", "2", "--out", str(part), "--resume", str(part)]) == 0
+    res = _state(part)
+    assert res.epoch == 2 and [r["scans_seen"] for r in res.extra["history"]] == [4, 8]
+    for k in full.state_dict:
+        assert torch.equal(full.state_dict[k], res.state_dict[k]), k
+
+
+def test_stream_errors_are_one_line(tmp_path, capsys):
+    from snowbench.filters.lisnownet_train import train_main
+
+    assert train_main(["--out", str(tmp_path / "x.pt"), "--quiet"]) == 2
+    assert "no training scans" in capsys.readouterr().err
+    assert train_main(["--dataset", "toy", "--val-dataset", "toy", "--out", str(tmp_path / "x.pt"), "--quiet"]) == 2
+    assert "also a training scan" in capsys.readouterr().err
+    assert train_main(["--synthetic-scans", "1", "--synthetic-sensors", "hdl64", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "unknown sensor 'hdl64'" in capsys.readouterr().err
