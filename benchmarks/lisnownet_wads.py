@@ -87,7 +87,8 @@ def main(argv=None) -> int:
     test_relabel = snowbench.create_dataset("wads", root=str(root), frames=TEST_FRAMES, lisnownet_relabel=True)
     scans = [test.load(i) for i in range(len(test))]
     relabels = [test_relabel.load(i).label for i in range(len(test_relabel))]
-    # LiSnowNet's own evaluation: relabel protocol and only the points that won a pixel are scored.
+    # Approximation of LiSnowNet's evaluation (eval_protocol='pixels_nearest' + relabel-as-ignored): only the points
+    # that won their pixel in snowbench's projection are scored. Not the official eval.py (see snowbench.protocols).
     from snowbench.projection import project_scan
 
     official = []
@@ -157,8 +158,8 @@ def main(argv=None) -> int:
         p, q = r["pooled_lisnownet_relabel"], r["per_frame_lisnownet_relabel"]
         lines.append(f"| {title} | {_fmt(p['precision'])} | {_fmt(p['recall'])} | {_fmt(p['f1'])} | {_fmt(p['iou'])} | "
                      f"{q['precision']['mean']:.3f} | {q['recall']['mean']:.3f} |")
-    lines += ["", "LiSnowNet's own evaluation protocol (relabel, and only points that won their pixel scored; "
-              "collided points ignored):", "",
+    lines += ["", "pixels_nearest + relabel-as-ignored (an approximation of LiSnowNet's evaluation, not the official "
+              "eval.py; only points that won their pixel in snowbench's projection scored):", "",
               "| method | P | R | F1 | IoU | macro P | macro R | macro IoU |", "|---|---|---|---|---|---|---|---|"]
     for title, r in results.items():
         p, q = r["pooled_lisnownet_official"], r["per_frame_lisnownet_official"]
