@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=20, help="number of epochs (default 20, official)")
     p.add_argument("--out", required=True, help="checkpoint written after every epoch (resumable)")
     p.add_argument("--export", default=None, help="also write a weights-only checkpoint here at the end (to ship)")
+    p.add_argument("--export-best", default=None, metavar="VAL_METRIC",
+                   help="with --export and --val-dataset: export the epoch with the highest validation figure "
+                        "(e.g. val_f1, val_recall) instead of the last epoch")
     p.add_argument("--batch-size", type=int, default=8, help="images per step (default 8, official WADS)")
     p.add_argument("--crop-width", type=int, default=512,
                    help="random azimuth crop in columns, a multiple of 64; 0 = full width (default 512)")
@@ -177,6 +180,8 @@ def train_main(argv: list[str] | None = None) -> int:
             return _fail(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
     if args.crop_width < 0 or args.crop_width % 64:
         return _fail(f"--crop-width must be 0 or a multiple of 64 (wavelet levels of the loss), got {args.crop_width}")
+    if args.export_best and not (args.export and args.val_dataset):
+        return _fail("--export-best needs --export and --val-dataset")
     if args.dataset is None and args.synthetic_scans == 0:
         return _fail("no training scans: give --dataset NAME and/or --synthetic-scans N")
 
@@ -215,6 +220,11 @@ def train_main(argv: list[str] | None = None) -> int:
         val_taus = tuple(float(t) for t in args.val_taus.split(",") if t.strip())
     except ValueError:
         return _fail(f"--val-taus must be comma-separated numbers, got {args.val_taus!r}")
+
+    if args.export_best:
+        known = [f"{key}_{m}" for key in ("val", *(f"val_tau{t:g}" for t in val_taus)) for m in ("precision", "recall", "f1", "iou")]
+        if args.export_best not in known:
+            return _fail(f"--export-best {args.export_best!r}: not a validation figure; known: {', '.join(known)}")
 
     # ---- sources -------------------------------------------------------------------------
     ds, n, params, fingerprint, real_ids = None, 0, {}, "", []
@@ -349,10 +359,21 @@ def train_main(argv: list[str] | None = None) -> int:
         valid, y = model(x)
         return lisnownet_loss(x, y, valid, alpha=alpha_of(name), beta=args.beta)
 
-    def on_epoch_end(epoch: int) -> dict:
+    best = {"value": max((h.get(args.export_best, -1.0) for h in history), default=-1.0) if args.export_best else None}
+    done = list(history)  # records of finished epochs, for the exported file
+
+    def on_epoch_end(epoch: int, record: dict) -> dict:
         rec = {"scans_seen": epoch * per_epoch}
         if val_scans:
             rec.update(_validation_pass(model, val_scans, val_taus, device))
+        done.append({**record, **rec})
+        if args.export_best:
+            if rec[args.export_best] > best["value"]:  # strictly greater: the earliest epoch wins a tie
+                best["value"] = rec[args.export_best]
+                save_checkpoint(args.export, model, arch=arch, epoch=epoch,
+                                extra={**extra, "seed": args.seed, "history": list(done),
+                                       "selected_on": {"split": args.val_split, "metric": args.export_best,
+                                                       "value": rec[args.export_best], "epoch": epoch}})
         return rec
 
     history = run_epochs(model=model, optimizer=optimizer, scheduler=scheduler, epochs=args.epochs, batches=batches,
@@ -360,7 +381,7 @@ def train_main(argv: list[str] | None = None) -> int:
                          checkpoint_path=args.out, arch=arch, extra=extra, quiet=args.quiet, desc="lisnownet",
                          on_epoch_end=on_epoch_end)
     seconds = time.perf_counter() - t_start
-    if args.export:
+    if args.export and not args.export_best:
         save_checkpoint(args.export, model, arch=arch, epoch=args.epochs,
                         extra={**extra, "seed": args.seed, "history": history, "seconds_this_run": round(seconds, 1)})
     if history:

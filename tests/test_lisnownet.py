@@ -610,3 +610,19 @@ def test_stream_errors_are_one_line(tmp_path, capsys):
     assert "also a training scan" in capsys.readouterr().err
     assert train_main(["--synthetic-scans", "1", "--synthetic-sensors", "hdl64", "--out", str(tmp_path / "x.pt")]) == 2
     assert "unknown sensor 'hdl64'" in capsys.readouterr().err
+
+
+def test_export_best_keeps_the_best_validation_epoch(tmp_path):
+    full = _stream(tmp_path, "full.pt", "--epochs", "3", "--export", str(tmp_path / "best.pt"), "--export-best", "val_f1")
+    best = _state(tmp_path / "best.pt")
+    f1 = [h["val_f1"] for h in full.extra["history"]]
+    sel = best.extra["selected_on"]
+    assert sel["split"] == "val" and sel["metric"] == "val_f1" and sel["epoch"] == int(np.nanargmax(f1)) + 1
+    assert best.optimizer is None and best.extra["history"][-1]["epoch"] == sel["epoch"]
+    if sel["epoch"] == 3:
+        for k in full.state_dict:
+            assert torch.equal(full.state_dict[k], best.state_dict[k]), k
+    from snowbench.filters.lisnownet_train import train_main
+
+    assert train_main([*_STREAM, "--out", str(tmp_path / "x.pt"), "--export", str(tmp_path / "y.pt"),
+                       "--export-best", "val_nope"]) == 2

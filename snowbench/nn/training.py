@@ -122,7 +122,7 @@ def run_epochs(
     extra: dict | None = None,
     quiet: bool = False,
     desc: str = "train",
-    on_epoch_end: Callable[[int], dict] | None = None,
+    on_epoch_end: Callable[[int, dict], dict] | None = None,
 ) -> list[dict]:
     """Train ``model`` from epoch ``start_epoch`` to ``epochs`` (exclusive), checkpointing each epoch.
 
@@ -147,9 +147,10 @@ def run_epochs(
         ``extra | {"seed", "history"}`` is written atomically.
     quiet : bool
         Silence the progress bar (it is also silent off a TTY and when ``CI`` is set).
-    on_epoch_end : callable epoch -> dict, optional
-        Called after each epoch's optimizer and scheduler steps (e.g. a validation pass); its
-        dict is stored in the epoch's record before the checkpoint is written. It cannot change
+    on_epoch_end : callable (epoch, record) -> dict, optional
+        Called after each epoch's optimizer and scheduler steps (e.g. a validation pass) with
+        the epoch number (1-based) and its record so far; the returned dict is merged into the
+        record before the checkpoint is written. It cannot change
         the next epoch's randomness (torch and the batch RNG are re-seeded per epoch).
 
     Returns
@@ -194,7 +195,7 @@ def run_epochs(
                "batches": len(losses), "seconds": round(time.perf_counter() - t0, 3)}
         rec.update({k: float(np.mean(v)) for k, v in logs.items()})
         if on_epoch_end is not None:
-            rec.update(on_epoch_end(epoch + 1))
+            rec.update(on_epoch_end(epoch + 1, dict(rec)))
         history.append(rec)
         if checkpoint_path is not None:
             save_checkpoint(checkpoint_path, model, arch=arch, optimizer=optimizer, scheduler=scheduler,
