@@ -381,7 +381,9 @@ def train_main(argv: list[str] | None = None) -> int:
                          checkpoint_path=args.out, arch=arch, extra=extra, quiet=args.quiet, desc="lisnownet",
                          on_epoch_end=on_epoch_end)
     seconds = time.perf_counter() - t_start
-    if args.export and not args.export_best:
+    if args.export_best and best["value"] == -1.0:
+        print(f"lisnownet: no epoch had a defined {args.export_best}; --export gets the last epoch", file=sys.stderr)
+    if args.export and (not args.export_best or best["value"] == -1.0):
         save_checkpoint(args.export, model, arch=arch, epoch=args.epochs,
                         extra={**extra, "seed": args.seed, "history": history, "seconds_this_run": round(seconds, 1)})
     if history:

@@ -626,3 +626,23 @@ def test_export_best_keeps_the_best_validation_epoch(tmp_path):
 
     assert train_main([*_STREAM, "--out", str(tmp_path / "x.pt"), "--export", str(tmp_path / "y.pt"),
                        "--export-best", "val_nope"]) == 2
+
+
+def test_short_variant_of_the_shipped_recipe_is_bit_for_bit_reproducible(tmp_path, wads_root):
+    """The shipped command (docs/lisnownet.md) with 2 training frames, 1 epoch, 1 validation frame."""
+    from snowbench.filters.lisnownet_train import train_main
+
+    def run(name):
+        args = ["--dataset", "wads", "--dataset-param", f"root={wads_root}", "--dataset-param", "frames=042223-042224",
+                "--val-dataset", "wads", "--val-param", f"root={wads_root}", "--val-param", "frames=042231",
+                "--val-split", "val", "--val-taus", "4e-3", "--epochs", "1", "--batch-size", "2", "--crop-width", "256",
+                "--crops-per-scan", "2", "--threads", "1", "--seed", "0", "--quiet", "--out", str(tmp_path / f"{name}.pt"),
+                "--export", str(tmp_path / f"{name}-best.pt"), "--export-best", "val_f1"]
+        assert train_main(args) == 0
+        return _state(tmp_path / f"{name}-best.pt")
+
+    a, b = run("a"), run("b")
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], b.state_dict[k]), k
+    assert a.extra["validation"]["scan_ids"] == ["36/042231"] and a.extra["scan_ids"] == ["36/042223", "36/042224"]
+    assert a.extra["history"][0]["val_f1"] == b.extra["history"][0]["val_f1"]
