@@ -82,8 +82,10 @@ class LiSnowNet(SnowFilter):
     ----------
     tau : float or None
         Threshold on Delta_d * Delta_i^3 (unitless, cbrt-space residuals). ``None`` takes the
-        per-sensor default from ``scan.profile``: 8e-3 WADS, 1.2e-2 CADC/VLP-32C (official
-        README ``eval.py --threshold``); other sensors 8e-3 (**unverified**).
+        checkpoint's ``tau_by_profile`` entry for ``scan.profile`` when it has one (chosen on
+        the checkpoint's validation split, see ``docs/lisnownet.md``), else the per-sensor
+        default: 8e-3 WADS, 1.2e-2 CADC/VLP-32C (official README ``eval.py --threshold``);
+        other sensors 8e-3 (**unverified**).
     z_min_m : float
         Snow must lie above this height in the sensor frame, metres (default -1.8, ``eval.py
         --z_ground``; a ground-plane cut for a roof-mounted sensor).
@@ -220,14 +222,26 @@ class LiSnowNet(SnowFilter):
         load_state_into(model, ckpt)
         model.to(dev).eval()
         self.model_ = model
+        # A checkpoint may carry tau per sensor chosen on its validation split (train --select-min-precision).
+        tau_ck = ckpt.extra.get("tau_by_profile") or {}
+        self.checkpoint_tau_ = {str(k): float(v) for k, v in tau_ck.items()}
         self.checkpoint_info_ = {"path": str(path), "arch": dict(arch), "epoch": ckpt.epoch,
                                  "dataset": ckpt.extra.get("dataset")}
         self._loaded_key_ = key
 
+    def resolved_tau(self, profile) -> float:
+        """The tau used on scans of ``profile``: ``tau`` if given, else the checkpoint's validated
+        tau for that sensor (``tau_by_profile``), else the official per-sensor default."""
+        if self.tau is not None:
+            return float(self.tau)
+        name = getattr(profile, "name", None)
+        ck = getattr(self, "checkpoint_tau_", {})
+        return ck[name] if name in ck else default_tau(profile)
+
     def __getstate__(self):
         # Copies and pickles carry the parameters only; the weights are reloaded by prepare().
         state = dict(self.__dict__)
-        for k in ("model_", "checkpoint_info_", "_loaded_key_", "_last_score_"):
+        for k in ("model_", "checkpoint_info_", "checkpoint_tau_", "_loaded_key_", "_last_score_"):
             state.pop(k, None)
         return state
 
@@ -263,7 +277,7 @@ class LiSnowNet(SnowFilter):
 
     def _decide(self, scan):
         score, proj = self._residual_score(scan)
-        tau = default_tau(scan.profile) if self.tau is None else float(self.tau)
+        tau = self.resolved_tau(scan.profile)
         z = scan.xyz[:, 2]
         inten = scan.intensity_as("unit")
         rng = scan.range

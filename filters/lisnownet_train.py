@@ -73,6 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export-best", default=None, metavar="VAL_METRIC",
                    help="with --export and --val-dataset: export the epoch with the highest validation figure "
                         "(e.g. val_f1, val_recall) instead of the last epoch")
+    p.add_argument("--select-min-precision", type=float, default=None, metavar="P",
+                   help="per epoch, also pick the tau (default and --val-taus) with the highest validation recall "
+                        "at precision >= P (figures val_sel_*); an exported epoch then carries that tau "
+                        "(tau_by_profile), used by the filter when tau=None")
     p.add_argument("--batch-size", type=int, default=8, help="images per step (default 8, official WADS)")
     p.add_argument("--crop-width", type=int, default=512,
                    help="random azimuth crop in columns, a multiple of 64; 0 = full width (default 512)")
@@ -172,6 +176,21 @@ def _validation_pass(model, scans, taus, device) -> dict:
     return out
 
 
+def _select_tau(rec: dict, taus: tuple[float, ...], min_precision: float) -> dict:
+    """The tau (default or one of ``taus``) with the highest validation recall at precision >= ``min_precision``.
+
+    Ties go to the larger tau. Returns ``val_sel_*`` figures (``val_sel_tau`` None when no tau
+    reaches the precision).
+    """
+    cands = [(rec["val_tau"], "val")] + [(t, f"val_tau{t:g}") for t in taus]
+    ok = [(rec[f"{k}_recall"], t, k) for t, k in cands if rec[f"{k}_precision"] >= min_precision]
+    if not ok:
+        return {"val_sel_tau": None, "val_sel_precision": float("nan"), "val_sel_recall": float("nan"),
+                "val_sel_f1": float("nan"), "val_sel_iou": float("nan")}
+    _, t, k = max(ok)
+    return {"val_sel_tau": t, **{f"val_sel_{m}": rec[f"{k}_{m}"] for m in ("precision", "recall", "f1", "iou")}}
+
+
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``snowbench train lisnownet``; returns a process exit code."""
     args = build_parser().parse_args(argv)
@@ -222,7 +241,8 @@ def train_main(argv: list[str] | None = None) -> int:
         return _fail(f"--val-taus must be comma-separated numbers, got {args.val_taus!r}")
 
     if args.export_best:
-        known = [f"{key}_{m}" for key in ("val", *(f"val_tau{t:g}" for t in val_taus)) for m in ("precision", "recall", "f1", "iou")]
+        keys = ("val", *(f"val_tau{t:g}" for t in val_taus), *(("val_sel",) if args.select_min_precision is not None else ()))
+        known = [f"{key}_{m}" for key in keys for m in ("precision", "recall", "f1", "iou")]
         if args.export_best not in known:
             return _fail(f"--export-best {args.export_best!r}: not a validation figure; known: {', '.join(known)}")
 
@@ -366,12 +386,16 @@ def train_main(argv: list[str] | None = None) -> int:
         rec = {"scans_seen": epoch * per_epoch}
         if val_scans:
             rec.update(_validation_pass(model, val_scans, val_taus, device))
+            if args.select_min_precision is not None:
+                rec.update(_select_tau(rec, val_taus, args.select_min_precision))
         done.append({**record, **rec})
         if args.export_best:
             if rec[args.export_best] > best["value"]:  # strictly greater: the earliest epoch wins a tie
                 best["value"] = rec[args.export_best]
+                tau_sel = ({val_scans[0].profile.name: rec["val_sel_tau"]}
+                           if rec.get("val_sel_tau") is not None else {})
                 save_checkpoint(args.export, model, arch=arch, epoch=epoch,
-                                extra={**extra, "seed": args.seed, "history": list(done),
+                                extra={**extra, "seed": args.seed, "history": list(done), "tau_by_profile": tau_sel,
                                        "selected_on": {"split": args.val_split, "metric": args.export_best,
                                                        "value": rec[args.export_best], "epoch": epoch}})
         return rec

@@ -646,3 +646,27 @@ def test_short_variant_of_the_shipped_recipe_is_bit_for_bit_reproducible(tmp_pat
         assert torch.equal(a.state_dict[k], b.state_dict[k]), k
     assert a.extra["validation"]["scan_ids"] == ["36/042231"] and a.extra["scan_ids"] == ["36/042223", "36/042224"]
     assert a.extra["history"][0]["val_f1"] == b.extra["history"][0]["val_f1"]
+
+
+def test_select_tau_picks_highest_recall_at_the_precision_floor():
+    from snowbench.filters.lisnownet_train import _select_tau
+
+    rec = {"val_tau": 8e-3, "val_precision": 0.95, "val_recall": 0.5, "val_f1": 0.6, "val_iou": 0.4,
+           "val_tau0.002_precision": 0.91, "val_tau0.002_recall": 0.8, "val_tau0.002_f1": 0.85, "val_tau0.002_iou": 0.7,
+           "val_tau0.001_precision": 0.85, "val_tau0.001_recall": 0.9, "val_tau0.001_f1": 0.87, "val_tau0.001_iou": 0.8}
+    sel = _select_tau(rec, (2e-3, 1e-3), 0.9)
+    assert sel["val_sel_tau"] == 2e-3 and sel["val_sel_recall"] == 0.8 and sel["val_sel_precision"] == 0.91
+    assert _select_tau(rec, (2e-3, 1e-3), 0.99)["val_sel_tau"] is None
+
+
+def test_checkpoint_tau_is_used_only_when_tau_is_none(tmp_path):
+    m = M.LiSnowNetModel()
+    ck = save_checkpoint(tmp_path / "t.pt", m, arch=m.arch(), extra={"tau_by_profile": {"wads64": 2e-3}})
+    s = make_toy_scan(seed=4, n_surface=8000, n_snow=400)
+    f = LiSnowNet(weights=str(ck), width=512)
+    f.prepare()
+    assert f.resolved_tau(WADS64) == 2e-3 and f.resolved_tau(VLP32C) == 1.2e-2
+    assert LiSnowNet(weights=str(ck), tau=5e-3).resolved_tau(WADS64) == 5e-3
+    score = f.score_snow(s)
+    expect = snow_rule(score, s.xyz[:, 2], s.intensity_as("unit"), s.range, tau=2e-3)
+    assert np.array_equal(f.predict_snow(s), expect)
