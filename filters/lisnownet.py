@@ -39,8 +39,10 @@ __all__ = ["LiSnowNet", "snow_rule", "default_tau", "FEATURE_CHANNELS", "DEFAULT
 #: Input channels of the network, as :mod:`snowbench.nn.rangeimage` names them.
 FEATURE_CHANNELS = ("range_cbrt", "intensity_cbrt")
 
-#: The checkpoint shipped with the package (self-supervised on ``synthetic-default``).
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "lisnownet-synthetic.pt"
+#: The checkpoint shipped with the package: self-supervised on wads-mini frames 36/042223-042230
+#: (labels never read), epoch and tau chosen on the validation frames 36/042231-042234
+#: (``weights/lisnownet-wads-mini.md``). The earlier synthetic weights stay beside it.
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "lisnownet-wads-mini.pt"
 
 # tau per sensor profile: README of umautobots/lisnownet (eval.py --threshold 8e-3 for WADS,
 # 1.2e-2 for CADC, whose sensor is the VLP-32C).
@@ -98,8 +100,11 @@ class LiSnowNet(SnowFilter):
         Checkpoint file: one written by ``snowbench train lisnownet --out``/``--export``, or
         one written by the official ``train.py`` (e.g. ``logs/wads_alpha=5.5/0020.pth``,
         converted on load, read with ``weights_only=True``). ``None`` = the shipped
-        ``weights/lisnownet-synthetic.pt`` (self-supervised on ``synthetic-default``, so scores
-        on real data are out of domain).
+        ``weights/lisnownet-wads-mini.pt`` (self-supervised on wads-mini 36/042223-042230; epoch
+        and tau = 1e-3 for wads64 chosen on 36/042231-042234, so figures on those 12 frames are
+        training or selection figures, not test figures).
+        ``weights/lisnownet-synthetic.pt`` holds the earlier weights trained on
+        ``synthetic-default``.
     width : int or None
         Range-image columns (multiple of 16); ``None`` = ``scan.profile.range_image_width``
         (2048, as the official code).
@@ -125,9 +130,10 @@ class LiSnowNet(SnowFilter):
         deterministic=True,
         permutation_equivariant=False,
         devices=("cpu", "cuda"),
-        training_datasets=("synthetic-default",),
-        version="1",
-        notes="self-supervised MWCNN (c0 = 8) on the range image; shipped weights trained on synthetic-default",
+        training_datasets=("wads",),
+        version="2",
+        notes=("self-supervised MWCNN (c0 = 8) on the range image; shipped weights trained on wads-mini 36/042223-042230 "
+               "(labels never read), epoch and tau (1e-3 for wads64) chosen on 36/042231-042234"),
     )
 
     def __init__(self, tau: float | None = None, z_min_m: float = -1.8, intensity_max_unit: float = 2.0 / 255.0,

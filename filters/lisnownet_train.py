@@ -285,7 +285,10 @@ def train_main(argv: list[str] | None = None) -> int:
             return _fail(f"validation dataset {args.val_dataset!r} has no labelled scans")
         val_info = {"dataset": args.val_dataset, "split": args.val_split, "params": {k: str(v) for k, v in vparams.items()},
                     "scan_ids": list(vds.scan_ids()), "fingerprint": str(vds.fingerprint()),
-                    "protocol": "points (every point, label 110 = snow)", "used_for": "per-epoch figure only, never the loss"}
+                    "protocol": "points (every point, label 110 = snow)",
+                    "used_for": "; ".join(["per-epoch figure", "never the loss"]
+                                          + (["selects the exported epoch (--export-best)"] if args.export_best else [])
+                                          + (["calibrates tau (--select-min-precision)"] if args.select_min_precision is not None else []))}
         # Scan ids name the same scan when the two datasets differ only in which scans they select.
         def same_source(a: dict, b: dict) -> bool:
             sel = ("frames", "sequences", "split", "subset")
@@ -312,8 +315,14 @@ def train_main(argv: list[str] | None = None) -> int:
         seen.append({"dataset": args.dataset, "scan_ids": real_ids[:1000], "read": "points", "role": "trained",
                      "what": "self-supervised training scans, labels stripped", "fingerprint": fingerprint})
     if val_info is not None:
-        seen.append({"dataset": args.val_dataset, "scan_ids": val_info["scan_ids"], "read": "labels", "role": "validated",
-                     "what": f"per-epoch validation P/R on split {args.val_split!r}", "fingerprint": val_info["fingerprint"]})
+        roles = [("validated", f"per-epoch validation P/R on split {args.val_split!r}")]
+        if args.export_best:
+            roles.append(("selected", f"exported epoch = best {args.export_best} on split {args.val_split!r}"))
+        if args.select_min_precision is not None:
+            roles.append(("calibrated", f"tau with the best validation recall at precision >= {args.select_min_precision:g}"))
+        for role, what in roles:
+            seen.append({"dataset": args.val_dataset, "scan_ids": val_info["scan_ids"], "read": "labels", "role": role,
+                         "what": what, "fingerprint": val_info["fingerprint"]})
     extra = {"dataset": args.dataset, "dataset_params": {k: str(v) for k, v in params.items()}, "n_scans": n,
              "dataset_fingerprint": fingerprint, "scan_ids": real_ids[:1000],
              "synthetic_scans_per_epoch": args.synthetic_scans, "synthetic_sensors": list(sensors) if args.synthetic_scans else [],

@@ -36,7 +36,7 @@ def test_snow_rule_and_per_sensor_defaults():
 def test_filter_card_and_param_validation():
     c = LiSnowNet.card
     assert c.family == "learned" and c.requires_training and not c.permutation_equivariant
-    assert c.training_datasets == ("synthetic-default",) and set(c.inputs) == {"intensity", "profile"}
+    assert c.training_datasets == ("wads",) and set(c.inputs) == {"intensity", "profile"}
     f = snowbench.create_filter("lisnownet", tau=0.01, device="cpu")
     assert type(f)(**f.get_params()).get_params() == f.get_params()
     for bad in ({"tau": "x"}, {"width": 100}, {"device": "tpu"}, {"collided": "first"}, {"intensity_max_unit": 3.0},
@@ -298,7 +298,8 @@ def test_shipped_weights_load_and_run():
     assert DEFAULT_WEIGHTS.is_file(), f"shipped weights missing: {DEFAULT_WEIGHTS}"
     f = snowbench.create_filter("lisnownet")
     f.prepare()
-    assert f.checkpoint_info_["dataset"] == "synthetic-default"
+    assert f.checkpoint_info_["dataset"] == "wads" and f.checkpoint_tau_ == {"wads64": 1e-3}
+    assert f.resolved_tau(WADS64) == 1e-3 and f.resolved_tau(VLP32C) == 1.2e-2
     s = make_toy_scan(seed=1)
     assert f.predict_snow(s).shape == (len(s),)
 
