@@ -43,7 +43,7 @@ from snowbench.sensors import SensorProfile, get_profile, ring_from_elevation
 
 from snowbench.protocols import check_eval_protocol
 
-from ._io import dedup_points, files_fingerprint, read_bin, read_label, select_frames
+from ._io import dedup_points, files_fingerprint, preflight_files, read_bin, read_label, select_frames
 
 __all__ = ["WADSDataset", "WADS_SEQUENCES", "WADS_SPLITS", "SNOW_ID", "ACCUMULATED_SNOW_ID", "resolve_sequences_root"]
 
@@ -251,6 +251,9 @@ class WADSDataset(Dataset):
         }
         return Scan(xyz=xyz, intensity=intensity, intensity_scale="raw255", ring=ring, label=label,
                     profile=self._profile, source_id=f"wads/{q}/{s}", meta=meta)
+
+    def preflight(self, indices) -> None:
+        preflight_files((self.paths(i) for i in indices), 4)
 
     def protocol(self) -> dict:
         return {
