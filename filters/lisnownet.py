@@ -233,6 +233,12 @@ class LiSnowNet(SnowFilter):
         self.checkpoint_tau_ = {str(k): float(v) for k, v in tau_ck.items()}
         self.checkpoint_info_ = {"path": str(path), "arch": dict(arch), "epoch": ckpt.epoch,
                                  "dataset": ckpt.extra.get("dataset")}
+        self.checkpoint_seen_ = ckpt.seen_data()
+        if not self.checkpoint_seen_ and isinstance(ckpt.extra.get("provenance"), dict):
+            # Checkpoints written before provenance became a top-level field kept it in extra.
+            from snowbench.seen import seen_from_provenance
+
+            self.checkpoint_seen_ = seen_from_provenance(ckpt.extra["provenance"])
         self._loaded_key_ = key
 
     def resolved_tau(self, profile) -> float:
@@ -244,10 +250,15 @@ class LiSnowNet(SnowFilter):
         ck = getattr(self, "checkpoint_tau_", {})
         return ck[name] if name in ck else default_tau(profile)
 
+    def seen_data(self) -> tuple:
+        """The card's records plus the loaded checkpoint's ``provenance["seen"]`` (what the
+        weights were trained on; known after :meth:`prepare`)."""
+        return tuple(self.card.seen_data) + tuple(getattr(self, "checkpoint_seen_", ()))
+
     def __getstate__(self):
         # Copies and pickles carry the parameters only; the weights are reloaded by prepare().
         state = dict(self.__dict__)
-        for k in ("model_", "checkpoint_info_", "checkpoint_tau_", "_loaded_key_", "_last_score_"):
+        for k in ("model_", "checkpoint_info_", "checkpoint_tau_", "checkpoint_seen_", "_loaded_key_", "_last_score_"):
             state.pop(k, None)
         return state
 

@@ -42,11 +42,28 @@ import time
 
 import numpy as np
 
-__all__ = ["build_parser", "train_main", "ALPHA_BY_PROFILE"]
+__all__ = ["build_parser", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
 
 # alpha per sensor profile (official logs/wads_alpha=5.5, logs/cadc_alpha=5.0); other sensors 5.5 (unverified).
 ALPHA_BY_PROFILE = {"wads64": 5.5, "vlp32c": 5.0}
 _ALPHA_FALLBACK = 5.5
+
+
+def shipped_provenance() -> dict:
+    """What ``filters/weights/lisnownet-synthetic.pt`` was trained on, as recorded in it: the
+    points of all 24 synthetic-default scans (labels stripped), transitively the label statistics
+    of the 12 wads-mini frames the generator was calibrated from, and the recipe choice made
+    after the earlier weights had been scored on wads-mini 042231-042234."""
+    from snowbench.datasets.synthetic import DEFAULT_SET_FINGERPRINT, DefaultSyntheticDataset
+
+    from snowbench.seen import WADS_MINI_VAL, SeenData, dataset_seen_data, expand_transitive
+
+    direct = SeenData("synthetic-default", tuple(DefaultSyntheticDataset().scan_ids()), "points", "trained",
+                      "shipped LiSnowNet weights, self-supervised (labels stripped)", DEFAULT_SET_FINGERPRINT)
+    recipe = SeenData("wads", WADS_MINI_VAL, "labels", "selected",
+                      "720-step recipe of the shipped weights, replacing a 480-step one after those weights had "
+                      "been scored on these frames (whether the scores drove the change is not recorded)")
+    return {"seen": [r.to_dict() for r in expand_transitive([direct, recipe], dataset_seen_data)]}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-split", default="val", help="name recorded for the validation scans (default val)")
     p.add_argument("--val-taus", default="",
                    help="extra comma-separated tau values also scored on the validation scans (insight only)")
+    p.add_argument("--split", default=None, help="named split of the dataset (dataset parameter split=, e.g. wads: train, val)")
     p.add_argument("--epochs", type=int, default=20, help="number of epochs (default 20, official)")
     p.add_argument("--out", required=True, help="checkpoint written after every epoch (resumable)")
     p.add_argument("--export", default=None, help="also write a weights-only checkpoint here at the end (to ship)")
@@ -226,6 +244,7 @@ def train_main(argv: list[str] | None = None) -> int:
         strip_labels,
     )
     from snowbench.sensors import PROFILES, get_profile
+    from snowbench.seen import provenance_of
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -251,6 +270,8 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.dataset is not None:
         try:
             params = parse_key_values(args.dataset_param)
+            if args.split:
+                params["split"] = args.split
             ds = snowbench.create_dataset(args.dataset, **params)
             n = len(ds) if args.max_scans is None else min(len(ds), args.max_scans)
             if n < 1:
@@ -323,6 +344,11 @@ def train_main(argv: list[str] | None = None) -> int:
         for role, what in roles:
             seen.append({"dataset": args.val_dataset, "scan_ids": val_info["scan_ids"], "read": "labels", "role": role,
                          "what": what, "fingerprint": val_info["fingerprint"]})
+    provenance = {"seen": []}
+    if ds is not None:
+        provenance = provenance_of(ds, real_ids, read="points", role="trained", name=args.dataset,
+                                   what="LiSnowNet weights, self-supervised (labels stripped)")
+    provenance["seen"] += [r for r in seen if r["role"] != "trained"]
     extra = {"dataset": args.dataset, "dataset_params": {k: str(v) for k, v in params.items()}, "n_scans": n,
              "dataset_fingerprint": fingerprint, "scan_ids": real_ids[:1000],
              "synthetic_scans_per_epoch": args.synthetic_scans, "synthetic_sensors": list(sensors) if args.synthetic_scans else [],
@@ -403,7 +429,7 @@ def train_main(argv: list[str] | None = None) -> int:
                 best["value"] = rec[args.export_best]
                 tau_sel = ({val_scans[0].profile.name: rec["val_sel_tau"]}
                            if rec.get("val_sel_tau") is not None else {})
-                save_checkpoint(args.export, model, arch=arch, epoch=epoch,
+                save_checkpoint(args.export, model, arch=arch, epoch=epoch, provenance=provenance,
                                 extra={**extra, "seed": args.seed, "history": list(done), "tau_by_profile": tau_sel,
                                        "selected_on": {"split": args.val_split, "metric": args.export_best,
                                                        "value": rec[args.export_best], "epoch": epoch}})
@@ -412,13 +438,14 @@ def train_main(argv: list[str] | None = None) -> int:
     history = run_epochs(model=model, optimizer=optimizer, scheduler=scheduler, epochs=args.epochs, batches=batches,
                          step=step, seed=args.seed, n_batches=n_batches, start_epoch=start, history=history,
                          checkpoint_path=args.out, arch=arch, extra=extra, quiet=args.quiet, desc="lisnownet",
-                         on_epoch_end=on_epoch_end)
+                         on_epoch_end=on_epoch_end, provenance=provenance)
     seconds = time.perf_counter() - t_start
     if args.export_best and best["value"] == -1.0:
         print(f"lisnownet: no epoch had a defined {args.export_best}; --export gets the last epoch", file=sys.stderr)
     if args.export and (not args.export_best or best["value"] == -1.0):
         save_checkpoint(args.export, model, arch=arch, epoch=args.epochs,
-                        extra={**extra, "seed": args.seed, "history": history, "seconds_this_run": round(seconds, 1)})
+                        extra={**extra, "seed": args.seed, "history": history, "seconds_this_run": round(seconds, 1)},
+                        provenance=provenance)
     if history:
         h = history[-1]
         val = f"; val P {h['val_precision']:.3f} R {h['val_recall']:.3f}" if "val_precision" in h else ""

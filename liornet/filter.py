@@ -15,10 +15,9 @@ points set to 0 when ``postprocess`` is on, so thresholding the score reproduces
 
 Collided points (decision, ``collision``): about 17 % of WADS points lose their pixel to a
 nearer point. Handing them the pixel's decision (``"pixel"``) is wrong where the pixel's point
-is a snowflake *in front of* a surface: the surface point behind inherits "snow". On wads-mini
-training frame 042223 (no labels needed to see it) the network marked 2,008 points at 20-44 m
-as snow, of which only 7 were chosen pixels — the rest were surfaces behind near snow. The
-default ``"second_pass"`` keeps the pixel's decision only for collided points on the same
+is a snowflake *in front of* a surface: the surface point behind inherits "snow". The default
+was chosen after looking at wads-mini data, including the validation frames' labels (history in
+docs/liornet.md; declared as seen data in ``LIORNET_DEFAULTS_SEEN``). ``"second_pass"`` keeps the pixel's decision only for collided points on the same
 surface as the chosen one (``|log r - log r_pixel| < collision_tol_log``, 0.05 as the Cond3
 surface test) and re-projects the others into a new range image (nearest of *them* wins) for
 another forward pass, up to ``max_passes`` images; what remains after the last pass takes its
@@ -35,8 +34,23 @@ from pathlib import Path
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
+from snowbench.seen import WADS_MINI_VAL, SeenData, defaults_in_use, wads_frames
 
-__all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES"]
+__all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES",
+           "LIORNET_DEFAULTS_SEEN"]
+
+# Inference defaults chosen while looking at wads-mini data (docs/liornet.md, "Model selection"):
+# (param, default, record); a record applies only while its parameter keeps that default.
+LIORNET_DEFAULTS_SEEN = (
+    ("collision", "second_pass",
+     SeenData("wads", WADS_MINI_VAL, "labels", "selected",
+              "collision='second_pass' default, chosen after the first model's false positives on these "
+              "validation frames were binned by range (95 % beyond 20 m)")),
+    ("collision", "second_pass",
+     SeenData("wads", wads_frames("36", 42223, 42223), "points", "selected",
+              "collision='second_pass' default: the network's far 'snow' points on this frame were inspected "
+              "(no labels): 7 of 2,008 were the chosen point of their pixel")),
+)
 
 COLLISION_MODES = ("second_pass", "pixel")
 
@@ -160,6 +174,7 @@ class LIORNetFilter(SnowFilter):
         permutation_equivariant=False,
         devices=("cpu", "cuda"),
         training_datasets=("synthetic-default",),
+        seen_data=tuple(r for _, _, r in LIORNET_DEFAULTS_SEEN),
         version="1",
         notes="self-supervised on Algorithm 1 pseudo-labels; per-point decisions via range-image back-projection",
     )
@@ -215,6 +230,12 @@ class LIORNetFilter(SnowFilter):
         self.net_ = net.to(self.device)
         self.loaded_from_ = self.weights_path()
         self.checkpoint_extra_ = ckpt.extra
+        self.checkpoint_seen_ = ckpt.seen_data()
+
+    def seen_data(self) -> tuple:
+        """Records of the defaults in use, plus the loaded checkpoint's ``provenance["seen"]``
+        (what the weights were trained on; known after :meth:`prepare`)."""
+        return defaults_in_use(self, LIORNET_DEFAULTS_SEEN) + tuple(getattr(self, "checkpoint_seen_", ()))
 
     # ---- inference ----------------------------------------------------------------------
     def _probabilities(self, scan) -> np.ndarray:

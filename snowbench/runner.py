@@ -48,6 +48,7 @@ from snowbench.results import (
     summarize,
     write_json,
 )
+from snowbench.seen import filter_seen_records, in_sample_from_meta
 from snowbench.timing import timed_call
 
 __all__ = [
@@ -326,7 +327,7 @@ def _data_stamp(ds, n: int) -> str:
 
 
 def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans: int | None,
-              prepare: bool = True) -> tuple[list, dict, list, dict]:
+              prepare: bool = True, executor: Executor | None = None) -> tuple[list, dict, list, dict]:
     """Everything that can doom a run, checked before any work or file: build and validate
     every filter, refuse duplicate configurations, build every dataset and check its files
     cheaply (``Dataset.preflight``: sizes, label counts, headers), then ``prepare()`` every
@@ -356,6 +357,8 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
                        "origin": entry.origin, "distribution": entry.distribution}
         fentries.append((fs, fkey))
         built.append((fkey, f))
+    if executor is not None:  # workers start (and import the filters) while the rest is checked
+        executor.start(run_unit, preload=sorted({type(f).__module__ for _, f in built}))
     dentries, dmeta = [], {}
     for ds_spec in dspecs:
         ds = ds_spec.build()
@@ -379,6 +382,10 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
             except (Exception, SystemExit) as exc:  # noqa: BLE001 - one line naming the filter
                 msg = _describe_exc(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 raise RunError(f"filter {f.card.name!r} ({fkey}) cannot be prepared: {msg}") from exc
+    for fkey, f in built:  # after prepare(): learned filters know their checkpoint's training data
+        fmeta[fkey]["seen_data"], note = filter_seen_records(f)
+        if note:
+            fmeta[fkey]["seen_data_note"] = note
     return fentries, fmeta, dentries, dmeta
 
 
@@ -465,7 +472,17 @@ def run_benchmark(
     _check_count("keep_arrays", keep_arrays, 0)
     _check_count("warmup", warmup, 0)
     _check_count("seed", seed, 0)
-    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans)
+    try:
+        return _run(fspecs, dspecs, runs_dir=runs_dir, run_dir=run_dir, resume=resume, executor=executor,
+                    max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, scores=scores, seed=seed,
+                    command=command, progress=progress)
+    finally:
+        executor.shutdown()
+
+
+def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep_arrays, warmup, scores, seed,
+         command, progress) -> Path:
+    fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans, executor=executor)
     invocation = {"filters": [{"name": fs.name, "params": dict(fs.params)} for fs in fspecs],
                   "datasets": [{"name": d.name, "params": dict(d.params)} for d in dspecs],
                   "max_scans": max_scans, "keep_arrays": keep_arrays, "warmup": warmup,
@@ -506,6 +523,8 @@ def run_benchmark(
                                           for k, v in fmeta.items()}},
                 "max_scans": max_scans, "keep_arrays": keep_arrays,
                 "filters": fmeta, "datasets": dmeta,
+                # Which filters saw the evaluated scans (trained, tuned, calibrated): snowbench.seen.
+                "in_sample": in_sample_from_meta(fmeta, dmeta),
             }
         write_json(run_dir / "manifest.json", manifest)
 
@@ -583,7 +602,7 @@ def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
                 chunks.append({k: z[k] for k in z.files})
         atomic_save_npz(run_dir / "scores" / dkey / f"{fkey}.npz",
                         **{k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]})
-    summary = summarize(rec_df) if len(rec_df) else pd.DataFrame()
+    summary = summarize(rec_df, in_sample=manifest.get("in_sample", {})) if len(rec_df) else pd.DataFrame()
     atomic_write_text(run_dir / "summary.csv", summary.to_csv(index=False))
     complete = all(u.unit_id in parts for u in units)
     n_errors = int((rec_df["status"] == "error").sum()) if len(rec_df) else 0
