@@ -19,7 +19,9 @@ SYNTH_IDS = [f"synthetic-default/{k:02d}/{i:06d}" for k in range(3) for i in ran
 
 def test_shipped_weights_record_their_provenance_truthfully():
     from snowbench.datasets.synthetic import DEFAULT_SET_FINGERPRINT
-    from snowbench.filters.lisnownet import DEFAULT_WEIGHTS
+    from snowbench.filters.lisnownet import DEFAULT_WEIGHTS as LISNOWNET_DEFAULT
+
+    DEFAULT_WEIGHTS = LISNOWNET_DEFAULT.parent / "lisnownet-synthetic.pt"  # the earlier (synthetic) weights
     from snowbench.filters.lisnownet_train import shipped_provenance as lisnownet_prov
 
     from liornet.filter import SHIPPED_WEIGHTS
@@ -153,3 +155,13 @@ def test_liornet_training_is_label_independent(tmp_path, monkeypatch):
     assert a.state_dict.keys() == b.state_dict.keys()
     for k in a.state_dict:
         assert torch.equal(a.state_dict[k], b.state_dict[k]), k
+
+
+def test_shipped_lisnownet_wads_mini_weights_record_training_and_validation_frames():
+    f = snowbench.create_filter("lisnownet")
+    f.prepare()
+    by_role = {r.role: r for r in f.seen_data()}
+    assert by_role["trained"].dataset == "wads" and by_role["trained"].read == "points"
+    assert list(by_role["trained"].scan_ids) == [f"36/0422{k}" for k in range(23, 31)]
+    for role in ("validated", "selected", "calibrated"):
+        assert by_role[role].read == "labels" and list(by_role[role].scan_ids) == [f"36/0422{k}" for k in range(31, 35)]
