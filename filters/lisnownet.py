@@ -39,8 +39,10 @@ __all__ = ["LiSnowNet", "snow_rule", "default_tau", "FEATURE_CHANNELS", "DEFAULT
 #: Input channels of the network, as :mod:`snowbench.nn.rangeimage` names them.
 FEATURE_CHANNELS = ("range_cbrt", "intensity_cbrt")
 
-#: The checkpoint shipped with the package (self-supervised on ``synthetic-default``).
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "lisnownet-synthetic.pt"
+#: The checkpoint shipped with the package: self-supervised on wads-mini frames 36/042223-042230
+#: (labels never read), epoch and tau chosen on the validation frames 36/042231-042234
+#: (``weights/lisnownet-wads-mini.md``). The earlier synthetic weights stay beside it.
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "lisnownet-wads-mini.pt"
 
 # tau per sensor profile: README of umautobots/lisnownet (eval.py --threshold 8e-3 for WADS,
 # 1.2e-2 for CADC, whose sensor is the VLP-32C).
@@ -82,8 +84,10 @@ class LiSnowNet(SnowFilter):
     ----------
     tau : float or None
         Threshold on Delta_d * Delta_i^3 (unitless, cbrt-space residuals). ``None`` takes the
-        per-sensor default from ``scan.profile``: 8e-3 WADS, 1.2e-2 CADC/VLP-32C (official
-        README ``eval.py --threshold``); other sensors 8e-3 (**unverified**).
+        checkpoint's ``tau_by_profile`` entry for ``scan.profile`` when it has one (chosen on
+        the checkpoint's validation split, see ``docs/lisnownet.md``), else the per-sensor
+        default: 8e-3 WADS, 1.2e-2 CADC/VLP-32C (official README ``eval.py --threshold``);
+        other sensors 8e-3 (**unverified**).
     z_min_m : float
         Snow must lie above this height in the sensor frame, metres (default -1.8, ``eval.py
         --z_ground``; a ground-plane cut for a roof-mounted sensor).
@@ -93,9 +97,14 @@ class LiSnowNet(SnowFilter):
     near_range_m : float
         Every point closer than this is snow, metres (default 2.5, ``eval.py`` ``d_thresh``).
     weights : str or None
-        Checkpoint file (``snowbench train lisnownet --out``). ``None`` = the shipped
-        ``weights/lisnownet-synthetic.pt`` (self-supervised on ``synthetic-default``, so scores
-        on real data are out of domain).
+        Checkpoint file: one written by ``snowbench train lisnownet --out``/``--export``, or
+        one written by the official ``train.py`` (e.g. ``logs/wads_alpha=5.5/0020.pth``,
+        converted on load, read with ``weights_only=True``). ``None`` = the shipped
+        ``weights/lisnownet-wads-mini.pt`` (self-supervised on wads-mini 36/042223-042230; epoch
+        and tau = 1e-3 for wads64 chosen on 36/042231-042234, so figures on those 12 frames are
+        training or selection figures, not test figures).
+        ``weights/lisnownet-synthetic.pt`` holds the earlier weights trained on
+        ``synthetic-default``.
     width : int or None
         Range-image columns (multiple of 16); ``None`` = ``scan.profile.range_image_width``
         (2048, as the official code).
@@ -121,9 +130,10 @@ class LiSnowNet(SnowFilter):
         deterministic=True,
         permutation_equivariant=False,
         devices=("cpu", "cuda"),
-        training_datasets=("synthetic-default",),
-        version="1",
-        notes="self-supervised MWCNN (c0 = 8) on the range image; shipped weights trained on synthetic-default",
+        training_datasets=("wads",),
+        version="2",
+        notes=("self-supervised MWCNN (c0 = 8) on the range image; shipped weights trained on wads-mini 36/042223-042230 "
+               "(labels never read), epoch and tau (1e-3 for wads64) chosen on 36/042231-042234"),
     )
 
     def __init__(self, tau: float | None = None, z_min_m: float = -1.8, intensity_max_unit: float = 2.0 / 255.0,
@@ -198,16 +208,16 @@ class LiSnowNet(SnowFilter):
         key = (str(path), dev)
         if getattr(self, "_loaded_key_", None) == key:
             return
-        from snowbench.filters.lisnownet_model import build_model
+        from snowbench.filters.lisnownet_model import build_model, load_lisnownet_checkpoint
 
-        from snowbench.nn.checkpoint import CheckpointError, load_checkpoint, load_state_into
+        from snowbench.nn.checkpoint import CheckpointError, load_state_into
 
         if self.weights is None and not path.is_file():
             raise NotFittedError(
                 f"{self.card.name}: the shipped weights {path} are missing; train some with "
                 f"`snowbench train lisnownet --dataset synthetic-default --out ckpt.pt` and pass weights=ckpt.pt"
             )
-        ckpt = load_checkpoint(path)
+        ckpt = load_lisnownet_checkpoint(path)  # snowbench or official train.py file
         arch = ckpt.arch
         if arch.get("model") != "lisnownet" or int(arch.get("in_channels", -1)) != len(FEATURE_CHANNELS):
             raise CheckpointError(f"checkpoint {path}: architecture mismatch: {arch!r} is not a 2-channel LiSnowNet")
@@ -218,10 +228,27 @@ class LiSnowNet(SnowFilter):
         load_state_into(model, ckpt)
         model.to(dev).eval()
         self.model_ = model
+        # A checkpoint may carry tau per sensor chosen on its validation split (train --select-min-precision).
+        tau_ck = ckpt.extra.get("tau_by_profile") or {}
+        self.checkpoint_tau_ = {str(k): float(v) for k, v in tau_ck.items()}
         self.checkpoint_info_ = {"path": str(path), "arch": dict(arch), "epoch": ckpt.epoch,
                                  "dataset": ckpt.extra.get("dataset")}
         self.checkpoint_seen_ = ckpt.seen_data()
+        if not self.checkpoint_seen_ and isinstance(ckpt.extra.get("provenance"), dict):
+            # Checkpoints written before provenance became a top-level field kept it in extra.
+            from snowbench.seen import seen_from_provenance
+
+            self.checkpoint_seen_ = seen_from_provenance(ckpt.extra["provenance"])
         self._loaded_key_ = key
+
+    def resolved_tau(self, profile) -> float:
+        """The tau used on scans of ``profile``: ``tau`` if given, else the checkpoint's validated
+        tau for that sensor (``tau_by_profile``), else the official per-sensor default."""
+        if self.tau is not None:
+            return float(self.tau)
+        name = getattr(profile, "name", None)
+        ck = getattr(self, "checkpoint_tau_", {})
+        return ck[name] if name in ck else default_tau(profile)
 
     def seen_data(self) -> tuple:
         """The card's records plus the loaded checkpoint's ``provenance["seen"]`` (what the
@@ -231,7 +258,7 @@ class LiSnowNet(SnowFilter):
     def __getstate__(self):
         # Copies and pickles carry the parameters only; the weights are reloaded by prepare().
         state = dict(self.__dict__)
-        for k in ("model_", "checkpoint_info_", "checkpoint_seen_", "_loaded_key_", "_last_score_"):
+        for k in ("model_", "checkpoint_info_", "checkpoint_tau_", "checkpoint_seen_", "_loaded_key_", "_last_score_"):
             state.pop(k, None)
         return state
 
@@ -267,7 +294,7 @@ class LiSnowNet(SnowFilter):
 
     def _decide(self, scan):
         score, proj = self._residual_score(scan)
-        tau = default_tau(scan.profile) if self.tau is None else float(self.tau)
+        tau = self.resolved_tau(scan.profile)
         z = scan.xyz[:, 2]
         inten = scan.intensity_as("unit")
         rng = scan.range

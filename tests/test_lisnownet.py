@@ -36,7 +36,7 @@ def test_snow_rule_and_per_sensor_defaults():
 def test_filter_card_and_param_validation():
     c = LiSnowNet.card
     assert c.family == "learned" and c.requires_training and not c.permutation_equivariant
-    assert c.training_datasets == ("synthetic-default",) and set(c.inputs) == {"intensity", "profile"}
+    assert c.training_datasets == ("wads",) and set(c.inputs) == {"intensity", "profile"}
     f = snowbench.create_filter("lisnownet", tau=0.01, device="cpu")
     assert type(f)(**f.get_params()).get_params() == f.get_params()
     for bad in ({"tau": "x"}, {"width": 100}, {"device": "tpu"}, {"collided": "first"}, {"intensity_max_unit": 3.0},
@@ -298,7 +298,8 @@ def test_shipped_weights_load_and_run():
     assert DEFAULT_WEIGHTS.is_file(), f"shipped weights missing: {DEFAULT_WEIGHTS}"
     f = snowbench.create_filter("lisnownet")
     f.prepare()
-    assert f.checkpoint_info_["dataset"] == "synthetic-default"
+    assert f.checkpoint_info_["dataset"] == "wads" and f.checkpoint_tau_ == {"wads64": 1e-3}
+    assert f.resolved_tau(WADS64) == 1e-3 and f.resolved_tau(VLP32C) == 1.2e-2
     s = make_toy_scan(seed=1)
     assert f.predict_snow(s).shape == (len(s),)
 
@@ -429,3 +430,244 @@ def test_score_after_predict_reuses_the_forward_pass_only_for_the_same_scan(weig
     assert len(calls) == 3 and np.array_equal(sc, sc2)
     f.score_snow(make_toy_scan(seed=3))  # an equal but different Scan object -> recomputed
     assert len(calls) == 4
+
+
+# ---- checkpoints of the official train.py --------------------------------------------------
+def _official_layout_names(c0=8):
+    """Parameter/buffer names of the official MWCNN under nn.DataParallel, written from its layer list.
+
+    Official tools/models.py: encK / decK are nn.Sequential; a ResidualBlock holds
+    ``main_block`` = (ConvBN2d, ReLU, Dropout2d, ConvBN2d) and, when channels change, a
+    ConvBN2d ``shortcut``; ConvBN2d = ``conv`` (no bias) + ``bn``.
+    """
+    def convbn(prefix):
+        return [f"{prefix}.conv.weight"] + [f"{prefix}.bn.{b}" for b in
+                                            ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")]
+
+    def block(prefix, ci, co):
+        names = convbn(f"{prefix}.main_block.0") + convbn(f"{prefix}.main_block.3")
+        return names + (convbn(f"{prefix}.shortcut") if ci != co else [])
+
+    ch = [c0 * 2**k for k in range(5)]
+    names = block("enc0.0", 3, ch[0]) + block("enc0.1", ch[0], ch[0])
+    for k in range(1, 5):  # index 0 is the parameter-free DWT2
+        names += block(f"enc{k}.1", 4 * ch[k - 1], ch[k]) + block(f"enc{k}.2", ch[k], ch[k])
+    names += convbn("dec4.0")
+    for k in (3, 2, 1):
+        names += block(f"dec{k}.0", ch[k], ch[k]) + block(f"dec{k}.1", ch[k], 4 * ch[k - 1])
+    names += block("dec0.0", ch[0], ch[0]) + block("dec0.1", ch[0], ch[0]) + ["dec0.2.weight", "dec0.2.bias"]
+    return ["module." + n for n in names]
+
+
+def _official_state(model, c0=8):
+    """Our model's tensors under the official names, matched by position (both follow the layer order)."""
+    sd = model.state_dict()
+    groups = [f"enc.{k}." for k in range(5)] + [f"dec.{k}." for k in (4, 3, 2, 1, 0)]  # official module order
+    ours = [(k, v) for g in groups for k, v in sd.items() if k.startswith(g)]
+    names = _official_layout_names(c0)
+    assert len(names) == len(ours) == len(sd)
+    out = {}
+    for name, (k, v) in zip(names, ours, strict=True):
+        assert k.split(".")[-1] == name.split(".")[-1], (k, name)
+        out[name] = v.clone()
+    return out
+
+
+def test_official_train_checkpoint_loads_and_predicts_like_the_same_weights(tmp_path, weights):
+    from collections import OrderedDict
+
+    torch.manual_seed(11)
+    m = M.LiSnowNetModel()
+    with torch.no_grad():  # non-trivial BatchNorm statistics, so that a wrong mapping shows
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.BatchNorm2d):
+                mod.running_mean.uniform_(-0.1, 0.1)
+                mod.running_var.uniform_(0.5, 1.5)
+    official = tmp_path / "0020.pth"
+    torch.save(OrderedDict(_official_state(m)), official)  # what torch.save(model.state_dict()) writes
+    ours = save_checkpoint(tmp_path / "ours.pt", m, arch=m.arch())
+    s = make_toy_scan(seed=2, n_surface=15000, n_snow=600)
+    a = LiSnowNet(weights=str(official), width=512)
+    b = LiSnowNet(weights=str(ours), width=512)
+    assert np.array_equal(a.score_snow(s), b.score_snow(s))
+    assert a.checkpoint_info_["arch"] == M.model_arch(c0=8)
+    assert not np.array_equal(a.score_snow(s), LiSnowNet(weights=str(weights), width=512).score_snow(s))
+    # without the DataParallel prefix too
+    bare = tmp_path / "bare.pth"
+    torch.save({k.removeprefix("module."): v for k, v in _official_state(m).items()}, bare)
+    assert np.array_equal(LiSnowNet(weights=str(bare), width=512).score_snow(s), a.score_snow(s))
+
+
+def test_official_checkpoint_errors_are_one_line(tmp_path):
+    m = M.LiSnowNetModel()
+    state = _official_state(m)
+    trunc = tmp_path / "trunc.pth"
+    torch.save(state, trunc)
+    trunc.write_bytes(trunc.read_bytes()[:5000])
+    with pytest.raises(CheckpointError, match="trunc.pth: cannot be read"):
+        LiSnowNet(weights=str(trunc)).prepare()
+    missing = dict(state)
+    missing.pop("module.dec0.2.bias")
+    torch.save(missing, tmp_path / "miss.pth")
+    with pytest.raises(CheckpointError, match="miss.pth: weights do not fit LiSnowNetModel: 1 missing"):
+        LiSnowNet(weights=str(tmp_path / "miss.pth")).prepare()
+    wide = dict(state)
+    wide["module.enc0.0.main_block.0.conv.weight"] = torch.zeros(8, 4, 3, 3)
+    torch.save(wide, tmp_path / "wide.pth")
+    with pytest.raises(CheckpointError, match="wide.pth: official LiSnowNet layout but"):
+        LiSnowNet(weights=str(tmp_path / "wide.pth")).prepare()
+    torch.save({"conv.weight": torch.zeros(3)}, tmp_path / "foreign.pth")
+    with pytest.raises(CheckpointError, match="foreign.pth: not a snowbench checkpoint"):
+        LiSnowNet(weights=str(tmp_path / "foreign.pth")).prepare()
+    for e in (CheckpointError,):
+        try:
+            LiSnowNet(weights=str(tmp_path / "miss.pth")).prepare()
+        except e as exc:
+            assert "\n" not in str(exc)
+
+
+# ---- streamed training: synthetic + real mix, validation ----------------------------------
+_STREAM = ["--dataset", "toy", "--dataset-param", "n_scans=2", "--synthetic-scans", "2",
+           "--synthetic-sensors", "wads64,vlp32c", "--shuffle-buffer", "3", "--val-dataset", "toy",
+           "--val-param", "n_scans=2", "--val-param", "seed=9", "--val-split", "val", "--val-taus", "1e-3",
+           "--epochs", "1", "--batch-size", "2", "--crop-width", "128", "--seed", "5", "--quiet", "--threads", "1"]
+
+
+def _stream(tmp_path, name, *more):
+    from snowbench.filters.lisnownet_train import train_main
+
+    out = tmp_path / name
+    assert train_main([*_STREAM, "--out", str(out), *more]) == 0
+    return _state(out)
+
+
+def test_randomised_synthetic_scans_are_seeded_and_varied():
+    from snowbench.filters.lisnownet_train import randomised_synthetic_scan
+
+    a, b = randomised_synthetic_scan(1, ("wads64", "vlp32c")), randomised_synthetic_scan(1, ("wads64", "vlp32c"))
+    assert np.array_equal(a.xyz, b.xyz) and np.array_equal(a.intensity, b.intensity) and a.label is None
+    scans = [randomised_synthetic_scan(k, ("wads64", "vlp32c")) for k in range(6)]
+    assert {s.profile.name for s in scans} == {"wads64", "vlp32c"}
+    assert len({round(float(np.median(s.intensity)), 3) for s in scans}) > 1  # intensity distribution varies
+    assert all("semantic" not in s.meta for s in scans)  # label words stripped with the labels
+
+
+def test_streamed_mix_is_reproducible_validated_and_label_free(tmp_path, monkeypatch):
+    a = _stream(tmp_path, "a.pt")
+    b = _stream(tmp_path, "b.pt")
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], b.state_dict[k]), k
+    h = a.extra["history"][-1]
+    assert h["scans_seen"] == 4 and a.extra["synthetic_scans_per_epoch"] == 2
+    assert {"val_precision", "val_recall", "val_tau0.001_recall"} <= set(h)
+    v = a.extra["validation"]
+    assert v["dataset"] == "toy" and v["split"] == "val" and v["scan_ids"] == ["toy/000", "toy/001"]
+    roles = {(s["role"], s["read"]) for s in a.extra["provenance"]["seen"]}
+    assert roles == {("trained", "points"), ("validated", "labels")}
+    assert a.extra["alpha"] == {"vlp32c": 5.0, "wads64": 5.5}
+    # scramble every label (training and validation scans): identical weights, other val figures
+    from snowbench.datasets import toy
+
+    orig = toy.make_toy_scan
+
+    def scrambled(*args, **kw):
+        s = orig(*args, **kw)
+        return s.with_(label=np.random.default_rng(0).permutation(1 - s.label).astype(np.int8))
+
+    monkeypatch.setattr(toy, "make_toy_scan", scrambled)
+    c = _stream(tmp_path, "c.pt")
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], c.state_dict[k]), k
+    assert c.extra["history"][-1]["val_recall"] != h["val_recall"]
+
+
+def test_streamed_training_resumes_to_the_same_weights(tmp_path):
+    from snowbench.filters.lisnownet_train import train_main
+
+    full = _stream(tmp_path, "full.pt", "--epochs", "2")
+    part = tmp_path / "part.pt"
+    import snowbench.nn.training as T
+
+    real = T.run_epochs
+    T.run_epochs = lambda **kw: real(**{**kw, "epochs": 1})
+    try:
+        assert train_main([*_STREAM, "--epochs", "2", "--out", str(part)]) == 0
+    finally:
+        T.run_epochs = real
+    assert _state(part).epoch == 1
+    assert train_main([*_STREAM, "--epochs", "2", "--out", str(part), "--resume", str(part)]) == 0
+    res = _state(part)
+    assert res.epoch == 2 and [r["scans_seen"] for r in res.extra["history"]] == [4, 8]
+    for k in full.state_dict:
+        assert torch.equal(full.state_dict[k], res.state_dict[k]), k
+
+
+def test_stream_errors_are_one_line(tmp_path, capsys):
+    from snowbench.filters.lisnownet_train import train_main
+
+    assert train_main(["--out", str(tmp_path / "x.pt"), "--quiet"]) == 2
+    assert "no training scans" in capsys.readouterr().err
+    assert train_main(["--dataset", "toy", "--val-dataset", "toy", "--out", str(tmp_path / "x.pt"), "--quiet"]) == 2
+    assert "also a training scan" in capsys.readouterr().err
+    assert train_main(["--synthetic-scans", "1", "--synthetic-sensors", "hdl64", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "unknown sensor 'hdl64'" in capsys.readouterr().err
+
+
+def test_export_best_keeps_the_best_validation_epoch(tmp_path):
+    full = _stream(tmp_path, "full.pt", "--epochs", "3", "--export", str(tmp_path / "best.pt"), "--export-best", "val_f1")
+    best = _state(tmp_path / "best.pt")
+    f1 = [h["val_f1"] for h in full.extra["history"]]
+    sel = best.extra["selected_on"]
+    assert sel["split"] == "val" and sel["metric"] == "val_f1" and sel["epoch"] == int(np.nanargmax(f1)) + 1
+    assert best.optimizer is None and best.extra["history"][-1]["epoch"] == sel["epoch"]
+    if sel["epoch"] == 3:
+        for k in full.state_dict:
+            assert torch.equal(full.state_dict[k], best.state_dict[k]), k
+    from snowbench.filters.lisnownet_train import train_main
+
+    assert train_main([*_STREAM, "--out", str(tmp_path / "x.pt"), "--export", str(tmp_path / "y.pt"),
+                       "--export-best", "val_nope"]) == 2
+
+
+def test_short_variant_of_the_shipped_recipe_is_bit_for_bit_reproducible(tmp_path, wads_root):
+    """The shipped command (docs/lisnownet.md) with 2 training frames, 1 epoch, 1 validation frame."""
+    from snowbench.filters.lisnownet_train import train_main
+
+    def run(name):
+        args = ["--dataset", "wads", "--dataset-param", f"root={wads_root}", "--dataset-param", "frames=042223-042224",
+                "--val-dataset", "wads", "--val-param", f"root={wads_root}", "--val-param", "frames=042231",
+                "--val-split", "val", "--val-taus", "4e-3", "--epochs", "1", "--batch-size", "2", "--crop-width", "256",
+                "--crops-per-scan", "2", "--threads", "1", "--seed", "0", "--quiet", "--out", str(tmp_path / f"{name}.pt"),
+                "--export", str(tmp_path / f"{name}-best.pt"), "--export-best", "val_f1"]
+        assert train_main(args) == 0
+        return _state(tmp_path / f"{name}-best.pt")
+
+    a, b = run("a"), run("b")
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], b.state_dict[k]), k
+    assert a.extra["validation"]["scan_ids"] == ["36/042231"] and a.extra["scan_ids"] == ["36/042223", "36/042224"]
+    assert a.extra["history"][0]["val_f1"] == b.extra["history"][0]["val_f1"]
+
+
+def test_select_tau_picks_highest_recall_at_the_precision_floor():
+    from snowbench.filters.lisnownet_train import _select_tau
+
+    rec = {"val_tau": 8e-3, "val_precision": 0.95, "val_recall": 0.5, "val_f1": 0.6, "val_iou": 0.4,
+           "val_tau0.002_precision": 0.91, "val_tau0.002_recall": 0.8, "val_tau0.002_f1": 0.85, "val_tau0.002_iou": 0.7,
+           "val_tau0.001_precision": 0.85, "val_tau0.001_recall": 0.9, "val_tau0.001_f1": 0.87, "val_tau0.001_iou": 0.8}
+    sel = _select_tau(rec, (2e-3, 1e-3), 0.9)
+    assert sel["val_sel_tau"] == 2e-3 and sel["val_sel_recall"] == 0.8 and sel["val_sel_precision"] == 0.91
+    assert _select_tau(rec, (2e-3, 1e-3), 0.99)["val_sel_tau"] is None
+
+
+def test_checkpoint_tau_is_used_only_when_tau_is_none(tmp_path):
+    m = M.LiSnowNetModel()
+    ck = save_checkpoint(tmp_path / "t.pt", m, arch=m.arch(), extra={"tau_by_profile": {"wads64": 2e-3}})
+    s = make_toy_scan(seed=4, n_surface=8000, n_snow=400)
+    f = LiSnowNet(weights=str(ck), width=512)
+    f.prepare()
+    assert f.resolved_tau(WADS64) == 2e-3 and f.resolved_tau(VLP32C) == 1.2e-2
+    assert LiSnowNet(weights=str(ck), tau=5e-3).resolved_tau(WADS64) == 5e-3
+    score = f.score_snow(s)
+    expect = snow_rule(score, s.xyz[:, 2], s.intensity_as("unit"), s.range, tau=2e-3)
+    assert np.array_equal(f.predict_snow(s), expect)
