@@ -124,6 +124,7 @@ def run_epochs(
     provenance: dict | None = None,
     quiet: bool = False,
     desc: str = "train",
+    on_epoch_end: Callable[[int, dict], dict] | None = None,
 ) -> list[dict]:
     """Train ``model`` from epoch ``start_epoch`` to ``epochs`` (exclusive), checkpointing each epoch.
 
@@ -149,6 +150,11 @@ def run_epochs(
         model is trained on, see :mod:`snowbench.seen`).
     quiet : bool
         Silence the progress bar (it is also silent off a TTY and when ``CI`` is set).
+    on_epoch_end : callable (epoch, record) -> dict, optional
+        Called after each epoch's optimizer and scheduler steps (e.g. a validation pass) with
+        the epoch number (1-based) and its record so far; the returned dict is merged into the
+        record before the checkpoint is written. It cannot change
+        the next epoch's randomness (torch and the batch RNG are re-seeded per epoch).
 
     Returns
     -------
@@ -191,6 +197,8 @@ def run_epochs(
         rec = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else math.nan, "lr": lr,
                "batches": len(losses), "seconds": round(time.perf_counter() - t0, 3)}
         rec.update({k: float(np.mean(v)) for k, v in logs.items()})
+        if on_epoch_end is not None:
+            rec.update(on_epoch_end(epoch + 1, dict(rec)))
         history.append(rec)
         if checkpoint_path is not None:
             save_checkpoint(checkpoint_path, model, arch=arch, optimizer=optimizer, scheduler=scheduler,
@@ -286,7 +294,7 @@ def random_sign_flip(scan: Scan, rng: np.random.Generator) -> Scan:
 
 
 #: ``scan.meta`` keys that carry ground truth (readers put per-point semantic ids there).
-LABEL_META_KEYS = ("semantic", "label", "labels", "instance")
+LABEL_META_KEYS = ("semantic", "label", "labels", "instance", "raw_label")
 
 
 def strip_labels(scan: Scan) -> Scan:
@@ -296,6 +304,7 @@ def strip_labels(scan: Scan) -> Scan:
     out = scan.with_(label=None, meta=meta)
     assert out.label is None and not set(LABEL_META_KEYS) & set(out.meta)
     return out
+
 
 
 # ---- CLI helpers ---------------------------------------------------------------------------
