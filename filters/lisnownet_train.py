@@ -42,6 +42,8 @@ import time
 
 import numpy as np
 
+from snowbench.resume import add_resume_option, resume_source
+
 __all__ = ["build_parser", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
 
 # alpha per sensor profile (official logs/wads_alpha=5.5, logs/cadc_alpha=5.0); other sensors 5.5 (unverified).
@@ -101,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crops-per-scan", type=int, default=1,
                    help="random crops taken from each scan per epoch (default 1; more steps for small datasets)")
     p.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
-    p.add_argument("--resume", default=None, metavar="CKPT", help="continue from a checkpoint written by --out")
+    add_resume_option(p)
     p.add_argument("--max-scans", type=int, default=None, help="use at most this many scans of --dataset")
     p.add_argument("--lr", type=float, default=1e-3, help="initial learning rate (default 1e-3, official)")
     p.add_argument("--alpha", type=float, default=None,
@@ -363,18 +365,22 @@ def train_main(argv: list[str] | None = None) -> int:
              "torch_threads": torch.get_num_threads(), "labels_read": False, "validation": val_info,
              "provenance": {"seen": seen}}
     start, history = 0, []
-    if args.resume:
+    try:
+        resume_from = resume_source(args.resume, args.out)
+    except FileNotFoundError as exc:
+        return _fail(str(exc))
+    if resume_from is not None:
         try:
-            start, history, old = resume_training(args.resume, model=model, optimizer=optimizer, scheduler=scheduler,
+            start, history, old = resume_training(resume_from, model=model, optimizer=optimizer, scheduler=scheduler,
                                                   expected_arch=arch)
         except CheckpointError as exc:
             return _fail(str(exc))
         for key in ("dataset", "epochs", "batch_size", "crop_width", "crops_per_scan", "alpha", "beta", "n_scans",
                     "synthetic_scans_per_epoch", "synthetic_sensors", "shuffle_buffer"):
             if key in old and old[key] != extra[key]:
-                return _fail(f"--resume {args.resume}: it was trained with {key}={old[key]!r}, now {extra[key]!r}; resume with the same settings")
+                return _fail(f"--resume {resume_from}: it was trained with {key}={old[key]!r}, now {extra[key]!r}; resume with the same settings")
         if start >= args.epochs:
-            print(f"{args.resume}: already trained for {start} epoch(s); nothing to do")
+            print(f"{resume_from}: already trained for {start} epoch(s); nothing to do")
     n_batches = (per_epoch * args.crops_per_scan + args.batch_size - 1) // args.batch_size
 
     def load_item(epoch: int, item: int):

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.resume import add_resume_option, resume_source
+
 __all__ = ["TrainConfig", "train", "export_weights", "train_main", "build_parser", "ARCH_VERSION", "make_arch", "LIORNetModule",
            "training_provenance", "recipe_provenance"]
 
@@ -330,8 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pseudo-param", action="append", default=[], metavar="KEY=VALUE",
                    help="pseudo-label constant (see liornet.pseudolabels.PseudoLabelConfig), repeatable")
     p.add_argument("--out", default="liornet.pt", help="checkpoint path (written after every epoch)")
-    p.add_argument("--resume", action="store_true", help="continue from --out if it exists")
-    p.add_argument("--stop-after-epochs", type=int, help="run at most N epochs now (resume later with --resume)")
+    add_resume_option(p)
+    p.add_argument("--stop-after-epochs", type=int, help="run at most N epochs now (continue later with --resume)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -385,6 +387,27 @@ def load_scans(ds: dict) -> list:
     return [strip_labels(dataset.load(i)) for i in range(n)], dataset
 
 
+def _copy_atomic(src, dst) -> None:
+    """``dst`` becomes a copy of ``src``, never half-written (temporary file, then rename)."""
+    import os
+    import shutil
+    import tempfile
+
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", dir=dst.parent)
+    os.close(fd)
+    try:
+        shutil.copyfile(src, tmp)
+        mask = os.umask(0o022)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes 0600; use the user's umask
+        os.replace(tmp, dst)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``snowbench train liornet``; returns the exit status."""
     parser = build_parser()
@@ -398,7 +421,14 @@ def train_main(argv: list[str] | None = None) -> int:
     record = {"command": "snowbench train liornet " + " ".join(argv if argv is not None else sys.argv[1:]),
               "dataset": {"name": ds["name"], "params": ds["params"], "scans": len(scans),
                           "repr": repr(dataset), "fingerprint": dataset.fingerprint()}}
-    res = train(scans, cfg, out=args.out, resume=args.resume, quiet=args.quiet, extra=record,
+    try:
+        resume_from = resume_source(args.resume, args.out)
+    except FileNotFoundError as exc:
+        print(f"snowbench train liornet: error: {exc}", file=sys.stderr)
+        return 2
+    if resume_from is not None and Path(resume_from).resolve() != Path(args.out).resolve():
+        _copy_atomic(resume_from, args.out)  # train() continues from, and goes on writing, --out
+    res = train(scans, cfg, out=args.out, resume=resume_from is not None, quiet=args.quiet, extra=record,
                 stop_after_epochs=args.stop_after_epochs,
                 provenance=training_provenance(dataset, dataset.scan_ids()[:len(scans)], name=ds["name"]))
     last = res.history[-1] if res.history else {}

@@ -1,0 +1,50 @@
+"""One --resume convention for every trainer: ``--resume CKPT`` continues from CKPT, a bare
+``--resume`` from --out when it exists; training goes on writing --out."""
+
+import pytest
+
+from snowbench.resume import resume_source
+
+
+def test_resume_source(tmp_path):
+    out = tmp_path / "out.pt"
+    assert resume_source(None, out) is None
+    assert resume_source("", out) is None          # bare --resume, nothing written yet: start afresh
+    out.write_bytes(b"x")
+    assert resume_source("", out) == out            # bare --resume: continue --out
+    other = tmp_path / "other.pt"
+    with pytest.raises(FileNotFoundError, match=r"--resume .*other.pt: no checkpoint file there"):
+        resume_source(str(other), out)
+    other.write_bytes(b"y")
+    assert resume_source(str(other), out) == other
+
+
+@pytest.mark.parametrize("module", ["snowbench.filters.lisnownet_train", "liornet.train"])
+def test_both_trainers_parse_resume_alike(module):
+    import importlib
+
+    build = importlib.import_module(module).build_parser
+    req = ["--out", "o.pt"]
+    assert build().parse_args(req).resume is None
+    assert build().parse_args([*req, "--resume"]).resume == ""
+    assert build().parse_args([*req, "--resume", "c.pt"]).resume == "c.pt"
+    assert "CKPT" in build().format_help()
+
+
+def test_liornet_resume_from_another_checkpoint(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from liornet.train import train_main
+    from snowbench.nn.checkpoint import load_checkpoint
+
+    base = ["--dataset", "toy", "--dataset-param", "n_scans=2", "--base-channels", "4", "--crop-width", "64",
+            "--threads", "1", "--no-ds", "--backbone", "unet", "--quiet"]
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    assert train_main([*base, "--epochs", "2", "--stop-after-epochs", "1", "--out", str(a)]) == 0
+    before = a.read_bytes()
+    assert train_main([*base, "--epochs", "2", "--out", str(b), "--resume", str(a)]) == 0
+    assert a.read_bytes() == before                  # CKPT is read, not written
+    ck = load_checkpoint(b)
+    assert [h["epoch"] for h in ck.extra["history"]] == [1, 2]
+    capsys.readouterr()
+    assert train_main([*base, "--epochs", "2", "--out", str(b), "--resume", str(tmp_path / "nope.pt")]) == 2
+    assert "no checkpoint file there" in capsys.readouterr().err
