@@ -34,7 +34,7 @@ import numpy as np
 from snowbench.base import FilterCard, FilterParamError, NotFittedError, SnowFilter
 from snowbench.registry import register_filter
 
-__all__ = ["LiSnowNet", "snow_rule", "default_tau", "FEATURE_CHANNELS", "DEFAULT_WEIGHTS", "train_main"]
+__all__ = ["LiSnowNet", "snow_rule", "default_tau", "FEATURE_CHANNELS", "DEFAULT_WEIGHTS", "train_main", "BACKENDS"]
 
 #: Input channels of the network, as :mod:`snowbench.nn.rangeimage` names them.
 FEATURE_CHANNELS = ("range_cbrt", "intensity_cbrt")
@@ -46,6 +46,9 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "lisnownet-synth
 # 1.2e-2 for CADC, whose sensor is the VLP-32C).
 TAU_BY_PROFILE = {"wads64": 8e-3, "vlp32c": 1.2e-2}
 _TAU_FALLBACK = 8e-3  # other sensors: the WADS value (unverified for them)
+
+#: Inference backends; the first is the default.
+BACKENDS = ("torch", "torch-reference")
 
 
 def default_tau(profile) -> float:
@@ -107,8 +110,17 @@ class LiSnowNet(SnowFilter):
         point's decision).
     threads : int or None
         torch CPU threads for the forward pass (set for the call, then restored); ``None``
-        (default) keeps torch's setting. On a loaded machine 1 thread is often fastest.
+        (default) = the thread policy of :mod:`snowbench.threads`: usable cores // concurrent
+        workers (``$SNOWBENCH_WORKERS``, set by ``snowbench run --jobs N``), never torch's default.
+    backend : str
+        ``"torch"`` (default): an inference copy of the network
+        (:func:`~snowbench.filters.lisnownet_model.inference_model`: BatchNorm folded into the
+        convolutions, no dropout, in-place ReLU and sums, one copy per padding), float32;
+        ``"torch-reference"``: the trained modules unchanged (the reference path).
     """
+
+    #: Mask and score come from one forward pass; runs time ``predict_with_score``.
+    score_is_free = True
 
     card = FilterCard(
         name="lisnownet",
@@ -128,7 +140,8 @@ class LiSnowNet(SnowFilter):
 
     def __init__(self, tau: float | None = None, z_min_m: float = -1.8, intensity_max_unit: float = 2.0 / 255.0,
                  near_range_m: float = 2.5, weights: str | None = None, width: int | None = None,
-                 device: str = "cpu", collided: str = "own", threads: int | None = None) -> None:
+                 device: str = "cpu", collided: str = "own", threads: int | None = None,
+                 backend: str = "torch") -> None:
         self.tau = tau
         self.z_min_m = z_min_m
         self.intensity_max_unit = intensity_max_unit
@@ -138,6 +151,7 @@ class LiSnowNet(SnowFilter):
         self.device = device
         self.collided = collided
         self.threads = threads
+        self.backend = backend
 
     # The base class exposes ``device`` read-only; here it is a hyperparameter.
     @property
@@ -167,8 +181,11 @@ class LiSnowNet(SnowFilter):
             raise FilterParamError(f"{name}: device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {dev!r}")
         if self.collided not in ("own", "pixel"):
             raise FilterParamError(f"{name}: collided must be 'own' or 'pixel', got {self.collided!r}")
-        if self.threads is not None and (not isinstance(self.threads, (int, np.integer)) or self.threads < 1):
+        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, (int, np.integer))
+                                         or self.threads < 1):
             raise FilterParamError(f"{name}: threads must be a positive integer or None, got {self.threads!r}")
+        if self.backend not in BACKENDS:
+            raise FilterParamError(f"{name}: backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.weights is not None and not isinstance(self.weights, (str, Path)):
             raise FilterParamError(f"{name}: weights must be a checkpoint path or None, got {self.weights!r}")
 
@@ -195,10 +212,10 @@ class LiSnowNet(SnowFilter):
         self.validate_params()
         path = self.weights_path()
         dev = self._torch_device()
-        key = (str(path), dev)
+        key = (str(path), dev, self.backend)
         if getattr(self, "_loaded_key_", None) == key:
             return
-        from snowbench.filters.lisnownet_model import build_model
+        from snowbench.filters.lisnownet_model import build_model, inference_model
 
         from snowbench.nn.checkpoint import CheckpointError, load_checkpoint, load_state_into
 
@@ -218,6 +235,7 @@ class LiSnowNet(SnowFilter):
         load_state_into(model, ckpt)
         model.to(dev).eval()
         self.model_ = model
+        self.infer_model_ = model if self.backend == "torch-reference" else inference_model(model)
         self.checkpoint_info_ = {"path": str(path), "arch": dict(arch), "epoch": ckpt.epoch,
                                  "dataset": ckpt.extra.get("dataset")}
         self._loaded_key_ = key
@@ -225,7 +243,7 @@ class LiSnowNet(SnowFilter):
     def __getstate__(self):
         # Copies and pickles carry the parameters only; the weights are reloaded by prepare().
         state = dict(self.__dict__)
-        for k in ("model_", "checkpoint_info_", "_loaded_key_", "_last_score_"):
+        for k in ("model_", "infer_model_", "checkpoint_info_", "_loaded_key_", "_last_score_"):
             state.pop(k, None)
         return state
 
@@ -244,17 +262,10 @@ class LiSnowNet(SnowFilter):
             img = np.concatenate([img, np.full((img.shape[0], pad, img.shape[2]), -1.0, np.float32)], axis=1)
         if img.shape[2] % 16:
             raise FilterParamError(f"{self.card.name}: range-image width {img.shape[2]} is not a multiple of 16; pass width=")
-        if self.threads is None:
-            res = residual_image(self.model_, img, self._torch_device())
-        else:
-            import torch
+        from snowbench.threads import resolve_threads, torch_threads
 
-            old = torch.get_num_threads()
-            torch.set_num_threads(int(self.threads))
-            try:
-                res = residual_image(self.model_, img, self._torch_device())
-            finally:
-                torch.set_num_threads(old)
+        with torch_threads(resolve_threads(self.threads)):
+            res = residual_image(self.infer_model_, img, self._torch_device())
         res = res[:, :h]  # (2, H, W) float32
         pix_score = res[0] * res[1] ** 3  # (H, W) float32
         return proj.back_project(pix_score).astype(np.float32), proj

@@ -22,7 +22,12 @@ default ``"second_pass"`` keeps the pixel's decision only for collided points on
 surface as the chosen one (``|log r - log r_pixel| < collision_tol_log``, 0.05 as the Cond3
 surface test) and re-projects the others into a new range image (nearest of *them* wins) for
 another forward pass, up to ``max_passes`` images; what remains after the last pass takes its
-pixel's decision. Each extra pass costs one more network forward.
+pixel's decision. The images of all passes are built first (which points go into the next pass
+depends on the projection only) and go through the network as one batch: one forward call per
+scan (:mod:`liornet.inference`, which also describes the ``backend`` options).
+
+Score and mask come from that one inference (``score_is_free``): runs time
+``predict_with_score``, and the timed figure includes the score.
 
 This module imports no torch at import time (the registry imports it to list filters); torch
 is loaded in :meth:`LIORNetFilter.prepare`.
@@ -36,9 +41,12 @@ import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
 
-__all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES"]
+__all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES", "BACKENDS"]
 
 COLLISION_MODES = ("second_pass", "pixel")
+
+#: Inference backends (:mod:`liornet.inference`); the first is the default.
+BACKENDS = ("torch", "torch-reference", "torch-bf16")
 
 SHIPPED_WEIGHTS = Path(__file__).with_name("weights") / "liornet-unetpp-synthetic.pt"
 
@@ -71,43 +79,17 @@ def load_model(path, *, backbone: str | None = None, base_channels: int | None =
     return module.net, ckpt
 
 
-def _forward(net, scan, proj, reflectivity: str, device: str) -> np.ndarray:
-    import torch
-
-    from liornet.data import prepare_sample
-    from liornet.pseudolabels import PseudoLabelConfig
-
-    sample = prepare_sample(scan, PseudoLabelConfig(reflectivity=reflectivity), with_labels=False, projection=proj)
-    x = torch.from_numpy(np.ascontiguousarray(sample["x"]))[None].to(device)  # (1, 4, H, W)
-    with torch.inference_mode():
-        return torch.sigmoid(net(x)[-1])[0, 0].float().cpu().numpy()  # (H, W)
-
-
 def predict_points(net, scan, *, width=None, reflectivity: str = "auto", device: str = "cpu",
                    collision: str = "second_pass", collision_tol_log: float = 0.05, max_passes: int = 2) -> np.ndarray:
-    """Snow probability of every point (N,) float32 (see the module docstring on collisions)."""
-    from snowbench.projection import project_scan
-
+    """Snow probability of every point (N,) float32 with the trained ``net`` as it is (the
+    reference path, :func:`liornet.inference.predict_points_reference`; see the module
+    docstring on collisions). The filter itself runs the faster :mod:`liornet.inference` path."""
     if collision not in COLLISION_MODES:
         raise ValueError(f"collision must be one of {COLLISION_MODES}, got {collision!r}")
-    n = len(scan)
-    prob = np.zeros(n, dtype=np.float32)
-    todo = np.arange(n)
-    for p in range(int(max_passes)):
-        sub = scan if p == 0 else scan.subset(todo)
-        proj = project_scan(sub, width=width)
-        pp = proj.back_project(_forward(net, sub, proj, reflectivity, device))  # (n_sub,)
-        if collision == "pixel" or p == int(max_passes) - 1:
-            prob[todo] = pp
-            break
-        from liornet.data import second_pass_points
+    from liornet.inference import predict_points_reference
 
-        done = ~second_pass_points(proj, sub.range, collision_tol_log)
-        prob[todo[done]] = pp[done]
-        todo = todo[~done]
-        if todo.size == 0:
-            break
-    return prob
+    return predict_points_reference(net, scan, width=width, reflectivity=reflectivity, device=device,
+                                    collision=collision, collision_tol_log=collision_tol_log, max_passes=max_passes)
 
 
 class LIORNetFilter(SnowFilter):
@@ -136,7 +118,9 @@ class LIORNetFilter(SnowFilter):
     width : int or None
         Range-image width; None = the profile's (2048 for WADS and VLP-32C).
     threads : int or None
-        torch CPU threads during inference (None = leave torch's setting).
+        torch CPU threads during inference, set for the call and restored after. None (default)
+        = the thread policy of :mod:`snowbench.threads`: usable cores // concurrent workers
+        (``$SNOWBENCH_WORKERS``, set by ``snowbench run --jobs N``), never torch's default.
     device : str
         ``"cpu"`` or ``"cuda"``.
     collision : str
@@ -146,7 +130,14 @@ class LIORNetFilter(SnowFilter):
         Same-surface test of a collided point, ``|log r - log r_pixel|`` (default 0.05).
     max_passes : int
         Range images per scan with ``"second_pass"`` (default 2).
+    backend : str
+        ``"torch"`` (default: BatchNorm folded, channels-last, float32), ``"torch-reference"``
+        (the trained modules unchanged, one forward per pass: the reference path) or
+        ``"torch-bf16"`` (bfloat16 autocast; numerically different, fast only on CPUs with
+        BF16 instructions). See :mod:`liornet.inference`.
     """
+
+    score_is_free = True
 
     card = FilterCard(
         name="liornet",
@@ -166,7 +157,7 @@ class LIORNetFilter(SnowFilter):
 
     def __init__(self, weights=None, threshold=0.5, postprocess=True, pp_range_m=71.235, ground_margin_m=0.25,
                  ground_z_m=None, reflectivity="auto", width=None, threads=None, device="cpu",
-                 collision="second_pass", collision_tol_log=0.05, max_passes=2) -> None:
+                 collision="second_pass", collision_tol_log=0.05, max_passes=2, backend="torch") -> None:
         self.weights = weights
         self.threshold = threshold
         self.postprocess = postprocess
@@ -180,6 +171,7 @@ class LIORNetFilter(SnowFilter):
         self.collision = collision
         self.collision_tol_log = collision_tol_log
         self.max_passes = max_passes
+        self.backend = backend
 
     # SnowFilter defines ``device`` as a read-only property; this filter takes it as a parameter.
     device = None  # type: ignore[assignment]
@@ -197,6 +189,11 @@ class LIORNetFilter(SnowFilter):
             raise FilterParamError(f"liornet: collision must be one of {COLLISION_MODES}, got {self.collision!r}")
         if int(self.max_passes) < 1 or not float(self.collision_tol_log) > 0:
             raise FilterParamError("liornet: max_passes must be >= 1 and collision_tol_log > 0")
+        if self.backend not in BACKENDS:
+            raise FilterParamError(f"liornet: backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, (int, np.integer))
+                                         or self.threads < 1):
+            raise FilterParamError(f"liornet: threads must be a positive integer or None, got {self.threads!r}")
         if self.width is not None and int(self.width) < 16:
             raise FilterParamError(f"liornet: width must be >= 16 columns, got {self.width!r}")
 
@@ -204,24 +201,31 @@ class LIORNetFilter(SnowFilter):
         return SHIPPED_WEIGHTS if self.weights is None else Path(self.weights)
 
     def prepare(self) -> None:
-        """Load the weights (once); raises CheckpointError with the file name on a bad file."""
-        if getattr(self, "net_", None) is not None and getattr(self, "loaded_from_", None) == self.weights_path():
+        """Load the weights and build the inference copy (once); raises CheckpointError with the file name on a bad file."""
+        key = (self.weights_path(), self.backend, self.device)
+        if getattr(self, "net_", None) is not None and getattr(self, "loaded_key_", None) == key:
             return
-        import torch
+        from liornet.inference import inference_network
 
-        if self.threads:
-            torch.set_num_threads(int(self.threads))
         net, ckpt = load_model(self.weights_path())
         self.net_ = net.to(self.device)
+        self.infer_net_ = None if self.backend == "torch-reference" else inference_network(self.net_)
         self.loaded_from_ = self.weights_path()
+        self.loaded_key_ = key
         self.checkpoint_extra_ = ckpt.extra
 
     # ---- inference ----------------------------------------------------------------------
     def _probabilities(self, scan) -> np.ndarray:
+        from liornet import inference
+        from snowbench.threads import resolve_threads, torch_threads
+
         self.prepare()
-        return predict_points(self.net_, scan, width=self.width, reflectivity=self.reflectivity, device=self.device,
-                              collision=self.collision, collision_tol_log=float(self.collision_tol_log),
-                              max_passes=int(self.max_passes))
+        kw = dict(width=self.width, reflectivity=self.reflectivity, device=self.device, collision=self.collision,
+                  collision_tol_log=float(self.collision_tol_log), max_passes=int(self.max_passes))
+        with torch_threads(resolve_threads(self.threads)):
+            if self.backend == "torch-reference":
+                return inference.predict_points_reference(self.net_, scan, **kw)
+            return inference.predict_points(self.infer_net_, scan, backend=self.backend, **kw)
 
     def _pp_keep(self, scan) -> np.ndarray:
         from liornet.postprocess import postprocess

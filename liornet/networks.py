@@ -22,7 +22,8 @@ Decisions
   scheme; these are already full resolution). U-Net gets heads on its decoder stages at 1/8,
   1/4, 1/2 and full resolution, upsampled bilinearly to full resolution. The main output is the
   last head (X^{0,4} / the full-resolution decoder stage); ``forward`` returns logits of every
-  head when ``deep_supervision`` is on (last = main), otherwise a list with the main logits.
+  head when ``deep_supervision`` is on (last = main), otherwise a list with the main logits;
+  ``forward(x, main_only=True)`` computes and returns the main head only (inference).
 - The sigmoid of the mask head is applied in the losses (BCE-with-logits for stability) and at
   inference (``predict_proba``).
 """
@@ -74,7 +75,7 @@ class UNet(nn.Module):
         self.heads = nn.ModuleList([nn.Conv2d(ch[3 - j] if self.deep_supervision else ch[0], 1, 1)
                                     for j in range(n_heads)])
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, x: torch.Tensor, main_only: bool = False) -> list[torch.Tensor]:
         feats = []
         h = x
         for i, blk in enumerate(self.enc):
@@ -84,7 +85,7 @@ class UNet(nn.Module):
         outs = []
         for level in (3, 2, 1, 0):
             d = self.dec[level](torch.cat([feats[level], _up(d, feats[level])], dim=1))
-            if self.deep_supervision:
+            if self.deep_supervision and (level == 0 or not main_only):
                 outs.append(_up(self.heads[3 - level](d), x))
         if not self.deep_supervision:
             outs.append(self.heads[0](d))
@@ -110,7 +111,7 @@ class UNetPP(nn.Module):
         n_heads = 4 if self.deep_supervision else 1
         self.heads = nn.ModuleList([nn.Conv2d(ch[0], 1, 1) for _ in range(n_heads)])
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, x: torch.Tensor, main_only: bool = False) -> list[torch.Tensor]:
         X = {}
         h = x
         for i in range(5):
@@ -120,8 +121,10 @@ class UNetPP(nn.Module):
             for i in range(0, 5 - j):
                 inp = [X[(i, k)] for k in range(j)] + [_up(X[(i + 1, j - 1)], X[(i, 0)])]
                 X[(i, j)] = self.blocks[f"{i}_{j}"](torch.cat(inp, dim=1))
-        if self.deep_supervision:
+        if self.deep_supervision and not main_only:
             return [self.heads[j - 1](X[(0, j)]) for j in range(1, 5)]
+        if self.deep_supervision:  # inference: the main head (X^{0,4}) only
+            return [self.heads[3](X[(0, 4)])]
         return [self.heads[0](X[(0, 4)])]
 
 

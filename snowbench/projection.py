@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RangeProjection", "project_points", "project_scan", "azimuth_column"]
+__all__ = ["RangeProjection", "project_points", "project_scan", "project_subset", "azimuth_column"]
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -128,6 +128,27 @@ class RangeProjection:
         )
 
 
+def _range_f64(xyz: np.ndarray) -> np.ndarray:
+    x = np.asarray(xyz).astype(np.float64)
+    return np.sqrt(np.einsum("ij,ij->i", x, x))  # (N,) float64 range, metres (decides pixel winners)
+
+
+def project_subset(projection: RangeProjection, xyz, index) -> RangeProjection:
+    """The projection of the points ``xyz[index]`` alone, on the same image.
+
+    ``projection`` is the projection of all of ``xyz`` (N, 3); ``index`` (M,) int selects points
+    in the order wanted. Rows and columns are per point, so they are taken over; only the
+    winners of each pixel are decided again among the selected points (nearest wins, ties to
+    the lower position in ``index``), exactly as :func:`project_points` on ``xyz[index]`` with
+    the same ring table would.
+    """
+    idx = np.asarray(index, dtype=np.int64)
+    xyz = np.asarray(xyz)
+    if xyz.shape != (projection.n_points, 3):
+        raise ValueError(f"project_subset(): xyz must have shape ({projection.n_points}, 3), got {xyz.shape}")
+    return _build(projection.row[idx], projection.col[idx], _range_f64(xyz[idx]), projection.height, projection.width)
+
+
 def _build(row: np.ndarray, col: np.ndarray, rng: np.ndarray, height: int, width: int) -> RangeProjection:
     n = row.shape[0]
     flat = row.astype(np.int64) * width + col  # (N,) int64 pixel id
@@ -197,9 +218,7 @@ def project_points(xyz, elevation_deg, width, ring=None) -> RangeProjection:
             )
     row = (height - 1) - ring_arr  # (N,) int64; highest ring on top
     col = azimuth_column(xyz, width)  # (N,) int32
-    x = xyz.astype(np.float64)
-    rng = np.sqrt(np.einsum("ij,ij->i", x, x))  # (N,) float64 range, metres
-    return _build(row, col, rng, height, width)
+    return _build(row, col, _range_f64(xyz), height, width)
 
 
 def project_scan(scan, width=None) -> RangeProjection:

@@ -52,6 +52,10 @@ def thread_info() -> dict:
         info["affinity"] = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         pass
+    from snowbench.threads import policy_info
+
+    # The learned filters' default thread count (cores // concurrent workers; snowbench.threads).
+    info["policy"] = policy_info()
     if "torch" in sys.modules:  # report torch threads only if a filter already loaded it
         info["torch_threads"] = sys.modules["torch"].get_num_threads()
     return info

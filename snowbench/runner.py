@@ -249,7 +249,9 @@ class ProcessExecutor(Executor):
 
     def map_unordered(self, fn, units):
         ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx) as pool:
+        # Workers learn how many of them share the cores (learned filters' thread policy).
+        with cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx, initializer=_set_workers_env,
+                                    initargs=(self.jobs,)) as pool:
             futures = [pool.submit(fn, u) for u in units]
             try:
                 for fut in cf.as_completed(futures):
@@ -258,6 +260,12 @@ class ProcessExecutor(Executor):
                 for f in futures:
                     f.cancel()
                 raise
+
+
+def _set_workers_env(jobs: int) -> None:
+    from snowbench.threads import WORKERS_ENV
+
+    os.environ[WORKERS_ENV] = str(int(jobs))
 
 
 def make_executor(jobs: int = 1) -> Executor:
