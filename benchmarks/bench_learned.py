@@ -1,0 +1,275 @@
+"""Learned filters on a CPU, per stage, beside a published-shape LiSnowNet forward and Open3D ROR.
+
+One wads-mini frame (de-duplicated, 64 x 2048 range image), batch 1, every figure the median
+of interleaved rounds (each round runs every job once, in turn, so load changes hit all jobs
+alike), for 1 and 2 torch threads, in one process. Jobs:
+
+- ``published LiSnowNet forward``: :mod:`_lisnownet_published`, a forward of the official
+  shape (1, 2, 64, 2048) and parameter count (1,462,450) rebuilt from the published layer
+  list, random weights, no projection: the "official forward" of issue 13;
+- ``Open3D ROR``: the ``ror`` filter with its defaults (Open3D ``remove_radius_outlier``,
+  nb_points 3, radius 0.08 m; Open3D's own threads, not torch's);
+- LiSnowNet and LIORNet per stage (projection, second pass, network, back-projection), end to
+  end (``predict_with_score``: mask and score, as runs time them) and end to end on the
+  reference path (``backend="torch-reference"``, what the filters did before issue 13);
+- LIORNet with ``backend="torch-bf16"`` (numerically different; bound in the README).
+
+Then the oversubscription rows: the end-to-end time per scan of a learned filter in a process
+alone (``SNOWBENCH_WORKERS=1``: threads = all usable cores) against two processes at once
+(``SNOWBENCH_WORKERS=2``: the thread policy gives each cores // 2), and, for contrast, two
+processes at once that each use every core (what torch's default thread count does).
+
+The load average (``uptime``) is printed before and after: on a shared machine, compare
+figures only within one run.
+
+Usage (from the repository root)::
+
+    nice .venv/bin/python benchmarks/bench_learned.py                   # 7 rounds
+    nice .venv/bin/python benchmarks/bench_learned.py --rounds 11 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+FRAME = "042231"
+
+
+def _uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "load average %.2f, %.2f, %.2f" % os.getloadavg()
+
+
+def _scan():
+    from _wads import wads_scans
+
+    return wads_scans(frames=[FRAME])[0]
+
+
+def _jobs(scan):
+    """name -> callable, for one thread count (set by the caller)."""
+    import torch
+
+    import _lisnownet_published
+    from liornet.data import second_pass_points
+    from liornet.filter import LIORNetFilter
+    from liornet.inference import _features, build_pass_images, forward_probabilities
+    from snowbench.filters.lisnownet import FEATURE_CHANNELS, LiSnowNet, snow_rule
+    from snowbench.filters.lisnownet_model import residual_image
+    from snowbench.nn.rangeimage import scan_to_range_image
+    from snowbench.projection import project_scan, project_subset
+    from snowbench.registry import filters
+
+    published = _lisnownet_published.build()
+    img_lsn, proj_lsn = scan_to_range_image(scan, FEATURE_CHANNELS)  # (2, 64, 2048)
+    x_pub = torch.from_numpy(img_lsn)[None]
+
+    lsn = LiSnowNet()
+    lsn_ref = LiSnowNet(backend="torch-reference")
+    lior = LIORNetFilter()
+    lior_ref = LIORNetFilter(backend="torch-reference")
+    lior_bf16 = LIORNetFilter(backend="torch-bf16")
+    ror = filters.create("ror")
+    for f in (lsn, lsn_ref, lior, lior_ref, lior_bf16):
+        f.prepare()
+    res = residual_image(lsn.infer_model_, img_lsn)
+    z, inten, rng = scan.xyz[:, 2], scan.intensity_as("unit"), scan.range
+    images, passes = build_pass_images(scan)
+    probs = forward_probabilities(lior.infer_net_, images)
+
+    def published_forward():
+        with torch.inference_mode():
+            published(x_pub)
+
+    def lior_projection():
+        proj0 = project_scan(scan)
+        return proj0, proj0.image(_features(scan, "auto"), fill=np.float32(0.0))
+
+    proj0 = passes[0][0]
+    feats = _features(scan, "auto")
+
+    def lior_second_pass():
+        members = np.flatnonzero(second_pass_points(proj0, rng))
+        return project_subset(proj0, scan.xyz, members).image(feats[members], fill=np.float32(0.0))
+
+    def lior_back_projection():
+        out = np.zeros(len(scan), np.float32)
+        for prob_img, (proj, members, decided) in zip(probs, passes):
+            out[members[decided]] = proj.back_project(prob_img)[decided]
+        out = np.where(lior._pp_keep(scan), out, np.float32(0.0))
+        return out > 0.5
+
+    def lsn_back_projection():
+        score = proj_lsn.back_project(res[0] * res[1] ** 3)
+        return snow_rule(score, z, inten, rng, tau=8e-3)
+
+    jobs = {
+        "published LiSnowNet forward (1, 2, 64, 2048)": published_forward,
+        "Open3D ROR (ror filter)": lambda: ror.predict_snow(scan),
+        "LiSnowNet: projection": lambda: scan_to_range_image(scan, FEATURE_CHANNELS),
+        "LiSnowNet: network": lambda: residual_image(lsn.infer_model_, img_lsn),
+        "LiSnowNet: back-projection + rule": lsn_back_projection,
+        "LiSnowNet end to end": lambda: lsn.predict_with_score(scan),
+        "LiSnowNet end to end, reference path": lambda: lsn_ref.predict_with_score(scan),
+        "LIORNet: projection (first pass)": lior_projection,
+        "LIORNet: second-pass image": lior_second_pass,
+        "LIORNet: network (both images, one batch)": lambda: forward_probabilities(lior.infer_net_, images),
+        "LIORNet: back-projection + PP": lior_back_projection,
+        "LIORNet end to end": lambda: lior.predict_with_score(scan),
+        "LIORNet end to end, reference path": lambda: lior_ref.predict_with_score(scan),
+        "LIORNet network, bf16": lambda: forward_probabilities(lior_bf16.infer_net_, images, backend="torch-bf16"),
+        "LIORNet end to end, bf16": lambda: lior_bf16.predict_with_score(scan),
+    }
+    learned = (lsn, lsn_ref, lior, lior_ref, lior_bf16)
+    return jobs, learned, len(passes)
+
+
+def measure(rounds: int, threads: list[int], scan) -> dict:
+    import torch
+
+    from snowbench.threads import torch_threads
+
+    jobs, learned, n_passes = _jobs(scan)
+    times = {(t, k): [] for t in threads for k in jobs}
+    for t in threads:  # warm-up
+        for f in learned:
+            f.threads = t
+        with torch_threads(t):
+            for fn in jobs.values():
+                fn()
+    for _ in range(rounds):
+        for t in threads:
+            for f in learned:
+                f.threads = t
+            with torch_threads(t):
+                assert torch.get_num_threads() == t
+                for k, fn in jobs.items():
+                    t0 = time.perf_counter()
+                    fn()
+                    times[(t, k)].append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": {f"{k} @{t}": statistics.median(v) for (t, k), v in times.items()},
+            "jobs": list(jobs), "lior_passes": n_passes}
+
+
+# ---- oversubscription: separate processes -------------------------------------------------
+def worker(name: str, scans: int, threads: int | None) -> None:
+    from snowbench.registry import filters
+
+    scan = _scan()
+    f = filters.create(name, threads=threads)
+    f.prepare()
+    f.predict_with_score(scan)
+    ms = []
+    for _ in range(scans):
+        t0 = time.perf_counter()
+        f.predict_with_score(scan)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    from snowbench.threads import resolve_threads
+
+    print(json.dumps({"median_ms": statistics.median(ms), "torch_threads": resolve_threads(threads)}))
+
+
+def _spawn(name, scans, workers_env, threads, n):
+    env = dict(os.environ, SNOWBENCH_WORKERS=str(workers_env))
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", name, "--scans", str(scans)]
+    if threads is not None:
+        cmd += ["--worker-threads", str(threads)]
+    procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) for _ in range(n)]
+    outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
+    return statistics.median(o["median_ms"] for o in outs), outs[0]["torch_threads"]
+
+
+def oversubscription(name: str, scans: int, repeats: int) -> dict:
+    from snowbench.threads import usable_cores
+
+    cores = usable_cores()
+    res = {"alone": [], "two_policy": [], "two_all_cores": []}
+    thr = {}
+    for _ in range(repeats):  # interleaved
+        ms, thr["alone"] = _spawn(name, scans, 1, None, 1)
+        res["alone"].append(ms)
+        ms, thr["two_policy"] = _spawn(name, scans, 2, None, 2)
+        res["two_policy"].append(ms)
+        ms, thr["two_all_cores"] = _spawn(name, scans, 1, cores, 2)
+        res["two_all_cores"].append(ms)
+    return {k: statistics.median(v) for k, v in res.items()} | {"threads": thr}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--threads", type=int, nargs="*", default=[1, 2])
+    ap.add_argument("--over-scans", type=int, default=5, help="scans per process in the oversubscription rows")
+    ap.add_argument("--over-repeats", type=int, default=2)
+    ap.add_argument("--no-over", action="store_true", help="skip the oversubscription rows")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--scans", type=int, default=5, help=argparse.SUPPRESS)
+    ap.add_argument("--worker-threads", type=int, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        worker(args.worker, args.scans, args.worker_threads)
+        return 0
+    import torch
+
+    scan = _scan()
+    load_before = _uptime()
+    print(f"# bench_learned: wads-mini {FRAME} (de-duplicated), {len(scan)} points; torch {torch.__version__}; "
+          f"{args.rounds} interleaved rounds, medians")
+    print(f"# load before: {load_before}")
+    m = measure(args.rounds, args.threads, scan)
+    med = m["median_ms"]
+    ths = args.threads
+    print(f"\n| job | " + " | ".join(f"{t} thread{'s' if t > 1 else ''} ms" for t in ths) + " |")
+    print("|---|" + "---|" * len(ths))
+    for k in m["jobs"]:
+        print(f"| {k} | " + " | ".join(f"{med[f'{k} @{t}']:.1f}" for t in ths) + " |")
+    ratios = {
+        "LiSnowNet / published forward": ("LiSnowNet end to end", "published LiSnowNet forward (1, 2, 64, 2048)"),
+        "LiSnowNet / ROR": ("LiSnowNet end to end", "Open3D ROR (ror filter)"),
+        "LIORNet / ROR": ("LIORNet end to end", "Open3D ROR (ror filter)"),
+        "LIORNet bf16 / ROR": ("LIORNet end to end, bf16", "Open3D ROR (ror filter)"),
+        "LiSnowNet reference / optimised": ("LiSnowNet end to end, reference path", "LiSnowNet end to end"),
+        "LIORNet reference / optimised": ("LIORNet end to end, reference path", "LIORNet end to end"),
+    }
+    out_ratios = {}
+    for name, (a, b) in ratios.items():
+        vals = [med[f"{a} @{t}"] / med[f"{b} @{t}"] for t in ths]
+        out_ratios[name] = vals
+        print(f"| ratio {name} | " + " | ".join(f"{v:.2f}x" for v in vals) + " |")
+    over = {}
+    if not args.no_over:
+        print("\n| oversubscription (separate processes, end to end per scan) | alone | two at once, thread policy | "
+              "two at once, every core each | policy / alone |")
+        print("|---|---|---|---|---|")
+        for name in ("lisnownet", "liornet"):
+            o = oversubscription(name, args.over_scans, args.over_repeats)
+            over[name] = o
+            t = o["threads"]
+            print(f"| {name} | {o['alone']:.0f} ms ({t['alone']} thr) | {o['two_policy']:.0f} ms ({t['two_policy']} thr) | "
+                  f"{o['two_all_cores']:.0f} ms ({t['two_all_cores']} thr) | {o['two_policy'] / o['alone']:.2f}x |")
+    load_after = _uptime()
+    print(f"\n# load after: {load_after}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"median_ms": med, "ratios": out_ratios, "oversubscription": over,
+                                               "load_before": load_before, "load_after": load_after,
+                                               "points": len(scan), "rounds": args.rounds}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
