@@ -43,7 +43,8 @@ def package_versions() -> dict:
     return out
 
 
-def thread_info() -> dict:
+def thread_info(executor_jobs: int | None = None) -> dict:
+    """Thread settings; ``executor_jobs`` = the run's process count (for the learned-filter policy)."""
     info = {"cpu_count": os.cpu_count()}
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         if var in os.environ:
@@ -55,7 +56,7 @@ def thread_info() -> dict:
     from snowbench.threads import policy_info
 
     # The learned filters' default thread count (cores // concurrent workers; snowbench.threads).
-    info["policy"] = policy_info()
+    info["policy"] = policy_info(executor_jobs)
     if "torch" in sys.modules:  # report torch threads only if a filter already loaded it
         info["torch_threads"] = sys.modules["torch"].get_num_threads()
     return info

@@ -399,7 +399,7 @@ def run_benchmark(
             "snowbench_version": package_versions().get("snowbench"),
             "command": command or " ".join(shlex.quote(a) for a in sys.argv),
             "git": git_info(), "versions": package_versions(), "machine": machine_info(),
-            "threads": thread_info(), "executor": executor.describe(), "seed": seed,
+            "threads": thread_info(executor.jobs), "executor": executor.describe(), "seed": seed,
             "timing": {"warmup_scans": warmup, "clock": "time.perf_counter", "cuda_sync": True,
                        "timed": "predict_snow only, one scan at a time; for filters whose score is free "
                                 "(score_is_free) predict_with_score, mask and score together",
@@ -470,7 +470,7 @@ def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
     manifest["finished_at"] = _now() if complete else None
     manifest["failed_units"] = failed
     # Thread settings again at the end: learned filters load torch (and set its threads) lazily.
-    manifest["threads_at_end"] = thread_info()
+    manifest["threads_at_end"] = thread_info(manifest.get("executor", {}).get("jobs"))
     manifest["n_errors"] = int((rec_df["status"] == "error").sum()) if len(rec_df) else 0
     write_json(run_dir / "manifest.json", manifest)
     if complete:

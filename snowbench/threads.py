@@ -67,16 +67,23 @@ def resolve_threads(threads: int | None) -> int:
     return default_threads() if threads is None else int(threads)
 
 
-def policy_info() -> dict:
-    """What the policy sees, for run manifests (no torch import)."""
-    raw = os.environ.get(WORKERS_ENV)
-    try:
-        workers = concurrent_workers()
-        threads = default_threads()
-    except ValueError:
-        workers, threads = None, None
-    return {"usable_cores": usable_cores(), "workers": workers,
-            "workers_source": WORKERS_ENV if raw not in (None, "") else "default (1)",
+def policy_info(executor_jobs: int | None = None) -> dict:
+    """What the policy sees, for run manifests (no torch import).
+
+    ``executor_jobs`` > 1 describes the workers of a process executor, which set
+    ``$SNOWBENCH_WORKERS`` to that number in each worker; otherwise this process's environment.
+    """
+    if executor_jobs is not None and int(executor_jobs) > 1:
+        workers, source = int(executor_jobs), "executor jobs (exported as SNOWBENCH_WORKERS)"
+    else:
+        raw = os.environ.get(WORKERS_ENV)
+        source = WORKERS_ENV if raw not in (None, "") else "default (1)"
+        try:
+            workers = concurrent_workers()
+        except ValueError:
+            workers = None
+    threads = None if workers is None else max(1, usable_cores() // workers)
+    return {"usable_cores": usable_cores(), "workers": workers, "workers_source": source,
             "learned_filter_default_threads": threads}
 
 

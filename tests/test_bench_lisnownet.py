@@ -51,3 +51,33 @@ def test_bench_lisnownet_network(benchmark, filt, scan):
     img, _ = scan_to_range_image(scan, FEATURE_CHANNELS)
     res = benchmark(residual_image, filt.model_, img)
     assert res.shape == (2, 64, 2048) and np.isfinite(res).all()
+
+
+@pytest.mark.benchmark(group="lisnownet-64x2048")
+def test_bench_lisnownet_published_shape_forward(benchmark):
+    """A forward of the published shape and parameter count (benchmarks/_lisnownet_published.py)
+    beside the filter above: LiSnowNet end to end / this forward is issue 13's ratio."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import _lisnownet_published
+
+    model = _lisnownet_published.build()
+    x = torch.rand(1, 2, 64, 2048)
+
+    def forward():
+        with torch.inference_mode():
+            return model(x)[1]
+
+    assert benchmark(forward).shape == (1, 2, 64, 2048)
+
+
+@pytest.mark.benchmark(group="lisnownet-64x2048")
+def test_bench_lisnownet_reference_path(benchmark, scan):
+    from snowbench.filters.lisnownet import LiSnowNet
+
+    f = LiSnowNet(backend="torch-reference")
+    f.prepare()
+    mask, score = benchmark(f.predict_with_score, scan)
+    assert mask.shape == score.shape == (len(scan),)

@@ -292,3 +292,15 @@ def test_bad_backend_is_a_parameter_error():
     for make in (_liornet, _lisnownet):
         with pytest.raises(FilterParamError, match="backend"):
             make(backend="onnx").validate_params()
+
+
+def test_policy_info_describes_process_executor_workers(monkeypatch):
+    from snowbench import threads
+    from snowbench.provenance import thread_info
+
+    monkeypatch.delenv(threads.WORKERS_ENV, raising=False)
+    monkeypatch.setattr(threads.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    info = thread_info(executor_jobs=2)["policy"]
+    assert info["workers"] == 2 and info["learned_filter_default_threads"] == 2
+    assert info["workers_source"].startswith("executor jobs")
+    assert threads.policy_info(1)["workers"] == 1 and threads.policy_info(1)["learned_filter_default_threads"] == 4

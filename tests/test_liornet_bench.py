@@ -73,3 +73,21 @@ def test_bench_lior_same_frame(benchmark, wads_frame):
     f = registry.create("lior")
     mask = benchmark(f.predict_snow, wads_frame)
     assert mask.shape == (len(wads_frame),)
+
+
+@pytest.mark.benchmark(group="liornet-042231")
+def test_bench_liornet_predict_with_score_reference_path(benchmark, wads_frame):
+    """The reference path (``backend="torch-reference"``: one projection and forward per pass,
+    trained modules unchanged) beside the default path above, for the speed-up ratio."""
+    from liornet.filter import LIORNetFilter
+
+    f = LIORNetFilter(backend="torch-reference")
+    f.prepare()
+    mask, score = benchmark(f.predict_with_score, wads_frame)
+    assert mask.shape == score.shape == (len(wads_frame),)
+
+
+@pytest.mark.benchmark(group="liornet-042231")
+def test_bench_liornet_predict_with_score(benchmark, wads_frame, liornet_filter):
+    mask, score = benchmark(liornet_filter.predict_with_score, wads_frame)
+    assert mask.shape == score.shape == (len(wads_frame),)
