@@ -10,8 +10,9 @@ default here is therefore
 
 - usable cores: ``len(os.sched_getaffinity(0))`` (the cores this process may run on, which is
   what a container or ``taskset`` limits), else ``os.cpu_count()``;
-- concurrent workers: the environment variable ``SNOWBENCH_WORKERS`` (the runner's process
-  executor sets it in its workers to its job count), 1 when unset.
+- concurrent workers: the environment variable ``SNOWBENCH_WORKERS``, which the executors of
+  :mod:`snowbench.executors` set for the code they run (1 serial, the job count in each process
+  worker); 1 when unset. Set it yourself when other processes share the cores.
 
 A filter's explicit ``threads=`` parameter overrides the policy. This module never imports
 torch at import time; :func:`torch_threads` imports it on use.
@@ -26,8 +27,7 @@ from contextlib import contextmanager
 __all__ = ["WORKERS_ENV", "usable_cores", "concurrent_workers", "default_threads", "resolve_threads",
            "policy_info", "torch_threads"]
 
-#: Environment variable holding the number of processes that run filters at once.
-WORKERS_ENV = "SNOWBENCH_WORKERS"
+from snowbench.executors import WORKERS_ENV  # "SNOWBENCH_WORKERS": processes running filters at once
 
 
 def usable_cores() -> int:
@@ -70,11 +70,12 @@ def resolve_threads(threads: int | None) -> int:
 def policy_info(executor_jobs: int | None = None) -> dict:
     """What the policy sees, for run manifests (no torch import).
 
-    ``executor_jobs`` > 1 describes the workers of a process executor, which set
-    ``$SNOWBENCH_WORKERS`` to that number in each worker; otherwise this process's environment.
+    ``executor_jobs`` describes the code an executor runs: the executors of
+    :mod:`snowbench.executors` set ``$SNOWBENCH_WORKERS`` to their job count (1 for the serial
+    one) around it. Without it, this process's environment is read.
     """
-    if executor_jobs is not None and int(executor_jobs) > 1:
-        workers, source = int(executor_jobs), "executor jobs (exported as SNOWBENCH_WORKERS)"
+    if executor_jobs is not None:
+        workers, source = max(1, int(executor_jobs)), "executor jobs (exported as SNOWBENCH_WORKERS)"
     else:
         raw = os.environ.get(WORKERS_ENV)
         source = WORKERS_ENV if raw not in (None, "") else "default (1)"

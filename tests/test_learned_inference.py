@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 
 from snowbench.datasets.toy import make_toy_scan  # noqa: E402
 from snowbench.projection import project_scan, project_subset  # noqa: E402
-from snowbench.runner import DatasetSpec, FilterSpec, ProcessExecutor, run_benchmark  # noqa: E402
+from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark  # noqa: E402
 
 
 def _network_classes():
@@ -272,18 +272,20 @@ def test_filters_run_with_policy_threads_and_restore_torch(monkeypatch, make):
 def test_manifest_records_the_thread_policy(tmp_path, monkeypatch):
     from snowbench.threads import WORKERS_ENV
 
-    monkeypatch.setenv(WORKERS_ENV, "2")
-    _, manifest = _run(tmp_path, "lisnownet", DatasetSpec.of("toy", n_scans=1), 1)
+    monkeypatch.setenv(WORKERS_ENV, "2")  # the serial executor sets 1 for the code it runs
+    seen = []
+    handle = torch.nn.modules.module.register_module_forward_hook(lambda m, a, o: seen.append(torch.get_num_threads()))
+    try:
+        run_dir = run_benchmark([FilterSpec.of("lisnownet")], [DatasetSpec.of("toy", n_scans=1)], runs_dir=tmp_path,
+                                max_scans=1, warmup=0, keep_arrays=0)
+    finally:
+        handle.remove()
+    manifest = json.loads((run_dir / "manifest.json").read_text())
     pol = manifest["threads"]["policy"]
-    assert pol["workers"] == 2 and pol["workers_source"] == WORKERS_ENV
-    assert pol["learned_filter_default_threads"] == max(1, len(os.sched_getaffinity(0)) // 2)
-
-
-def test_process_executor_tells_workers_how_many_share_the_cores():
-    from snowbench.threads import WORKERS_ENV
-
-    out = list(ProcessExecutor(jobs=2).map_unordered(os.getenv, [WORKERS_ENV, WORKERS_ENV]))
-    assert out == ["2", "2"]
+    cores = len(os.sched_getaffinity(0))
+    assert pol["workers"] == 1 and pol["workers_source"].startswith("executor jobs")
+    assert pol["learned_filter_default_threads"] == cores and pol["usable_cores"] == cores
+    assert seen and set(seen) == {cores}  # what the filter actually used
 
 
 def test_bad_backend_is_a_parameter_error():
@@ -304,3 +306,5 @@ def test_policy_info_describes_process_executor_workers(monkeypatch):
     assert info["workers"] == 2 and info["learned_filter_default_threads"] == 2
     assert info["workers_source"].startswith("executor jobs")
     assert threads.policy_info(1)["workers"] == 1 and threads.policy_info(1)["learned_filter_default_threads"] == 4
+    monkeypatch.setenv(threads.WORKERS_ENV, "3")
+    assert threads.policy_info()["workers"] == 3 and threads.policy_info()["workers_source"] == threads.WORKERS_ENV
