@@ -103,7 +103,7 @@ class PublishedShapeLiSnowNet(nn.Module):
         for k in range(1, 5):
             f.append(self.enc[k](f[-1]))
         y = self.dec4(f[4])
-        for blk, skip in zip(self.dec, (f[3], f[2], f[1])):
+        for blk, skip in zip(self.dec, (f[3], f[2], f[1]), strict=True):
             y = blk(y + skip)
         return valid, self.dec0(y + f[0]) + x
 

@@ -51,7 +51,8 @@ def _uptime() -> str:
     try:
         return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        return "load average %.2f, %.2f, %.2f" % os.getloadavg()
+        one, five, fifteen = os.getloadavg()
+        return f"load average {one:.2f}, {five:.2f}, {fifteen:.2f}"
 
 
 def _scan():
@@ -62,14 +63,14 @@ def _scan():
 
 def _jobs(scan):
     """name -> callable, for one thread count (set by the caller)."""
-    import torch
-
     import _lisnownet_published
+    import torch
+    from snowbench.filters.lisnownet import FEATURE_CHANNELS, LiSnowNet, snow_rule
+    from snowbench.filters.lisnownet_model import residual_image
+
     from liornet.data import second_pass_points
     from liornet.filter import LIORNetFilter
     from liornet.inference import _features, build_pass_images, forward_probabilities
-    from snowbench.filters.lisnownet import FEATURE_CHANNELS, LiSnowNet, snow_rule
-    from snowbench.filters.lisnownet_model import residual_image
     from snowbench.nn.rangeimage import scan_to_range_image
     from snowbench.projection import project_scan, project_subset
     from snowbench.registry import filters
@@ -108,7 +109,7 @@ def _jobs(scan):
 
     def lior_back_projection():
         out = np.zeros(len(scan), np.float32)
-        for prob_img, (proj, members, decided) in zip(probs, passes):
+        for prob_img, (proj, members, decided) in zip(probs, passes, strict=True):
             out[members[decided]] = proj.back_project(prob_img)[decided]
         out = np.where(lior._pp_keep(scan), out, np.float32(0.0))
         return out > 0.5
@@ -234,7 +235,7 @@ def main(argv=None) -> int:
     m = measure(args.rounds, args.threads, scan)
     med = m["median_ms"]
     ths = args.threads
-    print(f"\n| job | " + " | ".join(f"{t} thread{'s' if t > 1 else ''} ms" for t in ths) + " |")
+    print("\n| job | " + " | ".join(f"{t} thread{'s' if t > 1 else ''} ms" for t in ths) + " |")
     print("|---|" + "---|" * len(ths))
     for k in m["jobs"]:
         print(f"| {k} | " + " | ".join(f"{med[f'{k} @{t}']:.1f}" for t in ths) + " |")

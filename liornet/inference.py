@@ -144,7 +144,7 @@ def predict_points(net, scan, *, width=None, reflectivity: str = "auto", device:
                                        collision_tol_log=collision_tol_log, max_passes=max_passes)
     probs = forward_probabilities(net, images, device, backend)  # (P, H, W)
     out = np.zeros(len(scan), dtype=np.float32)
-    for prob_img, (proj, members, decided) in zip(probs, passes):
+    for prob_img, (proj, members, decided) in zip(probs, passes, strict=True):
         pp = proj.back_project(prob_img)  # (M_p,)
         out[members[decided]] = pp[decided]
     return out

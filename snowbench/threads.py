@@ -27,7 +27,9 @@ from contextlib import contextmanager
 __all__ = ["WORKERS_ENV", "usable_cores", "concurrent_workers", "default_threads", "resolve_threads",
            "policy_info", "torch_threads"]
 
-from snowbench.executors import WORKERS_ENV  # "SNOWBENCH_WORKERS": processes running filters at once
+from snowbench.executors import (
+    WORKERS_ENV,  # "SNOWBENCH_WORKERS": processes running filters at once
+)
 
 
 def usable_cores() -> int:

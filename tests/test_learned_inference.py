@@ -13,13 +13,15 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from snowbench.datasets.toy import make_toy_scan  # noqa: E402
+
 from snowbench.projection import project_scan, project_subset  # noqa: E402
 from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark  # noqa: E402
 
 
 def _network_classes():
-    from liornet.networks import UNet, UNetPP
     from snowbench.filters.lisnownet_model import LiSnowNetModel
+
+    from liornet.networks import UNet, UNetPP
 
     return (UNet, UNetPP, LiSnowNetModel)
 
@@ -117,6 +119,7 @@ def test_liornet_bf16_backend_stays_within_the_accuracy_bound(wads_scan):
 def test_lisnownet_masks_equal_the_reference_path_on_wads(wads_scan):
     from snowbench.filters.lisnownet import FEATURE_CHANNELS, snow_rule
     from snowbench.filters.lisnownet_model import residual_image
+
     from snowbench.nn.rangeimage import scan_to_range_image
 
     fast = _lisnownet()
@@ -200,8 +203,12 @@ def test_liornet_inference_network_computes_the_main_head(backbone, deep):
 
 
 def test_lisnownet_inference_model_and_single_copy_padding():
-    from snowbench.filters.lisnownet_model import (LiSnowNetModel, inference_model, pad_circular_reflect,
-                                                   pad_circular_reflect_once)
+    from snowbench.filters.lisnownet_model import (
+        LiSnowNetModel,
+        inference_model,
+        pad_circular_reflect,
+        pad_circular_reflect_once,
+    )
 
     x = torch.randn(2, 3, 8, 32)
     for p in (1, 2):
