@@ -97,6 +97,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.registry import register_dataset
 from snowbench.results import atomic_path, atomic_write_text
@@ -323,8 +324,9 @@ _DEDUP_RULE = ("np.unique(points, axis=0) over (x, y, z, intensity); points in n
 
 
 def _dedup(points: np.ndarray):
-    uniq, idx, inv = np.unique(points, axis=0, return_index=True, return_inverse=True)
-    return uniq, idx.astype(np.int64), inv.reshape(-1).astype(np.int64)
+    from ._io import dedup_points  # np.unique(axis=0) results, faster (tests/test_datasets_io.py)
+
+    return dedup_points(points)
 
 
 def _make_scan(points, semantic, ring, profile, source_id, dedup, meta) -> Scan:
@@ -508,6 +510,15 @@ class SyntheticDataset(Dataset):
         return f"{index // int(self.n_scans):02d}"
 
     def load(self, index: int) -> Scan:
+        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled:
+        keyed by the parameters, the index, numpy's version and the generator's code."""
+        protocol = {"params": self.get_params(), "index": int(index), "numpy": np.__version__,
+                    "generator_version": GENERATOR_VERSION}
+        return cached_scan("synthetic", [], protocol, lambda: self._load_uncached(index),
+                           profile=PROFILES[self.sensor],
+                           code_modules=(__name__, "snowbench.datasets.synth_scene", "snowbench.datasets.synth_snow"))
+
+    def _load_uncached(self, index: int) -> Scan:
         k, i = divmod(int(index), int(self.n_scans))
         return generate_scan(scan_seed(self.seed, i), self._rates[k], PROFILES[self.sensor], self.dual_returns,
                              dedup=self.dedup, config=self.config, source_id=self.scan_ids()[index])
@@ -664,7 +675,15 @@ class DefaultSyntheticDataset(Dataset):
         return root
 
     def load(self, index: int) -> Scan:
+        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled."""
         self.ensure()
+        bin_path = self._path(index)
+        paths = [bin_path, bin_path.parent.parent / "labels" / (bin_path.stem + ".label")]
+        protocol = {"dedup": bool(self.dedup), "index": int(index), "paths": [str(p) for p in paths]}
+        return cached_scan("synthetic-default", paths, protocol, lambda: self._load_uncached(index),
+                           profile=WADS64, code_modules=(__name__,))
+
+    def _load_uncached(self, index: int) -> Scan:
         pts, sem = read_semantickitti(self._path(index))
         from snowbench.sensors import ring_from_elevation
         ring, _ = ring_from_elevation(pts[:, :3], WADS64.elevation_table())

@@ -270,6 +270,8 @@ def cmd_run(args) -> int:
     from snowbench.runner import RunInterrupted, run_benchmark
     from snowbench.tables import format_summary
 
+    if args.no_cache:
+        os.environ["SNOWBENCH_NO_CACHE"] = "1"  # read by snowbench.cache, inherited by worker processes
     if args.resume and args.out:
         raise CLIError("give either --out (a new run) or --resume RUN_DIR (continue one), not both")
     inv = _resolved_invocation(args)
@@ -374,6 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--set", action="append", metavar="FILTER.PARAM=VALUE", help="filter parameter override, repeatable")
     sp.add_argument("--max-scans", type=_int_at_least(1), help="use only the first N scans of each dataset")
     sp.add_argument("--no-dedup", action="store_true", help="protocol: keep exact duplicate points (default: de-duplicate)")
+    sp.add_argument("--no-cache", action="store_true", help="read every scan from its source files (no on-disk scan cache)")
     sp.add_argument("--out", help="directory of a new run (default: results/runs/<run-id>); must not hold a run")
     sp.add_argument("--resume", metavar="RUN_DIR", help="continue an interrupted run as stored (no other flag needed)")
     sp.add_argument("--runs-dir", default="results/runs", help="where new run directories go")
