@@ -26,7 +26,7 @@ import shutil
 import sys
 import time
 import zlib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,22 +35,28 @@ import numpy as np
 
 from snowbench import metrics as M
 from snowbench.base import SnowFilter
-from snowbench.executors import DEFAULT_TIMEOUT_S, Executor, ProcessExecutor, SerialExecutor, make_executor
+from snowbench.executors import (
+    DEFAULT_TIMEOUT_S,
+    Executor,
+    ProcessExecutor,
+    SerialExecutor,
+    make_executor,
+)
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.registry import datasets as dataset_registry
 from snowbench.registry import filters as filter_registry
 from snowbench.results import (
     DEFAULT_RUNS_DIR,
-    RunLock,
-    RunLockedError,
     RANGE_BINS,
     RECORD_COLUMNS,
+    RunLock,
+    RunLockedError,
     atomic_save_npz,
     atomic_write_text,
     summarize,
     write_json,
 )
-from snowbench.seen import filter_seen_records, in_sample_from_meta
+from snowbench.seen import SeenData, filter_seen_records, in_sample_from_meta
 from snowbench.timing import timed_call
 
 __all__ = [
@@ -152,6 +158,19 @@ def _describe_exc(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+_MACHINE: dict | None = None
+
+
+def _this_machine() -> dict:
+    """``host``, ``machine_id`` and ``worker`` of this process, for each record (executors that
+    know a better worker name, e.g. a Dask address, overwrite ``worker``)."""
+    global _MACHINE
+    if _MACHINE is None:
+        m = machine_info()
+        _MACHINE = {"host": m["node"], "machine_id": m["machine_id"]}
+    return {**_MACHINE, "worker": f"pid {os.getpid()}"}
+
+
 def run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None = None) -> UnitResult:
     """Run one work unit; never raises for a failing scan (it is recorded as an error).
 
@@ -170,12 +189,13 @@ def run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None = None) -> Un
         res.error = _describe_exc(exc)
         return res
     device = getattr(filt, "device", "cpu") or "cpu"
+    where = _this_machine()
     samples = []
     for pos, idx in enumerate(unit.scan_indices):
         rec = {c: None for c in RECORD_COLUMNS}
         rec.update(run_id=unit.run_id, filter_key=unit.filter_key, filter=unit.filter.name,
                    params_hash=filt.params_hash(), dataset_key=unit.dataset_key, dataset=unit.dataset.name,
-                   scan_index=int(idx), sequence=unit.sequence, device=device)
+                   scan_index=int(idx), sequence=unit.sequence, device=device, **where)
         try:
             if on_scan is not None:
                 on_scan(int(idx))
@@ -453,6 +473,7 @@ def run_benchmark(
     seed: int = 0,
     command: str | None = None,
     progress: Callable | None = None,
+    seen_data: dict | None = None,
 ) -> Path:
     """Run every filter on every dataset; return the run directory.
 
@@ -465,6 +486,10 @@ def run_benchmark(
     Everything that can doom the run is checked first (:func:`preflight`); a failing scan or
     unit is recorded and the run goes on. The manifest's ``status`` is ``complete`` (every scan
     ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C raises :class:`RunInterrupted`.
+
+    ``seen_data`` maps filter specs (or filter keys) to :class:`~snowbench.seen.SeenData`
+    records added to those the filters declare, e.g. the scans a sweep tuned a configuration
+    on; they count in the manifest's in-sample table and are stored in the invocation.
     """
     executor = executor or SerialExecutor()
     fspecs = list(filters)
@@ -476,18 +501,24 @@ def run_benchmark(
     try:
         return _run(fspecs, dspecs, runs_dir=runs_dir, run_dir=run_dir, resume=resume, executor=executor,
                     max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, scores=scores, seed=seed,
-                    command=command, progress=progress)
+                    command=command, progress=progress, seen_data=seen_data)
     finally:
         executor.shutdown()
 
 
 def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep_arrays, warmup, scores, seed,
-         command, progress) -> Path:
+         command, progress, seen_data=None) -> Path:
     fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans, executor=executor)
+    executor.check_specs(fspecs, dspecs)  # e.g. a relative data root that remote workers cannot read
     invocation = {"filters": [{"name": fs.name, "params": dict(fs.params)} for fs in fspecs],
                   "datasets": [{"name": d.name, "params": dict(d.params)} for d in dspecs],
                   "max_scans": max_scans, "keep_arrays": keep_arrays, "warmup": warmup,
                   "scores": bool(scores), "seed": seed}
+    if seen_data:
+        extra = _extra_seen(seen_data, fentries)
+        for fkey, recs in extra.items():  # counted in the in-sample table like the filter's own
+            fmeta[fkey]["seen_data"] = list(fmeta[fkey].get("seen_data") or []) + [r.to_dict() for r in recs]
+        invocation["seen_data"] = {k: [r.to_dict() for r in v] for k, v in extra.items()}
     if resume:
         if run_dir is None:
             raise RunError("resume needs the run directory")
@@ -550,6 +581,18 @@ def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep
     finally:
         lock.release()
     return run_dir
+
+
+def _extra_seen(seen_data: dict, fentries: list) -> dict[str, list[SeenData]]:
+    by_spec = {fs: fkey for fs, fkey in fentries}
+    keys = set(by_spec.values())
+    out: dict[str, list[SeenData]] = {}
+    for k, recs in seen_data.items():
+        fkey = by_spec.get(k) if isinstance(k, FilterSpec) else k
+        if fkey not in keys:
+            raise RunError(f"seen_data names a filter that is not in this run: {k}")
+        out.setdefault(fkey, []).extend(r if isinstance(r, SeenData) else SeenData.from_dict(r) for r in recs)
+    return out
 
 
 def _argv_command() -> str:
