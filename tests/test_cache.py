@@ -170,7 +170,10 @@ def test_size_bound_evicts_least_recently_used(cache_dir, wads_root, monkeypatch
     monkeypatch.setenv("SNOWBENCH_CACHE_SIZE", str(int(2.5 * one)))
     ds.load(1)
     ds.load(0)  # a hit: scan 0 is now more recently used than scan 1
-    os.utime(_entries(cache_dir)[0] / "entry.json")  # scan 0 is the most recent use, also on coarse clocks
+    # scan 0 is the most recent use, also on coarse clocks (entries sort by key hash, not scan order)
+    (first,) = [e for e in _entries(cache_dir)
+                if json.loads((e / "entry.json").read_text())["source_id"] == "wads/36/042223"]
+    os.utime(first / "entry.json")
     ds.load(2)  # three entries exceed the bound: the least recently used (scan 1) goes
     kept = {json.loads((e / "entry.json").read_text())["source_id"] for e in _entries(cache_dir)}
     assert len(kept) == 2 and "wads/36/042224" not in kept
