@@ -129,7 +129,9 @@ def test_lisnownet_masks_equal_the_reference_path_on_wads(wads_scan):
     res = residual_image(fast.model_, img)
     ref_score = proj.back_project(res[0] * res[1] ** 3)
     np.testing.assert_allclose(score, ref_score, atol=1e-5)
-    ref_mask = snow_rule(ref_score, wads_scan.xyz[:, 2], wads_scan.intensity_as("unit"), wads_scan.range, tau=8e-3)
+    ref_mask = snow_rule(ref_score, wads_scan.xyz[:, 2], wads_scan.intensity_as("unit"), wads_scan.range,
+                         tau=fast.resolved_tau(wads_scan.profile), z_min_m=fast.z_min_m,
+                         intensity_max_unit=fast.intensity_max_unit, near_range_m=fast.near_range_m)
     assert np.array_equal(mask, ref_mask)
     assert np.array_equal(_lisnownet(backend="torch-reference").predict_snow(wads_scan), mask)
 
