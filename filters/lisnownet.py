@@ -225,7 +225,11 @@ class LiSnowNet(SnowFilter):
         key = (str(path), dev, self.backend)
         if getattr(self, "_loaded_key_", None) == key:
             return
-        from snowbench.filters.lisnownet_model import build_model, inference_model, load_lisnownet_checkpoint
+        from snowbench.filters.lisnownet_model import (
+            build_model,
+            inference_model,
+            load_lisnownet_checkpoint,
+        )
 
         from snowbench.nn.checkpoint import CheckpointError, load_state_into
 
