@@ -221,6 +221,14 @@ def train_main(argv: list[str] | None = None) -> int:
         return _fail("--export-best needs --export and --val-dataset")
     if args.dataset is None and args.synthetic_scans == 0:
         return _fail("no training scans: give --dataset NAME and/or --synthetic-scans N")
+    from snowbench.results import check_writable
+
+    try:  # before any training: an unwritable --out must not cost an epoch
+        check_writable(args.out, "--out")
+        if args.export:
+            check_writable(args.export, "--export")
+    except OSError as exc:
+        return _fail(f"cannot write there: {exc}")
 
     import torch
     from snowbench.filters.lisnownet import FEATURE_CHANNELS

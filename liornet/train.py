@@ -389,6 +389,13 @@ def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``snowbench train liornet``; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from snowbench.results import check_writable
+
+    try:  # before any training: an unwritable --out must not cost an epoch
+        check_writable(args.out, "--out")
+    except OSError as exc:
+        print(f"snowbench train liornet: error: cannot write there: {exc}", file=sys.stderr)
+        return 1
     try:
         cfg, ds = config_from_args(args)
         scans, dataset = load_scans(ds)

@@ -106,6 +106,18 @@ def atomic_path(path: str | os.PathLike):
         raise
 
 
+def check_writable(path: str | os.PathLike, what: str = "output") -> None:
+    """Raise OSError naming ``path`` unless a file can be written there (its folder is made if
+    needed). For commands that compute for a long time before they write, so that an
+    unwritable ``--out`` fails at once rather than after the work."""
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, f"{what} is a directory, not a file path", str(path))
+    with atomic_path(path.parent / f".{path.name}.probe") as tmp:
+        open(tmp, "wb").close()
+    os.unlink(path.parent / f".{path.name}.probe")
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:

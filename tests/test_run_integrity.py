@@ -472,3 +472,37 @@ def test_pseudolabels_bad_scan_and_unwritable_figure_are_one_line(tmp_path, caps
     blocker.write_text("x")
     assert main(["pseudolabels", "toy:0", "--figure", str(blocker / "f.png")]) == 2
     assert "Not a directory" in one_line_error(capsys)
+
+
+@pytest.mark.torch
+@pytest.mark.parametrize("setting, needle", [
+    ("liornet.threads=0", "threads must be a positive integer"),
+    ("lisnownet.threads=0", "threads must be a positive integer"),
+    ("lisnownet.device=cuda", "cuda"),
+])
+def test_learned_filter_settings_refused_before_any_work(tmp_path, capsys, setting, needle):
+    torch = pytest.importorskip("torch")
+    if "cuda" in setting and torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    out = tmp_path / "out"
+    assert main(["run", "--filters", setting.split(".")[0], "--set", setting, "--dataset", "toy",
+                 "--out", str(out)]) == 2
+    assert needle in one_line_error(capsys).lower()
+    assert not out.exists()
+
+
+@pytest.mark.torch
+@pytest.mark.parametrize("method, extra", [
+    ("liornet", ["--dataset", "toy", "--epochs", "1"]),
+    ("lisnownet", ["--dataset", "toy", "--epochs", "1"]),
+])
+def test_train_unwritable_out_fails_before_training(tmp_path, capsys, method, extra):
+    pytest.importorskip("torch")
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    t0 = time.time()
+    rc = main(["train", method, *extra, "--out", str(blocker / "w.pt")])
+    assert rc in (1, 2)
+    line = one_line_error(capsys)
+    assert "cannot write there" in line and "Not a directory" in line, line
+    assert time.time() - t0 < 60
