@@ -6,6 +6,7 @@ import os
 import numpy as np
 import pandas as pd
 import pytest
+from runkit import InterruptAfter
 
 from snowbench import results as R
 from snowbench.runner import DatasetSpec, FilterSpec, RunError, SerialExecutor, run_benchmark
@@ -26,17 +27,6 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
     assert [x.name for x in tmp_path.iterdir()] == ["a.txt"], "temporary file left behind"
 
 
-class _InterruptAfter(SerialExecutor):
-    def __init__(self, n):
-        self.n = n
-
-    def map_unordered(self, fn, units):
-        for i, u in enumerate(units):
-            if i == self.n:
-                raise KeyboardInterrupt
-            yield fn(u)
-
-
 class _Counting(SerialExecutor):
     n = 0
 
@@ -52,7 +42,7 @@ FILTERS = [FilterSpec.of("none"), FilterSpec.of("all"), FilterSpec.of("random", 
 def test_interrupted_run_keeps_finished_units_and_resumes(tmp_path):
     out = tmp_path / "run"
     with pytest.raises(KeyboardInterrupt):
-        run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out, executor=_InterruptAfter(2))
+        run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out, executor=InterruptAfter(2))
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "incomplete"
     assert len(list((out / "parts").glob("*.json"))) == 2
@@ -78,7 +68,7 @@ def test_interrupted_run_keeps_finished_units_and_resumes(tmp_path):
 def test_resume_with_other_filters_is_refused(tmp_path):
     out = tmp_path / "r"
     with pytest.raises(KeyboardInterrupt):
-        run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out, executor=_InterruptAfter(1))
+        run_benchmark(FILTERS, [DatasetSpec.of("toy")], run_dir=out, executor=InterruptAfter(1))
     with pytest.raises(RunError, match="cannot resume .* differs from the stored run in filters"):
         run_benchmark(FILTERS[1:], [DatasetSpec.of("toy")], run_dir=out, resume=True)
 

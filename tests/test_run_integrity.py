@@ -14,9 +14,10 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from runkit import InterruptAfter
 
 from snowbench.cli import main
-from snowbench.runner import DatasetSpec, FilterSpec, RunError, SerialExecutor, run_benchmark
+from snowbench.runner import DatasetSpec, FilterSpec, RunError, run_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 WADS = ROOT.parent / "shared" / "data" / "wads-mini"
@@ -114,20 +115,9 @@ def test_kill_9_then_resume_from_the_directory_alone(tmp_path, faulty_env):
     assert json.loads((out / "manifest.json").read_text())["status"] == "complete"
 
 
-class _InterruptAfter(SerialExecutor):
-    def __init__(self, n):
-        self.n = n
-
-    def map_unordered(self, fn, units):
-        for i, u in enumerate(units):
-            if i == self.n:
-                raise KeyboardInterrupt
-            yield fn(u)
-
-
 def _interrupted_run(out, datasets, filters=("none", "all"), **kw):
     with pytest.raises(KeyboardInterrupt):
-        run_benchmark([FilterSpec.of(f) for f in filters], datasets, run_dir=out, executor=_InterruptAfter(1), **kw)
+        run_benchmark([FilterSpec.of(f) for f in filters], datasets, run_dir=out, executor=InterruptAfter(1), **kw)
 
 
 def test_resume_refusals(tmp_path, capsys):

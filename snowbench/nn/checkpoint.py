@@ -22,13 +22,13 @@ be a valid :class:`snowbench.seen.SeenData` dict.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from snowbench.results import atomic_path
 
 __all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError", "save_checkpoint", "load_checkpoint", "load_state_into",
            "state_dict_digest", "rewrite_provenance"]
@@ -117,21 +117,8 @@ def save_checkpoint(
         "extra": _plain(dict(extra or {})),
         "provenance": _check_provenance(provenance, str(p)),
     }
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        # mkstemp creates 0600; give the file the permissions a plain open() would (shipped weights must be readable).
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(p) as tmp:  # fsync + rename, the user's umask: never a half-written file
+        torch.save(payload, tmp)
     return p
 
 
@@ -252,18 +239,8 @@ def rewrite_provenance(path, provenance: dict) -> str:
     digest = state_dict_digest(before.state_dict)
     obj = torch.load(p, map_location="cpu", weights_only=True)
     obj["provenance"] = _check_provenance(provenance, str(p))
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, os.stat(p).st_mode & 0o777)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(p) as tmp:
+        torch.save(obj, tmp)
     after = load_checkpoint(p)
     if state_dict_digest(after.state_dict) != digest:
         raise CheckpointError(f"checkpoint {p}: weights changed while rewriting provenance")
