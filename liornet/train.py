@@ -387,31 +387,17 @@ def load_scans(ds: dict) -> list:
     return [strip_labels(dataset.load(i)) for i in range(n)], dataset
 
 
-def _copy_atomic(src, dst) -> None:
-    """``dst`` becomes a copy of ``src``, never half-written (temporary file, then rename)."""
-    import os
-    import shutil
-    import tempfile
-
-    dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", dir=dst.parent)
-    os.close(fd)
-    try:
-        shutil.copyfile(src, tmp)
-        mask = os.umask(0o022)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes 0600; use the user's umask
-        os.replace(tmp, dst)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def train_main(argv: list[str] | None = None) -> int:
     """Entry point of ``snowbench train liornet``; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from snowbench.results import check_writable
+
+    try:  # before any training: an unwritable --out must not cost an epoch
+        check_writable(args.out, "--out")
+    except OSError as exc:
+        print(f"snowbench train liornet: error: cannot write there: {exc}", file=sys.stderr)
+        return 1
     try:
         cfg, ds = config_from_args(args)
         scans, dataset = load_scans(ds)
@@ -427,7 +413,12 @@ def train_main(argv: list[str] | None = None) -> int:
         print(f"snowbench train liornet: error: {exc}", file=sys.stderr)
         return 2
     if resume_from is not None and Path(resume_from).resolve() != Path(args.out).resolve():
-        _copy_atomic(resume_from, args.out)  # train() continues from, and goes on writing, --out
+        import shutil
+
+        from snowbench.results import atomic_path
+
+        with atomic_path(args.out) as tmp:  # train() continues from, and goes on writing, --out
+            shutil.copyfile(resume_from, tmp)
     res = train(scans, cfg, out=args.out, resume=resume_from is not None, quiet=args.quiet, extra=record,
                 stop_after_epochs=args.stop_after_epochs,
                 provenance=training_provenance(dataset, dataset.scan_ids()[:len(scans)], name=ds["name"]))
