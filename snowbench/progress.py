@@ -79,10 +79,14 @@ class RunProgress:
     Callable like :func:`progress` (so it can stand wherever a progress wrapper is expected);
     :meth:`track` follows one run's units. On a terminal (see :func:`progress_enabled`) it draws
     a tqdm bar over scans; otherwise (a log file, CI) it writes one line to ``stream`` at most
-    every ``interval_s`` seconds and a last one at the end. ``quiet=True`` silences both.
+    every ``interval_s`` seconds (default 10, or ``$SNOWBENCH_PROGRESS_S``) and a last one at
+    the end. ``quiet=True`` silences both.
     """
 
-    def __init__(self, quiet: bool | None = None, interval_s: float = 10.0, stream=None, desc: str = "snowbench run"):
+    def __init__(self, quiet: bool | None = None, interval_s: float | None = None, stream=None,
+                 desc: str = "snowbench run"):
+        if interval_s is None:  # SNOWBENCH_PROGRESS_S overrides the 10 s between lines
+            interval_s = float(os.environ.get("SNOWBENCH_PROGRESS_S") or 10.0)
         self.quiet, self.interval_s, self.stream, self.desc = quiet, float(interval_s), stream, desc
 
     def __call__(self, iterable, total=None, desc=""):

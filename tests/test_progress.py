@@ -107,3 +107,24 @@ def test_eta_from_finished_scans():
     t.t0, t._time = 0.0, lambda: 40.0
     t.on_scan("a", 2)  # scans 0 and 1 of unit a finished in 40 s: 20 s per scan, 6 to go
     assert t.line().startswith("x: 2/8 scans (25%), 40s elapsed, ETA 2m00s; now dror on wads, scan 3/4")
+
+
+def test_cli_run_off_a_terminal_prints_progress_lines(tmp_path):
+    """`snowbench run > log`: stderr is no terminal, so progress comes as lines (here every 0 s)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, SNOWBENCH_PROGRESS_S="0")
+    env.pop("CI", None)
+    proc = subprocess.run([sys.executable, "-m", "snowbench.cli", "run", "--filters", "none", "--dataset", "toy",
+                           "--executor", "serial", "--out", str(tmp_path / "run")],
+                          capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("snowbench run: ")]
+    assert any("now none on toy, scan 1/3" in ln for ln in lines), proc.stderr
+    assert lines[-1].startswith("snowbench run: 3/3 scans (100%)")
+    quiet = subprocess.run([sys.executable, "-m", "snowbench.cli", "run", "--filters", "none", "--dataset", "toy",
+                            "--executor", "serial", "--quiet", "--out", str(tmp_path / "run2")],
+                           capture_output=True, text=True, env=env)
+    assert quiet.returncode == 0 and "snowbench run: " not in quiet.stderr
