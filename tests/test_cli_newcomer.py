@@ -126,3 +126,19 @@ def test_building_the_synthetic_default_set_says_so(tmp_path, capsys):
     assert "synthetic-default: generating" in err and str(tmp_path / "c") in err and "scans written in" in err
     datasets.create("synthetic-default", cache_dir=str(tmp_path / "c")).ensure()
     assert "generating" not in capsys.readouterr().err  # once: later uses read the files quietly
+
+
+def test_report_titles_name_the_dataset_and_keep_the_key(tmp_path, capsys):
+    import pandas as pd
+
+    from snowbench.report.build import build_report
+
+    out = tmp_path / "run"
+    assert main(["run", "--filters", "none,all", "--dataset", "toy", "--dataset-param", "n_scans=4",
+                 "--out", str(out), "--quiet", "--executor", "serial"]) == 0
+    key = pd.read_csv(out / "records.csv")["dataset_key"].iloc[0]
+    res = build_report([out], tmp_path / "r", n_resamples=20, quiet=True, html=False)
+    md = Path(res["markdown"]).read_text()
+    assert "## Dataset toy (n_scans 4)" in md and f"Key `{key}`" in md
+    assert "*toy (n_scans 4): 4 scans — per-frame (macro) metrics" in md
+    assert f"{key}: 4 scans" not in md

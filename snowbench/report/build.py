@@ -322,7 +322,7 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
               f"machines: {', '.join(sorted(comp.machines(dkey)))}"
               + ("" if comparable else " — **timings are not comparable across these machines**") + ".")
         summ.to_csv(tab_dir / f"{slug}_summary.csv", index=False)
-        pf = _per_frame_table(summ, labelled, comparable, dkey, n_scans)
+        pf = _per_frame_table(summ, labelled, comparable, titles.get(dkey, dkey), n_scans)
         _in_sample_notes(pf, summ)
         dr = comp.dataset_records(dkey)
         for m, g in dr.groupby("method", sort=False):
@@ -341,7 +341,7 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
         methods = list(summ["method"])
         labels = list(summ["label"])
         if labelled:
-            pt = _pooled_table(summ, level, beta, dkey)
+            pt = _pooled_table(summ, level, beta, titles.get(dkey, dkey))
             doc.h(3, "Pooled with bootstrap confidence intervals")
             doc.table(pt)
             atomic_write_text(tab_dir / f"{slug}_pooled.csv", pt.csv())
@@ -355,7 +355,7 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
                 if fvals.notna().any():
                     best = summ.loc[fvals.idxmax(), "label"]
                     doc.h(3, f"Is A better than the best? (paired bootstrap, F{beta:g})")
-                    doc.table(_paired_table(rows, best, beta, level, dkey))
+                    doc.table(_paired_table(rows, best, beta, level, titles.get(dkey, dkey)))
             # Figures
             doc.h(3, "Figures")
             p_ci = list(zip(summ["precision_ci_lo"], summ["precision_ci_hi"], strict=True))
