@@ -41,7 +41,10 @@ __all__ = [
     "iou",
     "fpr",
     "fnr",
-    "METRICS",
+    "metric_from_counts",
+    "removed_fraction",
+    "removed_fraction_per_scan",
+    "f_iso_precision",
     "metric_value",
     "pooled",
     "per_frame",
@@ -90,71 +93,114 @@ def confusion_counts(is_snow: np.ndarray, label: np.ndarray) -> Counts:
     )
 
 
+def _num_den(name: str, tp, fp, fn, tn):
+    """(numerator, denominator) of metric ``name``; the one place each formula is written.
+
+    Works on Python numbers and on numpy arrays alike (the scalar and vectorised forms below
+    share it, so the two cannot drift apart).
+    """
+    if name == "precision":
+        return tp, tp + fp
+    if name == "recall":
+        return tp, tp + fn
+    if name == "iou":  # Jaccard index of the snow class
+        return tp, tp + fp + fn
+    if name == "fnr":
+        return fn, fn + tp
+    if name == "fpr":
+        if tn is None:
+            raise ValueError("fpr needs tn counts")
+        return fp, fp + tn
+    if name.startswith("f"):
+        try:
+            beta = float(name[1:])
+        except ValueError:
+            raise KeyError(f"unknown metric {name!r}; known: {', '.join(DEFAULT_METRICS)} or f<beta>") from None
+        # F-beta = (1+β²)·P·R / (β²·P + R), from counts as (1+β²)·tp / ((1+β²)·tp + β²·fn + fp):
+        # identical where P and R are defined, and what scikit-learn computes.
+        b2 = beta * beta
+        return (1 + b2) * tp, (1 + b2) * tp + b2 * fn + fp
+    raise KeyError(f"unknown metric {name!r}; known: {', '.join(DEFAULT_METRICS)} or f<beta>")
+
+
 def _ratio(num: float, den: float, zero_division) -> float:
     if den == 0:
         return math.nan if zero_division == "nan" else float(zero_division)
     return num / den
 
 
+def _scalar(name: str, c: Counts, zero_division) -> float:
+    return _ratio(*_num_den(name, c.tp, c.fp, c.fn, c.tn), zero_division)
+
+
 def precision(c: Counts, zero_division="nan") -> float:
-    return _ratio(c.tp, c.tp + c.fp, zero_division)
+    return _scalar("precision", c, zero_division)
 
 
 def recall(c: Counts, zero_division="nan") -> float:
-    return _ratio(c.tp, c.tp + c.fn, zero_division)
+    return _scalar("recall", c, zero_division)
 
 
 def f_beta(c: Counts, beta: float = 1.0, zero_division="nan") -> float:
-    """F-beta = (1+β²)·P·R / (β²·P + R), computed from counts as
-    (1+β²)·tp / ((1+β²)·tp + β²·fn + fp) — identical where P and R are defined, and what
-    scikit-learn computes."""
-    b2 = beta * beta
-    return _ratio((1 + b2) * c.tp, (1 + b2) * c.tp + b2 * c.fn + c.fp, zero_division)
+    """F-beta of counts (see :func:`_num_den` for the formula)."""
+    return _scalar(f"f{float(beta)!r}", c, zero_division)
 
 
 def iou(c: Counts, zero_division="nan") -> float:
     """Jaccard index of the snow class, tp / (tp + fp + fn)."""
-    return _ratio(c.tp, c.tp + c.fp + c.fn, zero_division)
+    return _scalar("iou", c, zero_division)
 
 
 def fpr(c: Counts, zero_division="nan") -> float:
-    return _ratio(c.fp, c.fp + c.tn, zero_division)
+    return _scalar("fpr", c, zero_division)
 
 
 def fnr(c: Counts, zero_division="nan") -> float:
-    return _ratio(c.fn, c.fn + c.tp, zero_division)
+    return _scalar("fnr", c, zero_division)
 
 
-# name -> (function, higher_is_better)
-METRICS = {
-    "precision": (precision, True),
-    "recall": (recall, True),
-    "f1": (lambda c, zd="nan": f_beta(c, 1.0, zd), True),
-    "f3": (lambda c, zd="nan": f_beta(c, 3.0, zd), True),
-    "f5": (lambda c, zd="nan": f_beta(c, 5.0, zd), True),
-    "iou": (iou, True),
-    "fpr": (fpr, False),
-    "fnr": (fnr, False),
-}
+def metric_from_counts(name: str, tp, fp, fn, tn=None) -> np.ndarray:
+    """Vectorised metric ``name`` of count arrays (any shape, broadcast), NaN where the
+    denominator is 0 — the same formulas as the scalar functions, so thousands of bootstrap
+    resamples or every threshold of a PR curve cost one numpy expression."""
+    tp = np.asarray(tp, dtype=np.float64)
+    fp = np.asarray(fp, dtype=np.float64)
+    fn = np.asarray(fn, dtype=np.float64)
+    tn = None if tn is None else np.asarray(tn, dtype=np.float64)
+    num, den = _num_den(name, tp, fp, fn, tn)
+    num, den = np.broadcast_arrays(np.asarray(num, dtype=np.float64), np.asarray(den, dtype=np.float64))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+
+
+def removed_fraction(n_pred_snow, n_points) -> float:
+    """Share of all points a filter flagged, pooled over scans (0 for no points at all)."""
+    return float(n_pred_snow / max(float(n_points), 1.0))
+
+
+def removed_fraction_per_scan(n_pred_snow, n_points) -> np.ndarray:
+    """(S,) per-scan removed fraction, NaN for a scan without points."""
+    n_pred = np.asarray(n_pred_snow, dtype=np.float64)
+    n = np.asarray(n_points, dtype=np.float64)
+    return np.where(n > 0, n_pred / np.where(n > 0, n, 1.0), np.nan)
+
+
+def f_iso_precision(f: float, recall, beta: float = 1.0) -> np.ndarray:
+    """Precision at which F-beta equals ``f`` for each ``recall`` (NaN where none exists):
+    F = (1+β²)PR/(β²P+R) solved for P = F·R / ((1+β²)R − β²F); for iso-F curves."""
+    r = np.asarray(recall, dtype=np.float64)
+    b2 = float(beta) ** 2
+    den = (1 + b2) * r - b2 * f
+    return np.where(den > 0, f * r / np.where(den > 0, den, 1.0), np.nan)
+
+
+# The metrics every summary carries; any ``f<beta>`` is accepted too (``f2``, ``f0.5``).
 DEFAULT_METRICS = ("precision", "recall", "f1", "f3", "f5", "iou", "fpr", "fnr")
 
 
 def metric_value(name: str, c: Counts, zero_division="nan") -> float:
     """Metric ``name`` of counts ``c``; ``f<beta>`` works for any beta (``f2``, ``f0.5``)."""
-    if name in METRICS:
-        return METRICS[name][0](c, zero_division)
-    if name.startswith("f"):
-        try:
-            beta = float(name[1:])
-        except ValueError:
-            pass
-        else:
-            return f_beta(c, beta, zero_division)
-    raise KeyError(f"unknown metric {name!r}; known: {', '.join(METRICS)} or f<beta>")
-
-
-def higher_is_better(name: str) -> bool:
-    return METRICS[name][1] if name in METRICS else True
+    return _scalar(name, c, zero_division)
 
 
 def pooled(counts: list[Counts], metrics=DEFAULT_METRICS, zero_division="nan") -> dict[str, float]:

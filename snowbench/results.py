@@ -233,7 +233,7 @@ def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan", in_sample
             "filter_key": fkey, "filter": g["filter"].iloc[0], "dataset_key": dkey, "dataset": g["dataset"].iloc[0],
             "n_scans": int(len(g)), "labelled": labelled,
             "n_points": int(g["n_points"].sum()),
-            "removed_fraction": float(g["n_pred_snow"].sum() / max(int(g["n_points"].sum()), 1)),
+            "removed_fraction": M.removed_fraction(g["n_pred_snow"].sum(), g["n_points"].sum()),
         }
         if labelled:
             counts = _counts_rows(g)
@@ -332,8 +332,6 @@ class RunResult:
             return None
         with np.load(p) as z:
             return {k: z[k] for k in z.files}
-
-    score_hist = score_sample  # name used in the first draft of the results contract
 
 
 def load_run(path_or_id: str | os.PathLike, runs_dir: str | os.PathLike = DEFAULT_RUNS_DIR) -> RunResult:

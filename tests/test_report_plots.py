@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 
-from snowbench.report.plots import pareto_front, pr_curve_from_hist, pr_curve_from_samples
+from snowbench.report.plots import pareto_front, pr_curve_from_samples
 
 
 def test_pr_curve_from_samples_matches_sklearn():
@@ -36,21 +36,6 @@ def test_weights_undo_subsampling():
         ref = p_full[np.searchsorted(r_full, rec)]
         assert abs(p_w[np.searchsorted(r_w, rec)] - ref) < 0.02
         assert p_u[np.searchsorted(r_u, rec)] - ref > 0.1
-
-
-def test_pr_curve_from_hist_matches_thresholding():
-    rng = np.random.default_rng(2)
-    edges = np.linspace(0, 1, 11)
-    scores = [rng.random(500) for _ in range(3)]
-    labels = [rng.random(500) < s for s in scores]
-    pos = np.stack([np.histogram(s[lab], edges)[0] for s, lab in zip(scores, labels, strict=True)])
-    neg = np.stack([np.histogram(s[~lab], edges)[0] for s, lab in zip(scores, labels, strict=True)])
-    p, r = pr_curve_from_hist(edges, pos, neg)
-    s, lab = np.concatenate(scores), np.concatenate(labels)
-    for k, t in enumerate(edges[:-1]):
-        pred = s >= t
-        assert p[k] == pytest.approx((pred & lab).sum() / pred.sum())
-        assert r[k] == pytest.approx((pred & lab).sum() / lab.sum())
 
 
 def test_pareto_front_matches_brute_force():

@@ -22,16 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.metrics import metric_from_counts, removed_fraction_per_scan
 from snowbench.progress import progress
 from snowbench.report import plots
 from snowbench.report.data import Comparison, ReportError, load_comparison
 from snowbench.report.render import Col, Doc, Table, fmt, fmt_ci, fmt_pm
-from snowbench.report.stats import (
-    DEFAULT_RESAMPLES,
-    bootstrap_metric,
-    metric_from_counts,
-    paired_difference,
-)
+from snowbench.report.stats import DEFAULT_RESAMPLES, bootstrap_metric, paired_difference
 from snowbench.results import atomic_write_text
 
 __all__ = ["build_report", "report_main"]
@@ -220,7 +216,7 @@ def _range_bins(comp: Comparison, dkey: str, methods: list[str], labelled: bool)
         s = g.groupby("bin").sum(numeric_only=True)
         s = s.reindex([b for b in RANGE_BIN_ORDER if b in s.index] + [b for b in s.index if b not in RANGE_BIN_ORDER])
         entry = {"bins": list(s.index),
-                 "removed_fraction": list(np.where(s["n_points"] > 0, s["n_pred_snow"] / s["n_points"].where(s["n_points"] > 0, 1), np.nan)),
+                 "removed_fraction": list(removed_fraction_per_scan(s["n_pred_snow"], s["n_points"])),
                  "n_points": list(s["n_points"])}
         if labelled and "tp" in s:
             entry["recall"] = list(metric_from_counts("recall", s["tp"], s["fp"], s["fn"]))
@@ -259,15 +255,10 @@ def _pr_curves(comp: Comparison, dkey: str, summ) -> dict:
     curves = {}
     for _, r in summ.iterrows():
         meth = comp.methods[r.method]
-        h = meth.run.score_hist(dkey, meth.filter_key)
-        if not h:
+        h = meth.run.score_sample(dkey, meth.filter_key)
+        if not h or "score" not in h or "label" not in h:
             continue
-        if "edges" in h:
-            p, rc = plots.pr_curve_from_hist(h["edges"], h["pos"], h["neg"])
-        elif "score" in h and "label" in h:
-            p, rc = plots.pr_curve_from_samples(h["score"], h["label"], h.get("weight"))
-        else:
-            continue
+        p, rc = plots.pr_curve_from_samples(h["score"], h["label"], h.get("weight"))
         if np.isfinite(rc).any():
             curves[meth.label] = (p, rc, (r.precision_pooled, r.recall_pooled))
     return curves
@@ -386,7 +377,7 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
             metrics = ("precision", "recall", "f1", "iou") if labelled else ()
             for name in metrics:
                 per_scan.setdefault(name, {})[lab] = metric_from_counts(name, c["tp"], c["fp"], c["fn"])
-            per_scan.setdefault("removed_fraction", {})[lab] = (c["n_pred_snow"] / c["n_points"].where(c["n_points"] > 0)).to_numpy(float)
+            per_scan.setdefault("removed_fraction", {})[lab] = removed_fraction_per_scan(c["n_pred_snow"], c["n_points"])
         f = plots.per_scan_plot(labels, per_scan, fig_dir / f"{slug}_per_scan.png",
                                 title=f"{dkey}: per-scan (per-frame) distributions; triangle = mean")
         doc.img(f, f"{dkey}: per-scan metric distributions")

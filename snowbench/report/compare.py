@@ -35,9 +35,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from snowbench.metrics import metric_from_counts, removed_fraction
 from snowbench.progress import progress
 from snowbench.report.data import ReportError
-from snowbench.report.stats import metric_from_counts
 
 __all__ = ["compare_runs", "compare_main", "Check", "DEFAULT_TOLERANCES", "COUNT_COLUMNS"]
 
@@ -71,7 +71,7 @@ def _f(x, d=4) -> str:
 
 def _pooled(g) -> dict:
     """Pooled metrics and removed fraction of ok records ``g``."""
-    out = {"removed_fraction": float(g["n_pred_snow"].sum() / max(float(g["n_points"].sum()), 1.0))}
+    out = {"removed_fraction": removed_fraction(g["n_pred_snow"].sum(), g["n_points"].sum())}
     labelled = len(g) > 0 and bool(g["tp"].notna().all())
     for m in LABEL_METRICS:
         out[m] = float(metric_from_counts(m, g["tp"].sum(), g["fp"].sum(), g["fn"].sum())) if labelled else math.nan

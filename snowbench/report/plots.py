@@ -11,8 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.metrics import f_iso_precision, metric_from_counts
+
 __all__ = ["pr_scatter", "fbeta_vs_hz", "pareto_front", "range_bin_plot", "per_scan_plot", "bev_plot",
-           "pr_curve_plot", "pr_curve_from_samples", "pr_curve_from_hist"]
+           "pr_curve_plot", "pr_curve_from_samples"]
 
 DPI = 100  # module default; `snowbench report --dpi` overrides it
 
@@ -53,11 +55,8 @@ def pr_scatter(labels, precision, recall, path, p_ci=None, r_ci=None, betas=(1, 
     r = np.linspace(1e-3, 1, 400)
     styles = {1: "-", 3: "--", 5: ":"}
     for b in betas:
-        b2 = b * b
         for f in (0.2, 0.4, 0.6, 0.8, 0.9):
-            # Solve F = (1+b²)PR/(b²P+R) for P: P = F·R / ((1+b²)R − b²F), valid where > 0.
-            den = (1 + b2) * r - b2 * f
-            p = np.where(den > 0, f * r / np.where(den > 0, den, 1), np.nan)
+            p = f_iso_precision(f, r, b)
             p[(p > 1) | (p < 0)] = np.nan
             ax.plot(r, p, styles.get(b, "-."), color="0.75", lw=0.8, zorder=0)
             ok = np.flatnonzero(~np.isnan(p))
@@ -233,22 +232,8 @@ def pr_curve_from_samples(score, label, weight=None):
     last = np.r_[np.flatnonzero(np.diff(s) != 0), s.size - 1]  # one point per distinct threshold
     tp, fp = tp[last], fp[last]
     total = tp[-1] if tp.size else 0.0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        precision = tp / (tp + fp)
-        recall = tp / total if total > 0 else np.full_like(tp, np.nan)
-    return precision, recall
-
-
-def pr_curve_from_hist(edges, pos, neg):
-    """(precision, recall) from per-scan histograms: predicted snow = score ≥ a bin's lower edge."""
-    pos = np.asarray(pos).sum(0).astype(np.float64)  # (B,)
-    neg = np.asarray(neg).sum(0).astype(np.float64)
-    tp = np.cumsum(pos[::-1])[::-1]
-    fp = np.cumsum(neg[::-1])[::-1]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        precision = tp / (tp + fp)
-        recall = tp / pos.sum() if pos.sum() > 0 else np.full_like(tp, np.nan)
-    return precision, recall
+    fn = total - tp  # snow points scoring below the threshold
+    return metric_from_counts("precision", tp, fp, fn), metric_from_counts("recall", tp, fp, fn)
 
 
 def pr_curve_plot(curves: dict, path, title="") -> Path:

@@ -3,8 +3,8 @@
 Scans, not points, are the unit of resampling: points inside one sweep are strongly
 correlated (a snow burst, a wall), so a point-level bootstrap would give CIs that are far too
 narrow. Each resample draws ``S`` scans with replacement, sums their confusion counts and
-recomputes the *pooled* metric from the summed counts (the same definition as
-:func:`snowbench.metrics.pooled`). The interval is the percentile interval of the resampled
+recomputes the *pooled* metric from the summed counts with
+:func:`snowbench.metrics.metric_from_counts` (the formulas of :func:`snowbench.metrics.pooled`). The interval is the percentile interval of the resampled
 values (Efron's percentile bootstrap).
 
 Resample indices depend only on ``(seed, n_scans, n_resamples)``, so every filter evaluated on
@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from snowbench.metrics import metric_from_counts  # re-exported: the vectorised formulas
+
 __all__ = [
     "metric_from_counts",
     "bootstrap_indices",
@@ -34,42 +36,6 @@ __all__ = [
 
 DEFAULT_RESAMPLES = 2000
 DEFAULT_SEED = 0
-
-
-def metric_from_counts(name: str, tp, fp, fn, tn=None) -> np.ndarray:
-    """Metric ``name`` of count arrays (any shape), NaN where the denominator is 0.
-
-    Same formulas as :mod:`snowbench.metrics` (F-beta from counts, ``f<beta>`` for any beta),
-    vectorised so thousands of resamples cost one numpy expression.
-    """
-    tp = np.asarray(tp, dtype=np.float64)
-    fp = np.asarray(fp, dtype=np.float64)
-    fn = np.asarray(fn, dtype=np.float64)
-    if name == "precision":
-        num, den = tp, tp + fp
-    elif name == "recall":
-        num, den = tp, tp + fn
-    elif name == "iou":
-        num, den = tp, tp + fp + fn
-    elif name == "fnr":
-        num, den = fn, fn + tp
-    elif name == "fpr":
-        if tn is None:
-            raise ValueError("fpr needs tn counts")
-        tn = np.asarray(tn, dtype=np.float64)
-        num, den = fp, fp + tn
-    elif name.startswith("f"):
-        try:
-            beta = float(name[1:])
-        except ValueError:
-            raise KeyError(f"unknown metric {name!r}") from None
-        b2 = beta * beta
-        num, den = (1 + b2) * tp, (1 + b2) * tp + b2 * fn + fp
-    else:
-        raise KeyError(f"unknown metric {name!r}; known: precision, recall, iou, fpr, fnr, f<beta>")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
-    return out
 
 
 def bootstrap_indices(n_scans: int, n_resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> np.ndarray:

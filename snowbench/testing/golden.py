@@ -66,8 +66,7 @@ def compute_case(filt, dataset, max_scans: int | None = None) -> dict:
     """Run ``filt`` over ``dataset`` (in order, resetting state at each new sequence)."""
     import numpy as np
 
-    from snowbench.metrics import confusion_counts
-    from snowbench.report.stats import metric_from_counts
+    from snowbench.metrics import confusion_counts, metric_from_counts, removed_fraction
 
     n = len(dataset) if max_scans is None else min(len(dataset), int(max_scans))
     filt.prepare()
@@ -86,7 +85,7 @@ def compute_case(filt, dataset, max_scans: int | None = None) -> dict:
         scans.append(row)
     tot = {k: sum(r.get(k, 0) for r in scans) for k in COUNTS}
     labelled = all("tp" in r for r in scans) and bool(scans)
-    pooled = {"removed_fraction": tot["n_pred_snow"] / max(tot["n_points"], 1)}
+    pooled = {"removed_fraction": removed_fraction(tot["n_pred_snow"], tot["n_points"])}
     for m in ("precision", "recall", "f1", "iou"):
         v = float(metric_from_counts(m, tot["tp"], tot["fp"], tot["fn"])) if labelled else math.nan
         pooled[m] = None if math.isnan(v) else v
