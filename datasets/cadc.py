@@ -21,7 +21,6 @@ from pathlib import Path
 
 from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
-from snowbench.registry import register_dataset
 from snowbench.sensors import SensorProfile, get_profile
 
 from ._io import build_scan, files_fingerprint, preflight_files, read_bin, select_frames
@@ -35,7 +34,6 @@ CADC_SOURCES = {
 }
 
 
-@register_dataset("cadc")
 class CADCDataset(Dataset):
     """Lazy reader of CADC drives.
 

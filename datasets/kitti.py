@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
-from snowbench.registry import register_dataset
 from snowbench.sensors import SensorProfile, estimate_profile, get_profile
 
 from ._io import (
@@ -39,7 +38,6 @@ from ._io import (
 __all__ = ["KittiStyleDataset"]
 
 
-@register_dataset("kitti")
 class KittiStyleDataset(Dataset):
     """Lazy reader of a KITTI-style folder.
 

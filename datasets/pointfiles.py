@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
-from snowbench.registry import register_dataset
 from snowbench.sensors import SensorProfile, estimate_profile, get_profile
 
 from ._io import apply_label_map, build_scan, files_fingerprint, load_label_map, select_frames
@@ -72,7 +71,6 @@ def read_point_file(path, intensity_field: str | None = "intensity", label_field
     return xyz, inten, labels
 
 
-@register_dataset("pointfiles")
 class PointFileDataset(Dataset):
     """Lazy reader of a folder of PCD/PLY files (or one file).
 

@@ -99,7 +99,6 @@ import numpy as np
 
 from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
-from snowbench.registry import register_dataset
 from snowbench.results import atomic_path, atomic_write_text
 from snowbench.scan import NOT_SNOW, SNOW, Scan
 from snowbench.seen import WADS_MINI_ALL, WADS_MINI_FINGERPRINT, SeenData
@@ -452,7 +451,6 @@ GENERATOR_CALIBRATION = (
              "(benchmarks/synth_stats.py)", WADS_MINI_FINGERPRINT),
 )
 
-@register_dataset("synthetic")
 class SyntheticDataset(Dataset):
     """Synthetic snowfall scans generated lazily per index (deterministic by ``seed``).
 
@@ -581,7 +579,6 @@ def default_cache_dir() -> Path:
     return root / DEFAULT_VERSION
 
 
-@register_dataset("synthetic-default")
 class DefaultSyntheticDataset(Dataset):
     """The built-in default: a fixed seeded set written once to a cache and read from files.
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import numpy as np
 
 from snowbench.dataset import Dataset, DatasetCard
-from snowbench.registry import register_dataset
 from snowbench.scan import NOT_SNOW, SNOW, Scan
 from snowbench.sensors import WADS64
 
@@ -36,7 +35,6 @@ def make_toy_scan(seed: int = 0, n_surface: int = 4000, n_snow: int = 300, sourc
                 profile=WADS64, source_id=source_id)
 
 
-@register_dataset("toy")
 class ToyDataset(Dataset):
     """``n_scans`` toy scans, seeded by index.
 

@@ -39,7 +39,6 @@ import numpy as np
 from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.protocols import check_eval_protocol
-from snowbench.registry import register_dataset
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW, Scan
 from snowbench.sensors import SensorProfile, get_profile, ring_from_elevation
 
@@ -104,7 +103,6 @@ def _norm_seq(s) -> str:
     return f"{int(s):02d}" if s.isdigit() else s
 
 
-@register_dataset("wads")
 class WADSDataset(Dataset):
     """Labelled WADS scans, read lazily.
 

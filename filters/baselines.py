@@ -14,12 +14,10 @@ import zlib
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
-from snowbench.registry import register_filter
 
 __all__ = ["NoneFilter", "AllFilter", "RandomFilter"]
 
 
-@register_filter("none")
 class NoneFilter(SnowFilter):
     """Flags no point as snow (lower bound of recall)."""
 
@@ -33,7 +31,6 @@ class NoneFilter(SnowFilter):
         return np.zeros(len(scan), dtype=bool)
 
 
-@register_filter("all")
 class AllFilter(SnowFilter):
     """Flags every point as snow (recall 1, precision = snow prevalence)."""
 
@@ -46,7 +43,6 @@ class AllFilter(SnowFilter):
         return np.ones(len(scan), dtype=bool)
 
 
-@register_filter("random")
 class RandomFilter(SnowFilter):
     """Flags each point independently with probability ``snow_probability``.
 

@@ -47,7 +47,6 @@ import math
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
-from snowbench.registry import register_filter
 
 from ._neighbors import check_neighbor_count, knn_self
 
@@ -69,7 +68,6 @@ def ddior_alpha(r: np.ndarray, alpha_base: float = 0.016, alpha_step: float = 0.
     return np.minimum(float(alpha_base) + float(alpha_step) * b, float(alpha_max))
 
 
-@register_filter("ddior")
 class DDIOR(SnowFilter):
     """Dynamic Distance–Intensity Outlier Removal (Wang et al., Remote Sensing 14(6):1468, 2022).
 

@@ -75,7 +75,6 @@ import zlib
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError
-from snowbench.registry import register_filter
 from snowbench.seen import (
     WADS_MINI_ALL,
     WADS_MINI_FINGERPRINT,
@@ -164,7 +163,6 @@ def fit_envelope(r: np.ndarray, inten: np.ndarray, eps: float, edges: np.ndarray
     return intercept, slope
 
 
-@register_filter("dlior")
 class DLIOR(LIOR):
     """Dynamic LIOR (2025): a range-dependent intensity threshold fitted by regression and
     smoothed across the frames of a sequence (design documented in the module docstring).

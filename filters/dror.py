@@ -47,7 +47,6 @@ import math
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, MissingInputError, SnowFilter
-from snowbench.registry import register_filter
 
 from ._neighbors import check_neighbor_count, knn_self
 
@@ -85,7 +84,6 @@ def dror_search_radius(xyz: np.ndarray, radius_multiplier: float, azimuth_resolu
     return sr.astype(np.float32)  # (N,) float32
 
 
-@register_filter("dror")
 class DROR(SnowFilter):
     """Dynamic Radius Outlier Removal (Charron et al., CRV 2018), decisions of the official code.
 

@@ -35,7 +35,6 @@ import math
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
-from snowbench.registry import register_filter
 
 from ._neighbors import check_neighbor_count, knn, knn_self
 
@@ -63,7 +62,6 @@ def dsor_mean_distance(xyz: np.ndarray, k: int, tree=None) -> np.ndarray:
     return (acc / (int(k) - 1)).astype(np.float32)
 
 
-@register_filter("dsor")
 class DSOR(SnowFilter):
     """Dynamic Statistical Outlier Removal (Kurup & Bos 2021), decisions of the official code.
 

@@ -83,7 +83,6 @@ import math
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, MissingInputError, SnowFilter
-from snowbench.registry import register_filter
 
 from ._neighbors import build_tree, knn
 
@@ -155,7 +154,6 @@ def ris_restored(tree, points: np.ndarray, query_index: np.ndarray, radius_m,
     return d2[:, k - 1] < r2
 
 
-@register_filter("lior")
 class LIOR(SnowFilter):
     """Low-Intensity Outlier Removal (Park et al., IEEE Access 8, 2020); see the module docstring.
 

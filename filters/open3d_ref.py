@@ -34,7 +34,6 @@ import math
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
-from snowbench.registry import register_filter
 
 from ._neighbors import check_neighbor_count
 
@@ -66,7 +65,6 @@ def _indices_to_snow(n: int, inlier_index) -> np.ndarray:
     return ~keep  # (N,) bool, True = snow (removed)
 
 
-@register_filter("ror")
 class ROR(SnowFilter):
     """Radius outlier removal, Open3D ``remove_radius_outlier`` (reference filter).
 
@@ -113,7 +111,6 @@ class ROR(SnowFilter):
         return _indices_to_snow(len(scan), index)
 
 
-@register_filter("sor")
 class SOR(SnowFilter):
     """Statistical outlier removal, Open3D ``remove_statistical_outlier`` (reference filter).
 

@@ -119,7 +119,7 @@ def save_refinement_figure(scan, pl, path, extent_m: float = 25.0) -> Path:
 
 
 def pseudolabels_main(argv: list[str] | None = None) -> int:
-    """``snowbench pseudolabels SCAN``: per-condition counts, precision/recall, figure."""
+    """``snowbench pseudolabels SCAN``: LIORNet pseudo-label cascade of one scan (counts, P/R, figure)."""
     from liornet.pseudolabels import PseudoLabelConfig, cascade
     from snowbench.nn.training import parse_key_values
 

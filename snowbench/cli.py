@@ -6,7 +6,6 @@ Every command exits non-zero with a one-line reason on bad input (``snowbench: e
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import os
 import shlex
@@ -32,31 +31,56 @@ RUN_EPILOG = """exit status:
   130  interrupted: finished units are kept, and the resume command is printed
 """
 
-# Subcommands implemented next to their feature; dispatched lazily so that `snowbench list`
-# never imports torch. name -> ("module:function", help)
-DELEGATED = {
-    "synth": ("snowbench.datasets.synthetic:synth_main", "write synthetic snowfall scans (SemanticKITTI layout)"),
-    "report": ("snowbench.report.cli:report_main", "Markdown/HTML/CSV/LaTeX report of stored runs"),
-    "compare": ("snowbench.report.cli:compare_main", "metric-drift check of a run against a baseline"),
-    "pseudolabels": ("liornet.cli:pseudolabels_main", "LIORNet pseudo-label cascade of one scan"),
+# Subcommands that parse their own arguments (and their own --help) come from the command
+# registry (snowbench.registry.commands: the core's synth/report/compare, plus entry points of
+# the group "snowbench.commands"); `train METHOD` and `study METHOD` dispatch through the
+# "snowbench.trainers" and "snowbench.studies" groups. All load lazily, so `snowbench list`
+# never imports torch. The core names no learned method: they declare themselves.
+CORE_COMMANDS = ("list", "run", "sweep", "show", "check", "train", "study")
+COMMAND_HELP = {  # the core's own delegated commands (plugins: their function's docstring)
+    "synth": "write synthetic snowfall scans (SemanticKITTI layout)",
+    "report": "Markdown/HTML/CSV/LaTeX report of stored runs",
+    "compare": "metric-drift check of a run against a baseline",
 }
-TRAINERS = {
-    "lisnownet": "snowbench.filters.lisnownet_train:train_main",
-    "liornet": "liornet.train:train_main",
-}
-STUDIES = {"liornet": "liornet.cli:study_main"}
 
 
 class CLIError(Exception):
     """Bad command-line input; printed as one line."""
 
 
-def _load(target: str):
-    mod, _, fn = target.partition(":")
+def _plugin(reg, name: str, what: str):
+    """The function registered as ``name`` in ``reg``; a one-line error when missing/broken."""
+    if name not in reg:
+        known = ", ".join(reg.names()) or "(none installed)"
+        raise CLIError(f"unknown {reg.kind} {name!r} {what}; choose from {known}")
     try:
-        return getattr(importlib.import_module(mod), fn)
-    except (ImportError, AttributeError) as exc:
-        raise CLIError(f"this command is unavailable: {mod}.{fn} could not be loaded ({exc})") from None
+        return reg.get(name)
+    except Exception as exc:  # noqa: BLE001 - a broken plugin is reported, not raised
+        raise CLIError(f"{reg.kind} {name!r} is unavailable: {exc}") from None
+
+
+def _delegated_commands() -> list[str]:
+    """Names of the registry's subcommands that do not shadow a core command."""
+    from snowbench.registry import commands
+
+    return [n for n in commands.names() if n not in CORE_COMMANDS]
+
+
+def _command_help(name: str) -> str:
+    """One-line help of a registry subcommand (the first docstring line of a plugin's function)."""
+    if name in COMMAND_HELP:
+        return COMMAND_HELP[name]
+    from snowbench.registry import commands
+
+    try:
+        fn = commands.get(name)
+    except Exception as exc:  # noqa: BLE001 - shown in the listing instead
+        return f"UNAVAILABLE: {str(exc).splitlines()[0]}"
+    entry = commands.entry(name)
+    line = ((fn.__doc__ or "").strip().splitlines() or [""])[0]
+    line = (line.split("``: ", 1)[-1] if line.startswith("``") else line).rstrip(".")
+    dist = f" [{entry.distribution}]" if entry.distribution and not commands.is_builtin(name) else ""
+    return (line or "(no description)") + dist
 
 
 def parse_overrides(items: list[str]) -> dict[str, dict]:
@@ -465,15 +489,15 @@ def cmd_check(args) -> int:
 
 
 def cmd_train(args, rest) -> int:
-    if args.method not in TRAINERS:
-        raise CLIError(f"unknown method {args.method!r} to train; choose from {', '.join(TRAINERS)}")
-    return int(_load(TRAINERS[args.method])(rest) or 0)
+    from snowbench.registry import trainers
+
+    return int(_plugin(trainers, args.method, "to train")(rest) or 0)
 
 
 def cmd_study(args, rest) -> int:
-    if args.method not in STUDIES:
-        raise CLIError(f"no studies for {args.method!r}; choose from {', '.join(STUDIES)}")
-    return int(_load(STUDIES[args.method])(rest) or 0)
+    from snowbench.registry import studies
+
+    return int(_plugin(studies, args.method, "to study")(rest) or 0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -555,18 +579,20 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--param", action="append", metavar="KEY=VALUE")
     sp.set_defaults(func=cmd_check)
 
-    sp = sub.add_parser("train", help="train a learned filter (lisnownet, liornet); see `snowbench train METHOD --help`",
-                        add_help=False)
+    from snowbench.registry import studies, trainers
+
+    sp = sub.add_parser("train", help=f"train a learned filter ({', '.join(trainers.names()) or 'none installed'}); "
+                                      "see `snowbench train METHOD --help`", add_help=False)
     sp.add_argument("method", nargs="?", default=None)
     sp.set_defaults(func=cmd_train, passthrough=True)
 
-    sp = sub.add_parser("study", help="paper studies (liornet config|ablation); see `snowbench study liornet --help`",
-                        add_help=False)
+    sp = sub.add_parser("study", help=f"method studies ({', '.join(studies.names()) or 'none installed'}); "
+                                      "see `snowbench study METHOD --help`", add_help=False)
     sp.add_argument("method", nargs="?", default=None)
     sp.set_defaults(func=cmd_study, passthrough=True)
 
-    for name, (_, help_) in DELEGATED.items():
-        sp = sub.add_parser(name, help=help_, add_help=False)
+    for name in _delegated_commands():
+        sp = sub.add_parser(name, help=_command_help(name), add_help=False)
         sp.set_defaults(delegate=name)
     return p
 
@@ -575,19 +601,23 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verbose = bool(argv) and argv[0] in ("-v", "--verbose")
     cmd = argv[1:] if verbose else argv
-    parser = build_parser()
     # Delegated commands parse their own arguments (and their own --help).
-    if cmd and cmd[0] in DELEGATED:
-        return _guard(lambda: int(_load(DELEGATED[cmd[0]][0])(cmd[1:]) or 0), verbose)
+    if cmd and cmd[0] not in CORE_COMMANDS and not cmd[0].startswith("-") and cmd[0] in _delegated_commands():
+        from snowbench.registry import commands
+
+        return _guard(lambda: int(_plugin(commands, cmd[0], "command")(cmd[1:]) or 0), verbose)
     if cmd and cmd[0] in ("train", "study"):
         if len(cmd) < 2 or cmd[1] in ("-h", "--help"):
-            table = TRAINERS if cmd[0] == "train" else STUDIES
-            print(f"usage: snowbench {cmd[0]} METHOD [options]  (METHOD: {', '.join(table)}; "
+            from snowbench.registry import studies, trainers
+
+            table = (trainers if cmd[0] == "train" else studies).names()
+            print(f"usage: snowbench {cmd[0]} METHOD [options]  (METHOD: {', '.join(table) or 'none installed'}; "
                   f"`snowbench {cmd[0]} METHOD --help` for options)")
             return 0 if len(cmd) >= 2 else 2
         ns = argparse.Namespace(method=cmd[1])
         fn = cmd_train if cmd[0] == "train" else cmd_study
         return _guard(lambda: fn(ns, cmd[2:]), verbose)
+    parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if not getattr(args, "func", None):

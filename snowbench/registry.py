@@ -1,14 +1,26 @@
-"""A small lazy registry for filters and datasets.
+"""A small lazy registry for filters, datasets, CLI subcommands, trainers and studies.
 
-Built-ins are placeholders (``"module:attr"`` strings) resolved on first use, so
-``import snowbench`` never imports torch or open3d. Third parties register through the
-entry-point groups ``snowbench.filters`` and ``snowbench.datasets``::
+One registration path: the project's own entries are the tables at the end of this module
+(``"module:attr"`` placeholders resolved on first use, so ``import snowbench`` never imports
+torch or open3d); third parties add entries through entry-point groups, resolved the same
+lazy way::
 
-    [project.entry-points."snowbench.filters"]
+    [project.entry-points."snowbench.filters"]      # a SnowFilter subclass
     my_filter = "my_pkg.filters:MyFilter"
+    [project.entry-points."snowbench.datasets"]     # a Dataset subclass
+    my_data = "my_pkg.data:MyDataset"
+    [project.entry-points."snowbench.commands"]     # main(argv) -> int: `snowbench NAME ...`
+    my_tool = "my_pkg.cli:main"
+    [project.entry-points."snowbench.trainers"]     # main(argv) -> int: `snowbench train NAME ...`
+    my_filter = "my_pkg.train:main"
+    [project.entry-points."snowbench.studies"]      # main(argv) -> int: `snowbench study NAME ...`
+    my_filter = "my_pkg.studies:main"
 
-A plugin that fails to import is listed as unavailable with its error; it never breaks the
-listing. Registering one name twice from two origins is an error naming both.
+The learned methods shipped with snowbench (LiSnowNet, LIORNet) declare their trainers,
+studies and subcommands in the project's own pyproject.toml through these same groups, so the
+core CLI names none of them. An entry (built-in or plugin) that fails to import is listed as
+unavailable with its error; it never breaks the listing. Registering one name twice from two
+origins is an error naming both.
 """
 
 from __future__ import annotations
@@ -29,6 +41,9 @@ __all__ = [
     "UnknownNameError",
     "filters",
     "datasets",
+    "commands",
+    "trainers",
+    "studies",
     "register_filter",
     "register_dataset",
 ]
@@ -218,9 +233,9 @@ class Registry:
         return out
 
     def is_builtin(self, name: str) -> bool:
-        """True for the project's own entries: the built-in table, and entry points of the
-        snowbench distribution itself (LIORNet registers through one). Third-party plugins are
-        not built-in: a plain ``snowbench run`` leaves them out."""
+        """True for the project's own entries: the built-in tables, and entry points of the
+        snowbench distribution itself. Third-party plugins are not built-in: a plain
+        ``snowbench run`` leaves them out."""
         entry = self.entry(name)
         if entry.distribution is None:
             return not entry.origin.startswith("entry point")
@@ -235,13 +250,21 @@ filters = Registry("filter", "snowbench.filters")
 datasets = Registry("dataset", "snowbench.datasets")
 
 
+commands = Registry("command", "snowbench.commands")
+trainers = Registry("trainer", "snowbench.trainers")
+studies = Registry("study", "snowbench.studies")
+
+
 def register_filter(name: str):
-    """Class decorator registering a built-in filter."""
+    """Class decorator registering a filter at run time (a notebook, a test, a script).
+
+    Packages should declare an entry point instead (it is found without importing them); the
+    project's own filters are in the built-in table below."""
     return filters.register(name)
 
 
 def register_dataset(name: str):
-    """Class decorator registering a built-in dataset."""
+    """Class decorator registering a dataset at run time (see :func:`register_filter`)."""
     return datasets.register(name)
 
 
@@ -258,6 +281,7 @@ _BUILTIN_FILTERS = {
     "ror": "snowbench.filters.open3d_ref:ROR",
     "sor": "snowbench.filters.open3d_ref:SOR",
     "lisnownet": "snowbench.filters.lisnownet:LiSnowNet",
+    "liornet": "liornet.filter:LIORNetFilter",
 }
 _BUILTIN_DATASETS = {
     "toy": "snowbench.datasets.toy:ToyDataset",
@@ -268,6 +292,13 @@ _BUILTIN_DATASETS = {
     "kitti": "snowbench.datasets.kitti:KittiStyleDataset",
     "pointfiles": "snowbench.datasets.pointfiles:PointFileDataset",
 }
+# Core subcommands implemented next to their feature (they parse their own arguments); the
+# learned methods' subcommands, trainers and studies come through entry points (pyproject.toml).
+_BUILTIN_COMMANDS = {
+    "synth": "snowbench.datasets.synthetic:synth_main",
+    "report": "snowbench.report.build:report_main",
+    "compare": "snowbench.report.compare:compare_main",
+}
 
 
 # Every built-in is registered; one whose module is missing or fails to import is listed as
@@ -276,3 +307,5 @@ for _n, _t in _BUILTIN_FILTERS.items():
     filters.register(_n, _t)
 for _n, _t in _BUILTIN_DATASETS.items():
     datasets.register(_n, _t)
+for _n, _t in _BUILTIN_COMMANDS.items():
+    commands.register(_n, _t)

@@ -129,3 +129,68 @@ def test_plugin_declares_seen_data_through_public_api(plugin_site, tmp_path):
     assert tuned["kinds"] == ["tuned with labels", "trained on points"]
     plain = next(v for k, v in man["in_sample"].items() if k.startswith("demo_low"))[dkey]
     assert plain == {"n_overlap": 0, "kinds": [], "marker": "", "detail": ""}
+
+
+def test_plugin_adds_subcommand_and_trainer(plugin_site, tmp_path):
+    """A third-party distribution adds a subcommand and a trainer through entry points:
+    `snowbench --help` lists the subcommand, both run, a broken one is reported in one line."""
+    env = {"PYTHONPATH": str(plugin_site), "PATH": "/usr/bin:/bin", "COLUMNS": "200"}
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "snowbench.cli", *args], capture_output=True, text=True,
+                              env=env, cwd=tmp_path)
+
+    helped = cli("--help")
+    assert helped.returncode == 0, helped.stderr
+    line = [ln for ln in helped.stdout.splitlines() if ln.strip().startswith("demo-stats")][0]
+    assert "point counts of the demo dataset" in line and "snowbench-demo-plugin==0.3.0" in line
+    assert "demo-broken" in helped.stdout and "UNAVAILABLE" in helped.stdout
+    proc = cli("demo-stats", "--scans", "3")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines() == ["demo/0 100 points", "demo/1 100 points", "demo/2 100 points"]
+    proc = cli("demo-broken")
+    assert proc.returncode == 2 and "broken on purpose" in proc.stderr and len(proc.stderr.splitlines()) == 1
+    # the trainer is listed next to the project's own and trains
+    listed = cli("train", "--help")
+    assert "demo_low_intensity" in listed.stdout and "lisnownet" in listed.stdout
+    proc = cli("train", "demo_low_intensity", "--out", str(tmp_path / "p.json"))
+    assert proc.returncode == 0, proc.stderr
+    import json
+
+    import numpy as np
+
+    learned = json.loads((tmp_path / "p.json").read_text())["params"]["max_intensity"]
+    # independent: the 20 % quantile of the two demo scans' intensities (seeded by scan index)
+    rngs = [np.random.default_rng(i) for i in range(2)]
+    intensity = np.concatenate([(r.normal(size=(100, 3)), r.integers(0, 5, 100))[1] for r in rngs])
+    assert learned == float(np.quantile(intensity, 0.2))
+
+
+def test_core_cli_names_no_learned_method():
+    """The core's commands, trainers and studies of the learned methods come from entry points."""
+    import ast
+
+    src = (Path(snowbench.__file__).parent / "cli.py").read_text()
+    strings = [n.value.lower() for n in ast.walk(ast.parse(src)) if isinstance(n, ast.Constant) and isinstance(n.value, str)]
+    for method in ("liornet", "lisnownet", "pseudolabels"):
+        assert not [s for s in strings if method in s], method
+    from snowbench.registry import commands, studies, trainers
+
+    assert {"liornet", "lisnownet"} <= set(trainers.names()) and "liornet" in studies.names()
+    assert "pseudolabels" in commands.names() and commands.is_builtin("pseudolabels")
+
+
+def test_builtin_table_is_the_one_registration_path():
+    """Every built-in is a lazy placeholder of the table whose object carries the same name."""
+    from snowbench.registry import _BUILTIN_DATASETS, _BUILTIN_FILTERS, datasets, filters
+
+    for reg, table in ((filters, _BUILTIN_FILTERS), (datasets, _BUILTIN_DATASETS)):
+        for name, target in table.items():
+            entry = reg.entry(name)
+            assert entry.origin == target and reg.is_builtin(name)
+            try:
+                obj = reg.get(name)
+            except ImportError as exc:  # an optional dependency (open3d, torch) is missing
+                assert "unavailable" in str(exc)
+                continue
+            assert obj.card.name == name, (name, obj.card.name)

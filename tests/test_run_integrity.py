@@ -436,11 +436,11 @@ def test_builtin_names_are_pinned():
     from snowbench.registry import _BUILTIN_DATASETS, _BUILTIN_FILTERS, datasets, filters
 
     assert set(_BUILTIN_FILTERS) == {"none", "all", "random", "dror", "dsor", "lior", "dlior", "ddior", "ror", "sor",
-                                     "lisnownet"}
+                                     "lisnownet", "liornet"}
     assert set(_BUILTIN_DATASETS) == {"toy", "synthetic", "synthetic-default", "wads", "cadc", "kitti", "pointfiles"}
-    assert set(_BUILTIN_FILTERS) | {"liornet"} <= set(filters.names())
+    assert set(_BUILTIN_FILTERS) <= set(filters.names())
     assert set(_BUILTIN_DATASETS) <= set(datasets.names())
-    assert all(filters.is_builtin(n) for n in [*_BUILTIN_FILTERS, "liornet"])
+    assert all(filters.is_builtin(n) for n in _BUILTIN_FILTERS)
 
 
 def test_missing_builtin_module_is_listed_unavailable():
