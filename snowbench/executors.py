@@ -14,7 +14,7 @@ One interface, :meth:`Executor.map_unordered`, behind which
   run when their snowbench code or their view of the data differs from the coordinator's.
   Needs the extra ``snowbench[dask]``; ``distributed`` is imported only when it is used.
 
-Workers never write files: they *return* :class:`~snowbench.runner.UnitResult` objects and the
+Workers never write files: they *return* :class:`UnitResult` objects and the
 coordinator alone writes the run directory. A unit function takes ``(unit, on_scan=None)`` and
 calls ``on_scan(scan_index)`` before each scan, which is how the supervisor knows what a worker
 is doing when it has to be stopped.
@@ -34,10 +34,11 @@ import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from typing import Any
 
-__all__ = ["Executor", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "WORKERS_ENV",
+__all__ = ["UnitResult", "Executor", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "WORKERS_ENV",
            "DEFAULT_TIMEOUT_S", "DEFAULT_DASK_RETRIES", "describe_exit", "code_identity", "WorkerMismatchError"]
 
 #: Environment variable that tells a unit how many units run at once on this machine (learned
@@ -59,6 +60,18 @@ def describe_exit(exitcode: int | None) -> str:
         return f"was killed by {name}{hint}"
     return f"exited with code {exitcode}"
 
+
+
+# What one work unit returns to the coordinator (the runner writes it; workers write nothing).
+@dataclass
+class UnitResult:
+    unit_id: str
+    records: list[dict] = field(default_factory=list)
+    range_bins: list[dict] = field(default_factory=list)
+    arrays: dict[int, dict] = field(default_factory=dict)     # scan_index -> {mask_packed, n, score?}
+    scene: dict[int, dict] = field(default_factory=dict)      # scan_index -> {xyz, label?, range}
+    score_sample: dict | None = None                          # {score, label, scan_index, weight}
+    error: str | None = None                                  # the unit failed as a whole
 
 class Executor:
     """Runs work units and yields their results as they finish (any order).
@@ -220,8 +233,6 @@ class ProcessExecutor(Executor):
             w.stop()
 
     def _failure(self, unit, why: str):
-        from snowbench.runner import UnitResult
-
         return UnitResult(unit.unit_id, error=why)
 
     @staticmethod
@@ -694,8 +705,6 @@ class DaskExecutor(Executor):
 
     @staticmethod
     def _failure(unit, why: str):
-        from snowbench.runner import UnitResult
-
         return UnitResult(unit.unit_id, error=why)
 
 

@@ -27,7 +27,7 @@ import sys
 import time
 import zlib
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ from snowbench.executors import (
     Executor,
     ProcessExecutor,
     SerialExecutor,
+    UnitResult,
     make_executor,
 )
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
@@ -127,17 +128,6 @@ class WorkUnit:
     @property
     def unit_id(self) -> str:
         return f"{self.filter_key}__{self.dataset_key}__{_short_hash([self.sequence, self.scan_indices], 10)}"
-
-
-@dataclass
-class UnitResult:
-    unit_id: str
-    records: list[dict] = field(default_factory=list)
-    range_bins: list[dict] = field(default_factory=list)
-    arrays: dict[int, dict] = field(default_factory=dict)     # scan_index -> {mask_packed, n, score?}
-    scene: dict[int, dict] = field(default_factory=dict)      # scan_index -> {xyz, label?, range}
-    score_sample: dict | None = None                          # {score, label, scan_index, weight}
-    error: str | None = None                                  # the unit failed as a whole
 
 
 # ---- work ---------------------------------------------------------------------------------
