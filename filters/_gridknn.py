@@ -7,7 +7,7 @@ DSOR and DDIOR need the k nearest points of *every* point of a ~122 k-point fram
 which puts both filters above issue 4's 50 ms. Here the index is one SIMD argsort plus a few
 counting sorts (O(N), levels built in parallel) and each query scans the few grid columns its
 ball meets, in column order so memory access stays local: ~0.8× pykdtree's build + query on
-frame 042223 (``benchmarks/bench_knn.py``, ``.notes/fast-knn.md``). Results are the same
+frame 042223 (``benchmarks/bench_knn.py``, docs/fast-knn.md). Results are the same
 squared float32 distances, bit for bit; :func:`snowbench.filters._neighbors.knn_self` picks this
 when numba is installed and pykdtree otherwise.
 

@@ -17,10 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["postprocess", "PP_RANGE_THEORETICAL_M", "PP_RANGE_PAPER_TABLE_M"]
-
-PP_RANGE_THEORETICAL_M = 71.235
-PP_RANGE_PAPER_TABLE_M = 20.0
+__all__ = ["postprocess"]
 
 
 def postprocess(is_snow: np.ndarray, r: np.ndarray, z: np.ndarray, *, range_limit_m: float,

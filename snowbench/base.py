@@ -34,11 +34,7 @@ __all__ = [
     "FilterParamError",
     "NotFittedError",
     "params_hash",
-    "INPUT_FIELDS",
 ]
-
-# Scan fields a filter may require besides xyz.
-INPUT_FIELDS = ("xyz", "intensity", "ring", "reflectivity", "profile")
 
 
 class MissingInputError(ValueError):

@@ -43,7 +43,6 @@ __all__ = [
     "RunLock",
     "RunLockedError",
     "load_run",
-    "list_runs",
     "summarize",
     "in_sample_columns",
     "DEFAULT_RUNS_DIR",
@@ -348,17 +347,3 @@ def load_run(path_or_id: str | os.PathLike, runs_dir: str | os.PathLike = DEFAUL
     except json.JSONDecodeError as exc:
         raise ValueError(f"run {p}: manifest.json is not valid JSON ({exc})") from None
     return RunResult(path=p, manifest=manifest)
-
-
-def list_runs(runs_dir: str | os.PathLike = DEFAULT_RUNS_DIR) -> list[RunResult]:
-    root = Path(runs_dir)
-    if not root.exists():
-        return []
-    out = []
-    for d in sorted(root.iterdir()):
-        if (d / "manifest.json").exists():
-            try:
-                out.append(load_run(d))
-            except ValueError:
-                continue
-    return out
