@@ -295,7 +295,7 @@ _BUILTIN_DATASETS = {
 # Core subcommands implemented next to their feature (they parse their own arguments); the
 # learned methods' subcommands, trainers and studies come through entry points (pyproject.toml).
 _BUILTIN_COMMANDS = {
-    "synth": "snowbench.datasets.synthetic:synth_main",
+    "synth": "snowbench.datasets.synth_cli:synth_main",
     "report": "snowbench.report.build:report_main",
     "compare": "snowbench.report.compare:compare_main",
 }

@@ -1,4 +1,4 @@
-"""Tests of the synthetic snowfall generator (datasets/synthetic.py, synth_scene.py, synth_snow.py).
+"""Tests of the synthetic snowfall generator (datasets/synthetic.py, synth_generator.py, synth_scan.py, synth_scene.py, synth_snow.py, synth_cli.py).
 
 Checks against independent computations: numpy reading of the written files, np.unique for
 duplicates, the sensor ring table, scipy quadrature for the particle size distribution, and a
@@ -388,3 +388,25 @@ def test_invariants_hold_for_any_seed_rate_and_sensor():
         assert cnt.max() <= (2 if is_dual else 1)
 
     check()
+
+
+def test_written_files_are_read_through_the_kitti_readers_checks(tmp_path):
+    """read_semantickitti shares datasets/_io.py's checks: a truncated point file, a NaN and a
+    short label file are each one DatasetError naming the file."""
+    (b,) = syn.write_semantickitti(tmp_path, 1, 1.0, seed=3)
+    pts, sem = syn.read_semantickitti(b)
+    assert pts.shape[1] == 4 and sem.shape == (len(pts),) and (sem == syn.SNOW_ID).any()
+    lab = b.parent.parent / "labels" / (b.stem + ".label")
+    good_bin, good_lab = b.read_bytes(), lab.read_bytes()
+    b.write_bytes(good_bin[:-3])
+    with pytest.raises(DatasetError, match=r"truncated.*000000\.bin"):
+        syn.read_semantickitti(b)
+    bad = np.frombuffer(good_bin, np.float32).copy()
+    bad[5] = np.nan
+    b.write_bytes(bad.tobytes())
+    with pytest.raises(DatasetError, match="NaN"):
+        syn.read_semantickitti(b)
+    b.write_bytes(good_bin)
+    lab.write_bytes(good_lab[:-4])
+    with pytest.raises(DatasetError, match=r"labels but its point file has .*000000\.label"):
+        syn.read_semantickitti(b)
