@@ -538,7 +538,7 @@ def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep
                 "snowbench_version": package_versions().get("snowbench"),
                 "command": command or _argv_command(), "invocation": invocation,
                 "git": git_info(), "versions": package_versions(), "machine": machine_info(),
-                "threads": thread_info(), "executor": executor.describe(), "seed": seed,
+                "threads": thread_info(executor.jobs), "executor": executor.describe(), "seed": seed,
                 "timing": {"warmup_scans": warmup, "clock": "time.perf_counter", "cuda_sync": True,
                            "timed": "predict_snow only, one scan at a time; for filters whose score is free "
                                     "(score_is_free) predict_with_score, mask and score together",
@@ -648,7 +648,7 @@ def _finalize(run_dir: Path, manifest: dict, units: list[WorkUnit]) -> None:
     manifest["finished_at"] = _now() if complete else None
     manifest["failed_units"] = failed
     # Thread settings again at the end: learned filters load torch (and set its threads) lazily.
-    manifest["threads_at_end"] = thread_info()
+    manifest["threads_at_end"] = thread_info(manifest.get("executor", {}).get("jobs"))
     manifest["n_errors"] = n_errors
     manifest["n_scan_results"] = int(len(rec_df))
     write_json(run_dir / "manifest.json", manifest)
