@@ -32,9 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, NotFittedError, SnowFilter
-from snowbench.registry import register_filter
 
-__all__ = ["LiSnowNet", "snow_rule", "default_tau", "FEATURE_CHANNELS", "DEFAULT_WEIGHTS", "train_main", "BACKENDS"]
+__all__ = ["LiSnowNet", "snow_rule", "default_tau", "FEATURE_CHANNELS", "DEFAULT_WEIGHTS", "BACKENDS"]
 
 #: Input channels of the network, as :mod:`snowbench.nn.rangeimage` names them.
 FEATURE_CHANNELS = ("range_cbrt", "intensity_cbrt")
@@ -70,14 +69,6 @@ def snow_rule(score: np.ndarray, z: np.ndarray, intensity_unit: np.ndarray, rang
     return snow | (range_m < near_range_m)
 
 
-def train_main(argv: list[str] | None = None) -> int:
-    """``snowbench train lisnownet ...`` (see :mod:`snowbench.filters.lisnownet_train`)."""
-    from snowbench.filters.lisnownet_train import train_main as _train_main
-
-    return _train_main(argv)
-
-
-@register_filter("lisnownet")
 class LiSnowNet(SnowFilter):
     """LiSnowNet (Yu, Vasudevan, Johnson-Roberson, IROS 2022): residual of a self-supervised MWCNN.
 

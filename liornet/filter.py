@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from liornet.model import BACKENDS, load_model  # re-exported (public names)
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
 from snowbench.seen import WADS_MINI_VAL, SeenData, defaults_in_use, wads_frames
 
@@ -59,38 +60,7 @@ LIORNET_DEFAULTS_SEEN = (
 
 COLLISION_MODES = ("second_pass", "pixel")
 
-#: Inference backends (:mod:`liornet.inference`); the first is the default.
-BACKENDS = ("torch", "torch-reference", "torch-bf16")
-
 SHIPPED_WEIGHTS = Path(__file__).with_name("weights") / "liornet-unetpp-synthetic.pt"
-
-
-def load_model(path, *, backbone: str | None = None, base_channels: int | None = None,
-               deep_supervision: bool | None = None):
-    """Load a LIORNet checkpoint (``weights_only=True``) and return ``(net, checkpoint)``.
-
-    The architecture is read from the file; where ``backbone`` / ``base_channels`` /
-    ``deep_supervision`` are given they must match it, else
-    :class:`snowbench.nn.CheckpointError` names the file and the differences.
-    """
-    from liornet.train import LIORNetModule, make_arch
-    from snowbench.nn.checkpoint import CheckpointError, load_checkpoint, load_state_into
-
-    ckpt = load_checkpoint(path)
-    arch = ckpt.arch
-    if arch.get("model") != "liornet":
-        raise CheckpointError(f"checkpoint {ckpt.path}: not a LIORNet checkpoint (model {arch.get('model')!r})")
-    try:
-        expected = make_arch(backbone or arch["backbone"],
-                             arch["base_channels"] if base_channels is None else base_channels,
-                             arch["deep_supervision"] if deep_supervision is None else deep_supervision)
-    except KeyError as exc:
-        raise CheckpointError(f"checkpoint {ckpt.path}: architecture record lacks {exc}") from None
-    ckpt = load_checkpoint(path, expected)
-    module = LIORNetModule(expected)
-    load_state_into(module, ckpt)
-    module.eval()
-    return module.net, ckpt
 
 
 def predict_points(net, scan, *, width=None, reflectivity: str = "auto", device: str = "cpu",

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from liornet.filter import BACKENDS
+from liornet.model import BACKENDS
 from liornet.networks import ResidualBlock
 
 __all__ = ["BACKENDS", "inference_network", "build_pass_images", "predict_points", "predict_points_reference",

@@ -38,10 +38,16 @@ from pathlib import Path
 
 import numpy as np
 
+from liornet.model import (  # re-exported (public names)
+    ARCH_VERSION,
+    LIORNetModule,
+    load_model,
+    make_arch,
+)
+
 __all__ = ["TrainConfig", "train", "export_weights", "train_main", "build_parser", "ARCH_VERSION", "make_arch", "LIORNetModule",
            "training_provenance", "recipe_provenance"]
 
-ARCH_VERSION = 1
 UW_MODES = ("none", "last20", "all")
 
 
@@ -93,30 +99,6 @@ class TrainConfig:
         if self.uw == "last20":
             return epoch >= int(round(0.8 * int(self.epochs)))
         return False
-
-
-def make_arch(backbone: str, base_channels: int, deep_supervision: bool) -> dict:
-    """The architecture record a checkpoint must match."""
-    from liornet.data import IN_CHANNELS
-
-    return {"model": "liornet", "version": ARCH_VERSION, "backbone": backbone, "in_channels": IN_CHANNELS,
-            "base_channels": int(base_channels), "deep_supervision": bool(deep_supervision)}
-
-
-def LIORNetModule(arch: dict, lambdas=(1, 1, 1, 1, 1), alpha=1.0, beta=1.0, gamma=1.0,
-                  t_int=1.0 / 255.0, t_range_m=1.0, t_ground_m=0.05):
-    """``nn.Module`` with ``.net`` (the backbone) and ``.criterion`` (the loss with log sigma),
-    so that one optimizer and one checkpoint cover both."""
-    from torch import nn
-
-    from liornet.losses import LIORNetLoss
-    from liornet.networks import build_network
-
-    m = nn.Module()
-    m.net = build_network(arch["backbone"], arch["in_channels"], arch["base_channels"], arch["deep_supervision"])
-    m.criterion = LIORNetLoss(lambdas=lambdas, alpha=alpha, beta=beta, gamma=gamma, t_int=t_int,
-                              t_range=t_range_m, t_ground=t_ground_m)
-    return m
 
 
 def _to_tensor_sample(sample: dict):
@@ -288,7 +270,6 @@ def shipped_provenance() -> dict:
 def export_weights(src, dst) -> Path:
     """Copy a training checkpoint without optimizer/scheduler state (what gets shipped): same
     architecture record, weights and ``extra`` (recipe, history), a third of the size."""
-    from liornet.filter import load_model
     from snowbench.nn.checkpoint import save_checkpoint
 
     net, ckpt = load_model(src)  # validates the file and its architecture

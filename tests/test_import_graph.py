@@ -9,15 +9,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"snowbench": "snowbench", "filters": "snowbench.filters", "datasets": "snowbench.datasets",
             "liornet": "liornet"}
 ABOVE_CORE = ("snowbench.filters", "snowbench.datasets", "liornet")
-# Imports inside functions (lazy) that still close a cycle. Each is a learned method whose
-# filter module and training module import each other lazily; giving both methods a model.py
-# with load_model (issue 15, "the two learned methods built the same way") removes them.
-KNOWN_LAZY_CYCLES = [
-    ["liornet.filter", "liornet.train"],
-    ["snowbench.filters.lisnownet", "snowbench.filters.lisnownet_train"],
-]
-
-
 def _modules() -> dict[str, Path]:
     mods = {}
     for folder, name in PACKAGES.items():
@@ -120,8 +111,11 @@ def test_no_import_cycle_at_module_level():
     assert _cycles(_graph(top_level_only=True)) == []
 
 
-def test_no_new_lazy_import_cycle():
-    assert _cycles(_graph(top_level_only=False)) == KNOWN_LAZY_CYCLES
+def test_no_import_cycle_through_lazy_imports_either():
+    """Imports inside functions count too: the learned methods' filter and trainer modules
+    share a model module (liornet/model.py, filters/lisnownet_model.py) instead of importing
+    each other."""
+    assert _cycles(_graph(top_level_only=False)) == []
 
 
 def test_core_imports_no_filter_dataset_or_liornet_module_at_import_time():

@@ -194,3 +194,19 @@ def test_builtin_table_is_the_one_registration_path():
                 assert "unavailable" in str(exc)
                 continue
             assert obj.card.name == name, (name, obj.card.name)
+
+
+def test_project_modules_register_only_through_the_table():
+    """No project filter or dataset module registers itself (decorator or call): the built-in
+    table is the one path for the project's own entries."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1]
+    used = []
+    for folder in ("filters", "datasets", "liornet"):
+        for path in (root / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                name = node.id if isinstance(node, ast.Name) else node.attr if isinstance(node, ast.Attribute) else ""
+                if name in ("register_filter", "register_dataset", "register"):
+                    used.append(f"{path.relative_to(root)}:{node.lineno}")
+    assert used == []
