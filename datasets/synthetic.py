@@ -68,10 +68,12 @@ _GENERATOR_MODULES = (__name__, "snowbench.datasets.synth_generator", "snowbench
 #: frames, as ``benchmarks/synth_stats.py`` prints them beside the synthetic ones. No per-point
 #: label is copied into a generated scan, but a model trained on generated scans learned from
 #: those statistics, so it inherits this record (:func:`snowbench.seen.expand_transitive`).
+# The text is recorded verbatim in the shipped checkpoints' provenance, so it keeps the file
+# name of its time (the constants now live in datasets/synth_generator.py, re-exported here).
 GENERATOR_CALIBRATION = (
     SeenData("wads", WADS_MINI_ALL, "label_statistics", "calibrated",
              "synthetic generator's TUNED constants (rho_particle, overlap_m/overlap_power, p_threshold, "
-             "incidence_exponent, intensity_gain; datasets/synth_generator.py) fitted to wads-mini label statistics "
+             "incidence_exponent, intensity_gain; datasets/synthetic.py) fitted to wads-mini label statistics "
              "(benchmarks/synth_stats.py)", WADS_MINI_FINGERPRINT),
 )
 
