@@ -43,7 +43,6 @@ __all__ = [
     "RunLock",
     "RunLockedError",
     "load_run",
-    "list_runs",
     "summarize",
     "in_sample_columns",
     "DEFAULT_RUNS_DIR",
@@ -245,7 +244,7 @@ def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan", in_sample
             "filter_key": fkey, "filter": g["filter"].iloc[0], "dataset_key": dkey, "dataset": g["dataset"].iloc[0],
             "n_scans": int(len(g)), "labelled": labelled,
             "n_points": int(g["n_points"].sum()),
-            "removed_fraction": float(g["n_pred_snow"].sum() / max(int(g["n_points"].sum()), 1)),
+            "removed_fraction": M.removed_fraction(g["n_pred_snow"].sum(), g["n_points"].sum()),
         }
         if labelled:
             counts = _counts_rows(g)
@@ -345,8 +344,6 @@ class RunResult:
         with np.load(p) as z:
             return {k: z[k] for k in z.files}
 
-    score_hist = score_sample  # name used in the first draft of the results contract
-
 
 def load_run(path_or_id: str | os.PathLike, runs_dir: str | os.PathLike = DEFAULT_RUNS_DIR) -> RunResult:
     """Open a run by directory path or by run id (looked up under ``runs_dir``)."""
@@ -362,17 +359,3 @@ def load_run(path_or_id: str | os.PathLike, runs_dir: str | os.PathLike = DEFAUL
     except json.JSONDecodeError as exc:
         raise ValueError(f"run {p}: manifest.json is not valid JSON ({exc})") from None
     return RunResult(path=p, manifest=manifest)
-
-
-def list_runs(runs_dir: str | os.PathLike = DEFAULT_RUNS_DIR) -> list[RunResult]:
-    root = Path(runs_dir)
-    if not root.exists():
-        return []
-    out = []
-    for d in sorted(root.iterdir()):
-        if (d / "manifest.json").exists():
-            try:
-                out.append(load_run(d))
-            except ValueError:
-                continue
-    return out
