@@ -25,13 +25,15 @@ def test_version():
 
 @pytest.mark.parametrize("command", ["train", "study"])
 def test_method_help_lists_methods_on_several_lines(command, capsys):
-    from snowbench.cli import STUDIES, TRAINERS
+    from snowbench.registry import studies, trainers
 
     assert main([command, "--help"]) == 0
     out = capsys.readouterr().out
     assert out.startswith(f"usage: snowbench {command} METHOD")
     assert len(out.strip().splitlines()) >= 5
-    for name in (TRAINERS if command == "train" else STUDIES):
+    names = (trainers if command == "train" else studies).names()
+    assert {"liornet"} <= set(names)
+    for name in names:
         assert f"\n  {name} " in out
     assert main([command]) == 2  # no method: usage on stderr, usage error
     assert "METHOD" in capsys.readouterr().err
