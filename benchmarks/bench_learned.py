@@ -66,7 +66,7 @@ def _jobs(scan):
     import _lisnownet_published
     import torch
     from snowbench.filters.lisnownet import FEATURE_CHANNELS, LiSnowNet, snow_rule
-    from snowbench.filters.lisnownet_model import residual_image
+    from snowbench.filters.lisnownet.model import residual_image
 
     from liornet.data import second_pass_points
     from liornet.filter import LIORNetFilter

@@ -72,7 +72,7 @@ def main(argv=None) -> int:
 
     import torch
     from snowbench.filters.lisnownet import FEATURE_CHANNELS, LiSnowNet
-    from snowbench.filters.lisnownet_model import residual_image
+    from snowbench.filters.lisnownet.model import residual_image
 
     from snowbench.nn.rangeimage import scan_to_range_image
 

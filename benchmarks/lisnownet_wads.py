@@ -59,7 +59,7 @@ def main(argv=None) -> int:
         print(f"lisnownet_wads: wads-mini not found at {root}", file=sys.stderr)
         return 2
     import torch
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     import snowbench
     from snowbench.metrics import confusion_counts, per_frame, pooled

@@ -44,7 +44,7 @@ def test_bench_lisnownet_filter(benchmark, filt, scan):
 @pytest.mark.benchmark(group="lisnownet-64x2048")
 def test_bench_lisnownet_network(benchmark, filt, scan):
     from snowbench.filters.lisnownet import FEATURE_CHANNELS
-    from snowbench.filters.lisnownet_model import residual_image
+    from snowbench.filters.lisnownet.model import residual_image
 
     from snowbench.nn.rangeimage import scan_to_range_image
 

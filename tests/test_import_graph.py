@@ -113,7 +113,7 @@ def test_no_import_cycle_at_module_level():
 
 def test_no_import_cycle_through_lazy_imports_either():
     """Imports inside functions count too: the learned methods' filter and trainer modules
-    share a model module (liornet/model.py, filters/lisnownet_model.py) instead of importing
+    share a model module (liornet/model.py, filters/lisnownet/model.py) instead of importing
     each other."""
     assert _cycles(_graph(top_level_only=False)) == []
 

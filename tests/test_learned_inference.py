@@ -19,7 +19,7 @@ from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark  # noqa: E40
 
 
 def _network_classes():
-    from snowbench.filters.lisnownet_model import LiSnowNetModel
+    from snowbench.filters.lisnownet.model import LiSnowNetModel
 
     from liornet.networks import UNet, UNetPP
 
@@ -118,7 +118,7 @@ def test_liornet_bf16_backend_stays_within_the_accuracy_bound(wads_scan):
 @pytest.mark.data
 def test_lisnownet_masks_equal_the_reference_path_on_wads(wads_scan):
     from snowbench.filters.lisnownet import FEATURE_CHANNELS, snow_rule
-    from snowbench.filters.lisnownet_model import residual_image
+    from snowbench.filters.lisnownet.model import residual_image
 
     from snowbench.nn.rangeimage import scan_to_range_image
 
@@ -205,7 +205,7 @@ def test_liornet_inference_network_computes_the_main_head(backbone, deep):
 
 
 def test_lisnownet_inference_model_and_single_copy_padding():
-    from snowbench.filters.lisnownet_model import (
+    from snowbench.filters.lisnownet.model import (
         LiSnowNetModel,
         inference_model,
         pad_circular_reflect,

@@ -48,7 +48,7 @@ def test_filter_card_and_param_validation():
 # ---------------------------------------------------------------------------------------------
 torch = pytest.importorskip("torch")
 
-from snowbench.filters import lisnownet_model as M  # noqa: E402
+from snowbench.filters.lisnownet import model as M  # noqa: E402
 
 from snowbench.nn.checkpoint import CheckpointError, save_checkpoint  # noqa: E402
 
@@ -321,7 +321,7 @@ def test_cadc_sized_image_runs(weights):
 
 # ---- training command ----------------------------------------------------------------------
 def _train(tmp_path, name, *more):
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     out = tmp_path / name
     rc = train_main(["--dataset", "toy", "--dataset-param", "n_scans=2", "--epochs", "2", "--batch-size", "2",
@@ -343,7 +343,7 @@ def test_train_command_is_deterministic_resumable_and_label_free(tmp_path, monke
     for k in a.state_dict:
         assert torch.equal(a.state_dict[k], b.state_dict[k]), k
     # resume: 1 epoch, then continue to 2 -> same weights as straight through
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     part = _train(tmp_path, "p.pt", "--epochs", "1")
     rc = train_main(["--dataset", "toy", "--dataset-param", "n_scans=2", "--epochs", "2", "--crop-width", "128",
@@ -365,7 +365,7 @@ def test_train_command_is_deterministic_resumable_and_label_free(tmp_path, monke
 
 
 def test_train_resume_continues_to_same_weights(tmp_path):
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     full = _state(_train(tmp_path, "full.pt"))
     part = tmp_path / "part.pt"
@@ -380,7 +380,7 @@ def test_train_resume_continues_to_same_weights(tmp_path):
         kw["epochs"] = 1
         return real(**kw)
 
-    import snowbench.filters.lisnownet_train as LT  # noqa: F401  (run_epochs is imported inside train_main)
+    import snowbench.filters.lisnownet.train as LT  # noqa: F401  (run_epochs is imported inside train_main)
 
     T.run_epochs = one_epoch
     try:
@@ -396,7 +396,7 @@ def test_train_resume_continues_to_same_weights(tmp_path):
 
 
 def test_train_command_errors_are_one_line(tmp_path, capsys):
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     assert train_main(["--dataset", "toy", "--crop-width", "100", "--out", str(tmp_path / "x.pt")]) == 2
     assert "multiple of 64" in capsys.readouterr().err
@@ -534,7 +534,7 @@ _STREAM = ["--dataset", "toy", "--dataset-param", "n_scans=2", "--synthetic-scan
 
 
 def _stream(tmp_path, name, *more):
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     out = tmp_path / name
     assert train_main([*_STREAM, "--out", str(out), *more]) == 0
@@ -542,7 +542,7 @@ def _stream(tmp_path, name, *more):
 
 
 def test_randomised_synthetic_scans_are_seeded_and_varied():
-    from snowbench.filters.lisnownet_train import randomised_synthetic_scan
+    from snowbench.filters.lisnownet.train import randomised_synthetic_scan
 
     a, b = randomised_synthetic_scan(1, ("wads64", "vlp32c")), randomised_synthetic_scan(1, ("wads64", "vlp32c"))
     assert np.array_equal(a.xyz, b.xyz) and np.array_equal(a.intensity, b.intensity) and a.label is None
@@ -582,7 +582,7 @@ def test_streamed_mix_is_reproducible_validated_and_label_free(tmp_path, monkeyp
 
 
 def test_streamed_training_resumes_to_the_same_weights(tmp_path):
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     full = _stream(tmp_path, "full.pt", "--epochs", "2")
     part = tmp_path / "part.pt"
@@ -603,7 +603,7 @@ def test_streamed_training_resumes_to_the_same_weights(tmp_path):
 
 
 def test_stream_errors_are_one_line(tmp_path, capsys):
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     assert train_main(["--out", str(tmp_path / "x.pt"), "--quiet"]) == 2
     assert "no training scans" in capsys.readouterr().err
@@ -623,7 +623,7 @@ def test_export_best_keeps_the_best_validation_epoch(tmp_path):
     if sel["epoch"] == 3:
         for k in full.state_dict:
             assert torch.equal(full.state_dict[k], best.state_dict[k]), k
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     assert train_main([*_STREAM, "--out", str(tmp_path / "x.pt"), "--export", str(tmp_path / "y.pt"),
                        "--export-best", "val_nope"]) == 2
@@ -631,7 +631,7 @@ def test_export_best_keeps_the_best_validation_epoch(tmp_path):
 
 def test_short_variant_of_the_shipped_recipe_is_bit_for_bit_reproducible(tmp_path, wads_root):
     """The shipped command (docs/lisnownet.md) with 2 training frames, 1 epoch, 1 validation frame."""
-    from snowbench.filters.lisnownet_train import train_main
+    from snowbench.filters.lisnownet.train import train_main
 
     def run(name):
         args = ["--dataset", "wads", "--dataset-param", f"root={wads_root}", "--dataset-param", "frames=042223-042224",
@@ -650,7 +650,7 @@ def test_short_variant_of_the_shipped_recipe_is_bit_for_bit_reproducible(tmp_pat
 
 
 def test_select_tau_picks_highest_recall_at_the_precision_floor():
-    from snowbench.filters.lisnownet_train import _select_tau
+    from snowbench.filters.lisnownet.train import _select_tau
 
     rec = {"val_tau": 8e-3, "val_precision": 0.95, "val_recall": 0.5, "val_f1": 0.6, "val_iou": 0.4,
            "val_tau0.002_precision": 0.91, "val_tau0.002_recall": 0.8, "val_tau0.002_f1": 0.85, "val_tau0.002_iou": 0.7,

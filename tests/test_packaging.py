@@ -40,6 +40,7 @@ def test_wheel_ships_weights_and_configs(wheel):
     names = set(zipfile.ZipFile(path).namelist())
     shipped = {
         "snowbench/filters/weights/lisnownet-synthetic.pt": ROOT / "filters/weights/lisnownet-synthetic.pt",
+        "snowbench/filters/weights/lisnownet-wads-mini.pt": ROOT / "filters/weights/lisnownet-wads-mini.pt",
         "liornet/weights/liornet-unetpp-synthetic.pt": ROOT / "liornet/weights/liornet-unetpp-synthetic.pt",
     }
     shipped.update({f"snowbench/datasets/configs/{p.name}": p for p in (ROOT / "datasets/configs").glob("*.yaml")})
@@ -51,6 +52,20 @@ def test_wheel_ships_weights_and_configs(wheel):
         assert zf.getinfo(arc).file_size == src.stat().st_size, arc
 
 
+def test_wheel_ships_every_source_module(wheel):
+    """Packages are listed by hand in pyproject.toml; a subpackage left off (e.g. filters/lisnownet/)
+    would silently drop out of the wheel."""
+    path, _ = wheel
+    names = set(zipfile.ZipFile(path).namelist())
+    folders = {"filters": "snowbench/filters", "datasets": "snowbench/datasets", "liornet": "liornet",
+               "snowbench": "snowbench"}
+    expected = {f"{arc}/{p.relative_to(ROOT / folder).as_posix()}"
+                for folder, arc in folders.items() for p in (ROOT / folder).rglob("*.py")}
+    assert "snowbench/filters/lisnownet/model.py" in expected
+    missing = sorted(expected - names)
+    assert not missing, missing
+
+
 def test_installed_package_finds_its_data():
     """Through the installed (editable) package: the built-in label maps and shipped weights load."""
     from importlib import resources
@@ -58,4 +73,7 @@ def test_installed_package_finds_its_data():
     assert {p.name for p in cfg.iterdir() if p.name.endswith(".yaml")} >= {"wads.yaml", "cadc.yaml"}
     w = resources.files("snowbench.filters.weights")
     assert (w / "lisnownet-synthetic.pt").is_file()
+    from snowbench.filters.lisnownet import DEFAULT_WEIGHTS
+    assert DEFAULT_WEIGHTS.is_file()
+    assert (w / DEFAULT_WEIGHTS.name).read_bytes() == DEFAULT_WEIGHTS.read_bytes()
     assert (resources.files("liornet.weights") / "liornet-unetpp-synthetic.pt").is_file()

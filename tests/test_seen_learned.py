@@ -22,7 +22,7 @@ def test_shipped_weights_record_their_provenance_truthfully():
     from snowbench.filters.lisnownet import DEFAULT_WEIGHTS as LISNOWNET_DEFAULT
 
     DEFAULT_WEIGHTS = LISNOWNET_DEFAULT.parent / "lisnownet-synthetic.pt"  # the earlier (synthetic) weights
-    from snowbench.filters.lisnownet_train import shipped_provenance as lisnownet_prov
+    from snowbench.filters.lisnownet.train import shipped_provenance as lisnownet_prov
 
     from liornet.filter import SHIPPED_WEIGHTS
     from liornet.train import shipped_provenance as liornet_prov

@@ -19,7 +19,7 @@ def test_resume_source(tmp_path):
     assert resume_source(str(other), out) == other
 
 
-@pytest.mark.parametrize("module", ["snowbench.filters.lisnownet_train", "liornet.train"])
+@pytest.mark.parametrize("module", ["snowbench.filters.lisnownet.train", "liornet.train"])
 def test_both_trainers_parse_resume_alike(module):
     import importlib
 

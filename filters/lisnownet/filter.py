@@ -5,8 +5,8 @@ LiDAR Point Clouds", IROS 2022, pp. 6820-6826, doi:10.1109/IROS47612.2022.998224
 Official code: https://github.com/umautobots/lisnownet (``tools/models.py``, ``eval.py``).
 
 This module imports no torch at import time (the registry imports it to list filters); the
-network lives in :mod:`snowbench.filters.lisnownet_model` and the training command in
-:mod:`snowbench.filters.lisnownet_train`, both imported on use.
+network lives in :mod:`snowbench.filters.lisnownet.model` and the training command in
+:mod:`snowbench.filters.lisnownet.train`, both imported on use.
 
 How it decides
 --------------
@@ -40,8 +40,8 @@ FEATURE_CHANNELS = ("range_cbrt", "intensity_cbrt")
 
 #: The checkpoint shipped with the package: self-supervised on wads-mini frames 36/042223-042230
 #: (labels never read), epoch and tau chosen on the validation frames 36/042231-042234
-#: (``weights/lisnownet-wads-mini.md``). The earlier synthetic weights stay beside it.
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "lisnownet-wads-mini.pt"
+#: (``filters/weights/lisnownet-wads-mini.md``). The earlier synthetic weights stay beside it.
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "lisnownet-wads-mini.pt"
 
 # tau per sensor profile: README of umautobots/lisnownet (eval.py --threshold 8e-3 for WADS,
 # 1.2e-2 for CADC, whose sensor is the VLP-32C).
@@ -94,10 +94,10 @@ class LiSnowNet(SnowFilter):
         Checkpoint file: one written by ``snowbench train lisnownet --out``/``--export``, or
         one written by the official ``train.py`` (e.g. ``logs/wads_alpha=5.5/0020.pth``,
         converted on load, read with ``weights_only=True``). ``None`` = the shipped
-        ``weights/lisnownet-wads-mini.pt`` (self-supervised on wads-mini 36/042223-042230; epoch
+        ``filters/weights/lisnownet-wads-mini.pt`` (self-supervised on wads-mini 36/042223-042230; epoch
         and tau = 1e-3 for wads64 chosen on 36/042231-042234, so figures on those 12 frames are
         training or selection figures, not test figures).
-        ``weights/lisnownet-synthetic.pt`` holds the earlier weights trained on
+        ``filters/weights/lisnownet-synthetic.pt`` holds the earlier weights trained on
         ``synthetic-default``.
     width : int or None
         Range-image columns (multiple of 16); ``None`` = ``scan.profile.range_image_width``
@@ -114,7 +114,7 @@ class LiSnowNet(SnowFilter):
         workers (``$SNOWBENCH_WORKERS``, set by ``snowbench run --jobs N``), never torch's default.
     backend : str
         ``"torch"`` (default): an inference copy of the network
-        (:func:`~snowbench.filters.lisnownet_model.inference_model`: BatchNorm folded into the
+        (:func:`~snowbench.filters.lisnownet.model.inference_model`: BatchNorm folded into the
         convolutions, no dropout, in-place ReLU and sums, one copy per padding), float32;
         ``"torch-reference"``: the trained modules unchanged (the reference path).
     """
@@ -216,28 +216,15 @@ class LiSnowNet(SnowFilter):
         key = (str(path), dev, self.backend)
         if getattr(self, "_loaded_key_", None) == key:
             return
-        from snowbench.filters.lisnownet_model import (
-            build_model,
-            inference_model,
-            load_lisnownet_checkpoint,
-        )
-
-        from snowbench.nn.checkpoint import CheckpointError, load_state_into
+        from snowbench.filters.lisnownet.model import inference_model, load_model
 
         if self.weights is None and not path.is_file():
             raise NotFittedError(
                 f"{self.card.name}: the shipped weights {path} are missing; train some with "
                 f"`snowbench train lisnownet --dataset synthetic-default --out ckpt.pt` and pass weights=ckpt.pt"
             )
-        ckpt = load_lisnownet_checkpoint(path)  # snowbench or official train.py file
+        model, ckpt = load_model(path, in_channels=len(FEATURE_CHANNELS))  # snowbench or official train.py file
         arch = ckpt.arch
-        if arch.get("model") != "lisnownet" or int(arch.get("in_channels", -1)) != len(FEATURE_CHANNELS):
-            raise CheckpointError(f"checkpoint {path}: architecture mismatch: {arch!r} is not a 2-channel LiSnowNet")
-        try:
-            model = build_model(arch)
-        except (ValueError, KeyError, TypeError) as exc:
-            raise CheckpointError(f"checkpoint {path}: architecture mismatch: {exc}") from None
-        load_state_into(model, ckpt)
         model.to(dev).eval()
         self.model_ = model
         self.infer_model_ = model if self.backend == "torch-reference" else inference_model(model)
@@ -279,7 +266,7 @@ class LiSnowNet(SnowFilter):
     # ---- prediction -----------------------------------------------------------------------
     def _residual_score(self, scan):
         """(score (N,) float32, projection): Delta_d * Delta_i^3 of each point's pixel."""
-        from snowbench.filters.lisnownet_model import residual_image
+        from snowbench.filters.lisnownet.model import residual_image
 
         from snowbench.nn.rangeimage import scan_to_range_image
 

@@ -60,6 +60,7 @@ __all__ = [
     "is_official_state_dict",
     "official_to_snowbench_state",
     "load_lisnownet_checkpoint",
+    "load_model",
 ]
 
 # Orthonormal 2-D Haar basis over the 2x2 block (a, b; c, d) in order (a, b, c, d):
@@ -479,3 +480,25 @@ def load_lisnownet_checkpoint(path):
                               f"{tuple(w0.shape)}; expected (c0, 3, 3, 3) (2 input channels + validity)")
     return Checkpoint(path=p, arch=model_arch(c0=int(w0.shape[0])), state_dict=state, epoch=0,
                       extra={"source": "official train.py checkpoint (umautobots/lisnownet), converted on load"})
+
+
+def load_model(path, *, in_channels: int = 2) -> tuple[LiSnowNetModel, object]:
+    """Load a LiSnowNet checkpoint (snowbench or official, see :func:`load_lisnownet_checkpoint`)
+    and return ``(model, checkpoint)``, the model with the file's weights, in eval mode, on the CPU.
+
+    :class:`snowbench.nn.checkpoint.CheckpointError` names the file when it is not a LiSnowNet
+    with ``in_channels`` input channels or its weights do not fit the recorded architecture.
+    """
+    from snowbench.nn.checkpoint import CheckpointError, load_state_into
+
+    ckpt = load_lisnownet_checkpoint(path)
+    arch = ckpt.arch
+    if arch.get("model") != "lisnownet" or int(arch.get("in_channels", -1)) != in_channels:
+        raise CheckpointError(f"checkpoint {path}: architecture mismatch: {arch!r} is not a {in_channels}-channel LiSnowNet")
+    try:
+        model = build_model(arch)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"checkpoint {path}: architecture mismatch: {exc}") from None
+    load_state_into(model, ckpt)
+    model.eval()
+    return model, ckpt

@@ -169,7 +169,7 @@ def _validation_pass(model, scans, taus, device) -> dict:
     import tempfile
     from pathlib import Path
 
-    from snowbench.filters.lisnownet import LiSnowNet, default_tau, snow_rule
+    from snowbench.filters.lisnownet.filter import LiSnowNet, default_tau, snow_rule
 
     from snowbench import metrics as M
     from snowbench.nn.checkpoint import save_checkpoint
@@ -233,8 +233,8 @@ def train_main(argv: list[str] | None = None) -> int:
         return _fail(f"cannot write there: {exc}")
 
     import torch
-    from snowbench.filters.lisnownet import FEATURE_CHANNELS
-    from snowbench.filters.lisnownet_model import LiSnowNetModel, lisnownet_loss
+    from snowbench.filters.lisnownet.filter import FEATURE_CHANNELS
+    from snowbench.filters.lisnownet.model import LiSnowNetModel, lisnownet_loss
 
     import snowbench
     from snowbench.nn.checkpoint import CheckpointError, save_checkpoint
