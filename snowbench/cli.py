@@ -197,10 +197,7 @@ def _filter_specs(args, stored_names: list[str] | None = None):
                 continue
             seen.append(n)
             reg.entry(n)  # unknown name → suggestion
-            reg.get(n)    # unavailable → its import error
-            missing = _missing_dependency(reg.entry(n))
-            if missing:
-                raise CLIError(f"filter {n!r} is unavailable: {missing}")
+            reg.get(n)    # unavailable → its import error (missing optional libraries: pre-flight)
         names = seen
     elif stored_names is not None:
         names = list(stored_names)

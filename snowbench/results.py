@@ -83,12 +83,7 @@ def atomic_path(path: str | os.PathLike):
             fig.savefig(tmp, format="png")
     """
     path = Path(path)
-    for parent in (path.parent, *path.parent.parents):
-        if parent.exists():
-            if not parent.is_dir():  # clearer than mkdir's "File exists"
-                raise NotADirectoryError(errno.ENOTDIR, "Not a directory", str(parent))
-            break
-    path.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
@@ -105,6 +100,17 @@ def atomic_path(path: str | os.PathLike):
         raise
 
 
+def _make_parent(path: Path) -> None:
+    """Create ``path``'s folder; a regular file on the way is NotADirectoryError naming it
+    (clearer than mkdir's "File exists")."""
+    for parent in (path.parent, *path.parent.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, "Not a directory", str(parent))
+            break
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+
 def check_writable(path: str | os.PathLike, what: str = "output") -> None:
     """Raise OSError naming ``path`` unless a file can be written there (its folder is made if
     needed). For commands that compute for a long time before they write, so that an
@@ -112,9 +118,9 @@ def check_writable(path: str | os.PathLike, what: str = "output") -> None:
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(errno.EISDIR, f"{what} is a directory, not a file path", str(path))
-    with atomic_path(path.parent / f".{path.name}.probe") as tmp:
-        open(tmp, "wb").close()
-    os.unlink(path.parent / f".{path.name}.probe")
+    _make_parent(path)
+    with tempfile.TemporaryFile(dir=path.parent):  # can a file be created there?
+        pass
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
