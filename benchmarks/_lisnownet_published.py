@@ -1,7 +1,7 @@
 """A LiSnowNet forward of the published shape, for timing only (random weights, eval mode).
 
-Rebuilt from the published layer list (REFERENCE.md section 4; umautobots/lisnownet
-``tools/models.py`` as described there) in the way the official code computes it: two padding
+Rebuilt from the published layer list (Yu et al. 2022; official umautobots/lisnownet
+``tools/models.py``, docs/sources.md#lisnownet) in the way the official code computes it: two padding
 copies per convolution (circular in azimuth, then reflect in elevation), the Haar transform as
 a matrix product over a (4, C*H*W) reshape, the pre-fill with masked assignments, ReLU in
 place, BatchNorm as separate layers and Dropout2d modules (identity in eval). Input

@@ -3,7 +3,7 @@
 Prints precision, recall, F1, F3, F5 and IoU of the snow class (label 110) for each filter,
 pooled over all points of all frames ("micro", 3D-OutDet's protocol) and per frame (mean ±
 sample std over frames, "macro", the seed paper's protocol), next to the published WADS figures
-of REFERENCE.md §6. Counts and metrics come from ``snowbench.metrics``.
+of docs/sources.md#published-results. Counts and metrics come from ``snowbench.metrics``.
 
     nice .venv/bin/python benchmarks/accuracy_classical.py
     nice .venv/bin/python benchmarks/accuracy_classical.py --filters dror dsor --param dror.azimuth_resolution_deg=0.16
@@ -26,7 +26,7 @@ from snowbench.metrics import confusion_counts, per_frame, pooled  # noqa: E402
 from snowbench.registry import filters as registry  # noqa: E402
 
 METRICS = ("precision", "recall", "f1", "f3", "f5", "iou")
-# REFERENCE.md §6 (P, R, F1; protocols differ, see the notes)
+# docs/sources.md#published-results (P, R, F1; protocols differ, see the notes)
 PUBLISHED = {
     "dror": [("seed paper (LIORNet), Table performance_compare", 0.764, 0.745, 0.754),
              ("DSOR paper (secondary)", 0.715, 0.919, None)],

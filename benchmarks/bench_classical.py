@@ -148,6 +148,9 @@ def main(args) -> dict:
     jobs["  part: pykdtree build (float32)"] = lambda: build_tree(xyz)
     jobs["  part: kNN k=3, bounded (DROR)"] = lambda: knn(tree, 3, bound, sqr_dists=True)
     jobs["  part: kNN k=5 (DSOR)"] = lambda: knn(tree, 5, sqr_dists=True)
+    from scipy.spatial import cKDTree  # comparison only: what pykdtree replaced
+
+    jobs["  part: scipy cKDTree build + kNN k=5 (comparison)"] = lambda: cKDTree(xyz).query(xyz, k=5, workers=-1)
 
     res = time_round_robin(jobs, args.repeats, args.warmup)
     base = res.get("open3d remove_radius_outlier (baseline)", {}).get("median_ms")

@@ -4,7 +4,7 @@ Layout: ``ROOT/sequences/SS/velodyne/FFFFFF.bin`` and ``ROOT/sequences/SS/labels
 (``ROOT`` may also be the ``sequences`` folder itself). ``.bin`` = float32 x 4 (x, y, z,
 intensity 0..255 as whole numbers); ``.label`` = uint32 per point, semantic id = ``label & 0xFFFF``.
 
-Ground truth (REFERENCE.md section 1): 110 (active falling snow) -> 1 = snow; 111 (accumulated
+Ground truth (WADS, Kurup & Bos 2021; docs/sources.md#wads): 110 (active falling snow) -> 1 = snow; 111 (accumulated
 snow, a surface a filter must keep) and every other id -> 0 = not snow.
 
 Protocol flags (recorded by :meth:`WADSDataset.protocol`):
@@ -61,7 +61,7 @@ WADS_SEQUENCES = ("11", "12", "13", "14", "15", "16", "17", "18", "20", "22", "2
                   "28", "30", "34", "35", "36", "37", "76")
 
 # Split presets. lisnownet: umautobots/lisnownet tools/datasets/wads.py (37 dropped as a copy of
-# 36). outdet: test/val from 3D-OutDet (REFERENCE.md section 1); its train list here is "every
+# 36). outdet: test/val from 3D-OutDet (docs/sources.md#3d-outdet); its train list here is "every
 # other sequence", **unverified** against the 3D-OutDet code.
 WADS_SPLITS: dict[str, dict[str, tuple[str, ...]]] = {
     "lisnownet": {

@@ -12,8 +12,8 @@ Why pykdtree on float32
 - ``pykdtree`` parallelises queries with OpenMP (thread count: ``OMP_NUM_THREADS``, default all
   cores) and works internally with squared distances. On a 2-core machine and a de-duplicated
   WADS frame (~122 k points) it builds in ~12 ms and answers a k = 5 query for every point in
-  ~40 ms, about twice as fast as scipy's ``cKDTree`` with ``workers=-1`` (REFERENCE.md §7 and
-  ``benchmarks/bench_classical.py``).
+  ~40 ms, 1.5–1.8× as fast as scipy's ``cKDTree`` with ``workers=-1`` (build + query, measured
+  side by side by ``benchmarks/bench_classical.py``; docs/sources.md#measured).
 - Ball counts with per-point radii use scipy's ``cKDTree.query_ball_point(...,
   return_length=True, workers=-1)``, as pykdtree has no radius query. Where a filter only needs
   "at least k points within R", the kNN form (k-th distance < R) gives identical decisions and

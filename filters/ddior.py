@@ -5,7 +5,7 @@ Winter", Remote Sensing 14(6):1468, 2022 (doi:10.3390/rs14061468). Official code
 (none found; **unverified** that none exists). The paper's equations were not available here
 (**unverified**).
 
-The rule implemented is the only concrete public form (REFERENCE.md §3), from a public Python
+The rule implemented is the only concrete public form (docs/sources.md#ddior), from a public Python
 re-implementation of the classical filters (``DDIOR_fn`` in a ``pointcloud_filters.py``,
 repository not identified); its constants are **unverified** against the paper:
 
@@ -31,7 +31,7 @@ are multiplied by 255). ``intensity_term_scale="unit"`` applies 0.1 to unit inte
 
 Variants and edge cases
 -----------------------
-- ``range_bin_closed="left"`` (default): bins [0, 10), [10, 20), … as REFERENCE.md writes
+- ``range_bin_closed="left"`` (default): bins [0, 10), [10, 20), … as docs/sources.md#ddior writes
   α(r); ``"right"``: (0, 10], (10, 20], … as the re-implementation's vectorised
   ``np.searchsorted(side="left")`` assigns ranges exactly on an edge (its if-chain version
   uses the left-closed form).

@@ -4,7 +4,7 @@ Paper: "D-LIOR", a dynamic LIOR by the LIOR / LIORNet authors (2025), cited by t
 paper (``dlior2025``): it replaces LIOR's fixed intensity threshold by one "estimated
 adaptively via regression" of intensity against range over sampled snow points, updated
 from frame to frame, with "reclassification and parallelization"; reported on WADS at
-P 0.918, R 0.875, 115.6 ms (REFERENCE.md §3, §6). Official code: none public (none found).
+P 0.918, R 0.875, 115.6 ms (LIORNet paper; docs/sources.md#d-lior). Official code: none public (none found).
 The exact regression, sampling and update rule of the paper are **unverified**: everything
 below is this project's design, chosen to fit that description, deterministic, and stated
 exactly so that it can be compared with the paper once its details are known.

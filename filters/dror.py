@@ -10,8 +10,8 @@ a search radius that grows with its horizontal range, because a spinning LiDAR's
 out with range: two neighbouring firings of one laser are ``2·r_xy·sin(α/2)`` ≈ ``r_xy·α``
 apart. Snow flakes are isolated and fail the count.
 
-Official numerics (reproduced exactly, REFERENCE.md §3)
--------------------------------------------------------
+Official numerics (reproduced exactly, ``include/DROR.h``)
+----------------------------------------------------------
 - r_xy = float32(sqrt(x² + y²)) of the float32 coordinates, computed in double as C++'s
   ``pow(float, 2)`` does;
 - SR = float32(β · 2 · r_xy · sin(α)), then SR = max(SR, SR_min) (code formula);
@@ -24,7 +24,7 @@ k-th smallest squared distance (self included) is < SR². One kNN query with k =
 the same distances bit for bit) therefore gives the ball count's decisions, bit for bit in the
 comparison, at about half its cost.
 
-Check values (REFERENCE.md §3, official C++ code on wads-mini frame 042223): β = 3, α = 0.16°,
+Check values (official C++ code on wads-mini frame 042223, docs/sources.md#measured): β = 3, α = 0.16°,
 k_min = 3, SR_min = 0.04 m, code formula remove 9,779 of 121,699 de-duplicated points and
 9,801 of the 209,297 raw points; ``tests/test_dror_dsor.py`` reproduces both counts.
 
@@ -34,7 +34,7 @@ Variants (explicit options)
 - ``radius_formula="paper"``: SR = β · r_xy · α (α in radians), the CRV 2018 paper's form.
 - ``radius_formula="cubic_2021"``: SR = β · α · (r_xy / 5)³ (α in radians), the form the
   official code carried from about 2021-02 to 2022-11 (a bug); DSOR's and LiSnowNet's DROR
-  baselines were run inside that window. The window's dates come from REFERENCE.md and were
+  baselines were run inside that window. The window's dates come from docs/sources.md#dror and were
   not re-checked against the repository history here (**unverified**).
 - ``range_for_radius="3d"``: radius from the 3-D range instead of r_xy (flips 29 points on
   frame 042223); ``count_self=False``: do not count the point itself (flips ~2,500).
@@ -94,8 +94,8 @@ class DROR(SnowFilter):
     azimuth_resolution_deg : float or None
         α, degrees: the angle between two firings of one laser. ``None`` (default) takes the
         scan's sensor profile (``scan.profile.azimuth_resolution_deg``: 0.2° for WADS,
-        REFERENCE.md §2), as the paper intends α to be the sensor's resolution. The official
-        launch file sets 0.16° (the REFERENCE check values use it); pass it explicitly to
+        docs/sources.md#wads), as the paper intends α to be the sensor's resolution. The official
+        launch file sets 0.16° (the official code's check values use it); pass it explicitly to
         reproduce them. Without a profile and without an explicit α the filter refuses to run.
     min_neighbors : int
         k_min, points within SR needed to keep a point, **the point itself included** (PCL's

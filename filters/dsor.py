@@ -20,7 +20,7 @@ averaged in double and stored as float32; μ and σ in double from the float32 d
 one-pass formula of ``dsor.hpp``); s and r_m are ``float`` arguments of ``dsor()`` and are
 rounded to float32; r_i = float32(sqrt(x² + y² + z²)).
 
-Check values (REFERENCE.md §3, official C++ code on wads-mini frame 042223): k = 5, s = 0.01,
+Check values (official C++ code on wads-mini frame 042223, docs/sources.md#measured): k = 5, s = 0.01,
 r_m = 0.05 remove 17,444 of 121,699 de-duplicated points and 24,845 of the 209,297 raw points;
 ``tests/test_dror_dsor.py`` reproduces both counts.
 

@@ -3,7 +3,7 @@
 Paper: J.-I. Park et al., "Fast and Accurate Desnowing Algorithm for LiDAR Point
 Clouds", IEEE Access 8, 2020.
 Official code: none public (none found; **unverified** that none exists). This module follows
-the paper's description as summarised in REFERENCE.md §3 and the public re-implementations
+the paper's description (docs/sources.md#lior) and the public re-implementations
 named there, whose conventions are kept as explicit options:
 
 - 4DenoiseNet (github.com/alvariseppanen/4DenoiseNet,
@@ -19,8 +19,8 @@ named there, whose conventions are kept as explicit options:
 
 Algorithm
 ---------
-1. Intensity gate: a point is a snow *candidate* iff ``I < I_th(r)`` (``"lt"``, REFERENCE.md
-   §3 wording; ``intensity_comparison="le"`` gives the re-implementations' ``I <= I_th``).
+1. Intensity gate: a point is a snow *candidate* iff ``I < I_th(r)`` (``"lt"``, the method's
+   description; ``intensity_comparison="le"`` gives the re-implementations' ``I <= I_th``).
 2. Detection-range gate: only points with 3-D range ``r < R_det`` can be candidates (snow is
    too small to return light from far away).
 3. Radius Inlier Saving (RIS): a candidate with at least ``k`` points within radius ``R``
@@ -33,8 +33,8 @@ Algorithm
 How I_th is obtained (``intensity_threshold_mode``)
 ---------------------------------------------------
 - ``"fixed"`` (default): one threshold on the scan's intensity scale. ``None`` = from the
-  sensor: **2** on the raw 0–255 scale (the value CRFOR uses "following LIOR"; REFERENCE.md
-  reports 1–5 in re-implementations) and the same return strength on the unit scale,
+  sensor: **2** on the raw 0–255 scale (the value CRFOR uses "following LIOR"; docs/sources.md#lior
+  lists 1–5 in re-implementations) and the same return strength on the unit scale,
   **2/255**. Default because it is what the WADS literature runs and because the physics form
   below, with the only published constants, flags most near-range points as candidates on
   WADS (measured on wads-mini 042223, de-duplicated: candidates 19,055 fixed vs 76,371
@@ -173,15 +173,15 @@ class LIOR(SnowFilter):
         cosθ, unitless in (0, 1] (default 1: a particle faces the beam; the paper's value is
         **unverified**).
     intensity_comparison : {"lt", "le"}
-        Candidate iff ``I < I_th`` (default, REFERENCE.md §3) or ``I <= I_th`` (CRFOR,
+        Candidate iff ``I < I_th`` (default, the method's description) or ``I <= I_th`` (CRFOR,
         4DenoiseNet and the other re-implementations).
     snow_detection_range_m : float
         R_det, metres: only points with 3-D range < R_det can be snow (default 71.235, the
         seed paper's constant; derivation **unverified**).
     ris_radius_m : float
-        R, metres, the RIS search radius (default 0.1, REFERENCE.md §3 re-implementations).
+        R, metres, the RIS search radius (default 0.1, as the re-implementations, docs/sources.md#lior).
     ris_min_neighbors : int
-        k, points within R that restore a candidate (default 3, REFERENCE.md §3).
+        k, points within R that restore a candidate (default 3, as the re-implementations).
     ris_count_self : bool
         Count the candidate itself among the k (default True, as PCL's radiusSearch returns
         the query point; False = k other points, as the Python re-implementation does).

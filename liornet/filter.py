@@ -1,7 +1,7 @@
 """LIORNet as a snowbench filter (registered through the ``snowbench.filters`` entry point).
 
 Paper: J.-i. Park and I. Shim, "LIORNet: Self-Supervised LiDAR Snow Removal Framework for
-Autonomous Driving under Adverse Weather Conditions" (liornet-paper.tex beside REFERENCE.md).
+Autonomous Driving under Adverse Weather Conditions" (manuscript; docs/sources.md#liornet).
 Official code: none public; this is a reimplementation (package ``liornet``; decisions are
 written in each module's docstring: :mod:`liornet.pseudolabels`, :mod:`liornet.networks`,
 :mod:`liornet.losses`, :mod:`liornet.postprocess`, :mod:`liornet.train`).
@@ -126,7 +126,7 @@ class LIORNetFilter(SnowFilter):
     card = FilterCard(
         name="liornet",
         title="LIORNet",
-        citation="Park & Shim, LIORNet: Self-Supervised LiDAR Snow Removal Framework (liornet-paper.tex)",
+        citation="Park & Shim, LIORNet: Self-Supervised LiDAR Snow Removal Framework for Autonomous Driving under Adverse Weather Conditions (manuscript; venue unverified)",
         code="none public (reimplementation in package liornet)",
         inputs=("intensity", "profile"),
         family="learned",

@@ -1,4 +1,4 @@
-"""LIORNet loss terms (liornet-paper.tex Eqs. 1-6) and the total with uncertainty weighting.
+"""LIORNet loss terms (Park & Shim, LIORNet paper, Eqs. 1-6) and the total with uncertainty weighting.
 
 All terms take the network's *logits* (B, 1, H, W); the mask is ``M_hat = sigmoid(logits)``.
 Per-pixel inputs come from :func:`liornet.data.prepare_sample` (all (B, 1, H, W) float):

@@ -1,6 +1,6 @@
 """LIORNet backbones: U-Net and U-Net++ with residual blocks and optional deep supervision.
 
-Paper (liornet-paper.tex, "Pipeline and Architecture"): residual blocks of convolution, batch
+Paper (Park & Shim, LIORNet, "Pipeline and Architecture"): residual blocks of convolution, batch
 normalisation and ReLU; 2x pooling on the contracting path; bilinear upsampling and
 convolutional refinement on the expanding path; four skip connections; U-Net++ nested skips
 and deep supervision whose predictions "are upsampled to the full resolution and jointly

@@ -1,5 +1,5 @@
 """LIORNet pseudo-labels (Algorithm 1 of Park & Shim, "LIORNet: Self-Supervised LiDAR Snow
-Removal Framework", liornet-paper.tex), in numpy, one function per condition.
+Removal Framework", docs/sources.md#liornet), in numpy, one function per condition.
 
 Algorithm 1 refines a set of snow candidates in sequence::
 
@@ -38,7 +38,7 @@ WADS ground plane out to ~15 m (tan(1 deg)*15 m = 0.26 m) where nearly all snow 
 a diffuse target gives ``I ~ rho * cos(theta) / r^2``, so the snow threshold falls as ``1/r^2``:
 ``I_thr(r) = max(k / r^2, floor)`` on the unit intensity scale. ``k`` = 0.0469 * 126455 / 255 =
 23.258 m^2 is the constant of the 4DenoiseNet LIOR re-implementation (``LIOR_infer.py``,
-REFERENCE.md section 3; raw-255 units there), **unverified** against the LIOR paper. The floor
+docs/sources.md#4denoisenet; raw-255 units there), **unverified** against the LIOR paper. The floor
 of one raw count (1/255) keeps a candidate set at long range where ``k / r^2`` drops below the
 sensor's quantisation.
 
@@ -279,7 +279,7 @@ def cond3_edge_points(projection, r: np.ndarray, config: PseudoLabelConfig,
 
     A collided point (one that lost its pixel to a nearer point) is an edge point only when its
     own range also agrees with the pixel's smoothed surface; here we give it the pixel's
-    decision, as every other per-pixel decision is handed back (REFERENCE.md section 2).
+    decision, as every other per-pixel decision is handed back (lisnownet issue #11, docs/sources.md#evaluation-protocols).
     """
     rimg = projection.image(np.asarray(r, dtype=np.float32), fill=0.0)  # (H, W)
     edges = range_edges(rimg, projection.valid(), window=config.edge_window,

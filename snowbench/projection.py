@@ -9,8 +9,8 @@ azimuth bin. Learned filters (LiSnowNet, LIORNet) work on that image, but the be
   ties go to the lower point index), ``-1`` where no point fell.
 
 ``back_project`` hands a per-pixel decision back to every point, including the points that
-collided with a nearer one in the same pixel (about 17 % of de-duplicated WADS points at
-64x1800, REFERENCE.md section 2), so no point is silently left without a decision
+collided with a nearer one in the same pixel (about 16 % of de-duplicated WADS points at
+64x1800, measured on wads-mini, docs/sources.md#measured), so no point is silently left without a decision
 (lisnownet issue #11).
 
 Conventions (LiSnowNet, umautobots/lisnownet):

@@ -8,7 +8,7 @@ WADS sensor's numbers.
 Sources
 -------
 - WADS-64: 64 rings, non-uniform elevations from -24.937 deg to +14.842 deg, 0.2 deg azimuth
-  step (1800 firings per turn), 10 Hz, dual return (REFERENCE.md section 2; ring table as in
+  step (1800 firings per turn), 10 Hz, dual return (docs/sources.md#wads; ring table as in
   LiSnowNet ``tools/datasets/wads.py``, matched by the real files).
 - VLP-32C: Velodyne VLP-32C data sheet, 32 rings from -25 deg to +15 deg, 0.2 deg at 600 rpm.
 - generic: :func:`estimate_profile` measures a profile from scans of an unknown sensor (rings by

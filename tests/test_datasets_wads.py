@@ -160,3 +160,20 @@ def test_projection_on_real_scan(ds):
         assert back.min() >= 0  # every point receives a pixel decision
         r = scan.range
         assert np.all(r[back] <= r + 1e-6)  # the representative is never farther than the point
+
+
+def test_projection_collision_share_on_real_frames(ds):
+    """The collision share that docs/sources.md#measured reports (14.1-16.5 % per frame)."""
+    shares = []
+    for i in range(len(ds)):
+        scan = ds.load(i)
+        for width in (1800, 2048):
+            proj = project_scan(scan, width=width)
+            # independent count: points minus distinct (ring, column) pairs
+            az = np.arctan2(scan.xyz[:, 1].astype(np.float64), scan.xyz[:, 0].astype(np.float64))
+            col = np.floor((1 - 0.5 * (az / np.pi + 1)) * width).astype(int) % width
+            n_pix = len(np.unique(np.asarray(scan.ring, dtype=np.int64) * width + col))
+            assert int(proj.collided().sum()) == len(scan) - n_pix
+            shares.append((len(scan) - n_pix) / len(scan))
+    assert 0.140 < min(shares) and max(shares) < 0.166, (min(shares), max(shares))
+    assert 0.150 < float(np.mean(shares)) < 0.160

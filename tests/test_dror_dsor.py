@@ -1,9 +1,9 @@
 """DROR, DSOR and the Open3D ROR/SOR wrappers against independent brute-force references.
 
-The references below are written straight from the definitions in REFERENCE.md §3 (and, for
+The references below are written straight from the definitions of the official code (docs/sources.md#dror and docs/sources.md#dsor; and, for
 ROR/SOR, from Open3D's PointCloud.cpp): all pairwise distances with numpy, then the counting
 or averaging rule, with no kd-tree. Masks must be *identical*, not close. The real-frame
-check counts come from the official C++ code (REFERENCE.md §3).
+check counts come from the official C++ code (docs/sources.md#measured).
 """
 
 from __future__ import annotations
@@ -182,7 +182,7 @@ def test_dror_check_values_of_the_official_code():
     raw = frame(dedup=False)
     assert len(raw) == 209_297
     assert int(DROR(azimuth_resolution_deg=0.16).predict_snow(raw).sum()) == 9_801
-    # the 3-D range variant flips exactly the 29 points REFERENCE.md reports
+    # the 3-D range variant flips exactly the 29 points the official code's run reports
     m3 = DROR(azimuth_resolution_deg=0.16, range_for_radius="3d").predict_snow(scan)
     assert int((m3 != mask).sum()) == 29
 
@@ -255,7 +255,7 @@ def test_dsor_check_values_of_the_official_code():
     c = confusion_counts(mask, scan.label)
     assert round(precision(c), 4) == 0.5066 and round(recall(c), 4) == 0.9945
     assert int(DSOR().predict_snow(frame(dedup=False)).sum()) == 24_845
-    # horizontal range instead of 3-D flips the 106 points REFERENCE.md reports
+    # horizontal range instead of 3-D flips the 106 points the official code's run reports
     assert int((DSOR(range_for_threshold="xy").predict_snow(scan) != mask).sum()) == 106
 
 

@@ -46,7 +46,7 @@ def lior_reference(xyz, inten, *, th, comparison="lt", r_det=71.235, radius=0.1,
 
 
 def ddior_reference(xyz, inten_raw, k=5):
-    """DDIOR from REFERENCE.md: d_i = mean distance to the k nearest other points; mu = mean d_i;
+    """DDIOR as in docs/sources.md#ddior: d_i = mean distance to the k nearest other points; mu = mean d_i;
     alpha(r) from the table; inlier iff d_i < (alpha + 0.1 I) mu r."""
     xyz = np.asarray(xyz, dtype=np.float64)
     d = pairwise(xyz)

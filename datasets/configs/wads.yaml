@@ -3,7 +3,7 @@
 # `labels` names the raw semantic ids (label & label_mask); `learning_map` maps raw ids to
 # snowbench's binary ground truth: 1 = snow, 0 = not snow, -1 = ignored (not scored).
 # Ids not listed fall back to `learning_map_default`.
-# Source: SemanticKITTI ids plus WADS's 110/111 (REFERENCE.md section 1; shared/data/README.md).
+# Source: SemanticKITTI ids plus WADS's 110/111 (docs/sources.md#semantickitti; Kurup & Bos 2021, docs/sources.md#wads).
 name: wads
 title: "WADS (SemanticKITTI layout)"
 sensor: wads64

@@ -4,7 +4,7 @@ Paper: M.-Y. Yu, R. Vasudevan, M. Johnson-Roberson, "LiSnowNet: Real-time Snow R
 LiDAR Point Clouds", IROS 2022, doi:10.1109/IROS47612.2022.9982248.
 Official code: https://github.com/umautobots/lisnownet (``tools/models.py``, ``tools/losses.py``,
 ``tools/utils.py``, ``train.py``), the authority for the details below. This is an independent
-reimplementation written from those facts (REFERENCE.md section 4).
+reimplementation written from those facts (docs/sources.md#lisnownet).
 
 Architecture (a modified MWCNN, c0 = 8)
 ---------------------------------------
@@ -308,7 +308,7 @@ def fourier_sparsity(y: torch.Tensor) -> torch.Tensor:
     The official ``fft_loss`` concatenates real and (flipped) imaginary parts, fft-shifts and
     takes ``abs().log1p().mean()``: the absolute value is taken of real and imaginary parts
     *separately* (not the complex modulus), and shift/flip only permute entries, so they do not
-    change the mean. REFERENCE.md writes log1p|rfft2(y)|; the official code is followed here.
+    change the mean. The formula log1p|rfft2(y)| would take the complex modulus; the official code is followed here.
     """
     z = torch.fft.rfft2(y, norm="ortho")
     return 0.5 * (z.real.abs().log1p().mean() + z.imag.abs().log1p().mean())

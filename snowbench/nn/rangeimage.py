@@ -7,7 +7,7 @@ The caller chooses the channels, by name or as a function of the scan::
     per_point = back_project(proj, scores)                                 # (N,) every point
 
 Every input point, including the ones that collided with a nearer point in the same pixel
-(about 17 % of de-duplicated WADS points, REFERENCE.md section 2), receives the value of its
+(about 16 % of de-duplicated WADS points, measured on wads-mini, docs/sources.md#measured), receives the value of its
 own pixel, so a range-image model still gives a decision for every point.
 
 Named channels (all float32, computed per point before projection)
