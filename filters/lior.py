@@ -3,7 +3,7 @@
 Paper: J.-I. Park et al., "Fast and Accurate Desnowing Algorithm for LiDAR Point
 Clouds", IEEE Access 8, 2020.
 Official code: none public (none found; **unverified** that none exists). This module follows
-the paper's description (docs/sources.md#lior) and the public re-implementations
+the paper's description as summarised in docs/sources.md#lior and the public re-implementations
 named there, whose conventions are kept as explicit options:
 
 - 4DenoiseNet (github.com/alvariseppanen/4DenoiseNet,
