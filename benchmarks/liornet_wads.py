@@ -102,7 +102,7 @@ def main(argv=None) -> int:
 
     ckpt = args.checkpoint
     if ckpt is None:
-        cfg = TrainConfig(backbone="unetpp", deep_supervision=True, uw="none", pp=True, epochs=args.epochs,
+        cfg = TrainConfig(backbone="unetpp", deep_supervision=True, uw="none", epochs=args.epochs,
                           crop_width=args.crop_width, batch_size=args.batch_size, crops_per_scan=args.crops_per_scan, lr=args.lr,
                           seed=args.seed, threads=args.threads)
         res = train(train_scans, cfg, out=args.out, resume=True, quiet=False,

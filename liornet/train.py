@@ -15,8 +15,8 @@ Configuration options of the paper (Table model_compare), all flags here:
 - ``--uw none|last20|all``: uncertainty weighting never, only in the last 20 % of epochs, or
   always (Eq. 6); "none" uses the fixed-weight sum;
 - ``--ds / --no-ds``: deep supervision (auxiliary heads, loss averaged over heads);
-- ``--pp / --no-pp``: post-processing, an inference option stored in the checkpoint's record
-  (it does not change training);
+- post-processing (PP) is an inference option of the filter (``liornet.postprocess``,
+  ``liornet.pp_range_m``), not of training;
 - ``--no-second-pass-training``: by default every scan also contributes its second-pass image
   (points hidden behind a nearer point on another surface, re-projected; see
   :mod:`liornet.data`), matching what inference feeds the network.
@@ -58,8 +58,6 @@ class TrainConfig:
     base_channels: int = 8
     deep_supervision: bool = True
     uw: str = "none"
-    pp: bool = True
-    pp_range_m: float = 71.235
     epochs: int = 20
     crop_width: int = 256
     batch_size: int = 4
@@ -145,30 +143,26 @@ def prepare_training_samples(scans, pseudo_cfg, quiet=True, second_pass: bool = 
     return tensors, totals
 
 
-@dataclass
-class TrainResult:
-    model: object
-    history: list
-    extra: dict
-    seconds: float
-
-
-def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None, resume: bool = False,
+def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None, resume=False,
           quiet: bool = True, extra: dict | None = None, desc: str = "liornet",
-          stop_after_epochs: int | None = None, provenance: dict | None = None) -> TrainResult:
+          stop_after_epochs: int | None = None, provenance: dict | None = None):
     """Train LIORNet on ``scans`` (labels stripped) or on pre-built ``samples`` tensors.
 
-    ``out``: checkpoint path written after every epoch (atomic). ``resume``: continue from
-    ``out`` when it exists. ``stop_after_epochs``: run at most this many epochs in this call
-    (time-boxed sessions; the schedule still spans ``cfg.epochs``, resume later). Returns the module (``.net``, ``.criterion``), the per-epoch history
-    (loss, each term, log sigma) and the record stored in the checkpoint. ``provenance``
-    (``{"seen": [...]}``, see :func:`training_provenance`) is stored in every checkpoint; the
-    recipe's own record (``second_pass_training``) is added to it here.
+    ``out``: checkpoint path written after every epoch (atomic). ``resume``: False, True
+    (continue from ``out`` when it exists) or a checkpoint path (continue from it, go on writing
+    ``out``), as LiSnowNet's ``train``. ``stop_after_epochs``: run at most this many epochs in
+    this call (time-boxed sessions; the schedule still spans ``cfg.epochs``, resume later).
+    Returns a :class:`snowbench.nn.training.TrainResult`: the module (``.net``,
+    ``.criterion``), the per-epoch history (loss, each term, log sigma) and the record stored in
+    the checkpoint. ``provenance`` (``{"seen": [...]}``, see :func:`training_provenance`) is
+    stored in every checkpoint; the recipe's own record (``second_pass_training``) is added to
+    it here.
     """
     import torch
 
     from liornet.pseudolabels import PseudoLabelConfig
     from snowbench.nn.training import (
+        TrainResult,
         collate_range_images,
         make_adam,
         make_exponential_decay,
@@ -193,8 +187,9 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     opt = make_adam(module, lr=cfg.lr)
     sched = make_exponential_decay(opt, cfg.epochs, cfg.lr_final_factor)
     start, history = 0, []
-    if resume and out is not None and Path(out).is_file():
-        start, history, _ = resume_training(out, model=module, optimizer=opt, scheduler=sched, expected_arch=arch)
+    resume_from = resume_source(None if resume is False else ("" if resume is True else str(resume)), out)
+    if resume_from is not None:
+        start, history, _ = resume_training(resume_from, model=module, optimizer=opt, scheduler=sched, expected_arch=arch)
     n = len(samples)
     bs = int(cfg.batch_size)
 
@@ -223,7 +218,8 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
                          history=history, checkpoint_path=out, arch=arch, extra=record, quiet=quiet, desc=desc,
                          provenance=recipe_provenance(cfg, provenance))
     module.eval()
-    return TrainResult(model=module, history=history, extra=record, seconds=time.perf_counter() - t0)
+    return TrainResult(model=module, history=history, extra=record, seconds=time.perf_counter() - t0,
+                       out=Path(out) if out is not None else None)
 
 
 def training_provenance(dataset, scan_ids=None, name: str | None = None) -> dict:
@@ -296,9 +292,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--uw", choices=UW_MODES, help="uncertainty weighting: none, last20 (last 20%% of epochs), all")
     p.add_argument("--ds", dest="deep_supervision", action="store_true", default=None, help="deep supervision on")
     p.add_argument("--no-ds", dest="deep_supervision", action="store_false", help="deep supervision off")
-    p.add_argument("--pp", dest="pp", action="store_true", default=None, help="record post-processing on (inference)")
-    p.add_argument("--no-pp", dest="pp", action="store_false")
-    p.add_argument("--pp-range-m", type=float)
     p.add_argument("--epochs", type=int)
     p.add_argument("--crop-width", type=int, help="random crop width in columns (CPU speed)")
     p.add_argument("--batch-size", type=int)
@@ -333,7 +326,7 @@ def config_from_args(args) -> tuple[TrainConfig, dict]:
         if not isinstance(loaded, dict):
             raise ValueError(f"--config {path}: expected a mapping of options")
         data.update({k.replace("-", "_"): v for k, v in loaded.items()})
-    for key in ("backbone", "base_channels", "uw", "deep_supervision", "pp", "pp_range_m", "epochs", "crop_width",
+    for key in ("backbone", "base_channels", "uw", "deep_supervision", "epochs", "crop_width",
                 "batch_size", "crops_per_scan", "lr", "seed", "threads", "second_pass_training"):
         v = getattr(args, key)
         if v is not None:
@@ -349,6 +342,10 @@ def config_from_args(args) -> tuple[TrainConfig, dict]:
     data.pop("dataset", None)
     data.pop("scans", None)
     known = set(TrainConfig.__dataclass_fields__)
+    inference = sorted(set(data) & {"pp", "pp_range_m", "postprocess"})
+    if inference:
+        raise ValueError(f"{inference} set post-processing, an inference option: give it to the filter "
+                         "(--set liornet.postprocess=true --set liornet.pp_range_m=71.235), not to training")
     bad = sorted(set(data) - known)
     if bad:
         raise ValueError(f"unknown LIORNet training option(s) {bad}; known: {sorted(known)}")
@@ -392,16 +389,16 @@ def train_main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         print(f"snowbench train liornet: error: {exc}", file=sys.stderr)
         return 2
-    if resume_from is not None and Path(resume_from).resolve() != Path(args.out).resolve():
-        import shutil
+    from snowbench.nn.checkpoint import CheckpointError
 
-        from snowbench.results import atomic_path
-
-        with atomic_path(args.out) as tmp:  # train() continues from, and goes on writing, --out
-            shutil.copyfile(resume_from, tmp)
-    res = train(scans, cfg, out=args.out, resume=resume_from is not None, quiet=args.quiet, extra=record,
-                stop_after_epochs=args.stop_after_epochs,
-                provenance=training_provenance(dataset, dataset.scan_ids()[:len(scans)], name=ds["name"]))
+    try:
+        res = train(scans, cfg, out=args.out, resume=resume_from if resume_from is not None else False,
+                    quiet=args.quiet, extra=record,
+                    stop_after_epochs=args.stop_after_epochs,
+                    provenance=training_provenance(dataset, dataset.scan_ids()[:len(scans)], name=ds["name"]))
+    except CheckpointError as exc:
+        print(f"snowbench train liornet: error: {exc}", file=sys.stderr)
+        return 2
     last = res.history[-1] if res.history else {}
     print(json.dumps({"out": str(args.out), "epochs": len(res.history), "seconds": round(res.seconds, 1),
                       "final_loss": last.get("loss"), "pseudo_label_counts": res.extra.get("pseudo_label_counts")}))

@@ -39,12 +39,14 @@ import argparse
 import shlex
 import sys
 import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
 from snowbench.resume import add_resume_option, resume_source
 
-__all__ = ["build_parser", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
+__all__ = ["TrainConfig", "train", "build_parser", "config_from_args", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
 
 # alpha per sensor profile (official logs/wads_alpha=5.5, logs/cadc_alpha=5.0); other sensors 5.5 (unverified).
 ALPHA_BY_PROFILE = {"wads64": 5.5, "vlp32c": 5.0}
@@ -211,40 +213,133 @@ def _select_tau(rec: dict, taus: tuple[float, ...], min_precision: float) -> dic
     return {"val_sel_tau": t, **{f"val_sel_{m}": rec[f"{k}_{m}"] for m in ("precision", "recall", "f1", "iou")}}
 
 
-def train_main(argv: list[str] | None = None) -> int:
-    """Entry point of ``snowbench train lisnownet``; returns a process exit code."""
-    args = build_parser().parse_args(argv)
-    for name, low in (("epochs", 1), ("batch_size", 1), ("crops_per_scan", 1), ("shuffle_buffer", 1), ("synthetic_scans", 0)):
-        if getattr(args, name) < low:
-            return _fail(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
-    if args.crop_width < 0 or args.crop_width % 64:
-        return _fail(f"--crop-width must be 0 or a multiple of 64 (wavelet levels of the loss), got {args.crop_width}")
-    if args.export_best and not (args.export and args.val_dataset):
-        return _fail("--export-best needs --export and --val-dataset")
-    if args.dataset is None and args.synthetic_scans == 0:
-        return _fail("no training scans: give --dataset NAME and/or --synthetic-scans N")
-    from snowbench.results import check_writable
+@dataclass
+class TrainConfig:
+    """Hyperparameters of one LiSnowNet training run, stored unchanged (``to_dict``) in the checkpoint.
 
-    try:  # before any training: an unwritable --out must not cost an epoch
-        check_writable(args.out, "--out")
-        if args.export:
-            check_writable(args.export, "--export")
-    except OSError as exc:
-        return _fail(f"cannot write there: {exc}")
+    Defaults are the official ``train.py`` values where it has one (epochs 20, batch 8 for
+    WADS, lr 1e-3, beta 0.5) and this CPU setting's choices otherwise (crops, buffer, synthetic
+    mix). ``alpha=None`` takes it per batch from the sensor (:data:`ALPHA_BY_PROFILE`).
+    ``synthetic_scans`` domain-randomised scans (``synthetic_sensors``) are generated on the fly
+    per epoch, seeded by (seed, epoch, index).
+    """
 
+    epochs: int = 20
+    batch_size: int = 8
+    crop_width: int = 512  # columns, a multiple of 64 (wavelet levels of the loss); 0 = full width
+    crops_per_scan: int = 1
+    shuffle_buffer: int = 32  # scans read ahead whose crops are shuffled together
+    synthetic_scans: int = 0
+    synthetic_sensors: tuple = ("wads64",)
+    seed: int = 0
+    lr: float = 1e-3
+    alpha: float | None = None
+    beta: float = 0.5
+    min_keep: float = 0.9  # point-drop augmentation: lowest keep rate
+    augment: bool = True  # point drop and sign flips
+    c0: int = 8  # base channel count of the published model
+    threads: int | None = None  # torch CPU threads (None: torch's choice)
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        from snowbench.sensors import PROFILES
+
+        for name, low in (("epochs", 1), ("batch_size", 1), ("crops_per_scan", 1), ("shuffle_buffer", 1),
+                          ("synthetic_scans", 0), ("c0", 1)):
+            if int(getattr(self, name)) < low:
+                raise ValueError(f"{name} must be >= {low}, got {getattr(self, name)}")
+        if int(self.crop_width) < 0 or int(self.crop_width) % 64:
+            raise ValueError(f"crop_width must be 0 or a multiple of 64 (wavelet levels of the loss), got {self.crop_width}")
+        if not 0.0 < float(self.min_keep) <= 1.0:
+            raise ValueError(f"min_keep must be in (0, 1], got {self.min_keep}")
+        if isinstance(self.synthetic_sensors, str):
+            self.synthetic_sensors = tuple(x.strip() for x in self.synthetic_sensors.split(",") if x.strip())
+        self.synthetic_sensors = tuple(self.synthetic_sensors)
+        unknown = [x for x in self.synthetic_sensors if x not in PROFILES]
+        if unknown or not self.synthetic_sensors:
+            raise ValueError(f"synthetic_sensors: unknown sensor {unknown[0] if unknown else '(none)'!r}; "
+                             f"known: {', '.join(PROFILES)}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["synthetic_sensors"] = list(self.synthetic_sensors)
+        return d
+
+    def alpha_of(self, profile_name: str) -> float:
+        """The loss alpha for a batch of ``profile_name`` scans."""
+        return self.alpha if self.alpha is not None else ALPHA_BY_PROFILE.get(profile_name, _ALPHA_FALLBACK)
+
+
+class _FirstScans:
+    """The first ``n`` scans of a dataset, for ``--max-scans`` (same fingerprint and ids)."""
+
+    def __init__(self, dataset, n: int):
+        self.dataset, self.n = dataset, int(n)
+        self.card = getattr(dataset, "card", None)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def load(self, i: int):
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return self.dataset.load(i)
+
+    def scan_ids(self) -> list:
+        return list(self.dataset.scan_ids())[:self.n]
+
+    def fingerprint(self):
+        return self.dataset.fingerprint()
+
+
+def _scan_source(scans):
+    """(load, n, ids, fingerprint) of a dataset (``load(i)``) or a sequence of Scans."""
+    if scans is None:
+        return None, 0, [], ""
+    if hasattr(scans, "load"):
+        ids = list(scans.scan_ids()) if hasattr(scans, "scan_ids") else [str(i) for i in range(len(scans))]
+        fp = str(scans.fingerprint()) if hasattr(scans, "fingerprint") else ""
+        return scans.load, len(scans), ids, fp
+    seq = list(scans)
+    return seq.__getitem__, len(seq), [str(s.source_id) for s in seq], ""
+
+
+def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False, val_scans=None,
+          val_split: str = "val", val_taus=(), select_min_precision: float | None = None, export=None,
+          export_best: str | None = None, name: str | None = None, params: dict | None = None,
+          val_name: str | None = None, val_params: dict | None = None, provenance: dict | None = None,
+          command: str | None = None, quiet: bool = True, desc: str = "lisnownet"):
+    """Train LiSnowNet self-supervised on ``scans`` (labels stripped) plus ``cfg.synthetic_scans``
+    on-the-fly synthetic scans per epoch; the function behind ``snowbench train lisnownet``.
+
+    ``scans``: a dataset (``len`` and ``load(i)``, streamed one scan at a time; its
+    ``scan_ids()``/``fingerprint()`` are recorded) or a sequence of Scans, or None for synthetic
+    scans only; ``name``/``params`` name it in the record. ``out``: checkpoint written after every
+    epoch (atomic). ``resume``: False, True (continue from ``out`` when it exists) or a checkpoint
+    path (continue from it, go on writing ``out``); a checkpoint trained with other settings is
+    refused. ``val_scans`` (labelled dataset or Scans, ``val_name``/``val_params``/``val_split``
+    recorded): pooled P/R/F1/IoU per epoch with the filter's rule, plus each tau of ``val_taus``;
+    never the loss. ``select_min_precision``: also pick per epoch the tau with the highest
+    validation recall at that precision (``val_sel_*``). ``export``: weights-only file written at
+    the end, or, with ``export_best`` (a validation figure, e.g. ``val_f1``), the best epoch.
+    ``provenance`` defaults to the training scans' record (:func:`snowbench.seen.provenance_of`
+    for a dataset); validation roles are added. Returns a :class:`snowbench.nn.training.TrainResult`.
+
+    Raises ValueError (bad data or option, one line), CheckpointError (``resume``),
+    FloatingPointError (a NaN loss).
+    """
     import torch
     from snowbench.filters.lisnownet.filter import FEATURE_CHANNELS
     from snowbench.filters.lisnownet.model import LiSnowNetModel, lisnownet_loss
 
-    import snowbench
-    from snowbench.nn.checkpoint import CheckpointError, save_checkpoint
+    from snowbench.nn.checkpoint import save_checkpoint
     from snowbench.nn.rangeimage import scan_to_range_image
     from snowbench.nn.training import (
+        TrainResult,
         collate_range_images,
         derive_seed,
         make_adam,
         make_exponential_decay,
-        parse_key_values,
         random_crop_width,
         random_point_drop,
         random_sign_flip,
@@ -254,29 +349,234 @@ def train_main(argv: list[str] | None = None) -> int:
         strip_labels,
     )
     from snowbench.seen import provenance_of
-    from snowbench.sensors import PROFILES, get_profile
+    from snowbench.sensors import get_profile
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    seed_everything(args.seed)
+    cfg = cfg or TrainConfig()
     t_start = time.perf_counter()
-    sensors = tuple(x.strip() for x in args.synthetic_sensors.split(",") if x.strip())
-    unknown = [x for x in sensors if x not in PROFILES]
-    if unknown or not sensors:
-        return _fail(f"--synthetic-sensors: unknown sensor {unknown[0] if unknown else '(none)'!r}; known: {', '.join(PROFILES)}")
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    load, n, real_ids, fingerprint = _scan_source(scans)
+    if n == 0 and cfg.synthetic_scans == 0:
+        raise ValueError("no training scans: give a dataset and/or synthetic scans")
+    sensors = tuple(cfg.synthetic_sensors)
+    val_taus = tuple(float(t) for t in val_taus)
+    if export_best:
+        keys = ("val", *(f"val_tau{t:g}" for t in val_taus), *(("val_sel",) if select_min_precision is not None else ()))
+        known = [f"{key}_{m}" for key in keys for m in ("precision", "recall", "f1", "iou")]
+        if not (export and val_scans is not None):
+            raise ValueError("export_best needs export and validation scans")
+        if export_best not in known:
+            raise ValueError(f"export_best {export_best!r}: not a validation figure; known: {', '.join(known)}")
+
+    profiles = []
+    if n:
+        try:
+            first = strip_labels(load(0))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"training scans{f' of {name!r}' if name else ''}: {exc}") from exc
+        if first.intensity is None or first.profile is None:
+            raise ValueError(f"LiSnowNet needs intensity and a sensor profile; scan {first.source_id!r} lacks one")
+        profiles.append(first.profile)
+    profiles += [get_profile(x) for x in sensors] if cfg.synthetic_scans else []
+    for prof in profiles:
+        if prof.n_rings % 16:
+            raise ValueError(f"sensor {prof.name!r} has {prof.n_rings} rings; the network needs a multiple of 16")
+        crop = cfg.crop_width or prof.range_image_width
+        if crop > prof.range_image_width or prof.range_image_width % 64:
+            raise ValueError(f"crop_width {crop} does not fit the {prof.range_image_width}-column range image of {prof.name!r}")
+
+    val_list, val_info = [], None
+    if val_scans is not None:
+        what = f"validation scans{f' of {val_name!r}' if val_name else ''}"
+        try:
+            vload, vn, vids, vfp = _scan_source(val_scans)
+            val_list = [vload(i) for i in range(vn)]
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{what}: {exc}") from exc
+        if not val_list or any(s.label is None for s in val_list):
+            raise ValueError(f"{what}: needs labelled scans, and some (or all) have no labels")
+        val_info = {"dataset": val_name, "split": val_split, "params": {k: str(v) for k, v in (val_params or {}).items()},
+                    "scan_ids": vids, "fingerprint": vfp,
+                    "protocol": "points (every point, label 110 = snow)",
+                    "used_for": "; ".join(["per-epoch figure", "never the loss"]
+                                          + (["selects the exported epoch (--export-best)"] if export_best else [])
+                                          + (["calibrates tau (--select-min-precision)"] if select_min_precision is not None else []))}
+
+    seed_everything(cfg.seed)
+    device = cfg.device
+    model = LiSnowNetModel(c0=cfg.c0).to(device)
+    optimizer = make_adam(model, lr=cfg.lr)
+    scheduler = make_exponential_decay(optimizer, cfg.epochs)
+    arch = model.arch()
+    per_epoch = n + cfg.synthetic_scans
+    alphas = sorted({(prof.name, cfg.alpha_of(prof.name)) for prof in profiles})
+    seen = []
+    if n:
+        seen.append({"dataset": name, "scan_ids": real_ids[:1000], "read": "points", "role": "trained",
+                     "what": "self-supervised training scans, labels stripped", "fingerprint": fingerprint})
+    if val_info is not None:
+        roles = [("validated", f"per-epoch validation P/R on split {val_split!r}")]
+        if export_best:
+            roles.append(("selected", f"exported epoch = best {export_best} on split {val_split!r}"))
+        if select_min_precision is not None:
+            roles.append(("calibrated", f"tau with the best validation recall at precision >= {select_min_precision:g}"))
+        for role, what in roles:
+            seen.append({"dataset": val_name, "scan_ids": val_info["scan_ids"], "read": "labels", "role": role,
+                         "what": what, "fingerprint": val_info["fingerprint"]})
+    if provenance is None:
+        provenance = {"seen": []}
+        if n and hasattr(scans, "load") and hasattr(scans, "scan_ids"):
+            provenance = provenance_of(scans, real_ids, read="points", role="trained", name=name,
+                                       what="LiSnowNet weights, self-supervised (labels stripped)")
+        elif n:
+            provenance = {"seen": [seen[0]]}
+    provenance = {**provenance, "seen": list(provenance.get("seen", [])) + [r for r in seen if r["role"] != "trained"]}
+    extra = {"dataset": name, "dataset_params": {k: str(v) for k, v in (params or {}).items()}, "n_scans": n,
+             "dataset_fingerprint": fingerprint, "scan_ids": real_ids[:1000],
+             "synthetic_scans_per_epoch": cfg.synthetic_scans, "synthetic_sensors": list(sensors) if cfg.synthetic_scans else [],
+             "synthetic_randomisation": {k: list(v) if isinstance(v, tuple) else v for k, v in SYNTH_RANDOMISATION.items()}
+             if cfg.synthetic_scans else None,
+             "scans_per_epoch": per_epoch, "shuffle_buffer": cfg.shuffle_buffer,
+             "epochs": cfg.epochs, "batch_size": cfg.batch_size,
+             "crop_width": cfg.crop_width, "crops_per_scan": cfg.crops_per_scan,
+             "alpha": alphas[0][1] if len(alphas) == 1 else dict(alphas),
+             "beta": cfg.beta, "lr": cfg.lr, "min_keep": cfg.min_keep,
+             "augment": cfg.augment, "sensor": profiles[0].name, "command": command,
+             "torch_threads": torch.get_num_threads(), "labels_read": False, "validation": val_info,
+             "provenance": {"seen": seen}, "train_config": cfg.to_dict()}
+    start, history = 0, []
+    resume_from = resume_source(None if resume is False else ("" if resume is True else str(resume)), out)
+    if resume_from is not None:
+        start, history, old = resume_training(resume_from, model=model, optimizer=optimizer, scheduler=scheduler,
+                                              expected_arch=arch)
+        for key in ("dataset", "epochs", "batch_size", "crop_width", "crops_per_scan", "alpha", "beta", "n_scans",
+                    "synthetic_scans_per_epoch", "synthetic_sensors", "shuffle_buffer"):
+            if key in old and old[key] != extra[key]:
+                raise ValueError(f"resume {resume_from}: it was trained with {key}={old[key]!r}, now {extra[key]!r}; "
+                                 "resume with the same settings")
+        if start >= cfg.epochs:
+            print(f"{resume_from}: already trained for {start} epoch(s); nothing to do")
+    n_batches = (per_epoch * cfg.crops_per_scan + cfg.batch_size - 1) // cfg.batch_size
+
+    def load_item(epoch: int, item: int):
+        if item < n:
+            return strip_labels(load(item))  # labels dropped the moment a scan is read
+        return randomised_synthetic_scan(derive_seed(cfg.seed, epoch, item - n), sensors)
+
+    def batches(epoch: int, rng: np.random.Generator):
+        items = np.arange(per_epoch)
+        if per_epoch > cfg.shuffle_buffer:
+            items = rng.permutation(per_epoch)
+        buckets: dict[str, list] = {}
+        for c0 in range(0, per_epoch, cfg.shuffle_buffer):
+            chunk = items[c0:c0 + cfg.shuffle_buffer]
+            images, names = [], []
+            for item in chunk:
+                s = load_item(epoch, int(item))
+                assert s.label is None, "labels reached the training loop"
+                if cfg.augment:
+                    s = random_sign_flip(random_point_drop(s, rng, cfg.min_keep), rng)
+                images.append(torch.from_numpy(scan_to_range_image(s, FEATURE_CHANNELS)[0]))  # (2, H, W) float32
+                names.append(s.profile.name)
+            order = rng.permutation(len(chunk) * cfg.crops_per_scan) % len(chunk)
+            for i in order:
+                img = images[int(i)]
+                bucket = buckets.setdefault(names[int(i)], [])
+                bucket.append(random_crop_width(img, cfg.crop_width or img.shape[-1], rng))
+                if len(bucket) == cfg.batch_size:
+                    yield names[int(i)], collate_range_images(bucket).to(device)  # (B, 2, H, crop)
+                    bucket.clear()
+        for bname, bucket in buckets.items():
+            if bucket:
+                yield bname, collate_range_images(bucket).to(device)
+
+    def step(batch):
+        bname, x = batch
+        valid, y = model(x)
+        return lisnownet_loss(x, y, valid, alpha=cfg.alpha_of(bname), beta=cfg.beta)
+
+    best = {"value": max((h.get(export_best, -1.0) for h in history), default=-1.0) if export_best else None}
+    done = list(history)  # records of finished epochs, for the exported file
+
+    def on_epoch_end(epoch: int, record: dict) -> dict:
+        rec = {"scans_seen": epoch * per_epoch}
+        if val_list:
+            rec.update(_validation_pass(model, val_list, val_taus, device))
+            if select_min_precision is not None:
+                rec.update(_select_tau(rec, val_taus, select_min_precision))
+        done.append({**record, **rec})
+        if export_best:
+            if rec[export_best] > best["value"]:  # strictly greater: the earliest epoch wins a tie
+                best["value"] = rec[export_best]
+                tau_sel = ({val_list[0].profile.name: rec["val_sel_tau"]}
+                           if rec.get("val_sel_tau") is not None else {})
+                save_checkpoint(export, model, arch=arch, epoch=epoch, provenance=provenance,
+                                extra={**extra, "seed": cfg.seed, "history": list(done), "tau_by_profile": tau_sel,
+                                       "selected_on": {"split": val_split, "metric": export_best,
+                                                       "value": rec[export_best], "epoch": epoch}})
+        return rec
+
+    history = run_epochs(model=model, optimizer=optimizer, scheduler=scheduler, epochs=cfg.epochs, batches=batches,
+                         step=step, seed=cfg.seed, n_batches=n_batches, start_epoch=start, history=history,
+                         checkpoint_path=out, arch=arch, extra=extra, quiet=quiet, desc=desc,
+                         on_epoch_end=on_epoch_end, provenance=provenance)
+    seconds = time.perf_counter() - t_start
+    if export_best and best["value"] == -1.0:
+        print(f"lisnownet: no epoch had a defined {export_best}; the export gets the last epoch", file=sys.stderr)
+    if export and (not export_best or best["value"] == -1.0):
+        save_checkpoint(export, model, arch=arch, epoch=cfg.epochs,
+                        extra={**extra, "seed": cfg.seed, "history": history, "seconds_this_run": round(seconds, 1)},
+                        provenance=provenance)
+    model.eval()
+    return TrainResult(model=model, history=history, extra=extra, seconds=seconds,
+                       out=Path(out) if out is not None else None, export=Path(export) if export is not None else None)
+
+
+def config_from_args(args) -> TrainConfig:
+    """The :class:`TrainConfig` of parsed ``snowbench train lisnownet`` flags."""
+    return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, crop_width=args.crop_width,
+                       crops_per_scan=args.crops_per_scan, shuffle_buffer=args.shuffle_buffer,
+                       synthetic_scans=args.synthetic_scans, synthetic_sensors=args.synthetic_sensors, seed=args.seed,
+                       lr=args.lr, alpha=args.alpha, beta=args.beta, min_keep=args.min_keep, augment=not args.no_augment,
+                       c0=args.c0, threads=args.threads, device=args.device)
+
+
+def _as_flags(message: str) -> str:
+    """A :func:`train` / :class:`TrainConfig` message with its leading option named as the flag."""
+    head, _, rest = message.partition(" ")
+    flags = set(TrainConfig.__dataclass_fields__) | {"export_best", "resume"}
+    return f"--{head.replace('_', '-')} {rest}" if head in flags else message
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``snowbench train lisnownet``; returns a process exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except ValueError as exc:
+        return _fail(_as_flags(str(exc)))
+    if args.export_best and not (args.export and args.val_dataset):
+        return _fail("--export-best needs --export and --val-dataset")
+    if args.dataset is None and args.synthetic_scans == 0:
+        return _fail("no training scans: give --dataset NAME and/or --synthetic-scans N")
     try:
         val_taus = tuple(float(t) for t in args.val_taus.split(",") if t.strip())
     except ValueError:
         return _fail(f"--val-taus must be comma-separated numbers, got {args.val_taus!r}")
+    from snowbench.results import check_writable
 
-    if args.export_best:
-        keys = ("val", *(f"val_tau{t:g}" for t in val_taus), *(("val_sel",) if args.select_min_precision is not None else ()))
-        known = [f"{key}_{m}" for key in keys for m in ("precision", "recall", "f1", "iou")]
-        if args.export_best not in known:
-            return _fail(f"--export-best {args.export_best!r}: not a validation figure; known: {', '.join(known)}")
+    try:  # before any training: an unwritable --out must not cost an epoch
+        check_writable(args.out, "--out")
+        if args.export:
+            check_writable(args.export, "--export")
+    except OSError as exc:
+        return _fail(f"cannot write there: {exc}")
 
-    # ---- sources -------------------------------------------------------------------------
-    ds, n, params, fingerprint, real_ids = None, 0, {}, "", []
+    import snowbench
+    from snowbench.nn.checkpoint import CheckpointError
+    from snowbench.nn.training import parse_key_values
+
+    source, params = None, {}
     if args.dataset is not None:
         try:
             params = parse_key_values(args.dataset_param)
@@ -286,185 +586,48 @@ def train_main(argv: list[str] | None = None) -> int:
             n = len(ds) if args.max_scans is None else min(len(ds), args.max_scans)
             if n < 1:
                 return _fail(f"dataset {args.dataset!r} has no scans")
-            fingerprint = str(ds.fingerprint())
-            real_ids = list(ds.scan_ids())[:n]
-            first = strip_labels(ds.load(0))
+            source = ds if n == len(ds) else _FirstScans(ds, n)
+            real_ids = list(source.scan_ids())
         except (ValueError, KeyError, TypeError, ImportError, OSError) as exc:
             return _fail(f"dataset {args.dataset!r}: {exc}")
-        if first.intensity is None or first.profile is None:
-            return _fail(f"LiSnowNet needs intensity and a sensor profile; scan {first.source_id!r} lacks one")
-        profiles = [first.profile]
-    else:
-        profiles = []
-    profiles += [get_profile(x) for x in sensors] if args.synthetic_scans else []
-    for prof in profiles:
-        if prof.n_rings % 16:
-            return _fail(f"sensor {prof.name!r} has {prof.n_rings} rings; the network needs a multiple of 16")
-        crop = args.crop_width or prof.range_image_width
-        if crop > prof.range_image_width or prof.range_image_width % 64:
-            return _fail(f"--crop-width {crop} does not fit the {prof.range_image_width}-column range image of {prof.name!r}")
-
-    val_scans, val_info = [], None
+    val_ds, vparams = None, {}
     if args.val_dataset is not None:
         try:
             vparams = parse_key_values(args.val_param, option="--val-param")
-            vds = snowbench.create_dataset(args.val_dataset, **vparams)
-            val_scans = [vds.load(i) for i in range(len(vds))]
+            val_ds = snowbench.create_dataset(args.val_dataset, **vparams)
         except (ValueError, KeyError, TypeError, ImportError, OSError) as exc:
             return _fail(f"validation dataset {args.val_dataset!r}: {exc}")
-        if not val_scans or any(s.label is None for s in val_scans):
-            return _fail(f"validation dataset {args.val_dataset!r} has no labelled scans")
-        val_info = {"dataset": args.val_dataset, "split": args.val_split, "params": {k: str(v) for k, v in vparams.items()},
-                    "scan_ids": list(vds.scan_ids()), "fingerprint": str(vds.fingerprint()),
-                    "protocol": "points (every point, label 110 = snow)",
-                    "used_for": "; ".join(["per-epoch figure", "never the loss"]
-                                          + (["selects the exported epoch (--export-best)"] if args.export_best else [])
-                                          + (["calibrates tau (--select-min-precision)"] if args.select_min_precision is not None else []))}
+
         # Scan ids name the same scan when the two datasets differ only in which scans they select.
         def same_source(a: dict, b: dict) -> bool:
             sel = ("frames", "sequences", "split", "subset")
             return {k: v for k, v in a.items() if k not in sel} == {k: v for k, v in b.items() if k not in sel}
 
-        overlap = (sorted(set(val_info["scan_ids"]) & set(real_ids))
-                   if args.dataset == args.val_dataset and same_source(params, vparams) else [])
+        overlap = (sorted(set(val_ds.scan_ids()) & set(real_ids))
+                   if source is not None and args.dataset == args.val_dataset and same_source(params, vparams) else [])
         if overlap:
             return _fail(f"validation scan {overlap[0]!r} is also a training scan; keep the validation split out of --dataset")
-
-    def alpha_of(profile_name: str) -> float:
-        return args.alpha if args.alpha is not None else ALPHA_BY_PROFILE.get(profile_name, _ALPHA_FALLBACK)
-
-    device = args.device
-    model = LiSnowNetModel(c0=args.c0).to(device)
-    optimizer = make_adam(model, lr=args.lr)
-    scheduler = make_exponential_decay(optimizer, args.epochs)
-    arch = model.arch()
-    command = "snowbench train lisnownet " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    per_epoch = n + args.synthetic_scans
-    alphas = sorted({(prof.name, alpha_of(prof.name)) for prof in profiles})
-    seen = []
-    if ds is not None:
-        seen.append({"dataset": args.dataset, "scan_ids": real_ids[:1000], "read": "points", "role": "trained",
-                     "what": "self-supervised training scans, labels stripped", "fingerprint": fingerprint})
-    if val_info is not None:
-        roles = [("validated", f"per-epoch validation P/R on split {args.val_split!r}")]
-        if args.export_best:
-            roles.append(("selected", f"exported epoch = best {args.export_best} on split {args.val_split!r}"))
-        if args.select_min_precision is not None:
-            roles.append(("calibrated", f"tau with the best validation recall at precision >= {args.select_min_precision:g}"))
-        for role, what in roles:
-            seen.append({"dataset": args.val_dataset, "scan_ids": val_info["scan_ids"], "read": "labels", "role": role,
-                         "what": what, "fingerprint": val_info["fingerprint"]})
-    provenance = {"seen": []}
-    if ds is not None:
-        provenance = provenance_of(ds, real_ids, read="points", role="trained", name=args.dataset,
-                                   what="LiSnowNet weights, self-supervised (labels stripped)")
-    provenance["seen"] += [r for r in seen if r["role"] != "trained"]
-    extra = {"dataset": args.dataset, "dataset_params": {k: str(v) for k, v in params.items()}, "n_scans": n,
-             "dataset_fingerprint": fingerprint, "scan_ids": real_ids[:1000],
-             "synthetic_scans_per_epoch": args.synthetic_scans, "synthetic_sensors": list(sensors) if args.synthetic_scans else [],
-             "synthetic_randomisation": {k: list(v) if isinstance(v, tuple) else v for k, v in SYNTH_RANDOMISATION.items()}
-             if args.synthetic_scans else None,
-             "scans_per_epoch": per_epoch, "shuffle_buffer": args.shuffle_buffer,
-             "epochs": args.epochs, "batch_size": args.batch_size,
-             "crop_width": args.crop_width, "crops_per_scan": args.crops_per_scan,
-             "alpha": alphas[0][1] if len(alphas) == 1 else dict(alphas),
-             "beta": args.beta, "lr": args.lr, "min_keep": args.min_keep,
-             "augment": not args.no_augment, "sensor": profiles[0].name, "command": command,
-             "torch_threads": torch.get_num_threads(), "labels_read": False, "validation": val_info,
-             "provenance": {"seen": seen}}
-    start, history = 0, []
     try:
         resume_from = resume_source(args.resume, args.out)
     except FileNotFoundError as exc:
         return _fail(str(exc))
-    if resume_from is not None:
-        try:
-            start, history, old = resume_training(resume_from, model=model, optimizer=optimizer, scheduler=scheduler,
-                                                  expected_arch=arch)
-        except CheckpointError as exc:
-            return _fail(str(exc))
-        for key in ("dataset", "epochs", "batch_size", "crop_width", "crops_per_scan", "alpha", "beta", "n_scans",
-                    "synthetic_scans_per_epoch", "synthetic_sensors", "shuffle_buffer"):
-            if key in old and old[key] != extra[key]:
-                return _fail(f"--resume {resume_from}: it was trained with {key}={old[key]!r}, now {extra[key]!r}; resume with the same settings")
-        if start >= args.epochs:
-            print(f"{resume_from}: already trained for {start} epoch(s); nothing to do")
-    n_batches = (per_epoch * args.crops_per_scan + args.batch_size - 1) // args.batch_size
-
-    def load_item(epoch: int, item: int):
-        if item < n:
-            return strip_labels(ds.load(item))  # labels dropped the moment a scan is read
-        return randomised_synthetic_scan(derive_seed(args.seed, epoch, item - n), sensors)
-
-    def batches(epoch: int, rng: np.random.Generator):
-        items = np.arange(per_epoch)
-        if per_epoch > args.shuffle_buffer:
-            items = rng.permutation(per_epoch)
-        buckets: dict[str, list] = {}
-        for c0 in range(0, per_epoch, args.shuffle_buffer):
-            chunk = items[c0:c0 + args.shuffle_buffer]
-            images, names = [], []
-            for item in chunk:
-                s = load_item(epoch, int(item))
-                assert s.label is None, "labels reached the training loop"
-                if not args.no_augment:
-                    s = random_sign_flip(random_point_drop(s, rng, args.min_keep), rng)
-                images.append(torch.from_numpy(scan_to_range_image(s, FEATURE_CHANNELS)[0]))  # (2, H, W) float32
-                names.append(s.profile.name)
-            order = rng.permutation(len(chunk) * args.crops_per_scan) % len(chunk)
-            for i in order:
-                img = images[int(i)]
-                bucket = buckets.setdefault(names[int(i)], [])
-                bucket.append(random_crop_width(img, args.crop_width or img.shape[-1], rng))
-                if len(bucket) == args.batch_size:
-                    yield names[int(i)], collate_range_images(bucket).to(device)  # (B, 2, H, crop)
-                    bucket.clear()
-        for name, bucket in buckets.items():
-            if bucket:
-                yield name, collate_range_images(bucket).to(device)
-
-    def step(batch):
-        name, x = batch
-        valid, y = model(x)
-        return lisnownet_loss(x, y, valid, alpha=alpha_of(name), beta=args.beta)
-
-    best = {"value": max((h.get(args.export_best, -1.0) for h in history), default=-1.0) if args.export_best else None}
-    done = list(history)  # records of finished epochs, for the exported file
-
-    def on_epoch_end(epoch: int, record: dict) -> dict:
-        rec = {"scans_seen": epoch * per_epoch}
-        if val_scans:
-            rec.update(_validation_pass(model, val_scans, val_taus, device))
-            if args.select_min_precision is not None:
-                rec.update(_select_tau(rec, val_taus, args.select_min_precision))
-        done.append({**record, **rec})
-        if args.export_best:
-            if rec[args.export_best] > best["value"]:  # strictly greater: the earliest epoch wins a tie
-                best["value"] = rec[args.export_best]
-                tau_sel = ({val_scans[0].profile.name: rec["val_sel_tau"]}
-                           if rec.get("val_sel_tau") is not None else {})
-                save_checkpoint(args.export, model, arch=arch, epoch=epoch, provenance=provenance,
-                                extra={**extra, "seed": args.seed, "history": list(done), "tau_by_profile": tau_sel,
-                                       "selected_on": {"split": args.val_split, "metric": args.export_best,
-                                                       "value": rec[args.export_best], "epoch": epoch}})
-        return rec
-
-    history = run_epochs(model=model, optimizer=optimizer, scheduler=scheduler, epochs=args.epochs, batches=batches,
-                         step=step, seed=args.seed, n_batches=n_batches, start_epoch=start, history=history,
-                         checkpoint_path=args.out, arch=arch, extra=extra, quiet=args.quiet, desc="lisnownet",
-                         on_epoch_end=on_epoch_end, provenance=provenance)
-    seconds = time.perf_counter() - t_start
-    if args.export_best and best["value"] == -1.0:
-        print(f"lisnownet: no epoch had a defined {args.export_best}; --export gets the last epoch", file=sys.stderr)
-    if args.export and (not args.export_best or best["value"] == -1.0):
-        save_checkpoint(args.export, model, arch=arch, epoch=args.epochs,
-                        extra={**extra, "seed": args.seed, "history": history, "seconds_this_run": round(seconds, 1)},
-                        provenance=provenance)
-    if history:
-        h = history[-1]
+    command = "snowbench train lisnownet " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    try:
+        res = train(source, cfg, out=args.out, resume=resume_from if resume_from is not None else False,
+                    val_scans=val_ds, val_split=args.val_split, val_taus=val_taus,
+                    select_min_precision=args.select_min_precision, export=args.export, export_best=args.export_best,
+                    name=args.dataset, params=params, val_name=args.val_dataset, val_params=vparams, command=command,
+                    quiet=args.quiet)
+    except CheckpointError as exc:
+        return _fail(str(exc))
+    except (ValueError, KeyError, TypeError, OSError) as exc:
+        return _fail(_as_flags(str(exc)))
+    if res.history:
+        h = res.history[-1]
         val = f"; val P {h['val_precision']:.3f} R {h['val_recall']:.3f}" if "val_precision" in h else ""
-        print(f"lisnownet: {len(history)} epoch(s) of {per_epoch} scan(s) ({n} from {args.dataset}, "
-              f"{args.synthetic_scans} synthetic); last epoch loss {h['loss']:.5f}{val}; {seconds:.1f} s; checkpoint {args.out}")
+        print(f"lisnownet: {len(res.history)} epoch(s) of {res.extra['scans_per_epoch']} scan(s) "
+              f"({res.extra['n_scans']} from {args.dataset}, {args.synthetic_scans} synthetic); last epoch loss "
+              f"{h['loss']:.5f}{val}; {res.seconds:.1f} s; checkpoint {args.out}")
     return 0
 
 

@@ -24,6 +24,7 @@ import os
 import random
 import time
 from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ from snowbench.progress import progress
 from snowbench.scan import Scan
 
 __all__ = [
+    "TrainResult",
     "seed_everything",
     "derive_seed",
     "make_adam",
@@ -49,6 +51,23 @@ __all__ = [
     "strip_labels",
     "parse_key_values",
 ]
+
+
+@dataclass
+class TrainResult:
+    """What a trainer's ``train(scans, cfg, ...)`` returns (LiSnowNet and LIORNet alike).
+
+    ``model``: the trained module (eval mode); ``history``: one record per finished epoch
+    (:func:`run_epochs`); ``extra``: the record stored in the checkpoint; ``seconds``: wall time
+    of the call; ``out``/``export``: the files written, if any.
+    """
+
+    model: Any
+    history: list
+    extra: dict
+    seconds: float
+    out: Path | None = None
+    export: Path | None = None
 
 
 # ---- seeding ------------------------------------------------------------------------------

@@ -1,0 +1,128 @@
+"""The two learned methods are trained the same way from Python: ``train(scans, cfg, ...)``.
+
+LiSnowNet's function gives the weights its command gives (the command is a thin layer over
+it); both return the shared ``TrainResult``; configuration errors are one line naming the
+option; LIORNet's post-processing is an inference option, refused by its trainer.
+"""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+
+def _toy(n=2, seed=0):
+    import snowbench
+
+    return snowbench.create_dataset("toy", n_scans=n, seed=seed)
+
+
+def _weights(path):
+    from snowbench.nn.checkpoint import load_checkpoint
+
+    return load_checkpoint(path)
+
+
+def test_both_trainers_have_the_same_function_api():
+    from snowbench.filters.lisnownet import train as lisnownet_train
+
+    from liornet import train as liornet_train
+
+    for mod in (lisnownet_train, liornet_train):
+        params = list(inspect.signature(mod.train).parameters)
+        assert params[:2] == ["scans", "cfg"], mod.__name__
+        for kw in ("out", "resume", "quiet", "provenance"):
+            assert kw in params, (mod.__name__, kw)
+        assert hasattr(mod.TrainConfig, "to_dict")
+
+
+def test_lisnownet_function_equals_the_command(tmp_path):
+    from snowbench.filters.lisnownet.train import TrainConfig, train, train_main
+
+    from snowbench.nn.training import TrainResult
+
+    cli = tmp_path / "cli.pt"
+    assert train_main(["--dataset", "toy", "--dataset-param", "n_scans=2", "--synthetic-scans", "1", "--epochs", "2",
+                       "--batch-size", "2", "--crop-width", "128", "--seed", "3", "--threads", "1", "--quiet",
+                       "--out", str(cli)]) == 0
+    cfg = TrainConfig(epochs=2, batch_size=2, crop_width=128, seed=3, threads=1, synthetic_scans=1)
+    res = train(_toy(), cfg, out=tmp_path / "fn.pt", name="toy")
+    assert isinstance(res, TrainResult) and res.out == tmp_path / "fn.pt" and len(res.history) == 2
+    a, b = _weights(cli), _weights(tmp_path / "fn.pt")
+    assert a.state_dict.keys() == b.state_dict.keys()
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], b.state_dict[k]), k
+    assert b.extra["train_config"] == cfg.to_dict() and b.extra["labels_read"] is False
+    assert [r["dataset"] for r in b.provenance["seen"] if r["role"] == "trained"] == ["toy"]
+    # a plain list of Scans trains the same network as the dataset it came from (no file written)
+    ds = _toy()
+    res_list = train([ds.load(i) for i in range(len(ds))], cfg, name="toy")
+    for k, v in res_list.model.state_dict().items():
+        assert torch.equal(v, b.state_dict[k]), k
+
+
+def test_lisnownet_function_validates_and_exports_the_best_epoch(tmp_path):
+    from snowbench.filters.lisnownet.train import TrainConfig, train
+
+    res = train(_toy(), TrainConfig(epochs=2, batch_size=2, crop_width=128, threads=1), name="toy",
+                val_scans=_toy(2, seed=9), val_name="toy", val_taus=(1e-3,), export=tmp_path / "best.pt",
+                export_best="val_f1")
+    best = _weights(tmp_path / "best.pt")
+    f1 = [h["val_f1"] for h in res.history]
+    assert best.extra["selected_on"]["epoch"] == int(np.nanargmax(f1)) + 1
+    roles = {(r["role"], r["read"]) for r in best.provenance["seen"]}
+    assert roles == {("trained", "points"), ("validated", "labels"), ("selected", "labels")}
+
+
+@pytest.mark.parametrize("kw, msg", [
+    ({"epochs": 0}, "epochs must be >= 1, got 0"),
+    ({"crop_width": 100}, "crop_width must be 0 or a multiple of 64"),
+    ({"synthetic_sensors": "wads64,hdl64"}, "unknown sensor 'hdl64'"),
+    ({"min_keep": 0.0}, "min_keep must be in (0, 1]"),
+])
+def test_lisnownet_config_errors_are_one_line(kw, msg):
+    from snowbench.filters.lisnownet.train import TrainConfig
+
+    with pytest.raises(ValueError, match=None) as info:
+        TrainConfig(**kw)
+    assert msg in str(info.value) and "\n" not in str(info.value)
+
+
+def test_lisnownet_command_names_the_flag(tmp_path, capsys):
+    from snowbench.filters.lisnownet.train import train, train_main
+
+    assert train_main(["--dataset", "toy", "--epochs", "0", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "--epochs must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no training scans"):
+        train(None)
+    with pytest.raises(ValueError, match="export_best needs export and validation scans"):
+        train(_toy(1), export_best="val_f1")
+
+
+def test_liornet_training_refuses_post_processing_options(tmp_path, capsys):
+    from liornet.train import TrainConfig, train_main
+
+    assert "pp" not in TrainConfig.__dataclass_fields__ and "pp_range_m" not in TrainConfig.__dataclass_fields__
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("epochs: 1\npp_range_m: 20\n")
+    assert train_main(["--config", str(cfg), "--dataset", "toy", "--out", str(tmp_path / "x.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "inference option" in err and "liornet.pp_range_m" in err and err.count("\n") == 1
+    with pytest.raises(SystemExit):  # the flags are gone, not silently ignored
+        train_main(["--no-pp", "--dataset", "toy", "--out", str(tmp_path / "x.pt")])
+
+
+def test_liornet_resume_from_a_corrupt_checkpoint_is_one_line(tmp_path, capsys):
+    from liornet.train import train_main
+
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    rc = train_main(["--dataset", "toy", "--dataset-param", "n_scans=1", "--epochs", "1", "--crop-width", "64",
+                     "--base-channels", "4", "--quiet", "--out", str(tmp_path / "x.pt"), "--resume", str(bad)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "bad.pt" in err and err.count("\n") == 1
+    assert not (tmp_path / "x.pt").exists()
