@@ -43,7 +43,7 @@ bench: setup
 	$(PY) benchmarks/bench_classical.py
 
 lint: setup
-	$(VENV)/bin/ruff check snowbench filters datasets liornet tests benchmarks
+	$(VENV)/bin/ruff check .
 
 clean:
 	rm -rf $(VENV) build *.egg-info results/runs

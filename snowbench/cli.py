@@ -73,6 +73,15 @@ def _delegated_commands() -> list[str]:
     return [n for n in commands.names() if n not in CORE_COMMANDS]
 
 
+def _shadowing_commands() -> list[str]:
+    """One line per registry subcommand named like a core command: it can never run, so
+    ``snowbench --help`` says so instead of dropping it silently."""
+    from snowbench.registry import commands
+
+    return [f"  {n:<12} UNAVAILABLE: named like the core command {n!r} (from {commands.entry(n).origin}); "
+            "rename it" for n in commands.names() if n in CORE_COMMANDS]
+
+
 def _command_help(name: str) -> str:
     """One-line help of a registry subcommand (the first docstring line of a plugin's function)."""
     if name in COMMAND_HELP:
@@ -527,8 +536,10 @@ def cmd_study(args, rest) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    shadowing = _shadowing_commands()
+    epilog = EPILOG + ("\nplugin commands that cannot run:\n" + "\n".join(shadowing) + "\n" if shadowing else "")
     p = argparse.ArgumentParser(prog="snowbench", description="Benchmark LiDAR snow-removal filters.",
-                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+                                epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("-v", "--verbose", action="store_true", help="log progress details")
     p.add_argument("--version", action="version", version=_version_text())
     sub = p.add_subparsers(dest="command", metavar="COMMAND")

@@ -142,6 +142,8 @@ class Registry:
                 origin = f"entry point {self.group}:{ep.name} = {ep.value}" + (f" ({dist})" if dist else "")
                 if ep.name in self._entries:
                     cur = self._entries[ep.name]
+                    if cur.origin == origin:
+                        continue  # this very entry point, seen by an earlier (forced) scan
                     if isinstance(cur.target, str) and cur.target == ep.value:
                         continue  # the same object declared twice (e.g. editable install)
                     if cur.loaded and _same_target(ep.value, cur.target):

@@ -145,6 +145,11 @@ def test_plugin_adds_subcommand_and_trainer(plugin_site, tmp_path):
     line = [ln for ln in helped.stdout.splitlines() if ln.strip().startswith("demo-stats")][0]
     assert "point counts of the demo dataset" in line and "snowbench-demo-plugin==0.3.0" in line
     assert "demo-broken" in helped.stdout and "UNAVAILABLE" in helped.stdout
+    # a plugin command named like a core command is reported, and the core command still runs
+    shadow = [ln for ln in helped.stdout.splitlines() if ln.strip().startswith("show ") and "UNAVAILABLE" in ln]
+    assert len(shadow) == 1 and "core command 'show'" in shadow[0] and "snowbench-demo-plugin" in shadow[0]
+    shown = cli("show", str(tmp_path / "no-such-run"))
+    assert shown.returncode == 2 and "demo/0" not in shown.stdout
     proc = cli("demo-stats", "--scans", "3")
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines() == ["demo/0 100 points", "demo/1 100 points", "demo/2 100 points"]
@@ -164,6 +169,14 @@ def test_plugin_adds_subcommand_and_trainer(plugin_site, tmp_path):
     rngs = [np.random.default_rng(i) for i in range(2)]
     intensity = np.concatenate([(r.normal(size=(100, 3)), r.integers(0, 5, 100))[1] for r in rngs])
     assert learned == float(np.quantile(intensity, 0.2))
+
+
+def test_forced_entry_point_rescan_is_not_a_clash(plugin_site, monkeypatch):
+    monkeypatch.syspath_prepend(str(plugin_site))
+    reg = Registry("filter", "snowbench.filters")
+    reg.load_entry_points(force=True)
+    reg.load_entry_points(force=True)  # the same entry points again (e.g. after installing a plugin)
+    assert reg.entry("demo_low_intensity").available and reg.entry("demo_tuned").available
 
 
 def test_core_cli_names_no_learned_method():
