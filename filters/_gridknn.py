@@ -2,14 +2,14 @@
 
 Why
 ---
-DSOR and DDIOR need the k nearest points of *every* point of a ~122 k-point frame. On the
-2-core machine pykdtree spends ~12.5 ms building its tree (single-threaded) and ~43 ms querying,
-which puts both filters above issue 4's 50 ms. Here the index is one SIMD argsort plus a few
-counting sorts (O(N), levels built in parallel) and each query scans the few grid columns its
-ball meets, in column order so memory access stays local: ~0.8× pykdtree's build + query on
-frame 042223 (``benchmarks/bench_knn.py``, docs/fast-knn.md). Results are the same
-squared float32 distances, bit for bit; :func:`snowbench.filters._neighbors.knn_self` picks this
-when numba is installed and pykdtree otherwise.
+DSOR and DDIOR need the k nearest points of *every* point of a ~122 k-point frame, and
+pykdtree's single-threaded tree build plus its query kept both above the 50 ms target. Here the
+index is one SIMD argsort plus a few counting sorts (O(N), levels built in parallel) and each
+query scans the few grid columns its ball meets, in column order so memory access stays local
+(``benchmarks/bench_knn.py`` times it against pykdtree). Results are the same squared float32
+distances, bit for bit; :func:`snowbench.filters._neighbors.knn_self` picks this when numba is
+installed and pykdtree otherwise. Measurements and what was tried: docs/fast-knn.md
+(sections "Measured" and "Tried and dropped").
 
 Structure
 ---------
@@ -33,8 +33,8 @@ rounding and float64 rounding of column edges. Squared distances are computed in
 for bit against brute force and pykdtree. Only distances are returned: with ties, which
 neighbour is reported does not matter to the filters.
 
-The kernels are compiled on first use and cached on disk (``cache=True``: ~4.5 s cold, ~0.6 s
-from the cache in a fresh process); this module imports numba at the top, so only
+The kernels are compiled on first use and cached on disk (``cache=True``; cold and cached
+first-call times in docs/fast-knn.md); this module imports numba at the top, so only
 ``knn_self`` imports it, lazily, and ``import snowbench`` never does.
 """
 

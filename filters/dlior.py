@@ -24,8 +24,7 @@ Per frame (3-D range r in metres, intensity I on the scan's scale, ε = one inte
    (Δθ = the sensor's azimuth step, κ = ``sample_isolation_factor``). The range-scaled term is
    there because a spinning LiDAR's own point spacing grows as r · Δθ: far structure points
    are sparse but still have a neighbour near r · Δθ, while a flake is isolated by many
-   spacings. On wads-mini 042223 this sample is about 87 % snow (the pool's RIS-isolated
-   points are only 26 % snow, as far structure dominates them).
+   spacings.
 3. **Robust regression.** With x = ln r and y = ln(I + ε), the samples are put in
    ``n_range_bins`` log-spaced range bins between ``fit_min_range_m`` and R_det; each bin with
    at least ``min_bin_samples`` samples gives its ``quantile``-quantile of y. A weighted least
@@ -55,12 +54,11 @@ Per frame (3-D range r in metres, intensity I on the scan's scale, ε = one inte
 Why this model: the range-equation power law is the physics LIOR already relies on; fitting
 its two parameters in log–log space by binned quantiles is linear, cheap, deterministic and
 robust; exponential smoothing gives the "updated frame to frame" behaviour without storing
-past frames; the cap keeps the threshold physical when a fit is poor. On WADS, where 98 % of
-snow has raw intensity 0, the fit settles near a ≈ 0.15, b = 0 and T ≈ 0.7 (I = 0 only);
-on a sensor whose snow returns are brighter the envelope rises accordingly. κ = 5 and the
+past frames; the cap keeps the threshold physical when a fit is poor. κ = 5 and the
 range-scaled RIS default were chosen with labelled wads-mini frames (and cadc-mini point
-counts); the measurements are in docs/classical-lior.md, and the card declares them as seen
-data (``DLIOR_DEFAULTS_SEEN``), so runs on those frames mark D-LIOR rows in-sample.
+counts); the card declares them as seen data (``DLIOR_DEFAULTS_SEEN``), so runs on those
+frames mark D-LIOR rows in-sample. History and measurements (sample purity, where the fit
+settles, fixed vs range-scaled RIS): docs/classical-lior.md#d-lior-2025-regression-details-unverified-this-is-the-projects-design.
 
 State and determinism: the same frames in the same order after ``reset()`` give identical
 masks. A scan processed twice in a row (e.g. ``predict_snow`` then ``score_snow`` on the same

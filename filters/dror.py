@@ -36,8 +36,9 @@ Variants (explicit options)
   official code carried from about 2021-02 to 2022-11 (a bug); DSOR's and LiSnowNet's DROR
   baselines were run inside that window. The window's dates come from REFERENCE.md and were
   not re-checked against the repository history here (**unverified**).
-- ``range_for_radius="3d"``: radius from the 3-D range instead of r_xy (flips 29 points on
-  frame 042223); ``count_self=False``: do not count the point itself (flips ~2,500).
+- ``range_for_radius="3d"``: radius from the 3-D range instead of r_xy; ``count_self=False``:
+  do not count the point itself (points each variant flips on frame 042223:
+  docs/classical-dror-dsor.md#exactness-official-numerics).
 """
 
 from __future__ import annotations

@@ -24,8 +24,8 @@ Check values (REFERENCE.md §3, official C++ code on wads-mini frame 042223): k 
 r_m = 0.05 remove 17,444 of 121,699 de-duplicated points and 24,845 of the 209,297 raw points;
 ``tests/test_dror_dsor.py`` reproduces both counts.
 
-Variants (explicit options): ``range_for_threshold="xy"`` uses the horizontal range (flips 106
-points on frame 042223).
+Variants (explicit options): ``range_for_threshold="xy"`` uses the horizontal range (points it
+flips on frame 042223: docs/classical-dror-dsor.md#exactness-official-numerics).
 """
 
 from __future__ import annotations

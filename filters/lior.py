@@ -37,8 +37,7 @@ How I_th is obtained (``intensity_threshold_mode``)
   reports 1–5 in re-implementations) and the same return strength on the unit scale,
   **2/255**. Default because it is what the WADS literature runs and because the physics form
   below, with the only published constants, flags most near-range points as candidates on
-  WADS (measured on wads-mini 042223, de-duplicated: candidates 19,055 fixed vs 76,371
-  physics; after RIS precision 0.55 vs 0.26 at recall 0.86; see docs/classical-lior.md).
+  WADS (measurements: docs/classical-lior.md#lior-park-et-al-ieee-access-8-2020-no-official-code-found).
 - ``"physics"``: the LiDAR range equation for a diffuse target, I ∝ ρ·cosθ / r², gives a
   snow particle's largest expected intensity ``I_th(r) = C · ρ_snow · cosθ / r²``.
   ``C`` (``range_constant``, intensity·m²) is the sensor's calibration constant, ``ρ_snow``
