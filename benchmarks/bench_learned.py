@@ -6,12 +6,13 @@ alike), for 1 and 2 torch threads, in one process. Jobs:
 
 - ``published LiSnowNet forward``: :mod:`_lisnownet_published`, a forward of the official
   shape (1, 2, 64, 2048) and parameter count (1,462,450) rebuilt from the published layer
-  list, random weights, no projection: the "official forward" of issue 13;
+  list, random weights, no projection: the "official forward" the LiSnowNet speed goal is
+  set against (README);
 - ``Open3D ROR``: the ``ror`` filter with its defaults (Open3D ``remove_radius_outlier``,
   nb_points 3, radius 0.08 m; Open3D's own threads, not torch's);
 - LiSnowNet and LIORNet per stage (projection, second pass, network, back-projection), end to
   end (``predict_with_score``: mask and score, as runs time them) and end to end on the
-  reference path (``backend="torch-reference"``, what the filters did before issue 13);
+  reference path (``backend="torch-reference"``: the trained modules unchanged);
 - LIORNet with ``backend="torch-bf16"`` (numerically different; bound in the README).
 
 Then the oversubscription rows: the end-to-end time per scan of a learned filter in a process

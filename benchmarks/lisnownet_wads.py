@@ -1,11 +1,14 @@
-"""Acceptance run of LiSnowNet on wads-mini: self-supervised training on 042223-042230, test on 042231-042234.
+"""Acceptance run of LiSnowNet on wads-mini: self-supervised training on 042223-042230,
+evaluation on the validation frames 042231-042234 (the shipped weights' epoch and tau were
+chosen on them, so they are not test frames).
 
 1. Train with ``snowbench train lisnownet --dataset wads`` on frames 042223-042230 only. The
    training command strips labels from every scan as it is loaded; no label reaches training.
 2. Evaluate on frames 042231-042234 (labels read only here): P/R/F1/F3/F5/IoU pooled over all
    points ("micro") and per frame (mean +- std, "macro", as LiSnowNet reports), de-duplicated
    points (WADS default protocol), every point scored (collided points included).
-3. Beside it: the shipped synthetic-trained weights, the classical filters with their defaults
+3. Beside it: the shipped default weights (``filters/weights/lisnownet-wads-mini.pt``; the
+   script's row label still says synthetic-default), the classical filters with their defaults
    on the same frames, and the published LiSnowNet row (P 0.951, R 0.842, seed paper).
    A tau sweep of the wads-trained model is printed as *sensitivity only* (it is computed on
    the validation frames, so it must not be used to pick tau).

@@ -11,10 +11,9 @@ parameter and recorded in its ``protocol()`` flags:
 ``"pixels_nearest"``
     Only the points that won their pixel in snowbench's projection
     (:mod:`snowbench.projection`: rows from the sensor's ring table, the *nearest* point wins
-    a pixel) are scored; the others count as ignored. Labels as in ``"points"``. This is what
-    earlier snowbench documents called "LiSnowNet's own protocol" (together with the WADS
-    ``lisnownet_relabel=True`` flag); it is an approximation of the official evaluation, kept
-    under this name because the official code does something else (below).
+    a pixel) are scored; the others count as ignored. Labels as in ``"points"``. It is an
+    approximation of LiSnowNet's evaluation (the official code does something else, below);
+    history of the name: docs/lisnownet.md#evaluation-protocols-eval_protocol-snowbenchprotocols.
 
 ``"lisnownet_official"``
     The evaluation of LiSnowNet's official ``eval.py`` (umautobots/lisnownet, with

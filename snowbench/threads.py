@@ -2,9 +2,8 @@
 
 torch starts as many threads as the machine has cores, whatever else runs. With two workers
 (``snowbench run --jobs 2``) or another busy process on the same cores that oversubscribes
-them, and a scan's forward pass gets several times slower (issue 13: 3.7-4.6 s per LIORNet
-scan with torch's default against 0.55 s with one thread on a loaded 2-core machine). The
-default here is therefore
+them, and a scan's forward pass gets several times slower (measured:
+docs/liornet.md#thread-policy-measured). The default here is therefore
 
     threads = max(1, usable cores // concurrent workers)
 
