@@ -3,87 +3,16 @@
 The scans it makes are built by :mod:`snowbench.datasets.synth_scan` and served by the
 datasets of :mod:`snowbench.datasets.synthetic` (the built-in default of ``snowbench run``).
 
-What a scan is
---------------
-A procedural street (``synth_scene``: road, snow-covered verges labelled 111, buildings, parked
-cars, poles and signs, trees) is ray-cast with a sensor profile's ring table, azimuth step and
-mounting height; falling snow (``synth_snow``) is a Poisson field of snowflakes whose sizes
-follow a published particle size distribution for the chosen snowfall rate. Ground truth is
-exact: every point knows whether its echo came from a flake (110) or a surface.
+A procedural street (``synth_scene``) is ray-cast with a sensor profile's ring table, azimuth
+step and mounting height; falling snow (``synth_snow``) is a Poisson field of flakes sized by a
+published particle size distribution for the snowfall rate, thinned exactly to the detectable
+ones; the strongest (and, for WADS, the last) echo is reported, with range-compensated
+intensity and quantised range. Ground truth is exact: every point knows whether its echo came
+from a flake (110) or a surface. Each :class:`SynthConfig` field says where its value comes
+from; the TUNED ones were fitted to the label statistics of the 12 wads-mini frames (declared as
+``GENERATOR_CALIBRATION`` seen data).
 
-Physics (all powers in normalised units: a Lambertian target of reflectance 1 at normal
-incidence and 1 m gives 1)
--------------------------------------------------------------------------------------------
-- **Surfaces** (LiDAR range equation for an extended target filling the beam):
-  ``P_t = rho * cos(i)^m * O(r) * exp(-2 alpha r) / r^2`` (m = 1: Lambertian; the wads-like
-  profile uses m = 0.5, see below). Foliage (porous crowns, hedges, far-field forest) stops
-  the beam after an exponential free path (Beer-Lambert, extinction kappa per metre) and
-  intercepts a fraction f ~ U(0.3, 1) of it; the rest may return from the first solid
-  surface behind as a second echo.
-- **Snowflakes** (a particle smaller than the footprint intercepts the fraction sigma/A of the
-  beam): ``P_s = rho_p * min(1, sigma / A(r)) * O(r) * exp(-2 alpha r) / r^2`` with
-  ``sigma = pi D^2 / 4`` and ``A(r)`` the elliptical footprint (exit radius + divergence).
-- **Particle size distribution**: exponential in melted diameter, ``N(Dm) = N0 exp(-Lambda Dm)``
-  with Gunn & Marshall (1958) ``N0 = 3.8e3 S^-0.87 m^-3 mm^-1``, ``Lambda = 25.5 S^-0.48 cm^-1``
-  (or Sekhon & Srivastava 1970, ``2.5e3 S^-0.94``, ``22.9 S^-0.45``), S in mm/h liquid water
-  (coefficients as quoted in the LiDAR-weather literature, **unverified** against the original
-  papers); flake diameter ``Ds = Dm (rho_w / rho_s)^(1/3)`` by mass conservation.
-- **Extinction**: ``alpha = Q_ext * integral(sigma N dD)``, Q_ext = 2 (large-particle limit);
-  at 1 mm/h this is about 3e-3 /m, i.e. a meteorological visibility 3.9/alpha of about 1.2 km,
-  typical of moderate snowfall.
-- **Hits**: flake centres in the beam form a Poisson process of intensity ``A(r) N(D)``; it is
-  thinned *exactly* to the flakes with ``P_s >= P_th`` (memoryless exponential: the excess
-  diameter above the detectable minimum is again exponential), and only flakes in front of
-  the first surface are sampled. A flake replaces the surface return when its power beats the
-  surface's (the sensor reports the strongest echo) and the detection threshold ``P_th`` - so
-  snow concentrates at near range, where the footprint is small, and is dim.
-- **Dual returns** (WADS): the sensor reports the strongest and the last echo (the surface
-  behind foliage, else the first surface, else the farthest flake); when they are the same
-  echo, the point is written twice - the exact duplicates of WADS files.
-- **Reported intensity**: sensors report range-compensated, calibrated intensity, so
-  ``I = G * rho_eff * exp(-2 alpha r) * (r_ref / r)^(2 - c)`` with ``c`` the compensation
-  exponent (c = 2: fully compensated, c = 0: raw power), multiplicative and additive noise,
-  then truncated to whole counts (0..255) and clipped; ``unit`` sensors divide by 255. The
-  overlap O(r) affects detection but not the reported value (the sensor's near-field
-  calibration removes it).
-- **Range**: Gaussian noise, then quantised to the sensor's range step (4 mm: WADS ranges are
-  whole multiples of 4 mm, measured on wads-mini).
-
-Constants of the ``wads-like`` profile and their origin
--------------------------------------------------------
-(the fields of :class:`SynthConfig`; TUNED = chosen inside a physically plausible range so
-that generated scans match the label statistics of all 12 labelled wads-mini frames
-042223–042234 — snow fraction, snow range and height, snow and non-snow intensity — as
-``benchmarks/synth_stats.py`` prints them side by side. No per-point label enters a generated
-scan, but models trained on generated scans inherit this calibration: it is declared as
-``GENERATOR_CALIBRATION`` on the dataset cards, and runs on those frames mark such models ‡)
-
-==========================  ===========  ==================================================
-constant                    value        origin
-==========================  ===========  ==================================================
-psd_model                   GM 1958      paper (Gunn & Marshall; coefficients unverified)
-flake_density_g_cm3         0.1          estimate: dry aggregates 0.05-0.2 (unverified)
-rho_particle                0.18         TUNED within 0.25 (2 pi / lidar ratio 25 sr) ..
-                                         0.9 (snow surface at 905 nm) - slightly below
-exit_radius_m               0.006        data sheet class (VLP-16/32C ~12 mm beam; unverified
-                                         for the WADS sensor)
-divergence_h/v_rad          3e-3/1.5e-3  data sheet (Velodyne VLP-16/32C; unverified for WADS)
-overlap_m, overlap_power    6.0, 4       TUNED: WADS has almost no snow below 3 m
-p_threshold                 1e-5         TUNED (data-sheet floor 2.5e-6 = 10 % at 200 m);
-                                         sets the far edge of the snow
-incidence_exponent m        0.5          TUNED: WADS intensities fall far less with grazing
-                                         incidence than cos(i)
-q_ext                       2            physics: large-particle extinction efficiency
-intensity_gain G            62           TUNED to the WADS non-snow intensity median (8)
-range_compensation c        2            estimate: WADS intensity barely depends on range
-r_ref_m                     10           convention (only scales G when c != 2)
-intensity_noise_rel / abs   0.1 / 0.3    estimate (unverified)
-range_noise_m               0.02         data sheet class (+-2 cm)
-range_resolution_m          0.004        measured: WADS ranges are multiples of 4 mm
-==========================  ===========  ==================================================
-
-Material reflectances and the street layout are in ``synth_scene`` (estimates, unverified).
-Default snowfall 1 mm/h (moderate snow); the default set uses 0.5 / 1.0 / 2.0 mm/h.
+Physics, constants table and their origin: docs/synthetic.md#generator-model-physics-and-constants.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Falling-snow particle model for the synthetic generator (physics in ``synth_generator.py``'s docstring).
+"""Falling-snow particle model for the synthetic generator (physics: docs/synthetic.md#generator-model-physics-and-constants).
 
 Snowfall rate S (mm/h, liquid-water equivalent) -> exponential particle size distribution of
 melted diameters (Gunn & Marshall 1958 or Sekhon & Srivastava 1970) -> snowflake diameters
