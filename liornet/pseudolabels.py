@@ -11,29 +11,18 @@ Algorithm 1 refines a set of snow candidates in sequence::
 
 Each condition is its own function returning a boolean mask, and :func:`cascade` returns every
 stage, so the refinement can be inspected and plotted (``snowbench pseudolabels``). No code of
-the authors is public; every constant below is a decision, written down with its reason and
-kept as a field of :class:`PseudoLabelConfig`.
+the authors is public; every constant below is a decision, kept as a field of
+:class:`PseudoLabelConfig`.
 
-Decisions
----------
-**Sensing limit 71.235 m** (``range_limit_m``). The paper says it "is determined by LiDAR
-mounting height and ground geometry" and inherits the value from LIOR (Park et al., IEEE Access
-8, 2020). The only geometric reading found that reproduces it exactly is the ground-hit range of
-a beam: ``d = H / tan(|theta|)``. With ``theta = -1 deg`` (the -1 deg beam of the VLP-16 used
-by LIOR) ``d = 71.235 m`` needs ``H = 1.2434 m``. That mounting height is **unverified** (LIOR's
-vehicle is not documented here), as is the whole reading; the range-equation form
-(``I_thr(r) = k / r^2`` falling to one intensity count) gives 77.0 m with the 4DenoiseNet
-constant, so it does not match. :func:`ground_hit_range_m` computes the geometric form for any
-profile (``sensing_limit_m(profile)``), but the default stays the paper's constant because the
-paper's Table model_compare uses it.
+Decisions (reasons in full: docs/liornet.md#pseudo-label-decisions-algorithm-1)
+-------------------------------------------------------------------------------
 
-**Ground** (``ground_z_m``, ``ground_margin_m``). "remove p if height(p) <= LiDAR_H" read
-literally would remove every point below the sensor (half the snow). We read it as "at or below
-the ground surface": ``z <= -H + margin`` in the sensor frame, with ``H`` the profile's mounting
-height (``SensorProfile.mounting_height_m``; WADS 2.11 m and VLP-32C are estimates from the
-ground plane of real scans) and ``margin = 0.25 m``, which covers the ~1 deg tilt of the fitted
-WADS ground plane out to ~15 m (tan(1 deg)*15 m = 0.26 m) where nearly all snow lies.
-
+- ``range_limit_m`` = 71.235 m, the paper's constant (inherited from LIOR); its derivation is
+  **unverified**: :func:`ground_hit_range_m` gives the one geometric reading that reproduces it
+  (with an **unverified** mounting height), ``sensing_limit_m(profile)`` that form for any
+  profile.
+- ``ground_z_m``, ``ground_margin_m``: "height(p) <= LiDAR_H" read as "at or below the ground",
+  ``z <= -H + 0.25 m`` with H the profile's ``mounting_height_m``.
 **Cond1 threshold** (``intensity_k_unit_m2``, ``intensity_floor_unit``). The range equation for
 a diffuse target gives ``I ~ rho * cos(theta) / r^2``, so the snow threshold falls as ``1/r^2``:
 ``I_thr(r) = max(k / r^2, floor)`` on the unit intensity scale. ``k`` = 0.0469 * 126455 / 255 =
@@ -42,33 +31,17 @@ REFERENCE.md section 3; raw-255 units there), **unverified** against the LIOR pa
 of one raw count (1/255) keeps a candidate set at long range where ``k / r^2`` drops below the
 sensor's quantisation.
 
-**Cond2 reflectivity stand-in** (``reflectivity``). WADS and the VLP-32C report no calibrated
-reflectivity. Per profile we choose ``"intensity_r2"``: the range-equation reflectance estimate
-``rho_hat = I_unit * (r / 1 m)^2``, which is zero exactly when the intensity is zero, so the
-"zero reflectivity" rule becomes "zero return intensity" (98.4 % of WADS snow has intensity 0,
-non-snow 4.2 %; data README). ``"zero"`` is a zero channel, which disables Cond2 (no candidate
-has R != 0); ``"scan"`` uses ``scan.reflectivity`` where a sensor has it. ``R_p != 0`` is tested
-as ``R_p > reflectivity_zero_tol`` (default 0: WADS intensities are whole counts).
-
-**Cond3 edges** (``edge_*``). Isolated snow returns are themselves range discontinuities, so a
-plain gradient would mark every snowflake as an edge. We detect *structural* edges: the range
-image (log range, empty pixels filled with the sensor's maximum range) is median-filtered over
-``edge_window`` (3 rows x 5 columns; removes isolated returns), the log-range gradient of the
-smoothed map (central differences, columns wrap around) above ``edge_log_jump`` (0.1 ~ a 10 %
-range step: a log-range test is distance-normalised, our reading of the paper's
-"distance-weighted masks") marks edge pixels, and a point is an edge point only where its own
-log range agrees with the smoothed map within ``edge_consistency_log`` (0.05), i.e. it belongs to
-the surface that has the edge rather than floating in front of it.
-
-**Cond4 density** (``density_*``). Neighbours are counted in the whole cloud, the point itself
-and exact duplicates (distance 0) excluded, within a radius that grows with range as the beam
-spacing does: ``radius = max(radius_min, beta * r * azimuth_resolution_rad)`` with ``beta = 3``
-(DROR's multiplier) and ``radius_min = 0.1 m`` (LIOR's RIS radius); ``n_thr = 3`` (LIOR's RIS
-k). A growing radius keeps the expected neighbour count of a surface roughly constant with
-distance — the paper's "distance-dependent occupancy threshold".
-
-**Sparsity prior** (Eq. 4 needs ``dist_k(p_i)``): :func:`knn_mean_distance` gives the mean
-distance to the ``k = 4`` nearest other points of each candidate, from the same kd-tree.
+- ``reflectivity``: WADS and the VLP-32C report no calibrated reflectivity; ``"auto"`` uses
+  ``scan.reflectivity`` where the scan has one, else the per-profile stand-in
+  ``"intensity_r2"`` (``rho_hat = I_unit * (r / 1 m)^2``, zero exactly when the intensity is
+  zero); ``"zero"`` disables Cond2, ``"scan"`` requires ``scan.reflectivity``; ``R_p != 0`` is
+  tested as ``R_p > reflectivity_zero_tol`` (default 0).
+- ``edge_*``: *structural* edges only (isolated snow returns are range discontinuities too):
+  log-range image median-filtered over 3 x 5, log-range gradient > 0.1, and the point's own
+  log range within 0.05 of the smoothed map.
+- ``density_*``: at least 3 other points (exact duplicates excluded) in the whole cloud within
+  ``max(0.1 m, 3 * r * azimuth_resolution_rad)`` (LIOR's RIS radius and k, DROR's multiplier).
+- ``sparsity_k`` = 4: :func:`knn_mean_distance`, the ``dist_k(p_i)`` of Eq. 4.
 """
 
 from __future__ import annotations
@@ -167,7 +140,7 @@ def ground_hit_range_m(height_m: float, elevation_deg: float) -> float:
 
     ``d = H / sin(|theta|)`` along the beam (3-D range); the horizontal distance is
     ``H / tan(|theta|)``. Returned: the horizontal form, which is what reproduces 71.235 m for
-    H = 1.2434 m, theta = -1 deg (see the module docstring; **unverified**).
+    H = 1.2434 m, theta = -1 deg (docs/liornet.md#pseudo-label-decisions-algorithm-1; **unverified**).
     """
     if elevation_deg >= 0:
         return float("inf")
@@ -258,8 +231,9 @@ def range_edges(range_img: np.ndarray, valid: np.ndarray, *, window=(3, 5), log_
                 consistency_log: float = 0.05, fill_range_m: float = 200.0) -> np.ndarray:
     """Cond3 on a range image: (H, W) bool, pixels on a structural edge of the range map.
 
-    ``range_img`` (H, W) metres, ``valid`` (H, W) bool. See the module docstring for why the
-    map is median-filtered first and why the pixel must agree with the filtered map.
+    ``range_img`` (H, W) metres, ``valid`` (H, W) bool. The map is median-filtered first because
+    isolated snow returns are range discontinuities too, and the pixel must agree with the
+    filtered map so that it belongs to the surface that has the edge (module docstring).
     """
     rng = np.where(valid, np.maximum(range_img, 1e-3), fill_range_m).astype(np.float64)  # (H, W)
     logr = np.log(rng)
