@@ -11,9 +11,9 @@ Decisions
 - Residual block: conv3x3-BN-ReLU-conv3x3-BN plus an identity (or 1x1 conv-BN when the width
   changes) shortcut, then ReLU — the standard ResNet basic block, the paper's "conv, BN, ReLU".
 - Widths ``base_channels * 2**level`` for the five levels (four poolings = four skip
-  connections). Default ``base_channels = 8`` (8/16/32/64/128), LiSnowNet's c0, so that CPU
-  inference on a 64x2048 image stays in the 100 ms range; the paper's width is not given
-  (**unverified**).
+  connections). Default ``base_channels = 8`` (8/16/32/64/128), LiSnowNet's c0, to keep CPU
+  inference on a 64x2048 image cheap (measured times: docs/liornet.md and the README's speed
+  section); the paper's width is not given (**unverified**).
 - Pooling: 2x2 max pooling. Heights that are not divisible by 16 work: upsampling goes to the
   exact size of the skip tensor.
 - Zero padding (crops are used for training, so circular padding in azimuth would be wrong on

@@ -164,6 +164,8 @@ def run_epochs(
 
     Raises
     ------
+    ValueError
+        When ``checkpoint_path`` is given without ``arch``.
     FloatingPointError
         When a batch loss is NaN or infinite (the message names epoch and batch).
     """
