@@ -92,7 +92,8 @@ def main() -> None:
     ap.add_argument("--frame", default="042223")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--cells", type=float, nargs="*", default=[0.4, 0.8], help="level-0 column sides, metres (default 0.8 is the library's)")
+    ap.add_argument("--cells", type=float, nargs="*", default=[0.4, 0.8],
+                    help="level-0 column sides, metres (default 0.8 is the library's)")
     args = ap.parse_args()
     try:
         import snowbench.filters._gridknn as g

@@ -41,7 +41,8 @@ def _scan():
 
     if WADS_FRAME.is_file():
         pts = np.unique(np.fromfile(WADS_FRAME, dtype=np.float32).reshape(-1, 4), axis=0)  # (N, 4) float32
-        return Scan(xyz=pts[:, :3], intensity=pts[:, 3], profile=WADS64, source_id=f"wads/36/{WADS_FRAME.stem}"), "wads-mini 042231 (de-duplicated)"
+        scan = Scan(xyz=pts[:, :3], intensity=pts[:, 3], profile=WADS64, source_id=f"wads/36/{WADS_FRAME.stem}")
+        return scan, "wads-mini 042231 (de-duplicated)"
     from snowbench.datasets.toy import make_toy_scan
 
     return make_toy_scan(seed=0, n_surface=100_000, n_snow=5_000), "toy scan (wads-mini absent)"

@@ -7,8 +7,7 @@ chosen on them, so they are not test frames).
 2. Evaluate on frames 042231-042234 (labels read only here): P/R/F1/F3/F5/IoU pooled over all
    points ("micro") and per frame (mean +- std, "macro", as LiSnowNet reports), de-duplicated
    points (WADS default protocol), every point scored (collided points included).
-3. Beside it: the shipped default weights (``filters/weights/lisnownet-wads-mini.pt``; the
-   script's row label still says synthetic-default), the classical filters with their defaults
+3. Beside it: the shipped default weights (``filters/weights/lisnownet-wads-mini.pt``), the classical filters with their defaults
    on the same frames, and the published LiSnowNet row (P 0.951, R 0.842, seed paper).
    A tau sweep of the wads-trained model is printed as *sensitivity only* (it is computed on
    the validation frames, so it must not be used to pick tau).
@@ -33,7 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ROOT = REPO.parent / "shared" / "data" / "wads-mini"
 TRAIN_FRAMES = "042223-042230"
-TEST_FRAMES = "042231-042234"
+VAL_FRAMES = "042231-042234"
 PUBLISHED = {"precision": 0.951, "recall": 0.842}
 METRICS = ("precision", "recall", "f1", "f3", "f5", "iou")
 
@@ -73,7 +72,8 @@ def main(argv=None) -> int:
     ckpt = work / "wads-mini.pt"
     train_cmd = ["--dataset", "wads", "--dataset-param", f"root={root}", "--dataset-param", f"frames={TRAIN_FRAMES}",
                  "--epochs", str(args.epochs), "--batch-size", str(args.batch_size), "--crop-width", str(args.crop_width),
-                 "--crops-per-scan", str(args.crops_per_scan), "--seed", str(args.seed), "--threads", str(args.threads), "--quiet", "--out", str(ckpt)]
+                 "--crops-per-scan", str(args.crops_per_scan), "--seed", str(args.seed), "--threads", str(args.threads),
+                 "--quiet", "--out", str(ckpt)]
     t0 = time.perf_counter()
     if not args.skip_train:
         if train_main(train_cmd) != 0:
@@ -86,10 +86,10 @@ def main(argv=None) -> int:
     train_ids = info.extra.get("scan_ids", [])
     assert not any(any(f in sid for f in ("042231", "042232", "042233", "042234")) for sid in train_ids), train_ids
 
-    test = snowbench.create_dataset("wads", root=str(root), frames=TEST_FRAMES)
-    test_relabel = snowbench.create_dataset("wads", root=str(root), frames=TEST_FRAMES, lisnownet_relabel=True)
-    scans = [test.load(i) for i in range(len(test))]
-    relabels = [test_relabel.load(i).label for i in range(len(test_relabel))]
+    val = snowbench.create_dataset("wads", root=str(root), frames=VAL_FRAMES)
+    val_relabel = snowbench.create_dataset("wads", root=str(root), frames=VAL_FRAMES, lisnownet_relabel=True)
+    scans = [val.load(i) for i in range(len(val))]
+    relabels = [val_relabel.load(i).label for i in range(len(val_relabel))]
     # Approximation of LiSnowNet's evaluation (eval_protocol='pixels_nearest' + relabel-as-ignored): only the points
     # that won their pixel in snowbench's projection are scored. Not the official eval.py (see snowbench.protocols).
     from snowbench.projection import project_scan
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
         official.append(lab)
 
     methods = [("LiSnowNet (trained on wads-mini 042223-042230, self-supervised)", "lisnownet", {"weights": str(ckpt)}),
-               ("LiSnowNet (shipped weights, synthetic-default)", "lisnownet", {})]
+               ("LiSnowNet (shipped default weights, lisnownet-wads-mini.pt)", "lisnownet", {})]
     if not args.no_classical:
         methods += [(name.upper() + " (defaults)", name, {}) for name in args.classical]
 
@@ -143,11 +143,13 @@ def main(argv=None) -> int:
             results[title]["tau_sensitivity_pooled"] = sweep
 
     # ---- report ---------------------------------------------------------------------------
-    lines = [f"wads-mini sequence 36: train {TRAIN_FRAMES} (labels never read), test {TEST_FRAMES} "
+    lines = [f"wads-mini sequence 36: train {TRAIN_FRAMES} (labels never read), validation {VAL_FRAMES} "
              f"({len(scans)} frames, {sum(len(s) for s in scans)} de-duplicated points, every point scored)",
-             f"training: {args.epochs} epochs, batch {args.batch_size}, {args.crops_per_scan} crops of {args.crop_width} columns per scan, seed {args.seed}, "
+             f"training: {args.epochs} epochs, batch {args.batch_size}, {args.crops_per_scan} crops of {args.crop_width} "
+             f"columns per scan, seed {args.seed}, "
              f"{args.threads} torch thread(s), {train_s:.0f} s" + (" (skipped, reused checkpoint)" if args.skip_train else ""),
-             "", "| method | P | R | F1 | F3 | F5 | IoU | macro P | macro R | macro IoU | ms/scan |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "", "| method | P | R | F1 | F3 | F5 | IoU | macro P | macro R | macro IoU | ms/scan |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for title, r in results.items():
         p, q = r["pooled"], r["per_frame"]
         lines.append(f"| {title} | " + " | ".join(_fmt(p[m]) for m in METRICS) + " | "
@@ -171,7 +173,8 @@ def main(argv=None) -> int:
     for title, r in results.items():
         if r["filter"] != "lisnownet":
             continue
-        lines += ["", f"Per frame, {title}:", "", "| frame | P | R | F1 | F3 | F5 | IoU | TP | FP | FN |", "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["", f"Per frame, {title}:", "", "| frame | P | R | F1 | F3 | F5 | IoU | TP | FP | FN |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for sid, v in r["frames"].items():
             lines.append(f"| {sid} | " + " | ".join(_fmt(v[m]) for m in METRICS) + f" | {v['tp']} | {v['fp']} | {v['fn']} |")
         if "tau_sensitivity_pooled" in r:

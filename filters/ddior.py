@@ -101,7 +101,8 @@ class DDIOR(SnowFilter):
     card = FilterCard(
         name="ddior",
         title="DDIOR",
-        citation="Wang et al., A Scalable and Accurate De-Snowing Algorithm for LiDAR Point Clouds in Winter, Remote Sensing 14(6):1468, 2022",
+        citation=("Wang et al., A Scalable and Accurate De-Snowing Algorithm for LiDAR Point Clouds in Winter, "
+                  "Remote Sensing 14(6):1468, 2022"),
         code="no official code; constants from a public Python re-implementation (unverified)",
         inputs=("intensity",),
         family="classical",

@@ -87,7 +87,8 @@ class DSOR(SnowFilter):
     card = FilterCard(
         name="dsor",
         title="DSOR",
-        citation="Kurup, Bos, DSOR: A Scalable Statistical Filter for Removing Falling Snow from LiDAR Point Clouds in Severe Winter Weather, arXiv:2109.07078, 2021",
+        citation=("Kurup, Bos, DSOR: A Scalable Statistical Filter for Removing Falling Snow from LiDAR Point Clouds "
+                  "in Severe Winter Weather, arXiv:2109.07078, 2021"),
         code="include/dsor.hpp (A. Kurup, MTU), mirror github.com/assasinXL/dsor_filter",
         inputs=(),
         family="classical",

@@ -230,7 +230,8 @@ class LIOR(SnowFilter):
     def validate_params(self) -> None:
         name = self.card.name
         if self.intensity_threshold_mode not in THRESHOLD_MODES:
-            raise FilterParamError(f"{name}: intensity_threshold_mode must be one of {THRESHOLD_MODES}, got {self.intensity_threshold_mode!r}")
+            raise FilterParamError(f"{name}: intensity_threshold_mode must be one of {THRESHOLD_MODES}, "
+                                   f"got {self.intensity_threshold_mode!r}")
         if self.intensity_comparison not in COMPARISONS:
             raise FilterParamError(f"{name}: intensity_comparison must be one of {COMPARISONS}, got {self.intensity_comparison!r}")
         _check_number("intensity_threshold", self.intensity_threshold, allow_none=True, filt=name)

@@ -230,8 +230,9 @@ def study_main(argv: list[str] | None = None) -> int:
     """``snowbench study liornet {config,ablation}``: the paper's studies, small on a CPU."""
     p = argparse.ArgumentParser(prog="snowbench study liornet",
                                 description="LIORNet configuration study (Table model_compare) and cumulative ablation (Table ablation).",
-                                epilog="example: snowbench study liornet ablation --dataset wads --dataset-param root=../shared/data/wads-mini "
-                                       "--train-param frames=042223-042230 --eval-param frames=042231-042234 --scans 8 --eval-scans 4 --epochs 10")
+                                epilog="example: snowbench study liornet ablation --dataset wads "
+                                       "--dataset-param root=../shared/data/wads-mini --train-param frames=042223-042230 "
+                                       "--eval-param frames=042231-042234 --scans 8 --eval-scans 4 --epochs 10")
     p.add_argument("study", choices=("config", "ablation"))
     p.add_argument("--dataset", default="synthetic-default")
     p.add_argument("--dataset-param", action="append", default=[], metavar="KEY=VALUE")

@@ -13,11 +13,12 @@ where probability > ``threshold`` -> post-processing (snow beyond ``pp_range_m``
 ground restored as non-snow). The per-point score is the probability, with post-processed
 points set to 0 when ``postprocess`` is on, so thresholding the score reproduces the mask.
 
-Collided points (decision, ``collision``): about 17 % of WADS points lose their pixel to a
+Collided points (decision, ``collision``): about 16 % of de-duplicated WADS points lose their pixel to a
 nearer point. Handing them the pixel's decision (``"pixel"``) is wrong where the pixel's point
 is a snowflake *in front of* a surface: the surface point behind inherits "snow". The default
 was chosen after looking at wads-mini data, including the validation frames' labels (history in
-docs/liornet.md; declared as seen data in ``LIORNET_DEFAULTS_SEEN``). ``"second_pass"`` keeps the pixel's decision only for collided points on the same
+docs/liornet.md; declared as seen data in ``LIORNET_DEFAULTS_SEEN``). ``"second_pass"`` keeps the
+pixel's decision only for collided points on the same
 surface as the chosen one (``|log r - log r_pixel| < collision_tol_log``, 0.05 as the Cond3
 surface test) and re-projects the others into a new range image (nearest of *them* wins) for
 another pass of the network, up to ``max_passes`` images; what remains after the last pass takes its
@@ -126,7 +127,8 @@ class LIORNetFilter(SnowFilter):
     card = FilterCard(
         name="liornet",
         title="LIORNet",
-        citation="Park & Shim, LIORNet: Self-Supervised LiDAR Snow Removal Framework for Autonomous Driving under Adverse Weather Conditions (manuscript; venue unverified)",
+        citation=("Park & Shim, LIORNet: Self-Supervised LiDAR Snow Removal Framework for Autonomous Driving under "
+                  "Adverse Weather Conditions (manuscript; venue unverified)"),
         code="none public (reimplementation in package liornet)",
         inputs=("intensity", "profile"),
         family="learned",

@@ -258,7 +258,8 @@ def _dataset_specs(args):
         own = dict(params, root=roots[n]) if n in roots else params
         bad = set(own) - accepted
         if bad:
-            raise CLIError(f"dataset {n!r} takes no parameter(s) {', '.join(sorted(bad))}; it takes: {', '.join(sorted(accepted)) or '(none)'}")
+            raise CLIError(f"dataset {n!r} takes no parameter(s) {', '.join(sorted(bad))}; "
+                           f"it takes: {', '.join(sorted(accepted)) or '(none)'}")
         specs.append(DatasetSpec.of(n, **own))
     return specs
 

@@ -20,7 +20,8 @@ def _err_line(capsys):
     (["run", "--filters", "random", "--dataset", "toy", "--set", "random.snow_probability=7"], "snow_probability must be in [0, 1]"),
     (["run", "--filters", "random", "--dataset", "toy", "--set", "random.nope=1"], "no parameter"),
     (["run", "--filters", "random", "--dataset", "toy", "--set", "dror.radius_multiplier=2"], "not in this run"),
-    (["run", "--filters", "none", "--dataset", "toy", "--data-root", "/definitely/missing"], "dataset path /definitely/missing does not exist"),
+    (["run", "--filters", "none", "--dataset", "toy", "--data-root", "/definitely/missing"],
+     "dataset path /definitely/missing does not exist"),
     (["run", "--filters", "none", "--dataset", "toyy"], "unknown dataset 'toyy'"),
     (["show", "/no/such/run"], "no run at"),
 ])

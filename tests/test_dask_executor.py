@@ -76,8 +76,10 @@ def test_local_cluster_reproduces_the_serial_run_exactly(tmp_path, monkeypatch):
     assert len(a) == 6 and (a["status"] == "ok").all()
     pd.testing.assert_frame_equal(a[COUNTS], b[COUNTS])
     # counts per range bin and the sampled scores of the PR curves are identical too
-    pd.testing.assert_frame_equal(pd.read_csv(serial / "range_bins.csv").sort_values(["filter_key", "scan_index", "bin"]).reset_index(drop=True),
-                                  pd.read_csv(dask / "range_bins.csv").sort_values(["filter_key", "scan_index", "bin"]).reset_index(drop=True))
+    def bins(run):
+        return pd.read_csv(run / "range_bins.csv").sort_values(["filter_key", "scan_index", "bin"]).reset_index(drop=True)
+
+    pd.testing.assert_frame_equal(bins(serial), bins(dask))
     import numpy as np
 
     for p in (serial / "scores").rglob("*.npz"):

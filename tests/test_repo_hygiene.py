@@ -38,7 +38,8 @@ LOCAL_LINK = re.compile(r"\]\(#([A-Za-z0-9_-]+)\)")
 def tracked_files(root: Path = ROOT) -> list[Path]:
     """Tracked and new non-ignored files (``git ls-files``), else every file under ``root`` outside SKIP_DIRS."""
     if shutil.which("git") and (root / ".git").exists():
-        out = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=root, capture_output=True, check=False)
+        out = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=root,
+                             capture_output=True, check=False)
         if out.returncode == 0:
             return [root / p for p in out.stdout.decode().split("\0") if p]
     if not os.access(root, os.R_OK):

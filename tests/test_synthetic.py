@@ -1,4 +1,5 @@
-"""Tests of the synthetic snowfall generator (datasets/synthetic.py, synth_generator.py, synth_scan.py, synth_scene.py, synth_snow.py, synth_cli.py).
+"""Tests of the synthetic snowfall generator (datasets/synthetic.py, synth_generator.py, synth_scan.py,
+synth_scene.py, synth_snow.py, synth_cli.py).
 
 Checks against independent computations: numpy reading of the written files, np.unique for
 duplicates, the sensor ring table, scipy quadrature for the particle size distribution, and a
@@ -368,7 +369,8 @@ def test_invariants_hold_for_any_seed_rate_and_sensor():
     from hypothesis import strategies as st
 
     @settings(max_examples=6, deadline=None, derandomize=True)
-    @given(seed=st.integers(0, 2**40), rate=st.sampled_from([0.0]) | st.floats(syn.MIN_SNOWFALL_MMH, 6.0), sensor=st.sampled_from(["wads64", "vlp32c"]),
+    @given(seed=st.integers(0, 2**40), rate=st.sampled_from([0.0]) | st.floats(syn.MIN_SNOWFALL_MMH, 6.0),
+           sensor=st.sampled_from(["wads64", "vlp32c"]),
            dual=st.sampled_from([None, True, False]))
     def check(seed, rate, sensor, dual):
         prof = syn.PROFILES[sensor]

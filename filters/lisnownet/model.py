@@ -291,7 +291,8 @@ def haar_sparsity(y: torch.Tensor, levels: int | None = None) -> torch.Tensor:
     if levels < 1:
         raise ValueError(f"haar_sparsity(): image height {h} is too small for a wavelet level")
     if h % 2**levels or w % 2**levels:
-        raise ValueError(f"haar_sparsity(): {h}x{w} image is not divisible by 2^{levels} (pick a crop width that is a multiple of {2 ** (levels + 1)})")
+        raise ValueError(f"haar_sparsity(): {h}x{w} image is not divisible by 2^{levels} "
+                         f"(pick a crop width that is a multiple of {2 ** (levels + 1)})")
     loss = y.new_zeros(())
     low = y
     for k in range(levels):

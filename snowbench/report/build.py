@@ -321,7 +321,8 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
             if not len(bad):
                 continue
             err = str(bad["error"].iloc[0])
-            what = "failed on every scan (not in the tables)" if len(bad) == len(g) else f"failed on {len(bad)} of {len(g)} scans (scored on the rest)"
+            what = ("failed on every scan (not in the tables)" if len(bad) == len(g)
+                    else f"failed on {len(bad)} of {len(g)} scans (scored on the rest)")
             pf.notes.append(f"**{comp.methods[m].label}** {what}: {err}")
         doc.h(3, "Per-frame (seed-paper format)")
         doc.table(pf)

@@ -4,8 +4,8 @@ Scans, not points, are the unit of resampling: points inside one sweep are stron
 correlated (a snow burst, a wall), so a point-level bootstrap would give CIs that are far too
 narrow. Each resample draws ``S`` scans with replacement, sums their confusion counts and
 recomputes the *pooled* metric from the summed counts with
-:func:`snowbench.metrics.metric_from_counts` (the formulas of :func:`snowbench.metrics.pooled`). The interval is the percentile interval of the resampled
-values (Efron's percentile bootstrap).
+:func:`snowbench.metrics.metric_from_counts` (the formulas of :func:`snowbench.metrics.pooled`).
+The interval is the percentile interval of the resampled values (Efron's percentile bootstrap).
 
 Resample indices depend only on ``(seed, n_scans, n_resamples)``, so every filter evaluated on
 the same scans of a dataset sees *the same* resamples. That makes a paired comparison free:
