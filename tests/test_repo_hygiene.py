@@ -62,9 +62,9 @@ def read_text(path: Path) -> str | None:
     return data.decode("utf-8", errors="replace")
 
 
-def forbidden_mentions(files: list[Path], root: Path = ROOT) -> list[str]:
-    """'path:line: what' for every mention of a document outside the repository."""
-    hits = []
+def text_lines(files: list[Path], root: Path = ROOT):
+    """(path, path relative to root, line number, line) of every text file outside results/
+    (stored runs record what the code said when they were made)."""
     for path in files:
         rel = path.relative_to(root)
         if rel.parts and rel.parts[0] == "results":
@@ -73,9 +73,16 @@ def forbidden_mentions(files: list[Path], root: Path = ROOT) -> list[str]:
         if text is None:
             continue
         for lineno, line in enumerate(text.splitlines(), 1):
-            for what, pattern in FORBIDDEN.items():
-                if pattern.search(line):
-                    hits.append(f"{rel}:{lineno}: {what}: {line.strip()[:120]}")
+            yield path, rel, lineno, line
+
+
+def forbidden_mentions(files: list[Path], root: Path = ROOT) -> list[str]:
+    """'path:line: what' for every mention of a document outside the repository."""
+    hits = []
+    for _, rel, lineno, line in text_lines(files, root):
+        for what, pattern in FORBIDDEN.items():
+            if pattern.search(line):
+                hits.append(f"{rel}:{lineno}: {what}: {line.strip()[:120]}")
     return hits
 
 
@@ -107,21 +114,14 @@ def broken_links(files: list[Path], anchors: set[str], sources: Path = SOURCES,
                  root: Path = ROOT) -> tuple[list[str], int]:
     """('path:line: #anchor' for links to a missing section, number of links checked)."""
     broken, n = [], 0
-    for path in files:
-        rel = path.relative_to(root)
-        if rel.parts and rel.parts[0] == "results":
-            continue
-        text = read_text(path)
-        if text is None:
-            continue
-        for lineno, line in enumerate(text.splitlines(), 1):
-            found = LINK.findall(line)
-            if path == sources:
-                found += LOCAL_LINK.findall(line)
-            for a in found:
-                n += 1
-                if a not in anchors:
-                    broken.append(f"{rel}:{lineno}: #{a}")
+    for path, rel, lineno, line in text_lines(files, root):
+        found = LINK.findall(line)
+        if path == sources:
+            found += LOCAL_LINK.findall(line)
+        for a in found:
+            n += 1
+            if a not in anchors:
+                broken.append(f"{rel}:{lineno}: #{a}")
     return broken, n
 
 
