@@ -69,7 +69,7 @@ def test_edge_suppression_toward_zero(batch):
     np.testing.assert_allclose(g.numpy(), np.where(e, _np_sigmoid(lg) / e.sum(), 0.0), rtol=1e-4, atol=1e-7)
     # no edge pixels -> 0, graph kept
     z = edge_loss(batch["logits"], torch.zeros_like(batch["edge"]))
-    assert float(z) == 0.0 and z.requires_grad
+    assert float(z.detach()) == 0.0 and z.requires_grad
 
 
 def test_sparsity_value_and_stop_gradient(batch):
@@ -114,9 +114,9 @@ def test_total_uncertainty_and_fixed_modes(batch):
     s = crit.log_sigma.detach().numpy()
     lam = np.array([1, 1, 0, 1, 1.0])
     tot_uw, terms = crit(batch["logits"], b, use_uncertainty=True)
-    assert float(tot_uw) == pytest.approx((lam * (L / (2 * np.exp(s)) + s / 2)).sum(), rel=1e-5)
+    assert float(tot_uw.detach()) == pytest.approx((lam * (L / (2 * np.exp(s)) + s / 2)).sum(), rel=1e-5)
     tot_fx, _ = crit(batch["logits"], b, use_uncertainty=False)
-    assert float(tot_fx) == pytest.approx((lam * np.array([2, 1, 1, 1, 3]) * L).sum(), rel=1e-5)
+    assert float(tot_fx.detach()) == pytest.approx((lam * np.array([2, 1, 1, 1, 3]) * L).sum(), rel=1e-5)
     assert set(terms) == {"intensity", "reflectivity", "edge", "sparsity", "threshold"}
     # deep supervision: terms averaged over heads
     two = [batch["logits"], batch["logits"] * 0.5]
