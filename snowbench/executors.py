@@ -418,12 +418,13 @@ def _where(unit, scan) -> str:
     return f"filter {unit.filter.name!r} ({unit.filter_key}) {at} of {unit.dataset_key}"
 
 
-def _run_watched(fn, unit, timeout_s: float | None):
+def _run_watched(fn, unit, timeout_s: float | None, report: Callable | None = None):
     """``(result, None)``, or ``(None, reason)`` when the unit raised or made no progress for
-    ``timeout_s`` (a thread cannot be killed: the caller restarts the worker process)."""
+    ``timeout_s`` (a thread cannot be killed: the caller restarts the worker process).
+    ``report(scan_index)``, when given, is told before each scan (progress for the coordinator)."""
     if timeout_s is None:
         try:
-            return fn(unit), None
+            return (fn(unit) if report is None else fn(unit, on_scan=report)), None
         except BaseException as exc:  # noqa: BLE001 - the unit's failure
             return None, f"{type(exc).__name__}: {exc}"
     state: dict = {"scan": None, "since": time.monotonic()}
@@ -431,6 +432,8 @@ def _run_watched(fn, unit, timeout_s: float | None):
 
     def on_scan(idx) -> None:
         state["scan"], state["since"] = int(idx), time.monotonic()
+        if report is not None:
+            report(idx)
 
     def target() -> None:
         try:
@@ -452,15 +455,37 @@ def _run_watched(fn, unit, timeout_s: float | None):
     return box["res"], None
 
 
-def _dask_task(fn, unit, expected: dict, timeout_s: float | None):
+def _progress_reporter(topic: str | None, unit_id: str) -> Callable | None:
+    """``report(scan_index)`` that logs a Dask event ``[unit_id, scan_index]`` under ``topic``
+    (the coordinator subscribes to it), or None outside a worker / without a topic."""
+    if topic is None:
+        return None
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return None
+
+    def report(idx) -> None:
+        try:
+            worker.log_event(topic, [unit_id, int(idx)])
+        except Exception:  # noqa: BLE001 - progress is best effort, never a unit's failure
+            pass
+
+    return report
+
+
+def _dask_task(fn, unit, expected: dict, timeout_s: float | None, progress_topic: str | None = None):
     """One work unit as one Dask task: ``(kind, payload, worker address)`` with kind ``done``
-    (payload: the UnitResult), ``failed``, ``timeout`` (reason) or ``mismatch`` (reason)."""
+    (payload: the UnitResult), ``failed``, ``timeout`` (reason) or ``mismatch`` (reason).
+    With ``progress_topic`` the worker logs an event before each scan (per-scan progress)."""
     addr, host = _worker_address()
     why = _worker_mismatch(expected)
     if why:
         return "mismatch", f"Dask worker {addr} on {platform.node()} {why}", addr
     os.environ[WORKERS_ENV] = str(expected["jobs_by_host"].get(host) or 1)
-    res, err = _run_watched(fn, unit, timeout_s)
+    res, err = _run_watched(fn, unit, timeout_s, _progress_reporter(progress_topic, unit.unit_id))
     if err is not None:
         return ("timeout" if err.startswith("TimeoutError") else "failed"), err, addr
     for rec in res.records:
@@ -649,6 +674,7 @@ class DaskExecutor(Executor):
         client = self._connect()
         held_here = self._held == 0
         futures: dict = {}
+        topic = None  # the per-scan progress topic, once subscribed
         try:
             sent = [self._for_workers(u) for u in units]
             expected = self._expected(sent)
@@ -660,6 +686,19 @@ class DaskExecutor(Executor):
                 raise WorkerMismatchError(bad[0] + (f" (and {len(bad) - 1} more worker(s))" if len(bad) > 1 else ""))
             batch = uuid.uuid4().hex[:8]
             pending = deque(zip(units, sent, strict=True))
+            if self.on_scan is not None:
+                # Workers log an event before each scan; the handler runs on the client's event
+                # loop thread, so the progress tracker it calls is thread-safe.
+                topic, callback = f"snowbench-progress-{batch}", self.on_scan
+
+                def on_event(event, _cb=callback) -> None:
+                    try:
+                        unit_id, idx = event[1]
+                        _cb(unit_id, int(idx))
+                    except Exception:  # noqa: BLE001 - a progress line must never stop a run
+                        pass
+
+                client.subscribe_topic(topic, on_event)
 
             def submit_up_to_capacity(ac=None) -> None:
                 # At most one unit per worker thread is with the cluster: a unit waiting on a
@@ -667,7 +706,7 @@ class DaskExecutor(Executor):
                 capacity = max(1, sum(int(w["nthreads"] or 1) for w in self.workers_.values()))
                 while pending and len(futures) < capacity:
                     u, s = pending.popleft()
-                    f = client.submit(_dask_task, fn, s, expected, self.timeout_s,
+                    f = client.submit(_dask_task, fn, s, expected, self.timeout_s, topic,
                                       key=f"snowbench-{u.unit_id}-{batch}", pure=False, retries=0)
                     futures[f] = u
                     if ac is not None:
@@ -706,6 +745,11 @@ class DaskExecutor(Executor):
         finally:
             for f in futures:
                 f.cancel()
+            if topic is not None and self.client_ is not None:
+                try:
+                    self.client_.unsubscribe_topic(topic)
+                except Exception:  # noqa: BLE001 - closing down
+                    pass
             if held_here:
                 self.close()
 

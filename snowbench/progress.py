@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from collections.abc import Iterable, Iterator
 from typing import TypeVar
 
@@ -112,6 +113,7 @@ class _RunTracker:
         self.current, self.current_unit, self.printed = "", None, ""
         self.t0 = self.last = self._time()
         self.interval_s, self.stream, self.desc = interval_s, stream, desc
+        self._lock = threading.RLock()
         self.bar = None
         if bar:
             from tqdm.auto import tqdm
@@ -123,10 +125,15 @@ class _RunTracker:
         return sum(self.done_in.values())
 
     def on_scan(self, unit_id: str, scan_index: int) -> None:
-        """Unit ``unit_id`` starts scan ``scan_index`` (the scans before it are finished)."""
+        """Unit ``unit_id`` starts scan ``scan_index`` (the scans before it are finished).
+        Thread-safe: the Dask executor calls it from its client's event-loop thread."""
+        with self._lock:
+            self._on_scan(unit_id, scan_index)
+
+    def _on_scan(self, unit_id: str, scan_index: int) -> None:
         u = self.units.get(unit_id)
-        if u is None:
-            return
+        if u is None or self.done_in[unit_id] >= len(u.scan_indices):
+            return  # unknown, or a late report of a unit already finished
         try:
             pos = list(u.scan_indices).index(int(scan_index))
         except ValueError:
@@ -137,11 +144,12 @@ class _RunTracker:
         self._show()
 
     def unit_done(self, unit_id: str) -> None:
-        if unit_id in self.done_in:
-            self.done_in[unit_id] = len(self.units[unit_id].scan_indices)
-        if unit_id == self.current_unit:
-            self.current = ""
-        self._show()
+        with self._lock:
+            if unit_id in self.done_in:
+                self.done_in[unit_id] = len(self.units[unit_id].scan_indices)
+            if unit_id == self.current_unit:
+                self.current = ""
+            self._show()
 
     def line(self) -> str:
         done, elapsed = self.done, self._time() - self.t0

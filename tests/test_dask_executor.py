@@ -157,6 +157,44 @@ def test_hang_is_timed_out_and_a_crash_is_retried_then_recorded(tmp_path, faulty
     assert len(healthy) == 2 and (healthy["status"] == "ok").all()  # on the one worker, after a restart
 
 
+@pytest.mark.parametrize("timeout_s", [None, 30])
+def test_per_scan_progress_reaches_the_coordinator_before_the_unit_ends(tmp_path, faulty_plugins, timeout_s):
+    """Workers report each scan as a Dask event; the run's tracker sees scan i/N mid-unit."""
+    from snowbench.progress import RunProgress
+
+    seen: list[tuple] = []
+
+    class Recorder(RunProgress):
+        def track(self, units):
+            tracker = super().track(units)
+            real_on_scan, real_done = tracker.on_scan, tracker.unit_done
+
+            def on_scan(uid, idx):
+                seen.append(("scan", uid, idx))
+                real_on_scan(uid, idx)
+
+            def unit_done(uid):
+                seen.append(("done", uid, None))
+                real_done(uid)
+
+            tracker.on_scan, tracker.unit_done = on_scan, unit_done
+            return tracker
+
+    import io
+
+    stream = io.StringIO()
+    fs = [FilterSpec.of("faulty_sleepy", seconds_per_scan=0.4)]
+    ds = [DatasetSpec.of("toy", n_scans=4)]
+    run_benchmark(fs, ds, run_dir=tmp_path / "run", executor=DaskExecutor(n_workers=1, timeout_s=timeout_s),
+                  progress=Recorder(quiet=None, interval_s=0.0, stream=stream))  # lines, not a bar (no TTY)
+    done_at = [i for i, e in enumerate(seen) if e[0] == "done"]
+    assert len(done_at) == 1
+    before = [e[2] for e in seen[:done_at[0]] if e[0] == "scan"]
+    assert before[:1] == [0] and sorted(set(before)) == before and len(before) >= 3, seen
+    lines = stream.getvalue().splitlines()
+    assert any("scan 3/4" in ln or "scan 4/4" in ln for ln in lines), lines
+
+
 def test_a_worker_with_another_snowbench_version_is_refused(tmp_path, monkeypatch, capsys):
     import snowbench
     from snowbench.cli import main
