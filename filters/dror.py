@@ -34,8 +34,8 @@ Variants (explicit options)
 - ``radius_formula="paper"``: SR = β · r_xy · α (α in radians), the CRV 2018 paper's form.
 - ``radius_formula="cubic_2021"``: SR = β · α · (r_xy / 5)³ (α in radians), the form the
   official code carried from about 2021-02 to 2022-11 (a bug); DSOR's and LiSnowNet's DROR
-  baselines were run inside that window. The window's dates come from docs/sources.md#dror and were
-  not re-checked against the repository history here (**unverified**).
+  baselines were run inside that window. The window's dates are from the official repository's
+  history as summarised in docs/sources.md#dror, not re-checked here (**unverified**).
 - ``range_for_radius="3d"``: radius from the 3-D range instead of r_xy; ``count_self=False``:
   do not count the point itself (points each variant flips on frame 042223:
   docs/classical-dror-dsor.md#exactness-official-numerics).

@@ -44,7 +44,7 @@ from liornet.model import (  # re-exported (public names)
     load_model,
     make_arch,
 )
-from snowbench.resume import add_resume_option, resume_source
+from snowbench.resume import add_resume_option, continue_into, resume_path, resume_source
 
 __all__ = ["TrainConfig", "train", "export_weights", "train_main", "build_parser", "ARCH_VERSION", "make_arch", "LIORNetModule",
            "training_provenance", "recipe_provenance"]
@@ -146,12 +146,17 @@ def prepare_training_samples(scans, pseudo_cfg, quiet=True, second_pass: bool = 
 def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None, resume=False,
           quiet: bool = True, extra: dict | None = None, desc: str = "liornet",
           stop_after_epochs: int | None = None, provenance: dict | None = None):
-    """Train LIORNet on ``scans`` (labels stripped) or on pre-built ``samples`` tensors.
+    """Train LIORNet on ``scans`` (a dataset or a list of Scans; labels stripped) or on pre-built
+    ``samples`` tensors. A dataset's scans are recorded as the training data (``provenance``
+    defaults to :func:`training_provenance` of it); a list of Scans written to ``out`` needs
+    ``provenance``.
 
     ``out``: checkpoint path written after every epoch (atomic). ``resume``: False, True
-    (continue from ``out`` when it exists) or a checkpoint path (continue from it, go on writing
-    ``out``), as LiSnowNet's ``train``. ``stop_after_epochs``: run at most this many epochs in
-    this call (time-boxed sessions; the schedule still spans ``cfg.epochs``, resume later).
+    (continue from ``out`` when it exists) or a checkpoint path (continue from it; it is copied
+    to ``out``, which training goes on writing), the same values as LiSnowNet's ``train``; the
+    checkpoint must have this configuration's architecture (its other settings are not
+    compared). ``stop_after_epochs``: run at most this many epochs in this call (time-boxed
+    sessions; the schedule still spans ``cfg.epochs``, resume later).
     Returns a :class:`snowbench.nn.training.TrainResult`: the module (``.net``,
     ``.criterion``), the per-epoch history (loss, each term, log sigma) and the record stored in
     the checkpoint. ``provenance`` (``{"seen": [...]}``, see :func:`training_provenance`) is
@@ -173,6 +178,16 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     )
 
     cfg = cfg or TrainConfig()
+    resume_from = resume_path(resume, out)  # a missing checkpoint is named before any work
+    if scans is not None and hasattr(scans, "load") and hasattr(scans, "scan_ids"):  # a dataset
+        dataset = scans
+        scans = [dataset.load(i) for i in range(len(dataset))]
+        if provenance is None:
+            provenance = training_provenance(dataset)
+    elif scans is not None and provenance is None and out is not None:
+        raise ValueError("a list of Scans does not say which dataset scans they are, so the checkpoint could not "
+                         "record what it was trained on: pass the dataset itself, or provenance= "
+                         "(liornet.train.training_provenance(dataset, scan_ids))")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     pseudo_cfg = PseudoLabelConfig.from_dict(cfg.pseudo)
@@ -187,9 +202,9 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     opt = make_adam(module, lr=cfg.lr)
     sched = make_exponential_decay(opt, cfg.epochs, cfg.lr_final_factor)
     start, history = 0, []
-    resume_from = resume_source(None if resume is False else ("" if resume is True else str(resume)), out)
     if resume_from is not None:
         start, history, _ = resume_training(resume_from, model=module, optimizer=opt, scheduler=sched, expected_arch=arch)
+        continue_into(resume_from, out)
     n = len(samples)
     bs = int(cfg.batch_size)
 
@@ -396,7 +411,7 @@ def train_main(argv: list[str] | None = None) -> int:
                     quiet=args.quiet, extra=record,
                     stop_after_epochs=args.stop_after_epochs,
                     provenance=training_provenance(dataset, dataset.scan_ids()[:len(scans)], name=ds["name"]))
-    except CheckpointError as exc:
+    except (CheckpointError, ValueError) as exc:
         print(f"snowbench train liornet: error: {exc}", file=sys.stderr)
         return 2
     last = res.history[-1] if res.history else {}

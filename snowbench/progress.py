@@ -114,6 +114,7 @@ class _RunTracker:
         self.t0 = self.last = self._time()
         self.interval_s, self.stream, self.desc = interval_s, stream, desc
         self._lock = threading.RLock()
+        self.closed = False
         self.bar = None
         if bar:
             from tqdm.auto import tqdm
@@ -132,8 +133,8 @@ class _RunTracker:
 
     def _on_scan(self, unit_id: str, scan_index: int) -> None:
         u = self.units.get(unit_id)
-        if u is None or self.done_in[unit_id] >= len(u.scan_indices):
-            return  # unknown, or a late report of a unit already finished
+        if self.closed or u is None or self.done_in[unit_id] >= len(u.scan_indices):
+            return  # the run's display is closed, an unknown unit, or a late report of a finished one
         try:
             pos = list(u.scan_indices).index(int(scan_index))
         except ValueError:
@@ -176,8 +177,11 @@ class _RunTracker:
             for res in results:
                 self.unit_done(res.unit_id)
                 yield res
-            if self.bar is None and self.done and self._time() - self.t0 >= self.interval_s:
-                self._show(final=True)  # a last line, for runs long enough to have had a line
+            with self._lock:
+                if self.bar is None and self.done and self._time() - self.t0 >= self.interval_s:
+                    self._show(final=True)  # a last line, for runs long enough to have had a line
         finally:
-            if self.bar is not None:
-                self.bar.close()
+            with self._lock:  # late Dask reports find the display closed
+                self.closed = True
+                if self.bar is not None:
+                    self.bar.close()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["RESUME_HELP", "add_resume_option", "resume_source"]
+__all__ = ["RESUME_HELP", "add_resume_option", "resume_source", "resume_path", "continue_into"]
 
 RESUME_HELP = ("continue training from checkpoint CKPT (one written by --out); without CKPT: from --out if that "
                "file exists, else start afresh. Training goes on writing --out")
@@ -34,3 +34,29 @@ def resume_source(resume: str | None, out) -> Path | None:
     if not Path(resume).is_file():
         raise FileNotFoundError(f"--resume {resume}: no checkpoint file there")
     return Path(resume)
+
+
+def resume_path(resume, out) -> Path | None:
+    """The function-API form used by every trainer's ``train(..., resume=)``: ``False``/None
+    (start afresh), ``True`` (continue from ``out`` when that file exists; ``out`` is required)
+    or a checkpoint path (``FileNotFoundError`` naming it when it is not a file)."""
+    if resume is None or resume is False:
+        return None
+    if resume is True:
+        if out is None:
+            raise ValueError("resume=True continues from out, so it needs out (a checkpoint path)")
+        return resume_source("", out)
+    return resume_source(str(resume), out)
+
+
+def continue_into(resume_from, out) -> None:
+    """Copy checkpoint ``resume_from`` to ``out`` (atomically) when they are different files, so
+    that ``out`` holds the continued training even when no epoch is left to run."""
+    if resume_from is None or out is None or Path(resume_from).resolve() == Path(out).resolve():
+        return
+    import shutil
+
+    from snowbench.results import atomic_path
+
+    with atomic_path(out) as tmp:
+        shutil.copyfile(resume_from, tmp)

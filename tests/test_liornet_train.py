@@ -26,10 +26,15 @@ def scans():
     return [make_toy_scan(seed=i, source_id=f"toy/{i}") for i in range(2)]
 
 
+# A list of Scans written to a checkpoint must say what it is (the toy dataset's ids).
+PROV = {"seen": [{"dataset": "toy", "scan_ids": ["toy/0", "toy/1"], "read": "points", "role": "trained",
+                  "what": "test scans", "fingerprint": None}]}
+
+
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory, scans):
     out = tmp_path_factory.mktemp("liornet") / "tiny.pt"
-    train(scans, TrainConfig(epochs=2, **TINY), out=out)
+    train(scans, TrainConfig(epochs=2, **TINY), out=out, provenance=PROV)
     return out
 
 
@@ -69,9 +74,9 @@ def test_uncertainty_weights_move(scans):
 def test_resume_equals_uninterrupted(tmp_path, scans):
     cfg3 = TrainConfig(epochs=3, **TINY)
     out = tmp_path / "r.pt"
-    first = train(scans, cfg3, out=out, stop_after_epochs=2)  # an interrupted run
+    first = train(scans, cfg3, out=out, stop_after_epochs=2, provenance=PROV)  # an interrupted run
     assert len(first.history) == 2
-    resumed = train(scans, cfg3, out=out, resume=True)
+    resumed = train(scans, cfg3, out=out, resume=True, provenance=PROV)
     straight = train(scans, cfg3)
     assert [h["epoch"] for h in resumed.history] == [1, 2, 3]
     a = resumed.model.state_dict()

@@ -126,3 +126,97 @@ def test_liornet_resume_from_a_corrupt_checkpoint_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "bad.pt" in err and err.count("\n") == 1
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_checkpoint_of_a_list_of_scans_needs_provenance(tmp_path):
+    """A list of Scans cannot say which dataset scans they are (WADS source ids are not its scan
+    ids), so a checkpoint trained on one would miss its in-sample marker: refused without
+    provenance=, for both trainers; a dataset records itself."""
+    from snowbench.filters.lisnownet.train import TrainConfig, train
+
+    from liornet.train import TrainConfig as LConfig
+    from liornet.train import train as train_liornet
+
+    ds = _toy(1)
+    for fn, cfg in ((train, TrainConfig(epochs=1, crop_width=128, batch_size=1)),
+                    (train_liornet, LConfig(epochs=1, base_channels=4, crop_width=64, batch_size=1))):
+        with pytest.raises(ValueError, match="pass the dataset itself, or provenance="):
+            fn([ds.load(0)], cfg, out=tmp_path / "x.pt")
+        assert not (tmp_path / "x.pt").exists()
+    with pytest.raises(ValueError, match="val_scans must be a dataset"):
+        train(ds, TrainConfig(epochs=1, crop_width=128, batch_size=1), val_scans=[ds.load(0)])
+    res = train(ds, TrainConfig(epochs=1, crop_width=128, batch_size=1, threads=1), out=tmp_path / "l.pt")
+    assert res.extra["dataset"] == "toy"
+    lres = train_liornet(ds, LConfig(epochs=1, base_channels=4, crop_width=64, batch_size=1, threads=1),
+                         out=tmp_path / "r.pt")
+    for path in (tmp_path / "l.pt", tmp_path / "r.pt"):
+        trained = [r for r in _weights(path).provenance["seen"] if r["role"] == "trained"]
+        assert [(r["dataset"], r["scan_ids"]) for r in trained] == [("toy", ["toy/000"])], path
+    assert lres.out == tmp_path / "r.pt"
+
+
+@pytest.mark.parametrize("trainer", ["lisnownet", "liornet"])
+def test_resume_from_a_finished_checkpoint_still_writes_out(tmp_path, trainer, capsys):
+    """--resume CKPT --out OTHER with nothing left to train: OTHER holds the continued run."""
+    if trainer == "lisnownet":
+        from snowbench.filters.lisnownet.train import train_main
+    else:
+        from liornet.train import train_main
+    common = ["--dataset", "toy", "--dataset-param", "n_scans=1", "--epochs", "1", "--crop-width", "128",
+              "--quiet", "--threads", "1"]
+    if trainer == "liornet":
+        common += ["--base-channels", "4"]
+    assert train_main([*common, "--out", str(tmp_path / "a.pt")]) == 0
+    assert train_main([*common, "--out", str(tmp_path / "b.pt"), "--resume", str(tmp_path / "a.pt")]) == 0
+    a, b = _weights(tmp_path / "a.pt"), _weights(tmp_path / "b.pt")
+    assert b.epoch == a.epoch == 1
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], b.state_dict[k]), k
+
+
+def test_resume_values_are_checked_before_any_work(tmp_path):
+    from snowbench.filters.lisnownet.train import TrainConfig, train
+
+    from liornet.train import TrainConfig as LConfig
+    from liornet.train import train as train_liornet
+
+    with pytest.raises(ValueError, match="resume=True .* needs out"):
+        train(_toy(1), TrainConfig(epochs=1), resume=True)
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        train(_toy(1), TrainConfig(epochs=1), resume=tmp_path / "nope.pt", out=tmp_path / "x.pt")
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        train_liornet(None, LConfig(epochs=1), samples=[], resume=tmp_path / "nope.pt")
+
+
+@pytest.mark.parametrize("kw, msg", [
+    ({"threads": 0}, "threads must be >= 1"),
+    ({"lr": 0.0}, "lr must be > 0"),
+    ({"beta": 1.5}, "beta must be in [0, 1]"),
+    ({"alpha": -1.0}, "alpha must be > 0"),
+    ({"device": "tpu"}, "device must be 'cpu'"),
+    ({"epochs": "20"}, "epochs must be an integer, got '20'"),
+    ({"crop_width": -64}, "crop_width must be >= 0"),
+])
+def test_lisnownet_config_checks_every_hyperparameter(kw, msg):
+    from snowbench.filters.lisnownet.train import TrainConfig
+
+    with pytest.raises(ValueError) as info:
+        TrainConfig(**kw)
+    assert msg in str(info.value)
+
+
+def test_cuda_without_cuda_is_one_line(tmp_path, capsys):
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    from snowbench.filters.lisnownet.train import train_main
+
+    assert train_main(["--dataset", "toy", "--device", "cuda", "--out", str(tmp_path / "x.pt"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "CUDA is not available" in err and err.count("\n") == 1
+
+
+def test_unknown_synthetic_sensor_names_the_flag(tmp_path, capsys):
+    from snowbench.filters.lisnownet.train import train_main
+
+    assert train_main(["--synthetic-scans", "1", "--synthetic-sensors", "hdl64", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "--synthetic-sensors: unknown sensor 'hdl64'" in capsys.readouterr().err

@@ -44,9 +44,14 @@ from pathlib import Path
 
 import numpy as np
 
-from snowbench.resume import add_resume_option, resume_source
+from snowbench.resume import add_resume_option, continue_into, resume_path, resume_source
 
 __all__ = ["TrainConfig", "train", "build_parser", "config_from_args", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
+
+# Settings a resumed checkpoint must share with the call that continues it (they shape the
+# learning-rate schedule, the batches or the loss); others (threads, validation) may change.
+RESUME_KEYS = ("dataset", "epochs", "batch_size", "crop_width", "crops_per_scan", "alpha", "beta", "n_scans",
+               "synthetic_scans_per_epoch", "synthetic_sensors", "shuffle_buffer")
 
 # alpha per sensor profile (official logs/wads_alpha=5.5, logs/cadc_alpha=5.0); other sensors 5.5 (unverified).
 ALPHA_BY_PROFILE = {"wads64": 5.5, "vlp32c": 5.0}
@@ -244,13 +249,29 @@ class TrainConfig:
     def __post_init__(self) -> None:
         from snowbench.sensors import PROFILES
 
+        def number(name: str, kind=int):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or (kind is int and value != int(value)):
+                raise ValueError(f"{name} must be {'an integer' if kind is int else 'a number'}, got {value!r}")
+            return kind(value)
+
         for name, low in (("epochs", 1), ("batch_size", 1), ("crops_per_scan", 1), ("shuffle_buffer", 1),
-                          ("synthetic_scans", 0), ("c0", 1)):
-            if int(getattr(self, name)) < low:
+                          ("synthetic_scans", 0), ("c0", 1), ("seed", 0), ("crop_width", 0)):
+            if number(name) < low:
                 raise ValueError(f"{name} must be >= {low}, got {getattr(self, name)}")
-        if int(self.crop_width) < 0 or int(self.crop_width) % 64:
+        if self.threads is not None and number("threads") < 1:
+            raise ValueError(f"threads must be >= 1 (or None: torch's choice), got {self.threads}")
+        if not number("lr", float) > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= number("beta", float) <= 1.0:
+            raise ValueError(f"beta must be in [0, 1] (weight of L_DWT against L_FFT), got {self.beta}")
+        if self.alpha is not None and not number("alpha", float) > 0:
+            raise ValueError(f"alpha must be > 0 (or None: per sensor), got {self.alpha}")
+        if not (str(self.device) == "cpu" or str(self.device).startswith("cuda")):
+            raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+        if int(self.crop_width) % 64:
             raise ValueError(f"crop_width must be 0 or a multiple of 64 (wavelet levels of the loss), got {self.crop_width}")
-        if not 0.0 < float(self.min_keep) <= 1.0:
+        if not 0.0 < number("min_keep", float) <= 1.0:
             raise ValueError(f"min_keep must be in (0, 1], got {self.min_keep}")
         if isinstance(self.synthetic_sensors, str):
             self.synthetic_sensors = tuple(x.strip() for x in self.synthetic_sensors.split(",") if x.strip())
@@ -292,6 +313,16 @@ class _FirstScans:
         return self.dataset.fingerprint()
 
 
+NEEDS_PROVENANCE = ("a list of Scans does not say which dataset scans they are, so the checkpoint could not record "
+                    "what it was trained on: pass the dataset itself, or provenance= "
+                    "(snowbench.seen.provenance_of(dataset, scan_ids))")
+
+
+def _is_dataset(scans) -> bool:
+    """A dataset-like source: ``len``, ``load(i)`` and ``scan_ids()`` (ids the in-sample markers match)."""
+    return hasattr(scans, "load") and hasattr(scans, "scan_ids")
+
+
 def _scan_source(scans):
     """(load, n, ids, fingerprint) of a dataset (``load(i)``) or a sequence of Scans."""
     if scans is None:
@@ -316,17 +347,21 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
     ``scan_ids()``/``fingerprint()`` are recorded) or a sequence of Scans, or None for synthetic
     scans only; ``name``/``params`` name it in the record. ``out``: checkpoint written after every
     epoch (atomic). ``resume``: False, True (continue from ``out`` when it exists) or a checkpoint
-    path (continue from it, go on writing ``out``); a checkpoint trained with other settings is
-    refused. ``val_scans`` (labelled dataset or Scans, ``val_name``/``val_params``/``val_split``
-    recorded): pooled P/R/F1/IoU per epoch with the filter's rule, plus each tau of ``val_taus``;
-    never the loss. ``select_min_precision``: also pick per epoch the tau with the highest
+    path (continue from it; it is copied to ``out``, which training goes on writing); a checkpoint
+    whose :data:`RESUME_KEYS` settings differ is refused. ``val_scans`` (labelled dataset or
+    Scans; ``val_name``/``val_params``/``val_split`` recorded): pooled P/R/F1/IoU per epoch with
+    the filter's rule, plus each tau of ``val_taus``; never the loss. ``select_min_precision``: also pick per epoch the tau with the highest
     validation recall at that precision (``val_sel_*``). ``export``: weights-only file written at
     the end, or, with ``export_best`` (a validation figure, e.g. ``val_f1``), the best epoch.
     ``provenance`` defaults to the training scans' record (:func:`snowbench.seen.provenance_of`
     for a dataset); validation roles are added. Returns a :class:`snowbench.nn.training.TrainResult`.
 
-    Raises ValueError (bad data or option, one line), CheckpointError (``resume``),
-    FloatingPointError (a NaN loss).
+    A list of Scans does not say which dataset scans they are: with it, a call that writes a
+    checkpoint (``out``/``export``) needs ``provenance``; validation scans must be a dataset.
+
+    Raises ValueError (bad data or option, one line), FileNotFoundError (a ``resume`` path that
+    is not a file), CheckpointError (an unusable ``resume`` checkpoint), FloatingPointError (a
+    NaN loss).
     """
     import torch
     from snowbench.filters.lisnownet.filter import FEATURE_CHANNELS
@@ -353,9 +388,20 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
 
     cfg = cfg or TrainConfig()
     t_start = time.perf_counter()
+    resume_from = resume_path(resume, out)  # a missing checkpoint is named before any work
+    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {cfg.device!r}: CUDA is not available here (torch {torch.__version__}); use device='cpu'")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     load, n, real_ids, fingerprint = _scan_source(scans)
+    name = name or getattr(getattr(scans, "card", None), "name", None)
+    if n and provenance is None and (out is not None or export is not None) and not _is_dataset(scans):
+        raise ValueError(NEEDS_PROVENANCE)
+    if val_scans is not None:
+        if not _is_dataset(val_scans):
+            raise ValueError("val_scans must be a dataset (len, load(i), scan_ids()): its scan ids are recorded as the "
+                             "scans that validated or selected the weights")
+        val_name = val_name or getattr(getattr(val_scans, "card", None), "name", None)
     if n == 0 and cfg.synthetic_scans == 0:
         raise ValueError("no training scans: give a dataset and/or synthetic scans")
     sensors = tuple(cfg.synthetic_sensors)
@@ -425,11 +471,9 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
                          "what": what, "fingerprint": val_info["fingerprint"]})
     if provenance is None:
         provenance = {"seen": []}
-        if n and hasattr(scans, "load") and hasattr(scans, "scan_ids"):
+        if n and _is_dataset(scans):
             provenance = provenance_of(scans, real_ids, read="points", role="trained", name=name,
                                        what="LiSnowNet weights, self-supervised (labels stripped)")
-        elif n:
-            provenance = {"seen": [seen[0]]}
     provenance = {**provenance, "seen": list(provenance.get("seen", [])) + [r for r in seen if r["role"] != "trained"]}
     extra = {"dataset": name, "dataset_params": {k: str(v) for k, v in (params or {}).items()}, "n_scans": n,
              "dataset_fingerprint": fingerprint, "scan_ids": real_ids[:1000],
@@ -445,16 +489,15 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
              "torch_threads": torch.get_num_threads(), "labels_read": False, "validation": val_info,
              "provenance": {"seen": seen}, "train_config": cfg.to_dict()}
     start, history = 0, []
-    resume_from = resume_source(None if resume is False else ("" if resume is True else str(resume)), out)
     if resume_from is not None:
         start, history, old = resume_training(resume_from, model=model, optimizer=optimizer, scheduler=scheduler,
                                               expected_arch=arch)
-        for key in ("dataset", "epochs", "batch_size", "crop_width", "crops_per_scan", "alpha", "beta", "n_scans",
-                    "synthetic_scans_per_epoch", "synthetic_sensors", "shuffle_buffer"):
+        for key in RESUME_KEYS:
             if key in old and old[key] != extra[key]:
                 raise ValueError(f"resume {resume_from}: it was trained with {key}={old[key]!r}, now {extra[key]!r}; "
                                  "resume with the same settings")
-        if start >= cfg.epochs:
+        continue_into(resume_from, out)
+        if start >= cfg.epochs and not quiet:
             print(f"{resume_from}: already trained for {start} epoch(s); nothing to do")
     n_batches = (per_epoch * cfg.crops_per_scan + cfg.batch_size - 1) // cfg.batch_size
 
@@ -495,7 +538,8 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
         valid, y = model(x)
         return lisnownet_loss(x, y, valid, alpha=cfg.alpha_of(bname), beta=cfg.beta)
 
-    best = {"value": max((h.get(export_best, -1.0) for h in history), default=-1.0) if export_best else None}
+    earlier = [v for h in history if isinstance(v := h.get(export_best), (int, float)) and v == v] if export_best else []
+    best = {"value": max(earlier, default=-1.0) if export_best else None}  # NaN figures never win
     done = list(history)  # records of finished epochs, for the exported file
 
     def on_epoch_end(epoch: int, record: dict) -> dict:
@@ -545,7 +589,8 @@ def _as_flags(message: str) -> str:
     """A :func:`train` / :class:`TrainConfig` message with its leading option named as the flag."""
     head, _, rest = message.partition(" ")
     flags = set(TrainConfig.__dataclass_fields__) | {"export_best", "resume"}
-    return f"--{head.replace('_', '-')} {rest}" if head in flags else message
+    word = head.rstrip(":")
+    return f"--{word.replace('_', '-')}{head[len(word):]} {rest}" if word in flags else message
 
 
 def train_main(argv: list[str] | None = None) -> int:
