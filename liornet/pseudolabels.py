@@ -23,13 +23,13 @@ Decisions (reasons in full: docs/liornet.md#pseudo-label-decisions-algorithm-1)
   profile.
 - ``ground_z_m``, ``ground_margin_m``: "height(p) <= LiDAR_H" read as "at or below the ground",
   ``z <= -H + 0.25 m`` with H the profile's ``mounting_height_m``.
-**Cond1 threshold** (``intensity_k_unit_m2``, ``intensity_floor_unit``). The range equation for
-a diffuse target gives ``I ~ rho * cos(theta) / r^2``, so the snow threshold falls as ``1/r^2``:
-``I_thr(r) = max(k / r^2, floor)`` on the unit intensity scale. ``k`` = 0.0469 * 126455 / 255 =
-23.258 m^2 is the constant of the 4DenoiseNet LIOR re-implementation (``LIOR_infer.py``,
-docs/sources.md#4denoisenet; raw-255 units there), **unverified** against the LIOR paper. The floor
-of one raw count (1/255) keeps a candidate set at long range where ``k / r^2`` drops below the
-sensor's quantisation.
+- ``intensity_k_unit_m2``, ``intensity_floor_unit`` (Cond1 threshold): the range equation for
+  a diffuse target gives ``I ~ rho * cos(theta) / r^2``, so the snow threshold falls as
+  ``1/r^2``: ``I_thr(r) = max(k / r^2, floor)`` on the unit intensity scale. ``k`` =
+  0.0469 * 126455 / 255 = 23.258 m^2 is the constant of the 4DenoiseNet LIOR re-implementation
+  (``LIOR_infer.py``, docs/sources.md#4denoisenet; raw-255 units there), **unverified** against
+  the LIOR paper. The floor of one raw count (1/255) keeps a candidate set at long range where
+  ``k / r^2`` drops below the sensor's quantisation.
 
 - ``reflectivity``: WADS and the VLP-32C report no calibrated reflectivity; ``"auto"`` uses
   ``scan.reflectivity`` where the scan has one, else the per-profile stand-in
