@@ -455,10 +455,16 @@ def _run_watched(fn, unit, timeout_s: float | None, report: Callable | None = No
     return box["res"], None
 
 
-def _progress_reporter(topic: str | None, unit_id: str) -> Callable | None:
-    """``report(scan_index)`` that logs a Dask event ``[unit_id, scan_index]`` under ``topic``
-    (the coordinator subscribes to it), or None outside a worker / without a topic."""
-    if topic is None:
+# One topic for every run, each event tagged with its run's batch id: a long-lived scheduler
+# keeps one bounded event log (distributed.admin.low-level-log-length) instead of one per run.
+PROGRESS_TOPIC = "snowbench-progress"
+
+
+def _progress_reporter(batch: str | None, unit_id: str) -> Callable | None:
+    """``report(scan_index)`` that logs a Dask event ``[batch, unit_id, scan_index]`` under
+    :data:`PROGRESS_TOPIC` (the coordinator subscribes to it), or None outside a worker or
+    without a batch."""
+    if batch is None:
         return None
     try:
         from distributed import get_worker
@@ -469,23 +475,23 @@ def _progress_reporter(topic: str | None, unit_id: str) -> Callable | None:
 
     def report(idx) -> None:
         try:
-            worker.log_event(topic, [unit_id, int(idx)])
+            worker.log_event(PROGRESS_TOPIC, [batch, unit_id, int(idx)])
         except Exception:  # noqa: BLE001 - progress is best effort, never a unit's failure
             pass
 
     return report
 
 
-def _dask_task(fn, unit, expected: dict, timeout_s: float | None, progress_topic: str | None = None):
+def _dask_task(fn, unit, expected: dict, timeout_s: float | None, progress_batch: str | None = None):
     """One work unit as one Dask task: ``(kind, payload, worker address)`` with kind ``done``
     (payload: the UnitResult), ``failed``, ``timeout`` (reason) or ``mismatch`` (reason).
-    With ``progress_topic`` the worker logs an event before each scan (per-scan progress)."""
+    With ``progress_batch`` the worker logs an event before each scan (per-scan progress)."""
     addr, host = _worker_address()
     why = _worker_mismatch(expected)
     if why:
         return "mismatch", f"Dask worker {addr} on {platform.node()} {why}", addr
     os.environ[WORKERS_ENV] = str(expected["jobs_by_host"].get(host) or 1)
-    res, err = _run_watched(fn, unit, timeout_s, _progress_reporter(progress_topic, unit.unit_id))
+    res, err = _run_watched(fn, unit, timeout_s, _progress_reporter(progress_batch, unit.unit_id))
     if err is not None:
         return ("timeout" if err.startswith("TimeoutError") else "failed"), err, addr
     for rec in res.records:
@@ -674,7 +680,7 @@ class DaskExecutor(Executor):
         client = self._connect()
         held_here = self._held == 0
         futures: dict = {}
-        topic = None  # the per-scan progress topic, once subscribed
+        subscribed = False  # to the per-scan progress topic
         try:
             sent = [self._for_workers(u) for u in units]
             expected = self._expected(sent)
@@ -689,16 +695,18 @@ class DaskExecutor(Executor):
             if self.on_scan is not None:
                 # Workers log an event before each scan; the handler runs on the client's event
                 # loop thread, so the progress tracker it calls is thread-safe.
-                topic, callback = f"snowbench-progress-{batch}", self.on_scan
+                callback = self.on_scan
 
-                def on_event(event, _cb=callback) -> None:
+                def on_event(event, _cb=callback, _batch=batch) -> None:
                     try:
-                        unit_id, idx = event[1]
-                        _cb(unit_id, int(idx))
+                        tag, unit_id, idx = event[1]
+                        if tag == _batch:
+                            _cb(unit_id, int(idx))
                     except Exception:  # noqa: BLE001 - a progress line must never stop a run
                         pass
 
-                client.subscribe_topic(topic, on_event)
+                client.subscribe_topic(PROGRESS_TOPIC, on_event)
+                subscribed = True
 
             def submit_up_to_capacity(ac=None) -> None:
                 # At most one unit per worker thread is with the cluster: a unit waiting on a
@@ -706,7 +714,7 @@ class DaskExecutor(Executor):
                 capacity = max(1, sum(int(w["nthreads"] or 1) for w in self.workers_.values()))
                 while pending and len(futures) < capacity:
                     u, s = pending.popleft()
-                    f = client.submit(_dask_task, fn, s, expected, self.timeout_s, topic,
+                    f = client.submit(_dask_task, fn, s, expected, self.timeout_s, batch if subscribed else None,
                                       key=f"snowbench-{u.unit_id}-{batch}", pure=False, retries=0)
                     futures[f] = u
                     if ac is not None:
@@ -745,9 +753,9 @@ class DaskExecutor(Executor):
         finally:
             for f in futures:
                 f.cancel()
-            if topic is not None and self.client_ is not None:
+            if subscribed and self.client_ is not None:
                 try:
-                    self.client_.unsubscribe_topic(topic)
+                    self.client_.unsubscribe_topic(PROGRESS_TOPIC)
                 except Exception:  # noqa: BLE001 - closing down
                     pass
             if held_here:
