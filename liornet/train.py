@@ -176,18 +176,16 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
         run_epochs,
         seed_everything,
     )
+    from snowbench.seen import is_dataset, require_source_provenance
 
     cfg = cfg or TrainConfig()
     resume_from = resume_path(resume, out)  # a missing checkpoint is named before any work
-    if scans is not None and hasattr(scans, "load") and hasattr(scans, "scan_ids"):  # a dataset
+    require_source_provenance(scans, provenance, writes=out is not None)
+    if is_dataset(scans):
         dataset = scans
         scans = [dataset.load(i) for i in range(len(dataset))]
         if provenance is None:
             provenance = training_provenance(dataset)
-    elif scans is not None and provenance is None and out is not None:
-        raise ValueError("a list of Scans does not say which dataset scans they are, so the checkpoint could not "
-                         "record what it was trained on: pass the dataset itself, or provenance= "
-                         "(liornet.train.training_provenance(dataset, scan_ids))")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     pseudo_cfg = PseudoLabelConfig.from_dict(cfg.pseudo)

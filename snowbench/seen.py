@@ -30,6 +30,7 @@ __all__ = [
     "SeenData", "Overlap", "READS", "ROLES", "MARK_TRAINED", "MARK_CALIBRATED", "MARKER_LEGEND",
     "marker_of", "overlap_with", "expand_transitive", "in_sample", "filter_seen_data",
     "dataset_seen_data", "filter_seen_records", "in_sample_from_meta", "seen_from_provenance", "provenance_of", "defaults_in_use",
+    "is_dataset", "require_source_provenance",
     "wads_frames", "WADS_MINI_TRAIN", "WADS_MINI_VAL", "WADS_MINI_ALL", "WADS_MINI_FINGERPRINT",
 ]
 
@@ -261,6 +262,24 @@ def provenance_of(dataset, scan_ids: Sequence[str] | None = None, *, read: str =
         fp = None
     direct = SeenData(name, tuple(ids), read, role, what, fp)
     return {"seen": [r.to_dict() for r in expand_transitive([direct], dataset_seen_data)]}
+
+
+def is_dataset(scans) -> bool:
+    """A dataset-like training source: ``len``, ``load(i)`` and ``scan_ids()`` (the ids the
+    in-sample markers match), as opposed to a plain list of Scans."""
+    return hasattr(scans, "load") and hasattr(scans, "scan_ids")
+
+
+def require_source_provenance(scans, provenance, *, writes: bool) -> None:
+    """Refuse (``ValueError``) a checkpoint trained on a list of Scans without ``provenance``.
+
+    A Scan's ``source_id`` is not its dataset's scan id (WADS: ``wads/36/042223`` against
+    ``36/042223``), so such a checkpoint could not record what it was trained on and its rows
+    would miss their in-sample marker. Every trainer's ``train()`` calls this."""
+    if writes and provenance is None and scans is not None and not is_dataset(scans) and len(scans):
+        raise ValueError("a list of Scans does not say which dataset scans they are, so the checkpoint could not "
+                         "record what it was trained on: pass the dataset itself, or provenance= "
+                         "(snowbench.seen.provenance_of(dataset, scan_ids))")
 
 
 def filter_seen_data(filt) -> tuple[tuple[SeenData, ...], str]:

@@ -154,14 +154,8 @@ class LiSnowNet(SnowFilter):
         self.threads = threads
         self.backend = backend
 
-    # The base class exposes ``device`` read-only; here it is a hyperparameter.
-    @property
-    def device(self) -> str:  # type: ignore[override]
-        return self._device
-
-    @device.setter
-    def device(self, value: str) -> None:
-        self._device = value
+    # SnowFilter defines ``device`` as a read-only property; this filter takes it as a parameter.
+    device = None  # type: ignore[assignment]
 
     def validate_params(self) -> None:
         name = self.card.name

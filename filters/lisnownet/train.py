@@ -313,24 +313,15 @@ class _FirstScans:
         return self.dataset.fingerprint()
 
 
-NEEDS_PROVENANCE = ("a list of Scans does not say which dataset scans they are, so the checkpoint could not record "
-                    "what it was trained on: pass the dataset itself, or provenance= "
-                    "(snowbench.seen.provenance_of(dataset, scan_ids))")
-
-
-def _is_dataset(scans) -> bool:
-    """A dataset-like source: ``len``, ``load(i)`` and ``scan_ids()`` (ids the in-sample markers match)."""
-    return hasattr(scans, "load") and hasattr(scans, "scan_ids")
-
-
 def _scan_source(scans):
-    """(load, n, ids, fingerprint) of a dataset (``load(i)``) or a sequence of Scans."""
+    """(load, n, ids, fingerprint) of a dataset (:func:`snowbench.seen.is_dataset`) or a sequence of Scans."""
+    from snowbench.seen import is_dataset
+
     if scans is None:
         return None, 0, [], ""
-    if hasattr(scans, "load"):
-        ids = list(scans.scan_ids()) if hasattr(scans, "scan_ids") else [str(i) for i in range(len(scans))]
+    if is_dataset(scans):
         fp = str(scans.fingerprint()) if hasattr(scans, "fingerprint") else ""
-        return scans.load, len(scans), ids, fp
+        return scans.load, len(scans), list(scans.scan_ids()), fp
     seq = list(scans)
     return seq.__getitem__, len(seq), [str(s.source_id) for s in seq], ""
 
@@ -383,7 +374,7 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
         seed_everything,
         strip_labels,
     )
-    from snowbench.seen import provenance_of
+    from snowbench.seen import is_dataset, provenance_of, require_source_provenance
     from snowbench.sensors import get_profile
 
     cfg = cfg or TrainConfig()
@@ -395,10 +386,9 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
         torch.set_num_threads(int(cfg.threads))
     load, n, real_ids, fingerprint = _scan_source(scans)
     name = name or getattr(getattr(scans, "card", None), "name", None)
-    if n and provenance is None and (out is not None or export is not None) and not _is_dataset(scans):
-        raise ValueError(NEEDS_PROVENANCE)
+    require_source_provenance(scans, provenance, writes=out is not None or export is not None)
     if val_scans is not None:
-        if not _is_dataset(val_scans):
+        if not is_dataset(val_scans):
             raise ValueError("val_scans must be a dataset (len, load(i), scan_ids()): its scan ids are recorded as the "
                              "scans that validated or selected the weights")
         val_name = val_name or getattr(getattr(val_scans, "card", None), "name", None)
@@ -471,7 +461,7 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
                          "what": what, "fingerprint": val_info["fingerprint"]})
     if provenance is None:
         provenance = {"seen": []}
-        if n and _is_dataset(scans):
+        if n and is_dataset(scans):
             provenance = provenance_of(scans, real_ids, read="points", role="trained", name=name,
                                        what="LiSnowNet weights, self-supervised (labels stripped)")
     provenance = {**provenance, "seen": list(provenance.get("seen", [])) + [r for r in seen if r["role"] != "trained"]}
