@@ -1,25 +1,35 @@
-# Fresh machine with Python >= 3.10 and pip:
-#   make demo   set up, then run every available filter on the built-in synthetic default data
-#   make test   set up, then run the test suite (what CI runs)
+# Fresh machine with CPython 3.11 and pip (the lock's target; see requirements/lock.txt):
+#   make demo   set up from the lock, then run every available filter on the built-in synthetic default data
+#   make test   set up from the lock, then run the test suite (what CI runs, with make test-isa)
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-# The CPU build of torch: on these machines `pip install torch==2.13.0` takes a local CPU
-# wheel. Elsewhere set TORCH_PIP="torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu"
-# so that no multi-GB CUDA build is pulled in.
-TORCH_PIP ?= torch==2.13.0
+LOCK   ?= requirements/lock.txt
+PIP_VERSION ?= 26.3.1
+# torch's CPU build (torch==2.13.0+cpu in the lock) is on PyTorch's own index, not on PyPI. These
+# machines have the wheel in pip's find-links folder, so nothing is needed; elsewhere run
+#   make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu
+TORCH_INDEX ?=
+TORCH_INDEX_FLAG := $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
 STAMP  := $(VENV)/.snowbench-installed
+# The extras the set-up installs and the lock covers.
+EXTRAS := torch,open3d,dask,dev
 
-.PHONY: setup demo test bench lint clean system-deps
+.PHONY: setup demo test test-fast test-isa test-latest bench lint lock clean system-deps
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+# Every third-party version comes from the lock; the package itself is installed without
+# dependencies and without build isolation, so its build backend is the locked one too.
+$(STAMP): pyproject.toml $(LOCK)
 	@$(MAKE) --no-print-directory system-deps
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q $(TORCH_PIP)
-	$(PY) -m pip install -q -e '.[torch,open3d,dask,dev]'
+	@$(PY) -c 'import sys; v = "%d.%d" % sys.version_info[:2]; v == "3.11" or print(f"WARNING: the lock is for CPython 3.11, this is {v}; if an install fails, run make lock")'
+	$(PY) -m pip install -q pip==$(PIP_VERSION)
+	$(PY) -m pip install -q $(TORCH_INDEX_FLAG) -r $(LOCK) || { \
+	  echo "make setup: installing $(LOCK) failed; if torch==2.13.0+cpu was not found, run: make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu"; exit 1; }
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	$(PY) -m pip check
 	touch $(STAMP)
 
 # Open3D (open3d-cpu) needs the system library libusb-1.0 on Debian/Ubuntu.
@@ -39,6 +49,40 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
+# The inner loop: no test marked slow, none that reads the real scans.
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow and not data"
+
+# Tests whose results depend on the CPU's kernels (marker `kernels`), once with the portable
+# kernels and once capped at AVX2, so an AVX-512 machine sees what an AVX2-only one computes.
+# ATEN_CPU_CAPABILITY caps torch's own kernels, ONEDNN_MAX_CPU_ISA its oneDNN convolutions.
+test-isa: setup
+	ATEN_CPU_CAPABILITY=default ONEDNN_MAX_CPU_ISA=SSE41 $(PY) -m pytest -q -m kernels
+	ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 $(PY) -m pytest -q -m kernels
+
+# The suite against the newest releases that pyproject's ranges allow, in a separate venv:
+# drift of a dependency shows up here on purpose, not in `make test` by accident.
+LATEST_VENV ?= .venv-latest
+test-latest:
+	rm -rf $(LATEST_VENV)
+	$(PYTHON) -m venv $(LATEST_VENV)
+	$(LATEST_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LATEST_VENV)/bin/python -m pip install -q $(TORCH_INDEX_FLAG) "$$(grep -E '^torch==' $(LOCK))"
+	$(LATEST_VENV)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e '.[$(EXTRAS)]'
+	$(LATEST_VENV)/bin/python -m pip list --format=freeze > $(LATEST_VENV)/versions.txt
+	SNOWBENCH_UNLOCKED=1 $(LATEST_VENV)/bin/python -m pytest -q
+
+# Regenerate the lock from pyproject's ranges (newest versions they allow) for CPython 3.11 on
+# x86-64 Linux with glibc >= 2.35, torch's CPU build included. Review the diff, then `make test`.
+LOCK_TORCH_SOURCE ?= $(if $(wildcard /opt/wheels/torch-2.13.0+cpu-*.whl),--find-links /opt/wheels,--extra-index-url https://download.pytorch.org/whl/cpu --index-strategy unsafe-best-match)
+lock:
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q "$$(grep -E '^uv==' $(LOCK) || echo uv)"
+	$(VENV)/bin/uv pip compile pyproject.toml requirements/tools.in $(addprefix --extra ,$(subst $(comma), ,$(EXTRAS))) \
+	  --python-version 3.11 --python-platform x86_64-manylinux_2_35 --override requirements/torch-cpu.txt \
+	  $(LOCK_TORCH_SOURCE) --custom-compile-command "make lock" -o $(LOCK)
+comma := ,
+
 bench: setup
 	$(PY) benchmarks/bench_classical.py
 
@@ -46,4 +90,4 @@ lint: setup
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf $(VENV) build *.egg-info results/runs
+	rm -rf $(VENV) $(LATEST_VENV) build *.egg-info results/runs
