@@ -27,9 +27,15 @@ def _assert_same_as_np_unique(pts):
     return got
 
 
+def _float32_values(*values):
+    """Elements as exact float32 scalars. A Python float such as 1e-7 is not a float32 value, and
+    hypothesis (>= 6.175) refuses an element that changes when stored into the array."""
+    return st.sampled_from([np.float32(v) for v in values])
+
+
 @settings(max_examples=80, deadline=None)
 @given(arrays(np.float32, st.tuples(st.integers(1, 60), st.integers(1, 5)),
-              elements=st.sampled_from([0.0, -0.0, 1.0, -1.5, 2.25, 255.0, 1e-7])))
+              elements=_float32_values(0.0, -0.0, 1.0, -1.5, 2.25, 255.0, 1e-7)))
 def test_dedup_equals_np_unique(pts):
     u, idx, inv = dedup_points(pts)
     ru, ridx, rinv = np.unique(pts, axis=0, return_index=True, return_inverse=True)
@@ -39,10 +45,11 @@ def test_dedup_equals_np_unique(pts):
 
 @settings(max_examples=60, deadline=None)
 @given(arrays(np.float32, st.tuples(st.integers(1, 300), st.integers(1, 4)),
-              elements=st.sampled_from([0.0, -0.0, 1.0, -1.0, 3.5, -2.5e-38, 1e-45, -1e-45, 3e38, -3e38,
-                                        float("inf"), float("-inf")])))
+              elements=_float32_values(0.0, -0.0, 1.0, -1.0, 3.5, -2.5e-38, 1e-45, -1e-45, 3e38, -3e38,
+                                       float("inf"), float("-inf"))))
 def test_dedup_rank_key_path_equals_np_unique(pts):
-    # float32 with <= 4 columns takes the 64-bit rank-key path: extremes, subnormals, +-inf, +-0.
+    # float32 with <= 4 columns takes the 64-bit rank-key path: extremes, subnormals (the
+    # smallest float32, 1.4e-45), +-inf, +-0.
     _assert_same_as_np_unique(pts)
 
 

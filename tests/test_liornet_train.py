@@ -117,15 +117,27 @@ def test_filter_on_small_scan(tiny_ckpt):
     np.testing.assert_array_equal(mask, score > 0.5)
     np.testing.assert_array_equal(f.score_snow(scan), score)
     # per-point back-projection: with collision="pixel" points sharing a pixel share its score;
-    # with the default second pass, chosen points keep exactly their pixel's score
+    # with the default second pass, chosen points keep exactly their pixel's first-pass value.
+    # That is a property of the code (the same forward's image, indexed): compared exactly.
+    from liornet import inference
+    from snowbench.threads import resolve_threads, torch_threads
+
     proj = project_scan(scan)
     pix = proj.row.astype(np.int64) * proj.width + proj.col
+    images, _ = inference.build_pass_images(scan, reflectivity=f.reflectivity, collision=f.collision)
+    with torch_threads(resolve_threads(f.threads)):  # the filter's thread count: blocking depends on it
+        first = inference.forward_probabilities(f.infer_net_, images)[0]  # (H, W), same batch of 2 as the filter
+    chosen = proj.chosen()
+    np.testing.assert_array_equal(score[chosen], first[proj.row, proj.col][chosen])
     fp = LIORNetFilter(weights=str(tiny_ckpt), postprocess=False, collision="pixel")
     sp = fp.score_snow(scan)
     for p in np.unique(pix[proj.collided()])[:20]:
         same = pix == p
         assert np.unique(sp[same]).size == 1
-    np.testing.assert_array_equal(score[proj.chosen()], sp[proj.chosen()])
+    # "pixel" runs a batch of 1, the second pass a batch of 2: the convolution kernels may block
+    # them differently, so on some CPUs (AVX2 AMD EPYC: 43 of 4,054 points, 1 ulp) the two agree
+    # only to rounding. A property of the kernels, not of the code: a stated bound.
+    np.testing.assert_allclose(score[chosen], sp[chosen], rtol=0, atol=1e-6)
     # post-processing: nothing beyond the range limit or at/below the ground stays snow
     g = LIORNetFilter(weights=str(tiny_ckpt), postprocess=True, pp_range_m=5.0, threshold=0.0)
     m2, s2 = g.predict_with_score(scan)
