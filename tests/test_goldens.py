@@ -16,8 +16,18 @@ try:  # shipped weights may be absent in a fresh checkout
 except ImportError:  # pragma: no cover
     CheckpointError = NotFittedError
 
+pytestmark = pytest.mark.kernels
+
 BUILTIN = sorted(e.name for e in snowbench.list_filters() if e.origin.startswith("snowbench.")
                  or e.name in ("liornet",))
+
+
+# Learned filters' masks come from a network's float32 scores, which move by rounding between
+# CPU kernel classes (AVX2 vs torch's portable kernels on the 12 wads-mini frames: scores up to
+# 1.4e-6 apart, 0 of 1,486,441 decisions changed). Their goldens are exact under the kernel class
+# they were written under and allow ceil(1e-5 * n_points) points to change class under another
+# (2 per WADS frame, 1 per toy scan); see snowbench.testing.golden. Classical filters: exact.
+LEARNED_KERNEL_TOLERANCE = 1e-5
 
 
 def _check(name, golden, dataset, max_scans=None):
@@ -26,7 +36,8 @@ def _check(name, golden, dataset, max_scans=None):
         pytest.skip(f"{name} unavailable: {entry.error}")
     try:
         filt = snowbench.create_filter(name)
-        golden.check(filt, dataset, max_scans=max_scans)
+        kt = LEARNED_KERNEL_TOLERANCE if filt.card.family == "learned" else 0.0
+        golden.check(filt, dataset, max_scans=max_scans, kernel_tolerance=kt)
     except (NotFittedError, MissingInputError, ImportError, CheckpointError) as exc:
         pytest.skip(f"{name} cannot run here: {type(exc).__name__}: {exc}")
 

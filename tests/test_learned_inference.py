@@ -12,10 +12,18 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from numerics import assert_masks_agree_off_threshold  # noqa: E402
 from snowbench.datasets.toy import make_toy_scan  # noqa: E402
 
 from snowbench.projection import project_scan, project_subset  # noqa: E402
 from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark  # noqa: E402
+
+pytestmark = pytest.mark.kernels
+
+# Optimised and reference paths reorder float operations (BatchNorm folded, other layouts):
+# scores agree to rounding, measured <= 1.5e-6; decisions are compared exactly except within this
+# bound of the threshold, where the kernels of another CPU may decide either way.
+SCORE_ATOL = 1e-5
 
 
 def _network_classes():
@@ -102,17 +110,40 @@ def test_liornet_masks_equal_the_reference_path_on_wads(wads_scan, count_forward
     assert len(count_forwards) == 3  # the reference path ran its two forwards
     keep = fast._pp_keep(wads_scan)
     ref_score = np.where(keep, prob, 0.0).astype(np.float32)
-    np.testing.assert_allclose(score, ref_score, atol=1e-5)
-    assert np.array_equal(mask, ref_score > 0.5)
+    np.testing.assert_allclose(score, ref_score, atol=SCORE_ATOL)
+    assert_masks_agree_off_threshold(mask, ref_score > 0.5, ref_score, 0.5, SCORE_ATOL)
     ref = _liornet(backend="torch-reference")
-    assert np.array_equal(ref.predict_snow(wads_scan), mask)
+    assert_masks_agree_off_threshold(ref.predict_snow(wads_scan), mask, ref_score, 0.5, SCORE_ATOL)
 
 
 @pytest.mark.data
 def test_liornet_bf16_backend_stays_within_the_accuracy_bound(wads_scan):
-    mask = _liornet().predict_snow(wads_scan)
-    bf16 = _liornet(backend="torch-bf16").predict_snow(wads_scan)
+    # The bf16 path itself (the filter refuses it on CPUs without bf16 instructions, where torch
+    # emulates it slowly; the numbers are the same either way, so the bound is checked anywhere).
+    from liornet import inference
+    from snowbench.threads import torch_threads
+
+    fast = _liornet()
+    mask = fast.predict_snow(wads_scan)
+    with torch_threads(1):
+        prob = inference.predict_points(fast.infer_net_, wads_scan, backend="torch-bf16")
+    bf16 = (prob > fast.threshold) & fast._pp_keep(wads_scan)
     assert np.count_nonzero(bf16 != mask) <= 0.0005 * len(mask)  # <= 0.05 % of points
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_liornet_bf16_is_refused_where_the_cpu_would_emulate_it(monkeypatch, native):
+    import liornet.filter as lf
+    from snowbench.base import FilterParamError
+
+    monkeypatch.setattr(lf, "native_bf16", lambda: native)
+    f = lf.LIORNetFilter(backend="torch-bf16")
+    if native:
+        f.validate_params()
+    else:
+        with pytest.raises(FilterParamError, match="bfloat16 instructions"):
+            f.validate_params()
+    lf.LIORNetFilter(backend="torch-bf16", device="cuda").validate_params()  # a GPU's bf16 is its own
 
 
 @pytest.mark.data
@@ -128,18 +159,23 @@ def test_lisnownet_masks_equal_the_reference_path_on_wads(wads_scan):
     img, proj = scan_to_range_image(wads_scan, FEATURE_CHANNELS)
     res = residual_image(fast.model_, img)
     ref_score = proj.back_project(res[0] * res[1] ** 3)
-    np.testing.assert_allclose(score, ref_score, atol=1e-5)
+    np.testing.assert_allclose(score, ref_score, atol=SCORE_ATOL)
+    tau = fast.resolved_tau(wads_scan.profile)
     ref_mask = snow_rule(ref_score, wads_scan.xyz[:, 2], wads_scan.intensity_as("unit"), wads_scan.range,
-                         tau=fast.resolved_tau(wads_scan.profile), z_min_m=fast.z_min_m,
+                         tau=tau, z_min_m=fast.z_min_m,
                          intensity_max_unit=fast.intensity_max_unit, near_range_m=fast.near_range_m)
-    assert np.array_equal(mask, ref_mask)
-    assert np.array_equal(_lisnownet(backend="torch-reference").predict_snow(wads_scan), mask)
+    assert_masks_agree_off_threshold(mask, ref_mask, ref_score, tau, SCORE_ATOL)
+    ref_path = _lisnownet(backend="torch-reference").predict_snow(wads_scan)
+    assert_masks_agree_off_threshold(ref_path, mask, ref_score, tau, SCORE_ATOL)
 
 
 def test_toy_masks_equal_the_reference_path():
     s = make_toy_scan(seed=4)
     for make in (_liornet, _lisnownet):
-        assert np.array_equal(make().predict_snow(s), make(backend="torch-reference").predict_snow(s))
+        ref_mask, ref_score = make(backend="torch-reference").predict_with_score(s)
+        f = make()
+        thr = f.threshold if make is _liornet else f.resolved_tau(s.profile)
+        assert_masks_agree_off_threshold(f.predict_snow(s), ref_mask, ref_score, thr, SCORE_ATOL)
 
 
 def _assert_same_projection(a, b):

@@ -117,3 +117,49 @@ def test_case_id_ignores_where_the_data_lives_but_not_what_it_is():
 
     assert case_id(case(root="../shared/data/wads-mini", dedup=True)) == case_id(case(root="/ci/data/wads-mini", dedup=True))
     assert case_id(case(root="x", dedup=True)) != case_id(case(root="x", dedup=False))
+
+
+def _scan_counts(tp, fp, fn, tn, ignored=0):
+    return {"scan_id": "s/0", "n_points": tp + fp + fn + tn + ignored, "n_pred_snow": tp + fp,
+            "tp": tp, "fp": fp, "fn": fn, "tn": tn, "ignored": ignored}
+
+
+def _case(scan, kernels, kernel_tolerance=None):
+    case = {"dataset": {"fingerprint": "f", "scan_ids": ["s/0"]}, "deterministic": True, "scans": [scan],
+            "pooled": {}, "kernels": kernels}
+    if kernel_tolerance is not None:
+        case["kernel_tolerance"] = kernel_tolerance
+    return case
+
+
+def test_kernel_tolerance_is_exact_on_the_recorded_kernels_and_bounded_elsewhere():
+    from snowbench.testing.golden import compare_case
+
+    golden = _case(_scan_counts(100, 10, 20, 9870), "x86_64 torch-2.13.0 aten-AVX2 onednn-AVX2", 1e-3)  # 10 of 10,000
+    two_moved = _scan_counts(101, 9, 19, 9871)  # one fn -> tp, one fp -> tn
+    # the kernels it was written under: exact, even within the tolerance
+    assert compare_case(golden, _case(two_moved, golden["kernels"]))
+    assert not compare_case(golden, _case(_scan_counts(100, 10, 20, 9870), golden["kernels"]))
+    # other kernels: up to ceil(1e-3 * 10,000) = 10 points may change class
+    other = "x86_64 torch-2.13.0 aten-DEFAULT onednn-SSE4.1"
+    assert not compare_case(golden, _case(two_moved, other))
+    assert not compare_case(golden, _case(_scan_counts(105, 5, 15, 9875), other))  # exactly 10
+    (why,) = compare_case(golden, _case(_scan_counts(106, 5, 14, 9875), other))  # 11
+    assert "11 points moved, more than the kernel tolerance 10" in why and "aten-DEFAULT" in why
+    # every moved point must be accounted for: tp + fn and fp + tn stay, as does n_points
+    (why,) = compare_case(golden, _case({**two_moved, "fn": 20}, other))
+    assert "n_points" in why or "do not balance" in why
+    # no tolerance, or a golden written before kernels were recorded: exact everywhere
+    assert compare_case({**golden, "kernel_tolerance": 0.0}, _case(two_moved, other))
+    old = {k: v for k, v in golden.items() if k != "kernels"}
+    assert compare_case(old, _case(two_moved, other))
+
+
+def test_kernel_tolerance_is_written_into_the_golden(pytester):
+    pytester.makeconftest(CONFTEST)
+    pytester.makepyfile(test_golden=TEST.replace("n_scans=2))", "n_scans=2), kernel_tolerance=1e-4)"))
+    pytester.runpytest("--snowbench-regen").assert_outcomes(passed=1)
+    data = json.loads((pytester.path / "tests/goldens/darkpoints-v1.json").read_text())
+    (case,) = data["cases"].values()
+    assert case["kernel_tolerance"] == 1e-4 and case["kernels"].split()[0]
+    pytester.runpytest().assert_outcomes(passed=1)

@@ -14,8 +14,21 @@ configuration, filter parameters)::
 
 Deterministic filters must reproduce every per-scan count exactly; other filters must stay
 within the stated absolute tolerances on pooled metrics (defaults as in
-``snowbench compare``). The version in the file name means a deliberate change of outputs
-(a card version bump) starts a new golden file instead of silently overwriting the old one.
+``snowbench compare``).
+
+Each case also records ``"kernels"``, the floating-point kernel class it was written under
+(:func:`snowbench.provenance.kernel_class`: machine, torch version, torch's CPU capability,
+oneDNN's ISA). Where a filter's masks depend on those kernels (a network's scores move by
+rounding, so a point whose score lies at the threshold may flip), the case is written with a
+``"kernel_tolerance"``: a fraction of each scan's points. Under the recorded kernel class the
+counts must still match exactly; under another one each scan may move at most
+``ceil(kernel_tolerance * n_points)`` points between the predicted classes (``|Δtp| + |Δfp|``),
+with ``n_points`` and ``ignored`` exact and every moved point accounted for (``Δtp = -Δfn``,
+``Δfp = -Δtn``). A case without ``"kernels"`` (older files) or with tolerance 0 is exact
+everywhere.
+
+The version in the file name means a deliberate change of outputs (a card version bump) starts
+a new golden file instead of silently overwriting the old one.
 """
 
 from __future__ import annotations
@@ -91,7 +104,10 @@ def compute_case(filt, dataset, max_scans: int | None = None) -> dict:
         pooled[m] = None if math.isnan(v) else v
     params = _jsonable(filt.get_params())
     dparams = _jsonable(dataset.get_params())
+    from snowbench.provenance import kernel_class
+
     return {
+        "kernels": kernel_class(),  # after the filter ran: torch is imported by then if it uses it
         "dataset": {"name": dataset.card.name, "params": dparams, "fingerprint": dataset.fingerprint(),
                     "scan_ids": [r["scan_id"] for r in scans]},
         "params": params, "params_hash": filt.params_hash(), "deterministic": bool(filt.card.deterministic),
@@ -122,6 +138,26 @@ def _provenance(command: str) -> dict:
             "environment": {**versions, "platform": platform.platform(), "executable": sys.executable}}
 
 
+def _kernel_moves(g: dict, c: dict, kernel_tolerance: float) -> str | None:
+    """Why scan ``c`` is not within the kernel tolerance of golden scan ``g`` (None: it is)."""
+    exact = [k for k in ("n_points", "ignored") if g.get(k) != c.get(k)]
+    if exact:
+        return ", ".join(f"{k} {g.get(k)}->{c.get(k)}" for k in exact)
+    allowed = math.ceil(kernel_tolerance * int(g.get("n_points") or 0))
+    if "tp" not in g:
+        moved = abs(int(c["n_pred_snow"]) - int(g["n_pred_snow"]))
+    else:
+        d = {k: int(c[k]) - int(g[k]) for k in ("tp", "fp", "fn", "tn", "n_pred_snow")}
+        if d["tp"] != -d["fn"] or d["fp"] != -d["tn"] or d["n_pred_snow"] != d["tp"] + d["fp"]:
+            return "counts do not balance: " + ", ".join(f"{k} {g[k]}->{c[k]}" for k in d)
+        moved = abs(d["tp"]) + abs(d["fp"])
+    if moved <= allowed:
+        return None
+    return (f"{moved} points moved, more than the kernel tolerance {allowed} "
+            f"({kernel_tolerance:g} of {g.get('n_points')}): "
+            + ", ".join(f"{k} {g.get(k)}->{c.get(k)}" for k in COUNTS if g.get(k) != c.get(k)))
+
+
 def compare_case(golden: dict, case: dict, tolerance: dict | None = None) -> list[str]:
     """Human-readable differences (empty = match)."""
     problems = []
@@ -134,7 +170,15 @@ def compare_case(golden: dict, case: dict, tolerance: dict | None = None) -> lis
                         + (f" (missing {sorted(set(g_ids) - set(c_ids))[:3]})" if set(g_ids) - set(c_ids) else ""))
         return problems
     if golden.get("deterministic", True) and case["deterministic"]:
+        kt = float(golden.get("kernel_tolerance") or 0.0)
+        other_kernels = "kernels" in golden and golden["kernels"] != case.get("kernels") and kt > 0
         for g, c in zip(golden["scans"], case["scans"], strict=True):
+            if other_kernels:
+                why = _kernel_moves(g, c, kt)
+                if why:
+                    problems.append(f"scan {c['scan_id']} (kernels {case.get('kernels')!r}, golden written under "
+                                    f"{golden['kernels']!r}): {why}")
+                continue
             moved = [f"{k} {g.get(k)}->{c.get(k)}" for k in COUNTS if g.get(k) != c.get(k)]
             if moved:
                 problems.append(f"scan {c['scan_id']}: " + ", ".join(moved))
@@ -152,14 +196,23 @@ def compare_case(golden: dict, case: dict, tolerance: dict | None = None) -> lis
 
 
 def check_golden(filt, dataset, directory, *, regen: bool = False, command: str = "",
-                 max_scans: int | None = None, tolerance: dict | None = None) -> tuple[str, Path]:
+                 max_scans: int | None = None, tolerance: dict | None = None,
+                 kernel_tolerance: float = 0.0) -> tuple[str, Path]:
     """Compare (or with ``regen`` rewrite) ``filt``'s golden case on ``dataset``.
+
+    ``kernel_tolerance`` (a fraction of each scan's points, written into the case on ``regen``)
+    is how many points may change class under another floating-point kernel class than the
+    one the case was written under (module docstring); 0 = exact everywhere.
 
     Returns ("match" | "written", path); raises :class:`GoldenMismatch` on drift or when the
     golden case is missing.
     """
+    if not 0.0 <= float(kernel_tolerance) < 1.0:
+        raise ValueError(f"kernel_tolerance is a fraction of a scan's points in [0, 1), got {kernel_tolerance!r}")
     path = golden_path(directory, filt)
     case = compute_case(filt, dataset, max_scans)
+    if kernel_tolerance:
+        case["kernel_tolerance"] = float(kernel_tolerance)
     cid = case_id(case)
     data = json.loads(path.read_text()) if path.exists() else None
     if regen:

@@ -12,7 +12,9 @@ The first run (or any intended change) writes ``<golden dir>/<filter>-v<card.ver
 
 Afterwards the test fails when a deterministic filter changes any per-scan count, or a
 non-deterministic one moves a pooled metric beyond its tolerance (default |Δ| ≤ 0.01; pass
-``tolerance={"f1": 0.005}``). Golden directory: ini option ``snowbench_golden_dir``
+``tolerance={"f1": 0.005}``). A filter whose masks depend on the CPU's floating-point kernels
+(a network) passes ``kernel_tolerance=`` (a fraction of each scan's points): exact under the
+kernel class the golden was written under, within that many points under another. Golden directory: ini option ``snowbench_golden_dir``
 (default ``tests/goldens`` under the rootdir) or ``--snowbench-golden-dir``.
 
 Kept import-light: numpy/snowbench are imported only when the fixture is used.
@@ -38,20 +40,21 @@ def pytest_addoption(parser):
 
 
 class GoldenFixture:
-    """What ``snowbench_golden`` returns: ``check(filter, dataset, max_scans=None, tolerance=None)``."""
+    """What ``snowbench_golden`` returns: ``check(filter, dataset, max_scans=None, tolerance=None,
+    kernel_tolerance=0.0)`` (see :mod:`snowbench.testing.golden` for the kernel tolerance)."""
 
     def __init__(self, directory: Path, regen: bool, nodeid: str):
         self.directory = Path(directory)
         self.regen = regen
         self.nodeid = nodeid
 
-    def check(self, filt, dataset, max_scans=None, tolerance=None) -> Path:
+    def check(self, filt, dataset, max_scans=None, tolerance=None, kernel_tolerance=0.0) -> Path:
         from snowbench.testing.golden import GoldenMismatch, check_golden
 
         try:
             status, path = check_golden(filt, dataset, self.directory, regen=self.regen,
                                         command=f"pytest --snowbench-regen {self.nodeid}",
-                                        max_scans=max_scans, tolerance=tolerance)
+                                        max_scans=max_scans, tolerance=tolerance, kernel_tolerance=kernel_tolerance)
         except GoldenMismatch as exc:
             message = str(exc)
         else:
