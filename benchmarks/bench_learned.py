@@ -74,6 +74,7 @@ def _jobs(scan):
     from liornet.inference import _features, build_pass_images, forward_probabilities
     from snowbench.nn.rangeimage import scan_to_range_image
     from snowbench.projection import project_scan, project_subset
+    from snowbench.provenance import native_bf16
     from snowbench.registry import filters
 
     published = _lisnownet_published.build()
@@ -84,7 +85,10 @@ def _jobs(scan):
     lsn_ref = LiSnowNet(backend="torch-reference")
     lior = LIORNetFilter()
     lior_ref = LIORNetFilter(backend="torch-reference")
-    lior_bf16 = LIORNetFilter(backend="torch-bf16")
+    # The filter refuses bf16 on a CPU without bfloat16 instructions; its network is still timed
+    # (emulated) so the cost of emulation is on record.
+    bf16_native = native_bf16()
+    lior_bf16 = LIORNetFilter(backend="torch-bf16" if bf16_native else "torch")
     ror = filters.create("ror")
     for f in (lsn, lsn_ref, lior, lior_ref, lior_bf16):
         f.prepare()
@@ -133,9 +137,11 @@ def _jobs(scan):
         "LIORNet: back-projection + PP": lior_back_projection,
         "LIORNet end to end": lambda: lior.predict_with_score(scan),
         "LIORNet end to end, reference path": lambda: lior_ref.predict_with_score(scan),
-        "LIORNet network, bf16": lambda: forward_probabilities(lior_bf16.infer_net_, images, backend="torch-bf16"),
-        "LIORNet end to end, bf16": lambda: lior_bf16.predict_with_score(scan),
+        "LIORNet network, bf16" + ("" if bf16_native else " (emulated: no bf16 instructions)"):
+            lambda: forward_probabilities(lior_bf16.infer_net_, images, backend="torch-bf16"),
     }
+    if bf16_native:
+        jobs["LIORNet end to end, bf16"] = lambda: lior_bf16.predict_with_score(scan)
     learned = (lsn, lsn_ref, lior, lior_ref, lior_bf16)
     return jobs, learned, len(passes)
 
@@ -232,6 +238,10 @@ def main(argv=None) -> int:
     load_before = _uptime()
     print(f"# bench_learned: wads-mini {FRAME} (de-duplicated), {len(scan)} points; torch {torch.__version__}; "
           f"{args.rounds} interleaved rounds, medians")
+    from snowbench.provenance import kernel_class, machine_info
+
+    mi = machine_info()
+    print(f"# CPU: {mi['cpu_model']} ({mi['isa']}), {mi['cpu_count']} cores; kernels: {kernel_class()}")
     print(f"# load before: {load_before}")
     m = measure(args.rounds, args.threads, scan)
     med = m["median_ms"]
@@ -250,6 +260,8 @@ def main(argv=None) -> int:
     }
     out_ratios = {}
     for name, (a, b) in ratios.items():
+        if f"{a} @{ths[0]}" not in med:
+            continue
         vals = [med[f"{a} @{t}"] / med[f"{b} @{t}"] for t in ths]
         out_ratios[name] = vals
         print(f"| ratio {name} | " + " | ".join(f"{v:.2f}x" for v in vals) + " |")
@@ -268,7 +280,7 @@ def main(argv=None) -> int:
     print(f"\n# load after: {load_after}")
     if args.json:
         Path(args.json).write_text(json.dumps({"median_ms": med, "ratios": out_ratios, "oversubscription": over,
-                                               "load_before": load_before, "load_after": load_after,
+                                               "load_before": load_before, "load_after": load_after, "machine": mi,
                                                "points": len(scan), "rounds": args.rounds}, indent=2))
     return 0
 

@@ -41,6 +41,7 @@ import numpy as np
 
 from liornet.model import BACKENDS, load_model  # re-exported (public names)
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
+from snowbench.provenance import cpu_isa, native_bf16
 from snowbench.seen import WADS_MINI_VAL, SeenData, defaults_in_use, wads_frames
 
 __all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES",
@@ -118,8 +119,10 @@ class LIORNetFilter(SnowFilter):
     backend : str
         ``"torch"`` (default: BatchNorm folded, channels-last, float32), ``"torch-reference"``
         (the trained modules unchanged, one forward per pass: the reference path) or
-        ``"torch-bf16"`` (bfloat16 autocast; numerically different, fast only on CPUs with
-        BF16 instructions). See :mod:`liornet.inference`.
+        ``"torch-bf16"`` (bfloat16 autocast; numerically different; on the CPU refused with a
+        one-line error unless the CPU has bfloat16 instructions, AVX512_BF16 or AMX-BF16, since
+        torch emulates it otherwise, about 10x slower than float32 on an AVX2 AMD EPYC). See
+        :mod:`liornet.inference`.
     """
 
     score_is_free = True
@@ -178,6 +181,11 @@ class LIORNetFilter(SnowFilter):
             raise FilterParamError("liornet: max_passes must be >= 1 and collision_tol_log > 0")
         if self.backend not in BACKENDS:
             raise FilterParamError(f"liornet: backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.backend == "torch-bf16" and self.device == "cpu" and not native_bf16():
+            raise FilterParamError(
+                f"liornet: backend='torch-bf16' needs a CPU with bfloat16 instructions (AVX512_BF16 or AMX-BF16); "
+                f"this one ({cpu_isa()}) has none, so torch would emulate bf16, about 10x slower than float32 "
+                f"(measured on an AVX2 AMD EPYC): use backend='torch'")
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, (int, np.integer))
                                          or self.threads < 1):
             raise FilterParamError(f"liornet: threads must be a positive integer or None, got {self.threads!r}")

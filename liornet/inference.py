@@ -20,9 +20,12 @@ Backends (the filter's ``backend`` parameter):
   point operations, so probabilities differ from the reference by rounding (about 1e-6); masks
   on the 12 wads-mini frames were identical (README, "Learned filters on a CPU").
 - ``"torch-reference"``: :func:`predict_points_reference` with the trained modules unchanged.
-- ``"torch-bf16"``: the inference copy under ``torch.autocast`` in bfloat16 (fast on CPUs with
-  AVX-512 BF16 / AMX, slow on others). Numerically different: a few points near the threshold
-  change their decision (bound measured in the README).
+- ``"torch-bf16"``: the inference copy under ``torch.autocast`` in bfloat16. Numerically
+  different: a few points near the threshold change their decision (bound measured in the
+  README). Fast only on CPUs with bfloat16 instructions (AVX512_BF16 / AMX-BF16); elsewhere
+  torch emulates it (network 10x slower than float32 on an AVX2 AMD EPYC), so the filter refuses
+  it there (:class:`liornet.filter.LIORNetFilter`). :func:`forward_probabilities` itself does
+  not check, so the accuracy bound can be measured on any CPU.
 """
 
 from __future__ import annotations
