@@ -165,9 +165,11 @@ class SyntheticDataset(Dataset):
 DEFAULT_SET = {"n_scans": 8, "snowfall_mmh": [0.5, 1.0, 2.0], "sensor": "wads64", "seed": 2024}
 DEFAULT_VERSION = "synthetic-default-v1"
 # SHA-256 over the reference files of DEFAULT_SET (GENERATOR_VERSION 3; generated with numpy
-# 2.4 on x86-64). A machine whose numpy transcendental functions round differently could
-# produce other bytes; ensure() then warns, so results are known to be comparable only
-# within that machine.
+# 2.4 on x86-64). The bytes survive rounding changes of numpy's kernels as far as measured
+# (benchmarks/synth_rounding.py): every result of np.sin/cos/exp/expm1 moved one ulp up, or
+# down, and numpy's baseline kernels instead of its AVX2 ones, all give this digest on an AVX2
+# AMD EPYC. A machine that still produces other bytes makes ensure() warn, so results are known
+# to be comparable only within that machine.
 DEFAULT_SET_SHA256 = "824c0e808ab10ce08c6afeef981a08b6b24035ee1d9de325a2ba0a058999ddde"
 # fingerprint() of the reference set, as recorded by checkpoints trained on it (the shipped
 # LiSnowNet / LIORNet weights): SHA-256 over the .bin files' names and bytes, first 16 digits.
