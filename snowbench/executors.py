@@ -521,6 +521,15 @@ class DaskExecutor(Executor):
         back into :meth:`describe`.
     connect_timeout_s : float
         How long to wait for the scheduler and for its first worker.
+    stall_timeout_s : float or None
+        The no-progress deadline of the whole run: when no unit finishes and no scan begins on
+        any worker for this long, the run stops with :class:`DaskClusterError` (finished units
+        stay stored). Default: ``2 * timeout_s + 60`` (a stuck unit is timed out by its worker
+        after ``timeout_s`` and restarted, so a healthy cluster always moves sooner); ``None``
+        with ``timeout_s=None``.
+    no_worker_grace_s : float
+        How long the cluster may have no worker at all before the run stops with
+        :class:`DaskClusterError` (default 60 s: a nanny restarts a dead worker in seconds).
 
     Workers check, before their first unit, that they run the same snowbench version and source
     (:func:`code_identity`) and see every dataset with the coordinator's fingerprint; otherwise
@@ -536,7 +545,8 @@ class DaskExecutor(Executor):
 
     def __init__(self, scheduler: str | None = None, n_workers: int = 2, *,
                  timeout_s: float | None = DEFAULT_TIMEOUT_S, retries: int = DEFAULT_DASK_RETRIES,
-                 connect_timeout_s: float = 60.0) -> None:
+                 connect_timeout_s: float = 60.0, stall_timeout_s: float | None | str = "auto",
+                 no_worker_grace_s: float = 60.0) -> None:
         if scheduler is None and int(n_workers) < 1:
             raise ValueError(f"n_workers must be >= 1, got {n_workers}")
         if timeout_s is not None and not float(timeout_s) > 0:
@@ -551,6 +561,15 @@ class DaskExecutor(Executor):
         self.timeout_s = None if timeout_s is None else float(timeout_s)
         self.retries = int(retries)
         self.connect_timeout_s = float(connect_timeout_s)
+        if stall_timeout_s == "auto":
+            stall_timeout_s = None if self.timeout_s is None else 2 * self.timeout_s + 60.0
+        if stall_timeout_s is not None and not float(stall_timeout_s) > 0:
+            raise ValueError(f"stall_timeout_s must be > 0 seconds (or None), got {stall_timeout_s}")
+        if not float(no_worker_grace_s) > 0:
+            raise ValueError(f"no_worker_grace_s must be > 0 seconds, got {no_worker_grace_s}")
+        self.stall_timeout_s = None if stall_timeout_s is None else float(stall_timeout_s)
+        self.no_worker_grace_s = float(no_worker_grace_s)
+        self._last_progress = time.monotonic()
         self.client_ = None
         self.cluster_ = None
         self.allowed_failures_: int | None = None
@@ -692,21 +711,24 @@ class DaskExecutor(Executor):
                 raise WorkerMismatchError(bad[0] + (f" (and {len(bad) - 1} more worker(s))" if len(bad) > 1 else ""))
             batch = uuid.uuid4().hex[:8]
             pending = deque(zip(units, sent, strict=True))
-            if self.on_scan is not None:
-                # Workers log an event before each scan; the handler runs on the client's event
-                # loop thread, so the progress tracker it calls is thread-safe.
-                callback = self.on_scan
+            # Workers log an event before each scan; the handler runs on the client's event loop
+            # thread, so the progress tracker it calls is thread-safe. Every event is progress
+            # for the no-progress deadline too, so the coordinator always listens.
+            callback = self.on_scan
+            self._last_progress = time.monotonic()
 
-                def on_event(event, _cb=callback, _batch=batch) -> None:
-                    try:
-                        tag, unit_id, idx = event[1]
-                        if tag == _batch:
+            def on_event(event, _cb=callback, _batch=batch) -> None:
+                try:
+                    tag, unit_id, idx = event[1]
+                    if tag == _batch:
+                        self._last_progress = time.monotonic()
+                        if _cb is not None:
                             _cb(unit_id, int(idx))
-                    except Exception:  # noqa: BLE001 - a progress line must never stop a run
-                        pass
+                except Exception:  # noqa: BLE001 - a progress line must never stop a run
+                    pass
 
-                client.subscribe_topic(PROGRESS_TOPIC, on_event)
-                subscribed = True
+            client.subscribe_topic(PROGRESS_TOPIC, on_event)
+            subscribed = True
 
             def submit_up_to_capacity(ac=None) -> None:
                 # At most one unit per worker thread is with the cluster: a unit waiting on a
@@ -722,7 +744,8 @@ class DaskExecutor(Executor):
 
             submit_up_to_capacity()
             done = as_completed(list(futures))
-            for f in done:
+            watch = _ClusterWatch(self, client)
+            for f in self._completed(done, watch):
                 u = futures.pop(f)
                 if f.status == "finished":
                     kind, payload, addr = f.result()
@@ -761,9 +784,67 @@ class DaskExecutor(Executor):
             if held_here:
                 self.close()
 
+    def _completed(self, done, watch):
+        """The futures of ``done`` as they finish, checking the cluster while none is ready."""
+        while not done.is_empty():
+            if done.has_ready():
+                f = next(done)
+                self._last_progress = time.monotonic()
+                yield f
+                continue
+            watch.check(self._last_progress)
+            time.sleep(_POLL_S)
+
     @staticmethod
     def _failure(unit, why: str):
         return UnitResult(unit.unit_id, error=why)
+
+
+_POLL_S = 0.2
+
+
+class DaskClusterError(ConnectionError):
+    """The Dask cluster can no longer run the units: no worker left, or no progress at all for
+    longer than the no-progress deadline. Units already finished are stored; resume the run."""
+
+
+class _ClusterWatch:
+    """What the coordinator checks while it waits: some worker is alive (for at most
+    ``executor.no_worker_grace_s`` without one: a LocalCluster's nanny restarts a worker in a few
+    seconds), and something happened (a unit finished or a scan began) within
+    ``executor.stall_timeout_s``."""
+
+    def __init__(self, executor: DaskExecutor, client) -> None:
+        self.executor, self.client = executor, client
+        self.no_worker_since: float | None = None
+        self.next_poll = 0.0
+
+    def check(self, last_progress: float) -> None:
+        ex, now = self.executor, time.monotonic()
+        stall = ex.stall_timeout_s
+        if stall is not None and now - last_progress > stall:
+            raise DaskClusterError(
+                f"the Dask cluster made no progress for {stall:g} s (no unit finished, no scan began; "
+                f"per-unit limit --timeout-s {ex.timeout_s if ex.timeout_s is not None else 'none'}); "
+                f"finished units are stored: resume the run once the cluster is healthy")
+        if now < self.next_poll:
+            return
+        self.next_poll = now + 1.0  # ask the scheduler at most once a second
+        try:
+            n = len(self.client.scheduler_info(n_workers=-1)["workers"])
+        except Exception as exc:  # noqa: BLE001 - the scheduler itself is gone
+            raise DaskClusterError(f"lost the Dask scheduler {ex.scheduler or '(LocalCluster)'}: "
+                                   f"{type(exc).__name__}: {exc}") from None
+        if n:
+            self.no_worker_since = None
+            return
+        if self.no_worker_since is None:
+            self.no_worker_since = now
+        elif now - self.no_worker_since > ex.no_worker_grace_s:
+            raise DaskClusterError(
+                f"no Dask worker left on {ex.scheduler or 'the LocalCluster'} for {ex.no_worker_grace_s:g} s "
+                f"(all died or left and none replaced them); finished units are stored: start workers and "
+                f"resume the run")
 
 
 def _scheduler_allowed_failures(dask_scheduler) -> int:

@@ -157,6 +157,53 @@ def test_hang_is_timed_out_and_a_crash_is_retried_then_recorded(tmp_path, faulty
     assert len(healthy) == 2 and (healthy["status"] == "ok").all()  # on the one worker, after a restart
 
 
+def test_no_progress_deadline_stops_a_run_that_would_wait_forever(tmp_path, faulty_plugins):
+    from snowbench.executors import DaskClusterError
+
+    # No per-unit limit, so only the run's no-progress deadline can end this.
+    ex = DaskExecutor(n_workers=1, timeout_s=None, stall_timeout_s=3)
+    with pytest.raises(DaskClusterError, match="made no progress for 3 s"):
+        run_benchmark([FilterSpec.of("faulty_hang")], [DatasetSpec.of("toy", n_scans=1)], run_dir=tmp_path / "run",
+                      executor=ex)
+    assert ex.client_ is None  # the cluster it started is closed, hung worker included
+    man = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert man["status"] == "incomplete"
+
+
+def test_no_worker_left_stops_the_run_instead_of_waiting(tmp_path, faulty_plugins):
+    import dask
+    from distributed import Client, LocalCluster
+
+    from snowbench.executors import DaskClusterError
+
+    with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
+        cluster = LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None, silence_logs=40)
+    c = Client(cluster.scheduler_address, set_as_default=False)
+    removed = threading.Event()
+
+    def remove_every_worker():
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if any(any(str(k).startswith("snowbench-") for k in ks) for ks in c.processing().values()):
+                cluster.scale(0)  # the worker is closed and nothing replaces it
+                removed.set()
+                return
+            time.sleep(0.05)
+
+    t = threading.Thread(target=remove_every_worker)
+    try:
+        t.start()
+        with pytest.raises(DaskClusterError, match="no Dask worker left"):
+            run_benchmark([FilterSpec.of("faulty_sleepy", seconds_per_scan=5.0)], [DatasetSpec.of("toy", n_scans=2)],
+                          run_dir=tmp_path / "run",
+                          executor=DaskExecutor(cluster.scheduler_address, no_worker_grace_s=2))
+        t.join()
+    finally:
+        c.close()
+        cluster.close()
+    assert removed.is_set()
+
+
 @pytest.mark.parametrize("timeout_s", [None, 30])
 def test_per_scan_progress_reaches_the_coordinator_before_the_unit_ends(tmp_path, faulty_plugins, timeout_s):
     """Workers report each scan as a Dask event; the run's tracker sees scan i/N mid-unit."""

@@ -321,10 +321,9 @@ def test_crashing_plugin_fails_only_its_unit(tmp_path, faulty_env, jobs, bad, ne
 
 def test_hanging_plugin_is_killed_by_the_timeout(tmp_path, faulty_env):
     out = tmp_path / "out"
-    t0 = time.time()
+    # The subprocess's own timeout only guards against a hang; the behaviour is the message.
     r = sb(["run", "--filters", "none,faulty_hang,random", "--dataset", "toy", "--out", out, "--timeout-s", "3",
             "--quiet"], env=faulty_env, timeout=120)
-    assert time.time() - t0 < 90
     assert r.returncode == 3, r.stderr
     assert "faulty_hang" in r.stderr and "made no progress for 3 s" in r.stderr, r.stderr
     rec = pd.read_csv(out / "records.csv")
@@ -486,13 +485,16 @@ def test_learned_filter_settings_refused_before_any_work(tmp_path, capsys, setti
     ("liornet", ["--dataset", "toy", "--epochs", "1"]),
     ("lisnownet", ["--dataset", "toy", "--epochs", "1"]),
 ])
-def test_train_unwritable_out_fails_before_training(tmp_path, capsys, method, extra):
+def test_train_unwritable_out_fails_before_training(tmp_path, capsys, monkeypatch, method, extra):
     pytest.importorskip("torch")
+    import snowbench.nn.training as training
+
+    epochs_run = []
+    monkeypatch.setattr(training, "run_epochs", lambda *a, **k: epochs_run.append(1) or pytest.fail("trained"))
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    t0 = time.time()
     rc = main(["train", method, *extra, "--out", str(blocker / "w.pt")])
     assert rc in (1, 2)
     line = one_line_error(capsys)
     assert "cannot write there" in line and "Not a directory" in line, line
-    assert time.time() - t0 < 60
+    assert not epochs_run  # refused before any training
