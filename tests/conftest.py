@@ -44,3 +44,22 @@ def wads_root(shared_data) -> Path:
 @pytest.fixture(scope="session")
 def cadc_root(shared_data) -> Path:
     return shared_data / "cadc-mini"
+
+
+# Test modules whose results depend on the CPU's floating-point kernels (torch's ATen and oneDNN
+# kernels, numpy's SIMD loops, numba's code): learned filters and training, the range-image
+# projection, the neighbour searches of the classical filters, the synthetic generator, the
+# goldens. `make test-isa` reruns exactly these (marker `kernels`) capped at AVX2 and at torch's
+# portable kernels, so a machine with wider vectors sees what an AVX2-only one would compute.
+KERNEL_MODULES = frozenset({
+    "test_conformance.py", "test_datasets_io.py", "test_dror_dsor.py", "test_fast_knn.py", "test_goldens.py",
+    "test_learned_inference.py", "test_lior_family.py", "test_liornet_losses.py", "test_liornet_pseudolabels.py",
+    "test_liornet_train.py", "test_lisnownet.py", "test_nn.py", "test_projection.py", "test_synthetic.py",
+    "test_train_api.py", "test_train_resume.py",
+})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in KERNEL_MODULES:
+            item.add_marker(pytest.mark.kernels)

@@ -16,8 +16,6 @@ try:  # shipped weights may be absent in a fresh checkout
 except ImportError:  # pragma: no cover
     CheckpointError = NotFittedError
 
-pytestmark = pytest.mark.kernels
-
 BUILTIN = sorted(e.name for e in snowbench.list_filters() if e.origin.startswith("snowbench.")
                  or e.name in ("liornet",))
 

@@ -18,8 +18,6 @@ from snowbench.datasets.toy import make_toy_scan  # noqa: E402
 from snowbench.projection import project_scan, project_subset  # noqa: E402
 from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark  # noqa: E402
 
-pytestmark = pytest.mark.kernels
-
 # Optimised and reference paths reorder float operations (BatchNorm folded, other layouts):
 # scores agree to rounding, measured <= 1.5e-6; decisions are compared exactly except within this
 # bound of the threshold, where the kernels of another CPU may decide either way.

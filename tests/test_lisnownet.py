@@ -530,7 +530,10 @@ def test_official_checkpoint_errors_are_one_line(tmp_path):
 _STREAM = ["--dataset", "toy", "--dataset-param", "n_scans=2", "--synthetic-scans", "2",
            "--synthetic-sensors", "wads64,vlp32c", "--shuffle-buffer", "3", "--val-dataset", "toy",
            "--val-param", "n_scans=2", "--val-param", "seed=9", "--val-split", "val", "--val-taus", "1e-3",
-           "--epochs", "1", "--batch-size", "2", "--crop-width", "128", "--seed", "5", "--quiet", "--threads", "1"]
+           "--epochs", "1", "--batch-size", "2", "--crop-width", "128", "--seed", "5", "--quiet", "--threads", "1",
+           # a quarter-width network: the stream, validation and resume logic do not depend on the
+           # width, and the full 64 x 2048 validation forwards dominate these tests' time
+           "--c0", "2"]
 
 
 def _stream(tmp_path, name, *more):

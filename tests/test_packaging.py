@@ -77,3 +77,50 @@ def test_installed_package_finds_its_data():
     assert DEFAULT_WEIGHTS.is_file()
     assert (w / DEFAULT_WEIGHTS.name).read_bytes() == DEFAULT_WEIGHTS.read_bytes()
     assert (resources.files("liornet.weights") / "liornet-unetpp-synthetic.pt").is_file()
+
+
+def _lock() -> dict[str, str]:
+    from packaging.utils import canonicalize_name
+
+    pins = {}
+    for line in (ROOT / "requirements" / "lock.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line and not line.startswith("-"):
+            name, _, version = line.partition("==")
+            assert version, f"lock line without an exact pin: {line!r}"
+            pins[canonicalize_name(name.split("[")[0])] = version.split(";")[0].strip()
+    return pins
+
+
+def test_every_dependency_of_the_setup_is_pinned_in_the_lock_within_its_range():
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+    from packaging.version import Version
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+    wanted = list(project["dependencies"])
+    for extra in ("torch", "open3d", "dask", "dev"):  # what `make setup` installs (EXTRAS in the Makefile)
+        wanted += extras[extra]
+    assert "EXTRAS := torch,open3d,dask,dev" in (ROOT / "Makefile").read_text()
+    pins = _lock()
+    for spec in wanted:
+        req = Requirement(spec)
+        name = canonicalize_name(req.name)
+        assert name in pins, f"{req.name} is in pyproject.toml but not in requirements/lock.txt: run make lock"
+        assert req.specifier.contains(Version(pins[name]), prereleases=True), \
+            f"{req.name}=={pins[name]} in the lock is outside pyproject's range {req.specifier}: run make lock"
+
+
+@pytest.mark.skipif(bool(__import__("os").environ.get("SNOWBENCH_UNLOCKED")),
+                    reason="make test-latest runs the newest versions on purpose (SNOWBENCH_UNLOCKED=1)")
+def test_the_environment_is_the_locked_one():
+    from importlib import metadata
+
+    from packaging.utils import canonicalize_name
+
+    installed = {canonicalize_name(d.metadata["Name"]): d.version for d in metadata.distributions()}
+    wrong = {n: (v, installed.get(n)) for n, v in _lock().items() if installed.get(n) != v}
+    assert not wrong, f"installed versions differ from requirements/lock.txt (run make setup): {wrong}"
