@@ -26,6 +26,7 @@ Std over scans is the sample std (ddof = 1); a single defined scan gives std 0.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +52,9 @@ __all__ = [
     "f_of_means",
     "mean_f",
     "DEFAULT_METRICS",
+    "Metric",
+    "METRICS",
+    "metric",
 ]
 
 COUNT_FIELDS = ("tp", "fp", "fn", "tn", "ignored")
@@ -93,34 +97,90 @@ def confusion_counts(is_snow: np.ndarray, label: np.ndarray) -> Counts:
     )
 
 
-def _num_den(name: str, tp, fp, fn, tn):
-    """(numerator, denominator) of metric ``name``; the one place each formula is written.
+@dataclass(frozen=True)
+class Metric:
+    """One entry of the metric table: a count metric is its formula and how tables print it.
 
-    Works on Python numbers and on numpy arrays alike (the scalar and vectorised forms below
-    share it, so the two cannot drift apart).
+    Attributes
+    ----------
+    name : str
+        Canonical name, as in ``summary.csv`` column names (``precision``, ``f1``).
+    label : str
+        Column header of tables and reports (``Precision``, ``F1``).
+    higher_is_better : bool
+        Direction for "best per column" and ``--sort``.
+    counts : callable
+        ``(tp, fp, fn, tn) -> (numerator, denominator)``; works on numbers and numpy arrays.
+    aliases : tuple of str
+        Other names accepted on the command line (``p`` for precision).
+    digits : int
+        Decimals printed.
     """
-    if name == "precision":
-        return tp, tp + fp
-    if name == "recall":
-        return tp, tp + fn
-    if name == "iou":  # Jaccard index of the snow class
-        return tp, tp + fp + fn
-    if name == "fnr":
-        return fn, fn + tp
-    if name == "fpr":
-        if tn is None:
-            raise ValueError("fpr needs tn counts")
-        return fp, fp + tn
-    if name.startswith("f"):
+
+    name: str
+    label: str
+    higher_is_better: bool
+    counts: Callable
+    aliases: tuple[str, ...] = ()
+    digits: int = 3
+
+    @property
+    def is_f(self) -> bool:
+        return self.name.startswith("f") and self.name[1:].replace(".", "", 1).isdigit()
+
+    @property
+    def beta(self) -> float | None:
+        return float(self.name[1:]) if self.is_f else None
+
+
+def _fpr_counts(tp, fp, fn, tn):
+    if tn is None:
+        raise ValueError("fpr needs tn counts")
+    return fp, fp + tn
+
+
+#: The count metrics, by canonical name; F-beta for any beta comes from :func:`metric`.
+METRICS: dict[str, Metric] = {m.name: m for m in (
+    Metric("precision", "Precision", True, lambda tp, fp, fn, tn: (tp, tp + fp), ("p",)),
+    Metric("recall", "Recall", True, lambda tp, fp, fn, tn: (tp, tp + fn), ("r",)),
+    # Jaccard index of the snow class
+    Metric("iou", "IoU", True, lambda tp, fp, fn, tn: (tp, tp + fp + fn), ("jaccard",)),
+    Metric("fpr", "FPR", False, _fpr_counts),
+    Metric("fnr", "FNR", False, lambda tp, fp, fn, tn: (fn, fn + tp)),
+)}
+
+
+def _f_beta_counts(beta: float) -> Callable:
+    # F-beta = (1+β²)·P·R / (β²·P + R), from counts as (1+β²)·tp / ((1+β²)·tp + β²·fn + fp):
+    # identical where P and R are defined, and what scikit-learn computes.
+    b2 = beta * beta
+    return lambda tp, fp, fn, tn: ((1 + b2) * tp, (1 + b2) * tp + b2 * fn + fp)
+
+
+def metric(name: str) -> Metric:
+    """The table entry of ``name`` (canonical name, alias, or ``f<beta>`` for any beta >= 0:
+    ``f2``, ``f0.5``); KeyError naming the known metrics otherwise."""
+    key = str(name).strip().lower()
+    if key in METRICS:
+        return METRICS[key]
+    for m in METRICS.values():
+        if key in m.aliases:
+            return m
+    if key.startswith("f"):
         try:
-            beta = float(name[1:])
+            beta = float(key[1:])
         except ValueError:
-            raise KeyError(f"unknown metric {name!r}; known: {', '.join(DEFAULT_METRICS)} or f<beta>") from None
-        # F-beta = (1+β²)·P·R / (β²·P + R), from counts as (1+β²)·tp / ((1+β²)·tp + β²·fn + fp):
-        # identical where P and R are defined, and what scikit-learn computes.
-        b2 = beta * beta
-        return (1 + b2) * tp, (1 + b2) * tp + b2 * fn + fp
+            beta = math.nan
+        if beta >= 0 and math.isfinite(beta):
+            return Metric(f"f{beta:g}", f"F{beta:g}", True, _f_beta_counts(beta))
     raise KeyError(f"unknown metric {name!r}; known: {', '.join(DEFAULT_METRICS)} or f<beta>")
+
+
+def _num_den(name: str, tp, fp, fn, tn):
+    """(numerator, denominator) of metric ``name``, from the metric table (the one place each
+    formula is written); works on Python numbers and on numpy arrays alike (the scalar and
+    vectorised forms below share it, so the two cannot drift apart)."""
+    return metric(name).counts(tp, fp, fn, tn)
 
 
 def _ratio(num: float, den: float, zero_division) -> float:

@@ -275,6 +275,7 @@ _BUILTIN_FILTERS = {
     "none": "snowbench.filters.baselines:NoneFilter",
     "all": "snowbench.filters.baselines:AllFilter",
     "random": "snowbench.filters.baselines:RandomFilter",
+    "zero_intensity": "snowbench.filters.baselines:ZeroIntensityFilter",
     "dror": "snowbench.filters.dror:DROR",
     "dsor": "snowbench.filters.dsor:DSOR",
     "lior": "snowbench.filters.lior:LIOR",
