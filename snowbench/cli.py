@@ -21,6 +21,7 @@ EPILOG = """examples:
   snowbench run --filters dror,dsor --dataset wads --data-root ../shared/data/wads-mini
   snowbench run --filters dror --set dror.radius_multiplier=2.5 --max-scans 4
   snowbench show results/runs/<run-id>
+  snowbench show results/runs/<run-id> --format md --metrics p,r,f1,f2,ms --sort f1
 """
 
 RUN_EPILOG = """exit status:
@@ -327,12 +328,12 @@ def _resolved_invocation(args) -> dict:
 def cmd_run(args) -> int:
     from snowbench.results import load_run
     from snowbench.runner import RunInterrupted, run_benchmark
-    from snowbench.tables import dataset_titles, format_summary
 
     if args.no_cache:
         os.environ["SNOWBENCH_NO_CACHE"] = "1"  # read by snowbench.cache, inherited by worker processes
     if args.resume and args.out:
         raise CLIError("give either --out (a new run) or --resume RUN_DIR (continue one), not both")
+    _table_options(args)  # a bad --metrics is named before any work
     inv = _resolved_invocation(args)
     executor = _executor(args)
     try:
@@ -349,11 +350,11 @@ def cmd_run(args) -> int:
               f"  snowbench run --resume {shlex.quote(str(exc.run_dir))}", file=sys.stderr)
         return EXIT_INTERRUPTED
     run = load_run(path)
-    print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets"))))
+    print(_summary_text(run, args))
     errs = int(run.manifest.get("n_errors", 0))
     if errs:
         print(_error_summary(run, path), file=sys.stderr)
-    print(f"\nrun directory: {path}  ({run.manifest.get('status')})")
+    print(f"\nrun directory: {path}  ({run.manifest.get('status')})", file=sys.stderr if args.format in ("csv", "json") else sys.stdout)
     return EXIT_SCAN_ERRORS if errs and not args.allow_errors else EXIT_OK
 
 
@@ -481,7 +482,7 @@ def cmd_sweep(args) -> int:
     who = f"{c['filter_key']} = chosen" + (f", {dkey} = defaults" if dkey != c["filter_key"] else " (= defaults)")
     print(f"\nheld-out evaluation on split {res.spec['eval_split']!r} ({who}):")
     run = load_run(res.eval_run)
-    print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets"))))
+    print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets")), run.manifest.get("filters")))
     print(f"\nsweep directory: {res.path}  (plots in {res.path / 'plots'})")
     if res.n_errors and not args.allow_errors:
         print(f"error: {res.n_errors} scan result(s) failed (see the records.csv of {res.path / 'tune'} and "
@@ -497,20 +498,68 @@ def _default_sweep_dir(args) -> str:
     return str(Path(args.runs_dir) / f"sweep-{args.filter}-{stamp}")
 
 
+def _table_options(args):
+    """Columns of --metrics/--beta, checked before any work (a one-line error otherwise)."""
+    from snowbench.tables import parse_columns
+
+    try:
+        cols = parse_columns(getattr(args, "metrics", None), getattr(args, "beta", None))
+        if getattr(args, "sort", None):
+            parse_columns(args.sort)
+    except ValueError as exc:
+        raise CLIError(str(exc).replace("--metrics", "--sort") if getattr(args, "sort", None) and str(args.sort) in str(exc)
+                       else str(exc)) from None
+    return cols
+
+
+def _summary_text(run, args) -> str:
+    """The run's tables in --format, with --metrics/--beta columns, --sort and (show) --filters."""
+    from snowbench.tables import dataset_titles, format_summary, summary_metrics
+
+    cols = _table_options(args)
+    try:
+        return format_summary(run.summary(metrics=summary_metrics(cols)), dataset_titles(run.manifest.get("datasets")),
+                              run.manifest.get("filters"), fmt=getattr(args, "format", None) or "table", columns=cols,
+                              sort=getattr(args, "sort", None), select=getattr(args, "rows", None))
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+
+
 def cmd_show(args) -> int:
     from snowbench.results import load_run
-    from snowbench.tables import dataset_titles, format_summary
 
+    _table_options(args)
     run = load_run(args.run, runs_dir=args.runs_dir)
     m = run.manifest
     errs = int(m.get("n_errors", 0) or 0)
-    print(f"run {run.run_id} ({m.get('status')}{f', {errs} failed scan result(s)' if errs else ''}), "
-          f"started {m.get('started_at')}, git {str((m.get('git') or {}).get('commit'))[:10]}"
-          f"{' (dirty)' if (m.get('git') or {}).get('dirty') else ''}")
-    print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets"))))
+    data_only = args.format in ("csv", "json", "latex")
+    text = _summary_text(run, args)
+    if not data_only:
+        print(f"run {run.run_id} ({m.get('status')}{f', {errs} failed scan result(s)' if errs else ''}), "
+              f"started {m.get('started_at')}, git {str((m.get('git') or {}).get('commit'))[:10]}"
+              f"{' (dirty)' if (m.get('git') or {}).get('dirty') else ''}")
+    print(text)
     if errs:
-        print(_error_summary(run, run.path))
+        print(_error_summary(run, run.path), file=sys.stderr if data_only else sys.stdout)
     return 0
+
+
+def add_table_options(sp, rows: bool = False) -> None:
+    """--format, --metrics, --beta, --sort (and, for show, --filters) of the printed tables."""
+    from snowbench.tables import FORMATS
+
+    sp.add_argument("--format", choices=FORMATS, default="table",
+                    help="table (default, plain text), md (Markdown), csv (numbers, one row per method and view), "
+                         "json (one object per row with every summary.csv field, plus label and dataset_title), latex")
+    sp.add_argument("--metrics", metavar="M,M,...",
+                    help="columns, e.g. p,r,f1,iou,ms: precision (p), recall (r), iou, fpr, fnr, f<beta> (f2, f0.5), "
+                         "mean_f<beta> (mean of per-frame F), ms, hz, removed (default: p,r,f1,f3,f5,iou,ms,hz,"
+                         "removed,mean_f1)")
+    sp.add_argument("--beta", type=float, metavar="B", help="add an F-beta column for this beta (e.g. 2)")
+    sp.add_argument("--sort", metavar="M", help="order rows by this column, best first (e.g. f1, ms)")
+    if rows:
+        sp.add_argument("--filters", dest="rows", metavar="NAME,...",
+                        help="only these rows (filter names or filter keys)")
 
 
 def cmd_check(args) -> int:
@@ -582,6 +631,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--seed", type=_int_at_least(0), help="seed for seeded filters (recorded in the manifest)")
     sp.add_argument("--allow-errors", action="store_true", help="exit 0 even if scans failed (default: exit 3)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_table_options(sp)
     sp.set_defaults(func=cmd_run)
 
     sp = sub.add_parser("sweep", help="tune one filter's parameters on one split, evaluate the choice on another",
@@ -617,9 +667,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_sweep)
 
-    sp = sub.add_parser("show", help="print a stored run's table")
+    sp = sub.add_parser("show", help="print a stored run's table",
+                        description="Print a stored run's tables (derived from its records.csv; nothing reruns).")
     sp.add_argument("run", help="run directory or run id")
     sp.add_argument("--runs-dir", default="results/runs")
+    add_table_options(sp, rows=True)
     sp.set_defaults(func=cmd_show)
 
     sp = sub.add_parser("check", help="run the conformance kit on a filter")

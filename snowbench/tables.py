@@ -13,11 +13,15 @@ tuned or selected on them; ``‡`` calibrated from their label statistics, see
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
-from snowbench.metrics import f_of_means
+from snowbench.metrics import DEFAULT_METRICS, METRICS, f_of_means, metric
+from snowbench.report.render import Col, Table
 from snowbench.seen import MARKER_LEGEND
 
-__all__ = ["format_table", "format_summary", "dataset_title", "dataset_titles", "in_sample_footnotes", "mixed_machines_note"]
+__all__ = ["format_table", "format_summary", "dataset_title", "dataset_titles", "in_sample_footnotes", "mixed_machines_note",
+           "filter_label", "row_labels", "parse_columns", "summary_metrics", "select_rows", "view_tables", "FORMATS",
+           "DEFAULT_COLUMNS", "RUN_COLUMNS"]
 
 
 def _num(x, digits=3) -> str:
@@ -33,11 +37,18 @@ def _pm(mean, std, digits=3) -> str:
     return m if m == "n/a" else f"{m} ± {_num(std, digits)}"
 
 
-def _f_of_means(r, beta: int) -> float:
-    col = f"f{beta}_of_means"
-    if col in r and r[col] is not None:
+def _val(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _f_of_means(r, beta: float) -> float:
+    col = f"f{beta:g}_of_means"
+    if col in r and r[col] is not None and not (isinstance(r[col], float) and math.isnan(r[col])):
         return r[col]
-    return f_of_means(r["precision_mean"], r["recall_mean"], beta)
+    return f_of_means(r.get("precision_mean"), r.get("recall_mean"), beta)
 
 
 def _marker(r) -> str:
@@ -45,45 +56,223 @@ def _marker(r) -> str:
     return m if isinstance(m, str) else ""
 
 
-def _rows(summary, view: str):
-    rows = []
-    for _, r in summary.iterrows():
-        label = (r["filter_key"] if summary["filter"].duplicated(keep=False).any() else r["filter"]) + _marker(r)
-        if view == "pooled":
-            p, rc = _num(r["precision_pooled"]), _num(r["recall_pooled"])
-            f = [_num(r[f"{m}_pooled"]) for m in ("f1", "f3", "f5", "iou")]
+# ---- columns: the count metrics of snowbench.metrics.METRICS, plus run columns ----------------
+#: Columns that are not count metrics: (header, summary column, decimals, higher is better).
+RUN_COLUMNS = {"ms": ("ms", "ms_median", 2, False), "hz": ("Hz", "hz", 1, True),
+               "removed": ("removed", "removed_fraction", 3, None)}
+_RUN_ALIASES = {"latency": "ms", "removed_fraction": "removed", "rf": "removed"}
+#: What ``run`` and ``show`` print by default (``--metrics`` chooses others, ``--beta`` adds F-beta).
+DEFAULT_COLUMNS = ("precision", "recall", "f1", "f3", "f5", "iou", "ms", "hz", "removed", "mean_f1")
+
+
+def parse_columns(text: str | None = None, beta: float | None = None) -> list[str]:
+    """``"p,r,f1,iou,ms"`` -> canonical column names (``precision``, ``recall``, ``f1``, ...):
+    any metric of :data:`snowbench.metrics.METRICS` or its alias, ``f<beta>``, ``mean_f<beta>``
+    (mean of per-frame F, per-frame view only), ``ms``, ``hz``, ``removed``. ``None`` gives
+    :data:`DEFAULT_COLUMNS`; ``beta`` appends ``f<beta>`` when missing. ValueError names an
+    unknown one."""
+    names = list(DEFAULT_COLUMNS) if text is None else [t.strip().lower() for t in str(text).split(",") if t.strip()]
+    if not names:
+        raise ValueError("--metrics is empty; give e.g. --metrics p,r,f1,iou,ms")
+    out: list[str] = []
+    for n in names:
+        n = _RUN_ALIASES.get(n, n)
+        if n in RUN_COLUMNS:
+            c = n
+        elif n.startswith("mean_f") or n.startswith("mf"):
+            try:
+                c = "mean_" + metric(n.split("f", 1)[1].join(("f", ""))).name
+            except KeyError:
+                raise ValueError(f"unknown column {n!r} in --metrics") from None
         else:
-            p = _pm(r["precision_mean"], r["precision_std"])
-            rc = _pm(r["recall_mean"], r["recall_std"])
-            # Seed-paper convention: F from the mean precision and mean recall (its DROR row,
-            # P 0.764 R 0.745 -> F1 0.754, satisfies this); IoU is the per-frame mean.
-            f = [_num(_f_of_means(r, b)) for b in (1, 3, 5)]
-            f.append(_num(r["iou_mean"]))
-        row = [label, p, rc, *f, _num(r["ms_median"], 2), _num(r["hz"], 1), _num(r["removed_fraction"], 3)]
-        if view != "pooled":
-            row.append(_pm(r.get("mean_f1"), r.get("f1_std")))
-        rows.append(row)
-    return rows
+            try:
+                c = metric(n).name
+            except KeyError:
+                raise ValueError(f"unknown metric {n!r} in --metrics; choose from {', '.join(_known())}") from None
+        if c not in out:
+            out.append(c)
+    if beta is not None:
+        if not beta >= 0:
+            raise ValueError(f"--beta must be >= 0, got {beta}")
+        fb = metric(f"f{beta:g}").name
+        if fb not in out:
+            out.append(fb)
+    return out
+
+
+def _known() -> list[str]:
+    return [f"{m.name} ({'/'.join(m.aliases)})" if m.aliases else m.name for m in METRICS.values()] + \
+        ["f<beta>", "mean_f<beta>", *RUN_COLUMNS]
+
+
+def summary_metrics(columns) -> tuple[str, ...]:
+    """The metrics a summary needs for ``columns`` (DEFAULT_METRICS plus any other F-beta)."""
+    extra = []
+    for c in columns:
+        name = c[5:] if c.startswith("mean_") else c
+        if name not in RUN_COLUMNS and name not in DEFAULT_METRICS and name not in extra:
+            extra.append(name)
+    return (*DEFAULT_METRICS, *extra)
+
+
+def _is_label_column(c: str) -> bool:
+    return c not in RUN_COLUMNS
+
+
+def _column(c: str, view: str):
+    """(Col, cell(row) -> (text, value)) of column ``c`` in ``view``; None where the view has
+    no such column (mean of per-frame F in the pooled view)."""
+    if c in RUN_COLUMNS:
+        head, col, digits, hib = RUN_COLUMNS[c]
+        best = None if hib is None else ("max" if hib else "min")
+        return Col(head, best), lambda r: (_num(r.get(col), digits), _val(r.get(col)))
+    if c.startswith("mean_"):
+        if view == "pooled":
+            return None
+        m = metric(c[5:])
+        return Col(f"mean {m.label} ± std", "max"), \
+            lambda r: (_pm(r.get(f"mean_{m.name}"), r.get(f"{m.name}_std")), _val(r.get(f"mean_{m.name}")))
+    m = metric(c)
+    best = "max" if m.higher_is_better else "min"
+    if view == "pooled":
+        return Col(m.label, best), lambda r: (_num(r.get(f"{m.name}_pooled"), m.digits), _val(r.get(f"{m.name}_pooled")))
+    if m.is_f:
+        # Seed-paper convention: F from the mean precision and mean recall (its DROR row,
+        # P 0.764 R 0.745 -> F1 0.754, satisfies this).
+        return Col(f"{m.label} of means", best), lambda r: (_num(_f_of_means(r, m.beta), m.digits), _val(_f_of_means(r, m.beta)))
+    if m.name == "iou":  # the per-frame mean, as the seed paper's IoU column
+        return Col(m.label, best), lambda r: (_num(r.get("iou_mean"), m.digits), _val(r.get("iou_mean")))
+    return Col(f"{m.label} ± std", best), \
+        lambda r: (_pm(r.get(f"{m.name}_mean"), r.get(f"{m.name}_std"), m.digits), _val(r.get(f"{m.name}_mean")))
+
+
+# ---- row labels ------------------------------------------------------------------------------
+def _filter_defaults(name: str) -> dict | None:
+    """The filter class's constructor defaults (None when it cannot be loaded)."""
+    import inspect
+
+    from snowbench.registry import filters
+
+    try:
+        sig = inspect.signature(filters.get(name).__init__)
+    except Exception:  # unavailable plugin: the label then names the run's overrides
+        return None
+    return {k: p.default for k, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
+
+
+def _value_text(v) -> str:
+    """A parameter value as a label shows it: a file path by its file name."""
+    import os
+
+    if isinstance(v, str) and (os.sep in v or "/" in v) and os.path.basename(v.rstrip("/")):
+        return os.path.basename(v.rstrip("/"))
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_value_text(x) for x in v) + "]"
+    return str(v)
+
+
+def filter_label(meta: dict | None, name: str = "", title: str | None = None) -> str:
+    """``dror (radius_multiplier=2.5)``: the filter's name (or ``title``), then every parameter of
+    manifest entry ``meta`` that differs from the filter class's default (files by name)."""
+    meta = meta or {}
+    name = str(meta.get("name") or name)
+    params = dict(meta.get("params") or {})
+    defaults = _filter_defaults(name)
+    if defaults is None:
+        diff = dict(meta.get("overrides") or {})
+    else:
+        diff = {k: v for k, v in params.items() if k not in defaults or not _same(defaults[k], v)}
+    head = title or name
+    return f"{head} (" + ", ".join(f"{k}={_value_text(v)}" for k, v in diff.items()) + ")" if diff else head
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool):
+        return type(a) is type(b) and a == b
+    try:
+        return bool(a == b)
+    except Exception:  # noqa: BLE001 - arrays and odd values: compare their text
+        return repr(a) == repr(b)
+
+
+def row_labels(summary, filters_meta: dict | None = None) -> dict[str, str]:
+    """``{filter_key: label}`` for the rows of ``summary``: :func:`filter_label` from the run's
+    manifest ``filters``; two keys that would share a label on one dataset get their key."""
+    labels = {}
+    for fk, name in zip(summary["filter_key"], summary["filter"], strict=True):
+        labels[fk] = filter_label((filters_meta or {}).get(fk), name)
+    for _, g in summary.groupby("dataset_key", sort=False):
+        seen: dict[str, list[str]] = {}
+        for fk in g["filter_key"]:
+            seen.setdefault(labels[fk], []).append(fk)
+        for lab, fks in seen.items():
+            if len(fks) > 1:
+                for fk in fks:
+                    labels[fk] = f"{lab} [{fk}]"
+    return labels
+
+
+def select_rows(summary, names: str | None, labels: dict[str, str] | None = None):
+    """Rows of ``summary`` whose filter name, filter key or label is in comma-separated
+    ``names`` (all rows for None); ValueError naming a name that matches no row."""
+    if not names:
+        return summary
+    want = [n.strip() for n in str(names).split(",") if n.strip()]
+    labels = labels or {}
+    keep = []
+    for n in want:
+        hit = [i for i, (fk, f) in enumerate(zip(summary["filter_key"], summary["filter"], strict=True))
+               if n in (fk, f, labels.get(fk))]
+        if not hit:
+            have = ", ".join(dict.fromkeys(summary["filter"])) or "(none)"
+            raise ValueError(f"--filters {n!r}: no row of this run is that filter; it has: {have}")
+        keep += [i for i in hit if i not in keep]
+    return summary.iloc[sorted(keep)]
+
+
+def _sort_rows(g, sort: str | None, view: str):
+    if not sort:
+        return g
+    c = parse_columns(sort)[0]
+    col, cell = _column(c, "per-frame" if c.startswith("mean_") else view)
+    vals = [cell(r)[1] for _, r in g.iterrows()]
+    desc = col.best != "min"
+    order = sorted(range(len(vals)), key=lambda i: (math.isnan(vals[i]), -vals[i] if desc and not math.isnan(vals[i])
+                                                     else (vals[i] if not math.isnan(vals[i]) else 0)))
+    return g.iloc[order]
+
+
+def view_tables(g, view: str, columns, labels: dict[str, str], sort: str | None = None) -> Table:
+    """One view (``per-frame`` or ``pooled``) of summary rows ``g`` of one dataset as a
+    :class:`snowbench.report.render.Table` (one renderer for text, Markdown, LaTeX, CSV)."""
+    labelled = bool(g["labelled"].all()) if len(g) else True
+    cols = [c for c in columns if labelled or not _is_label_column(c)]
+    if not cols:
+        cols = list(RUN_COLUMNS)
+    specs = [s for s in (_column(c, view) for c in cols) if s is not None]
+    t = Table([Col("Method")] + [s[0] for s in specs])
+    for _, r in _sort_rows(g, sort, view).iterrows():
+        t.add([labels.get(r["filter_key"], r["filter"]) + _marker(r), *(cell(r) for _, cell in specs)])
+    return t
 
 
 def format_table(header: list[str], rows: list[list[str]]) -> str:
-    widths = [max(len(str(h)), *(len(str(row[i])) for row in rows)) if rows else len(str(h)) for i, h in enumerate(header)]
-
-    def line(cells):
-        return "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(cells, widths, strict=True)))
-
-    out = [line(header), line(["-" * w for w in widths])]
-    out += [line(r) for r in rows]
-    return "\n".join(out)
+    """Plain aligned text of ``rows`` under ``header`` (first column left, the others right)."""
+    t = Table([Col(str(h), align="l" if i == 0 else "r") for i, h in enumerate(header)])
+    for r in rows:
+        t.add([str(c) for c in r])
+    return t.text()
 
 
-def in_sample_footnotes(g) -> list[str]:
+def in_sample_footnotes(g, labels: dict[str, str] | None = None) -> list[str]:
     """One line per marked row of summary rows ``g``: marker, method, what overlaps."""
     lines = []
     for _, r in g.iterrows():
         m = _marker(r)
         if m:
-            label = r["filter_key"] if g["filter"].duplicated(keep=False).any() else r["filter"]
+            label = (labels or {}).get(r["filter_key"], r["filter"])
             lines.append(f"{m} {label}: {r.get('in_sample_detail', '')}")
     if lines:
         used = {ch for ln in lines for ch in ln.split(" ", 1)[0]}
@@ -115,15 +304,17 @@ def _dataset_defaults(name: str) -> dict:
     return {k: p.default for k, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
 
 
-def dataset_title(meta: dict, key: str) -> str:
-    """``wads (../shared/data/wads-mini, split val)`` from a manifest's ``datasets[key]`` entry:
-    the dataset's name, its root and every parameter that differs from the dataset's default.
-    The key (a hash of every parameter) stays in the CSV files and the manifest."""
+def dataset_title(meta: dict, key: str, full_root: bool = False) -> str:
+    """``wads (wads-mini, split val)`` from a manifest's ``datasets[key]`` entry: the dataset's
+    name, its root's last folder (``full_root``: the whole path) and every parameter that
+    differs from the dataset's default. The key (a hash of every parameter) stays in the CSV
+    files and the manifest; a title never shows it (without a name: ``dataset``)."""
     if not meta or not meta.get("name"):
-        return key
+        return "dataset"
     params = dict(meta.get("params") or {})
     defaults = _dataset_defaults(str(meta["name"]))
-    bits = [str(params.pop("root"))] if params.get("root") else []
+    root = str(params.get("root") or "")
+    bits = [(root if full_root else (Path(root.rstrip("/\\")).name or root))] if root else []
     params.pop("root", None)
     for k, v in params.items():
         if k in defaults and defaults[k] == v or (not defaults and v is None):
@@ -138,40 +329,134 @@ def dataset_title(meta: dict, key: str) -> str:
 
 
 def dataset_titles(datasets: dict) -> dict[str, str]:
-    """``{key: title}`` for a manifest's ``datasets``; a title two keys would share gets its key."""
-    titles = {k: dataset_title(m, k) for k, m in (datasets or {}).items()}
-    counts: dict[str, int] = {}
-    for t in titles.values():
-        counts[t] = counts.get(t, 0) + 1
-    return {k: (t if counts[t] == 1 or t == k else f"{t} [{k}]") for k, t in titles.items()}
+    """``{key: title}`` for a manifest's ``datasets``. Titles two keys would share name the
+    whole root path instead of its last folder, and, if still shared, get a number (#1, #2)."""
+    datasets = datasets or {}
+    titles = {k: dataset_title(m, k) for k, m in datasets.items()}
+    for k in list(titles):
+        if list(titles.values()).count(titles[k]) > 1:
+            titles[k] = dataset_title(datasets[k], k, full_root=True)
+    out, seen = {}, {}
+    for k, t in titles.items():
+        if list(titles.values()).count(t) > 1:
+            seen[t] = seen.get(t, 0) + 1
+            t = f"{t} #{seen[t]}"
+        out[k] = t
+    return out
 
 
-def format_summary(summary, titles: dict[str, str] | None = None) -> str:
-    """Both views of every dataset in ``summary`` (a :func:`snowbench.results.summarize` table);
-    ``titles`` (e.g. :func:`dataset_titles` of the run's manifest) names each dataset key."""
+FORMATS = ("table", "md", "csv", "json", "latex")
+
+
+def _view_title(name: str, n: int, view: str, labelled: bool) -> str:
+    if view == "per-frame":
+        title = (f"{name}: {n} scans, per-frame (macro: mean ± std over scans; 'F of means' = F from mean P and R "
+                 f"as in the seed paper; mean F1 = mean of per-frame F1; IoU per-frame mean)")
+    else:
+        title = f"{name}: {n} scans, pooled (micro: one confusion matrix over all points)"
+    if not labelled:
+        title = f"{name}: {n} scans — no labels: runtime and removed fraction only"
+    return title
+
+
+def format_summary(summary, titles: dict[str, str] | None = None, filters: dict | None = None, *,
+                   fmt: str = "table", columns=None, sort: str | None = None, select: str | None = None) -> str:
+    """Every dataset of ``summary`` (a :func:`snowbench.results.summarize` table), per-frame and
+    pooled views (unlabelled datasets: one table of runtime and removed fraction).
+
+    ``titles`` names each dataset key (:func:`dataset_titles` of the run's manifest);
+    ``filters`` (the manifest's ``filters``) names each row by :func:`filter_label`;
+    ``fmt`` is one of :data:`FORMATS`; ``columns`` (:func:`parse_columns`; default
+    :data:`DEFAULT_COLUMNS`), ``sort`` (a column, best first) and ``select`` (comma-separated
+    filter names or keys) choose what is shown. ``json``: a list with one object per row and
+    every ``summary.csv`` field, plus ``label`` and ``dataset_title``.
+    """
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     if summary is None or len(summary) == 0:
-        return "(no results)"
-    blocks = []
+        return "[]" if fmt == "json" else "(no results)"
+    columns = list(columns) if columns is not None else list(DEFAULT_COLUMNS)
+    labels = row_labels(summary, filters)
+    summary = select_rows(summary, select, labels)
+    if sort:
+        parse_columns(sort)  # an unknown column is named before anything is printed
+    if fmt == "json":
+        return _json(summary, titles, labels, sort)
+    blocks, csv_rows = [], []
     for dkey, g in summary.groupby("dataset_key", sort=False):
-        name = (titles or {}).get(dkey, dkey)
+        name = (titles or {}).get(dkey, str(g["dataset"].iloc[0]))
         labelled = bool(g["labelled"].all())
         n = int(g["n_scans"].max())
         views = ("per-frame", "pooled") if labelled else ("per-frame",)
         for view in views:
-            if view == "per-frame":
-                head = ["Method", "Precision ± std", "Recall ± std", "F1 of means", "F3 of means", "F5 of means",
-                        "IoU", "ms", "Hz", "removed", "mean F1 ± std"]
-                title = (f"{name}: {n} scans, per-frame (macro: P and R mean ± std over scans; 'F of means' = F from "
-                         f"mean P and R as in the seed paper; mean F1 = mean of per-frame F1; IoU per-frame mean)")
-            else:
-                head = ["Method", "Precision", "Recall", "F1", "F3", "F5", "IoU", "ms", "Hz", "removed"]
-                title = f"{name}: {n} scans, pooled (micro: one confusion matrix over all points)"
-            if not labelled:
-                title += " — no labels: label metrics unavailable; removed fraction and runtime only"
-            block = title + "\n" + format_table(head, _rows(g, view))
-            if view == views[-1]:
-                notes = in_sample_footnotes(g) + mixed_machines_note(g)
-                if notes:
-                    block += "\n" + "\n".join(notes)
-            blocks.append(block)
+            t = view_tables(g, view, columns, labels, sort)
+            t.caption = _view_title(name, n, view, labelled)
+            notes = (in_sample_footnotes(g, labels) + mixed_machines_note(g)) if view == views[-1] else []
+            if fmt == "table":
+                blocks.append("\n".join([t.caption, t.text(), *notes]))
+            elif fmt == "md":
+                blocks.append("\n".join([f"**{t.caption}**", "", t.markdown(), *([""] + [f"> {x}" for x in notes] if notes else [])]))
+            elif fmt == "latex":
+                blocks.append(t.latex().rstrip("\n") + ("".join(f"\n% {x}" for x in notes)))
+            else:  # csv: one table of numbers over every dataset and view, canonical column names
+                csv_rows += _csv_rows(g, view, columns, labels, sort, name, dkey)
+    if fmt == "csv":
+        return _csv(csv_rows)
     return "\n\n".join(blocks)
+
+
+def _csv_rows(g, view, columns, labels, sort, name, dkey) -> list[dict]:
+    labelled = bool(g["labelled"].all())
+    cols = [c for c in columns if labelled or not _is_label_column(c)] or list(RUN_COLUMNS)
+    out = []
+    for _, r in _sort_rows(g, sort, view).iterrows():
+        row = {"dataset": name, "dataset_key": dkey, "view": view, "method": labels.get(r["filter_key"], r["filter"]),
+               "filter_key": r["filter_key"], "in_sample_marker": _marker(r)}
+        for c in cols:
+            spec = _column(c, view)
+            if spec is None:
+                continue
+            head, cell = spec
+            row[c] = _plain(cell(r)[1])
+            if "± std" in head.name:
+                base = c[5:] if c.startswith("mean_") else c
+                row[f"{c}_std"] = _plain(_val(r.get(f"{base}_std")))
+        out.append(row)
+    return out
+
+
+def _csv(rows: list[dict]) -> str:
+    import csv
+    import io
+
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue().rstrip("\n")
+
+
+def _json(summary, titles, labels, sort) -> str:
+    import json
+
+    rows = []
+    groups = [g for _, g in summary.groupby("dataset_key", sort=False)]
+    for g in groups:
+        if sort:
+            g = _sort_rows(g, sort, "pooled" if bool(g["labelled"].all()) else "per-frame")
+        for _, r in g.iterrows():
+            d = {k: _plain(v) for k, v in r.items()}
+            d["label"] = labels.get(r["filter_key"], r["filter"])
+            d["dataset_title"] = (titles or {}).get(r["dataset_key"], str(r["dataset"]))
+            rows.append(d)
+    return json.dumps(rows, indent=1, allow_nan=False)
+
+
+def _plain(v):
+    """A JSON value: numpy scalars as Python, NaN as null."""
+    if hasattr(v, "item") and not isinstance(v, (str, bytes)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

@@ -46,6 +46,8 @@ class Col:
     name: str
     best: str | None = None  # "max", "min" or None (not ranked)
     latex: str | None = None  # header text in LaTeX (defaults to name)
+    align: str | None = None  # "l" or "r"; None: right when the column holds a number, else left
+    code: bool = False        # cells are code/commands: `x` in Markdown, <code> in HTML, \texttt in LaTeX
 
 
 @dataclass
@@ -77,25 +79,60 @@ class Table:
                     marks[i][j] = True
         return marks
 
+    def aligns(self) -> list[str]:
+        """"l" or "r" per column: the column's own, else the first column and text columns left,
+        columns holding a number (or only n/a) right."""
+        out = []
+        for j, c in enumerate(self.cols):
+            if c.align in ("l", "r"):
+                out.append(c.align)
+            elif j == 0 or c.code:
+                out.append("l")
+            else:
+                numeric = any(_isnum(r[j][1]) for r in self.rows) or all(r[j][0] in (NA, "") for r in self.rows)
+                out.append("r" if numeric else "l")
+        return out
+
     # ---- renderers ------------------------------------------------------------------------
+    def text(self) -> str:
+        """Plain aligned text (terminal tables), no markup."""
+        header = [c.name for c in self.cols]
+        rows = [[t for t, _ in r] for r in self.rows]
+        widths = [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(header)]
+        al = self.aligns()
+
+        def line(cells):
+            return "  ".join(c.ljust(w) if a == "l" else c.rjust(w) for c, w, a in zip(cells, widths, al, strict=True)).rstrip()
+
+        return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
     def markdown(self) -> str:
         marks = self.best_mask()
         out = ["| " + " | ".join(c.name for c in self.cols) + " |",
-               "|" + "|".join(":--" if j == 0 else "--:" for j in range(len(self.cols))) + "|"]
+               "|" + "|".join(":--" if a == "l" else "--:" for a in self.aligns()) + "|"]
         for row, mk in zip(self.rows, marks, strict=True):
-            cells = [f"**{t}**" if m else t for (t, _), m in zip(row, mk, strict=True)]
+            cells = []
+            for (t, _), m, c in zip(row, mk, self.cols, strict=True):
+                t = f"`{t}`" if c.code and t else t
+                cells.append(f"**{t}**" if m else t)
             out.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
         return "\n".join(out)
 
     def html(self) -> str:
         marks = self.best_mask()
-        head = "".join(f"<th>{html.escape(c.name)}</th>" for c in self.cols)
+        al = self.aligns()
+        head = "".join(f"<th class=\"{'num' if a == 'r' else 'txt'}\">{html.escape(c.name)}</th>"
+                       for c, a in zip(self.cols, al, strict=True))
         body = []
         for row, mk in zip(self.rows, marks, strict=True):
-            tds = "".join(
-                f"<td class=\"{'best' if m else ''}\">{'<b>' if m else ''}{html.escape(t)}{'</b>' if m else ''}</td>"
-                for (t, _), m in zip(row, mk, strict=True))
-            body.append(f"<tr>{tds}</tr>")
+            tds = []
+            for (t, _), m, c, a in zip(row, mk, self.cols, al, strict=True):
+                inner = f"<code>{html.escape(t)}</code>" if c.code and t else html.escape(t)
+                if m:
+                    inner = f"<b>{inner}</b>"
+                cls = " ".join(x for x in ("best" if m else "", "num" if a == "r" else "txt") if x)
+                tds.append(f"<td class=\"{cls}\">{inner}</td>")
+            body.append(f"<tr>{''.join(tds)}</tr>")
         cap = f"<caption>{html.escape(self.caption)}</caption>" if self.caption else ""
         return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
@@ -114,7 +151,8 @@ class Table:
                  r"\begin{tabular}{|" + "|".join(["l"] + ["c"] * (len(self.cols) - 1)) + "|}", r"\hline",
                  " & ".join(rf"\textbf{{{esc(c.latex or c.name)}}}" for c in self.cols) + r" \\", r"\hline"]
         for row, mk in zip(self.rows, marks, strict=True):
-            lines.append(" & ".join(rf"\textbf{{{esc(t)}}}" if m else esc(t) for (t, _), m in zip(row, mk, strict=True)) + r" \\")
+            cells = [rf"\texttt{{{esc(t)}}}" if c.code and t else esc(t) for (t, _), c in zip(row, self.cols, strict=True)]
+            lines.append(" & ".join(rf"\textbf{{{t}}}" if m else t for t, m in zip(cells, mk, strict=True)) + r" \\")
         lines += [r"\hline", r"\end{tabular}"]
         if label:
             lines.append(rf"\label{{{label}}}")
@@ -186,8 +224,9 @@ class Doc:
         """Self-contained: CSS inline, images as base64 data URIs, no external references."""
         css = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}"
                "table{border-collapse:collapse;margin:1em 0;font-size:0.9em}"
-               "th,td{border:1px solid #bbb;padding:3px 8px;text-align:right}"
-               "th:first-child,td:first-child{text-align:left}td.best{background:#e8f4e8}"
+               "th,td{border:1px solid #bbb;padding:3px 8px;text-align:left;vertical-align:top}"
+               ".num{text-align:right;white-space:nowrap}td.best{background:#e8f4e8}"
+               "code{font-size:0.85em;word-break:break-all}"
                "caption{caption-side:top;text-align:left;font-style:italic;padding:4px 0}"
                "figure{margin:1em 0}img{max-width:100%}figcaption{font-style:italic;color:#555}"
                ".note{color:#555;font-size:0.9em}")
