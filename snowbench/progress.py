@@ -23,7 +23,7 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
-__all__ = ["progress", "progress_enabled", "RunProgress"]
+__all__ = ["progress", "progress_enabled", "RunProgress", "StepProgress"]
 
 
 def _ci_set() -> bool:
@@ -110,6 +110,10 @@ class _RunTracker:
         self.units = {u.unit_id: u for u in units}
         self.total = sum(len(u.scan_indices) for u in units)
         self.done_in = dict.fromkeys(self.units, 0)   # unit_id -> scans finished
+        self._running: dict[str, tuple[int, float]] = {}  # unit_id -> (position, start time) of its scan
+        # filter name -> [seconds, scans] measured on first scans (warm-up included) and on the others
+        self._first: dict[str, list[float]] = {}
+        self._later: dict[str, list[float]] = {}
         self.current, self.current_unit, self.printed = "", None, ""
         self.t0 = self.last = self._time()
         self.interval_s, self.stream, self.desc = interval_s, stream, desc
@@ -140,13 +144,56 @@ class _RunTracker:
         except ValueError:
             return
         self.done_in[unit_id] = max(self.done_in[unit_id], pos)
+        self._measure(unit_id, pos)
         self.current = f"{u.filter.name} on {u.dataset.name}, scan {pos + 1}/{len(u.scan_indices)}"
         self.current_unit = unit_id
         self._show()
 
+    def _measure(self, unit_id: str, pos: int) -> None:
+        """Unit ``unit_id`` is at scan position ``pos``: the scans since its last report took
+        the time since then; credit it to the unit's filter."""
+        now = self._time()
+        prev = self._running.pop(unit_id, None)
+        if prev is not None and pos > prev[0]:
+            table = self._first if prev[0] == 0 else self._later
+            acc = table.setdefault(self.units[unit_id].filter.name, [0.0, 0])
+            acc[0] += now - prev[1]
+            acc[1] += pos - prev[0]
+        if pos < len(self.units[unit_id].scan_indices):
+            self._running[unit_id] = (pos, now)
+
+    def seconds_per_scan(self) -> dict[str, float]:
+        """Measured seconds per scan of each filter seen so far: from scans after a unit's first
+        where there are any (the first includes the warm-up calls), else from first scans."""
+        out = {}
+        for name in set(self._first) | set(self._later):
+            s, n = self._later.get(name) or self._first[name]
+            if n:
+                out[name] = s / n
+        return out
+
+    def eta_s(self) -> float | None:
+        """Seconds left: every remaining scan weighted by its filter's measured time per scan
+        (filters not measured yet: the mean of the measured ones; nothing measured: equal
+        weights), scaled by elapsed time over the weighted finished scans (so parallel
+        workers and per-scan overheads are accounted for)."""
+        done = self.done
+        if not 0 < done < self.total:
+            return None
+        elapsed = self._time() - self.t0
+        rate = self.seconds_per_scan()
+        fallback = sum(rate.values()) / len(rate) if rate else 1.0
+        done_w = rem_w = 0.0
+        for uid, u in self.units.items():
+            w = rate.get(u.filter.name, fallback)
+            done_w += self.done_in[uid] * w
+            rem_w += (len(u.scan_indices) - self.done_in[uid]) * w
+        return elapsed * rem_w / done_w if done_w > 0 else None
+
     def unit_done(self, unit_id: str) -> None:
         with self._lock:
             if unit_id in self.done_in:
+                self._measure(unit_id, len(self.units[unit_id].scan_indices))
                 self.done_in[unit_id] = len(self.units[unit_id].scan_indices)
             if unit_id == self.current_unit:
                 self.current = ""
@@ -154,7 +201,8 @@ class _RunTracker:
 
     def line(self) -> str:
         done, elapsed = self.done, self._time() - self.t0
-        eta = f", ETA {_clock(elapsed / done * (self.total - done))}" if 0 < done < self.total else ""
+        left = self.eta_s()
+        eta = f", ETA {_clock(left)}" if left is not None else ""
         pct = f" ({100 * done / self.total:.0f}%)" if self.total else ""
         now = f"; now {self.current}" if self.current and done < self.total else ""
         return f"{self.desc}: {done}/{self.total} scans{pct}, {_clock(elapsed)} elapsed{eta}{now}"
@@ -185,3 +233,74 @@ class _RunTracker:
                 self.closed = True
                 if self.bar is not None:
                     self.bar.close()
+
+
+class StepProgress:
+    """Progress of a command that works through ``total`` items in stages (``snowbench report``:
+    datasets, then tables, bootstrap and figures of each): a tqdm bar over items on a terminal;
+    otherwise, like :class:`RunProgress`, one line to ``stream`` (stderr) at most every
+    ``interval_s`` seconds (default 10, or ``$SNOWBENCH_PROGRESS_S``) as stages begin, and a last
+    line when any was printed. ``quiet=True`` silences both; ``quiet=None`` decides from the
+    environment (:func:`progress_enabled`) between bar and lines."""
+
+    def __init__(self, total: int, desc: str, quiet: bool | None = None, interval_s: float | None = None, stream=None):
+        import time
+
+        if interval_s is None:
+            interval_s = float(os.environ.get("SNOWBENCH_PROGRESS_S") or 10.0)
+        self._time = time.monotonic
+        self.total, self.desc, self.quiet, self.interval_s, self.stream = int(total), desc, quiet, float(interval_s), stream
+        self.done, self.item, self.stage, self.printed = 0, "", "", 0
+        self.t0 = self.last = self._time()
+        self.bar = None
+        if not quiet and progress_enabled(quiet):
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=self.total, desc=desc, leave=False, dynamic_ncols=True)
+
+    def line(self) -> str:
+        elapsed = self._time() - self.t0
+        at = f"{min(self.done + 1, self.total)}/{self.total}" if self.done < self.total else f"{self.total}/{self.total}"
+        what = f" ({self.item})" if self.item and self.done < self.total else ""
+        now = f"; now {self.stage}" if self.stage and self.done < self.total else ""
+        return f"{self.desc}: {at}{what}, {_clock(elapsed)} elapsed{now}"
+
+    def start(self, item: str) -> None:
+        """Item ``item`` begins (the ones before it are finished)."""
+        self.item, self.stage = item, ""
+        self._show()
+
+    def now(self, stage: str) -> None:
+        """A stage of the current item begins."""
+        self.stage = stage
+        self._show()
+
+    def finish_item(self) -> None:
+        self.done += 1
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def _show(self, final: bool = False) -> None:
+        if self.quiet:
+            return
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"{self.item}: {self.stage}" if self.stage else self.item, refresh=True)
+            return
+        now = self._time()
+        if final or now - self.last >= self.interval_s:
+            self.last = now
+            self.printed += 1
+            print(self.line(), file=self.stream or sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        elif self.printed and not self.quiet:
+            self.done = self.total
+            self._show(final=True)
+
+    def __enter__(self) -> StepProgress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -183,7 +183,8 @@ def filter_label(meta: dict | None, name: str = "", title: str | None = None) ->
     if defaults is None:
         diff = dict(meta.get("overrides") or {})
     else:
-        diff = {k: v for k, v in params.items() if k not in defaults or not _same(defaults[k], v)}
+        # parameters the class does not take (an older card's) are not the filter's settings
+        diff = {k: v for k, v in params.items() if k in defaults and not _same(defaults[k], v)}
     head = title or name
     return f"{head} (" + ", ".join(f"{k}={_value_text(v)}" for k, v in diff.items()) + ")" if diff else head
 

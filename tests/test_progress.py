@@ -128,3 +128,28 @@ def test_cli_run_off_a_terminal_prints_progress_lines(tmp_path):
                             "--executor", "serial", "--quiet", "--out", str(tmp_path / "run2")],
                            capture_output=True, text=True, env=env)
     assert quiet.returncode == 0 and "snowbench run: " not in quiet.stderr
+
+
+def test_eta_weights_remaining_scans_by_their_filters_measured_time():
+    """A slow filter first must not make the fast ones' scans look slow, nor the reverse."""
+    class U:
+        def __init__(self, uid, name, n):
+            self.unit_id, self.scan_indices = uid, tuple(range(n))
+            self.filter = type("F", (), {"name": name})
+            self.dataset = type("D", (), {"name": "wads"})
+
+    t = prog._RunTracker([U("a", "fast", 10), U("b", "slow", 10)], bar=False, interval_s=1e9, stream=io.StringIO(),
+                         desc="x")
+    now = [0.0]
+    t.t0, t._time = 0.0, lambda: now[0]
+    for i in range(10):  # unit a: 0.1 s per scan
+        t.on_scan("a", i)
+        now[0] += 0.1
+    t.unit_done("a")
+    t.on_scan("b", 0)
+    now[0] += 1.0        # unit b: its first scan takes 1 s
+    t.on_scan("b", 1)
+    assert t.seconds_per_scan() == pytest.approx({"fast": 0.1, "slow": 1.0})
+    # 9 slow scans left at 1 s each (elapsed 2 s = the weighted work done): 9 s, not 2 s / 11 * 9
+    assert t.eta_s() == pytest.approx(9.0)
+    assert "ETA 9s" in t.line()

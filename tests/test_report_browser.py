@@ -22,6 +22,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import reportkit
 
@@ -44,10 +45,17 @@ _PROBE = """<script>
     var imgs = Array.prototype.map.call(document.images, function (im) {
       return {src: im.src.slice(0, 60), complete: im.complete, w: im.naturalWidth, h: im.naturalHeight};
     });
+    var cells = Array.prototype.map.call(document.querySelectorAll("td"), function (td) {
+      return {text: td.textContent, align: getComputedStyle(td).textAlign, code: td.querySelectorAll("code").length};
+    });
+    var titles = Array.prototype.map.call(document.querySelectorAll("h1, h2, h3, caption, figcaption, img"), function (e) {
+      return e.tagName === "IMG" ? e.alt : e.textContent;
+    });
     var out = document.createElement("pre");
     out.id = "snowbench-verdict";
     out.textContent = JSON.stringify({images: imgs, tables: document.querySelectorAll("table").length,
-      rows: document.querySelectorAll("table tr").length, console: log.console, errors: log.errors});
+      rows: document.querySelectorAll("table tr").length, console: log.console, errors: log.errors,
+      cells: cells, titles: titles});
     document.body.appendChild(out);
   });
 })();
@@ -118,6 +126,59 @@ def test_fresh_report_renders_in_chromium(browser, tmp_path):
     assert verdict["tables"] == n_tables and verdict["rows"] > n_tables
     assert verdict["errors"] == [] and verdict["console"] == [], verdict
     assert console == [], console
+
+
+HASH_KEY = "toy-1a2b3c"
+
+
+def _run_with_hash_key_and_threads(path: Path) -> Path:
+    """A reportkit run whose labelled dataset has a hash-style key and a root (title: "toy
+    (toy-root)"), nested thread settings and a real command line, as runs of `snowbench run` do."""
+    run = reportkit.write_run(path)
+    for name in ("records.csv", "range_bins.csv"):
+        df = pd.read_csv(run / name)
+        df["dataset_key"] = df["dataset_key"].replace({"toy": HASH_KEY})
+        df.to_csv(run / name, index=False)
+    for sub in ("arrays", "scores"):
+        if (run / sub / "toy").exists():
+            (run / sub / "toy").rename(run / sub / HASH_KEY)
+    man = json.loads((run / "manifest.json").read_text())
+    man["datasets"][HASH_KEY] = dict(man["datasets"].pop("toy"), params={"root": "/data/somewhere/toy-root"})
+    man["threads"] = {"affinity": 2, "cpu_count": 2, "policy": {"usable_cores": 2, "workers": 1,
+                                                                "learned_filter_default_threads": 2}}
+    man["command"] = "snowbench run --filters lowint --dataset toy"
+    (run / "manifest.json").write_text(json.dumps(man))
+    return run
+
+
+def test_report_cells_and_titles_read_well_in_chromium(browser, tmp_path, monkeypatch):
+    """Issue 26: no raw Python dict or Markdown backticks in cells, text left / numbers right,
+    the command as code, and no dataset hash key in any heading, caption or figure title."""
+    from snowbench.report import plots
+
+    fig_titles = []
+    for fn in ("pr_scatter", "fbeta_vs_hz", "range_bin_plot", "per_scan_plot", "pr_curve_plot"):
+        orig = getattr(plots, fn)
+
+        def wrapped(*a, _orig=orig, **kw):
+            fig_titles.append(kw.get("title", ""))
+            return _orig(*a, **kw)
+        monkeypatch.setattr(plots, fn, wrapped)
+    run = _run_with_hash_key_and_threads(tmp_path / "run")
+    res = build_report([run], tmp_path / "r", n_resamples=50, quiet=True, html=True)
+    verdict, console = _load_in_chromium(browser, Path(res["html"]), tmp_path)
+    assert verdict["errors"] == [] and console == []
+    texts = [c["text"] for c in verdict["cells"]]
+    assert not [t for t in texts if "{'" in t or "': " in t or "`" in t], texts
+    threads = [c for c in verdict["cells"] if "usable of 2 CPUs" in c["text"]]
+    assert threads and threads[0]["align"] in ("left", "start")
+    cmd = [c for c in verdict["cells"] if c["text"].startswith("snowbench run --filters lowint")]
+    assert cmd and cmd[0]["code"] == 1 and cmd[0]["align"] in ("left", "start")
+    numbers = [c for c in verdict["cells"] if re.fullmatch(r"\d+\.\d{3}", c["text"].strip())]
+    assert numbers and all(c["align"] == "right" for c in numbers)
+    assert any("toy (toy-root)" in t for t in verdict["titles"]), verdict["titles"]
+    assert not [t for t in verdict["titles"] if HASH_KEY in t], verdict["titles"]
+    assert fig_titles and not [t for t in fig_titles if HASH_KEY in t], fig_titles
 
 
 def test_probe_sees_a_broken_image(browser, tmp_path):

@@ -76,8 +76,8 @@ def test_numbers_match_an_independent_computation_and_best_is_bold(run, tmp_path
 def test_unlabelled_dataset_reports_unavailable_not_zero(run, tmp_path):
     build_report([run], tmp_path / "r", n_resamples=50, quiet=True)
     t = pd.read_csv(tmp_path / "r/tables/blind_per_frame.csv", keep_default_na=False)
-    for col in ("Precision ± std", "Recall ± std", "F1 of means", "F3 of means", "F5 of means", "Mean F1 ± std", "IoU"):
-        assert set(t[col]) == {"n/a"}
+    # issue 26: no columns of n/a; the label metrics are left out (and never shown as 0)
+    assert list(t.columns) == ["Method", "Removed %", "ms", "Hz", "In-sample", "best"]
     rec = pd.read_csv(run / "records.csv")
     b = rec[(rec.dataset_key == "blind") & (rec["filter"] == "lowint")]
     assert float(t[t.Method == "LowInt"]["Removed %"].iloc[0]) == pytest.approx(
@@ -175,9 +175,9 @@ def test_paired_bootstrap_only_pairs_the_same_scans(tmp_path):
     comp = load_comparison([a, b])
     summ = comp.summary("toy", n_resamples=20)
     rows = _paired(comp, "toy", summ, 1.0, 0.95, 50, 0)
-    cross = [r for r in rows if r["a"].endswith("[r1]") and r["b"].endswith("[r2]")]
+    cross = [r for r in rows if r["a"].endswith("[run 1]") and r["b"].endswith("[run 2]")]
     assert cross and all(r["n_scans"] == 2 for r in cross)
-    same_run = [r for r in rows if r["a"].endswith("[r1]") and r["b"].endswith("[r1]")]
+    same_run = [r for r in rows if r["a"].endswith("[run 1]") and r["b"].endswith("[run 1]")]
     assert all(r["n_scans"] == 4 for r in same_run)
 
 

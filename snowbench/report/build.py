@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from snowbench.metrics import metric_from_counts, removed_fraction_per_scan
-from snowbench.progress import progress
+from snowbench.progress import StepProgress
 from snowbench.report import plots
 from snowbench.report.data import Comparison, ReportError, load_comparison
 from snowbench.report.render import Col, Doc, Table, fmt, fmt_ci, fmt_pm
@@ -51,19 +51,43 @@ def _protocol_text(proto: dict) -> str:
     return (", ".join(short) or "n/a") + (f" (+{longer} more in manifest.json)" if longer else "")
 
 
+def _threads_text(threads) -> str:
+    """The manifest's thread settings in words (nested policy entries flattened), never a
+    Python dict literal."""
+    if not isinstance(threads, dict):
+        return str(threads) if threads else "n/a"
+    flat = {}
+    for k, v in threads.items():
+        if isinstance(v, dict):
+            flat.update({kk: vv for kk, vv in v.items()})
+        else:
+            flat[k] = v
+    bits = []
+    if "usable_cores" in flat or "cpu_count" in flat:
+        bits.append(f"{flat.pop('usable_cores', flat.get('affinity', '?'))} usable of {flat.pop('cpu_count', '?')} CPUs")
+        flat.pop("affinity", None)
+    if "workers" in flat:
+        src = flat.pop("workers_source", "")
+        bits.append(f"{flat.pop('workers')} worker(s)" + (f" ({src})" if src else ""))
+    if "learned_filter_default_threads" in flat:
+        bits.append(f"learned filters {flat.pop('learned_filter_default_threads')} thread(s)")
+    bits += [f"{k.replace('_', ' ')} {v}" for k, v in sorted(flat.items())]
+    return "; ".join(bits) or "n/a"
+
+
 def _runs_section(doc: Doc, comp: Comparison) -> None:
     doc.h(2, "Runs")
-    t = Table([Col("Run"), Col("Status"), Col("Git commit"), Col("Machine"), Col("Threads"), Col("Command")])
-    for run in comp.runs:
+    t = Table([Col("#", align="l"), Col("Run", align="l"), Col("Status", align="l"), Col("Git commit", align="l"),
+               Col("Machine", align="l"), Col("Threads", align="l"), Col("Command", code=True)])
+    for i, run in enumerate(comp.runs, 1):
         m = run.manifest
         git = m.get("git", {}) or {}
         commit = (git.get("commit") or "?")[:10] + (" (dirty)" if git.get("dirty") else "")
         mach = m.get("machine", {}) or {}
         machine = f"{mach.get('node', '?')}, {mach.get('cpu_count', '?')} CPUs, id {mach.get('machine_id', '?')}"
         threads = m.get("threads") or mach.get("threads") or {}
-        t.add([m.get("run_id", Path(run.path).name), m.get("status", "?"), commit, machine,
-               ", ".join(f"{k}={v}" for k, v in sorted(threads.items())) if isinstance(threads, dict) else str(threads),
-               f"`{m.get('command', '?')}`"])
+        t.add([f"run {i}", m.get("run_id", Path(run.path).name), m.get("status", "?"), commit, machine,
+               _threads_text(threads), str(m.get("command", "?"))])
     doc.table(t)
     doc.items([f"**Warning:** {w}" for w in comp.warnings])
 
@@ -100,9 +124,10 @@ def _per_frame_table(summ, labelled: bool, comparable: bool, dkey: str, n_scans:
     ms_best = "min" if comparable else None
     hz_best = "max" if comparable else None
     lb = "max" if labelled else None
-    t = Table([Col("Method"), Col("Precision ± std", lb), Col("Recall ± std", lb),
-               Col("F1 of means", lb, "F1 of means"), Col("F3 of means", lb, "F3 of means"),
-               Col("F5 of means", lb, "F5 of means"), Col("Mean F1 ± std", lb), Col("IoU", lb), Col("Removed %"),
+    label_cols = [Col("Precision ± std", lb), Col("Recall ± std", lb),
+                  Col("F1 of means", lb, "F1 of means"), Col("F3 of means", lb, "F3 of means"),
+                  Col("F5 of means", lb, "F5 of means"), Col("Mean F1 ± std", lb), Col("IoU", lb)] if labelled else []
+    t = Table([Col("Method"), *label_cols, Col("Removed %", align="r"),
                Col("ms", ms_best), Col("Hz", hz_best), Col("In-sample")],
               caption=f"{dkey}: {n_scans} scans — per-frame (macro) metrics, seed-paper format")
     dag = "" if comparable else " §"
@@ -113,7 +138,7 @@ def _per_frame_table(summ, labelled: bool, comparable: bool, dkey: str, n_scans:
             cells += [(fmt(r[f"f{b}_of_means"]), r[f"f{b}_of_means"]) for b in (1, 3, 5)]
             cells += [(fmt_pm(r.mean_f1, r.f1_std), r.mean_f1), (fmt(r.iou_mean), r.iou_mean)]
         else:
-            cells = [("n/a", None)] * 7
+            cells = []  # no labels: no label columns (runtime and removed fraction only)
         t.add([_marked(r), *cells, (fmt(100 * r.removed_fraction, 2), None),
                (fmt(r.ms_median, 2) + dag, r.ms_median), (fmt(r.hz, 1) + dag, r.hz), _in_sample_cell(r)])
     t.notes.append("Per-frame (macro): precision and recall are mean ± sample std over scans; \"F of means\" "
@@ -122,8 +147,8 @@ def _per_frame_table(summ, labelled: bool, comparable: bool, dkey: str, n_scans:
                    "the per-frame mean; undefined values are n/a. ms = median latency per scan, "
                    "Hz = 1000 / median ms. Best per column in **bold**.")
     if not labelled:
-        t.notes.append("This dataset has **no labels**: label metrics are unavailable (n/a, not zero); "
-                       "removed fraction and runtime are still reported.")
+        t.notes.append("This dataset has **no labels**: label metrics are unavailable (so not shown); "
+                       "removed fraction and runtime are reported.")
     if not comparable:
         t.notes.append("§ Timings come from different machines (different machine_id): **not comparable**, "
                        "not ranked.")
@@ -265,10 +290,132 @@ def _pr_curves(comp: Comparison, dkey: str, summ) -> dict:
     return curves
 
 
+def _dataset_section(doc, comp, dkey, titles, steps, figures, tables, fig_dir, tab_dir, fb, beta, level,
+                     n_resamples, seed, bev_scan) -> None:
+    """The report's section of one dataset: tables (written to ``tab_dir``), figures."""
+    import pandas as pd
+
+    slug = _slug(dkey)
+    title = titles.get(dkey, dkey)
+    steps.now("summary and bootstrap intervals")
+    summ = comp.summary(dkey, level=level, n_resamples=n_resamples, seed=seed)
+    if not len(summ):
+        return
+    labelled = comp.labelled(dkey)
+    comparable = comp.timings_comparable(dkey)
+    if fb not in ("f1", "f3", "f5"):
+        vals, lo, hi = [], [], []
+        for m in summ["method"]:
+            c = comp.counts(dkey, m)
+            if labelled and len(c) and not c["tp"].isna().any():
+                ci = bootstrap_metric(fb, c, level=level, n_resamples=n_resamples, seed=seed)
+                vals.append(ci.value), lo.append(ci.lo), hi.append(ci.hi)
+            else:
+                vals.append(math.nan), lo.append(math.nan), hi.append(math.nan)
+        summ[f"{fb}_pooled"], summ[f"{fb}_ci_lo"], summ[f"{fb}_ci_hi"] = vals, lo, hi
+    meta = comp.datasets.get(dkey, {})
+    n_scans = int(summ["n_scans"].max())
+    doc.h(2, f"Dataset {title}")
+    proto = meta.get("protocol") or {}
+    doc.p(f"Key `{dkey}` (in the CSV files); {n_scans} scans; labels: {'yes' if labelled else '**no** (label metrics unavailable)'}; "
+          f"protocol: {_protocol_text(proto)}; "
+          f"machines: {', '.join(sorted(comp.machines(dkey)))}"
+          + ("" if comparable else " — **timings are not comparable across these machines**") + ".")
+    summ.to_csv(tab_dir / f"{slug}_summary.csv", index=False)
+    pf = _per_frame_table(summ, labelled, comparable, titles.get(dkey, dkey), n_scans)
+    _in_sample_notes(pf, summ)
+    dr = comp.dataset_records(dkey)
+    for m, g in dr.groupby("method", sort=False):
+        bad = g[g["status"] != "ok"]
+        if not len(bad):
+            continue
+        err = str(bad["error"].iloc[0])
+        what = ("failed on every scan (not in the tables)" if len(bad) == len(g)
+                else f"failed on {len(bad)} of {len(g)} scans (scored on the rest)")
+        pf.notes.append(f"**{comp.methods[m].label}** {what}: {err}")
+    doc.h(3, "Per-frame (seed-paper format)")
+    doc.table(pf)
+    for t, name in ((pf, "per_frame"),):
+        atomic_write_text(tab_dir / f"{slug}_{name}.csv", t.csv())
+        atomic_write_text(tab_dir / f"{slug}_{name}.tex", t.latex(label=f"tab:{slug}_{name}"))
+        tables += [tab_dir / f"{slug}_{name}.csv", tab_dir / f"{slug}_{name}.tex"]
+    methods = list(summ["method"])
+    labels = list(summ["label"])
+    if labelled:
+        pt = _pooled_table(summ, level, beta, titles.get(dkey, dkey))
+        doc.h(3, "Pooled with bootstrap confidence intervals")
+        doc.table(pt)
+        atomic_write_text(tab_dir / f"{slug}_pooled.csv", pt.csv())
+        atomic_write_text(tab_dir / f"{slug}_pooled.tex", pt.latex(label=f"tab:{slug}_pooled"))
+        tables += [tab_dir / f"{slug}_pooled.csv", tab_dir / f"{slug}_pooled.tex"]
+        steps.now("paired bootstrap")
+        rows = _paired(comp, dkey, summ, beta, level, n_resamples, seed)
+        if rows:
+            pd.DataFrame(rows).to_csv(tab_dir / f"{slug}_paired.csv", index=False)
+            tables.append(tab_dir / f"{slug}_paired.csv")
+            fvals = summ[f"{fb}_pooled"].astype(float)
+            if fvals.notna().any():
+                best = summ.loc[fvals.idxmax(), "label"]
+                doc.h(3, f"Is A better than the best? (paired bootstrap, F{beta:g})")
+                doc.table(_paired_table(rows, best, beta, level, titles.get(dkey, dkey)))
+        # Figures
+        doc.h(3, "Figures")
+        steps.now("figures")
+        p_ci = list(zip(summ["precision_ci_lo"], summ["precision_ci_hi"], strict=True))
+        r_ci = list(zip(summ["recall_ci_lo"], summ["recall_ci_hi"], strict=True))
+        f = plots.pr_scatter(labels, summ["precision_pooled"].to_numpy(float), summ["recall_pooled"].to_numpy(float),
+                             fig_dir / f"{slug}_pr_scatter.png", p_ci=p_ci, r_ci=r_ci,
+                             title=f"{title}: pooled precision vs recall, {100 * level:g}% bootstrap CIs")
+        doc.img(f, f"{title}: pooled precision–recall per filter with bootstrap CIs and F1/F3/F5 iso-curves")
+        figures.append(f)
+        f = plots.fbeta_vs_hz(labels, summ[f"{fb}_pooled"].to_numpy(float), summ["hz"].to_numpy(float), beta,
+                              fig_dir / f"{slug}_f{beta:g}_vs_hz.png", comparable=comparable,
+                              title=f"{title}: pooled F{beta:g} vs throughput")
+        doc.img(f, f"{title}: pooled F{beta:g} vs Hz with the Pareto front"
+                + ("" if comparable else " (timings NOT comparable: different machines)"))
+        figures.append(f)
+    else:
+        doc.h(3, "Figures")
+    rb = _range_bins(comp, dkey, methods, labelled)
+    if rb:
+        bins = next(iter(rb.values()))["bins"]
+        table = {lab: {k: v for k, v in e.items() if k != "bins"} for lab, e in rb.items()}
+        f = plots.range_bin_plot(list(rb), table, bins, fig_dir / f"{slug}_range_bins.png", labelled=labelled,
+                                 title=f"{title}: " + ("recall and precision pooled within 3-D range bins"
+                                                      if labelled else "removed fraction by 3-D range bin (no labels)"))
+        doc.img(f, f"{title}: " + ("recall and precision by range bin" if labelled else "removed fraction by range bin"))
+        figures.append(f)
+    per_scan = {}
+    for m, lab in zip(methods, labels, strict=True):
+        c = comp.counts(dkey, m)
+        metrics = ("precision", "recall", "f1", "iou") if labelled else ()
+        for name in metrics:
+            per_scan.setdefault(name, {})[lab] = metric_from_counts(name, c["tp"], c["fp"], c["fn"])
+        per_scan.setdefault("removed_fraction", {})[lab] = removed_fraction_per_scan(c["n_pred_snow"], c["n_points"])
+    f = plots.per_scan_plot(labels, per_scan, fig_dir / f"{slug}_per_scan.png",
+                            title=f"{title}: per-scan (per-frame) distributions; triangle = mean")
+    doc.img(f, f"{title}: per-scan metric distributions")
+    figures.append(f)
+    steps.now("bird's-eye view")
+    bev = _bev(comp, dkey, methods, bev_scan, fig_dir, slug)
+    if bev:
+        doc.img(bev[0], f"{title}: bird's-eye view of scan index {bev[1]} before and after each filter"
+                + (" (TP red, FP orange, FN blue, kept grey)" if labelled else " (removed red)"))
+        figures.append(bev[0])
+    if labelled:
+        curves = _pr_curves(comp, dkey, summ)
+        if curves:
+            f = plots.pr_curve_plot(curves, fig_dir / f"{slug}_pr_curves.png",
+                                    title=f"{title}: PR curves from stored scores (dot = operating point)")
+            doc.img(f, f"{title}: precision–recall curves of filters that give scores (dot = the filter's own "
+                    "mask; a dot off its curve means the mask is not a plain threshold of the score, "
+                    "e.g. extra range/height/intensity conditions)")
+            figures.append(f)
+
+
 def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, n_resamples: int = DEFAULT_RESAMPLES,
                  seed: int = 0, html: bool = True, bev_scan=None, quiet=None, runs_dir=None) -> dict:
     """Write the report; returns {"markdown", "html", "dir", "figures", "tables"} paths."""
-    import pandas as pd
 
     if beta <= 0:
         raise ReportError(f"beta must be positive, got {beta}")
@@ -287,118 +434,12 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
     fb = _fb(beta)
     dkeys = list(dict.fromkeys(comp.records["dataset_key"].dropna()))
     titles = dataset_titles(comp.datasets)
-    for dkey in progress(dkeys, desc="report", quiet=quiet):
-        slug = _slug(dkey)
-        summ = comp.summary(dkey, level=level, n_resamples=n_resamples, seed=seed)
-        if not len(summ):
-            continue
-        labelled = comp.labelled(dkey)
-        comparable = comp.timings_comparable(dkey)
-        if fb not in ("f1", "f3", "f5"):
-            vals, lo, hi = [], [], []
-            for m in summ["method"]:
-                c = comp.counts(dkey, m)
-                if labelled and len(c) and not c["tp"].isna().any():
-                    ci = bootstrap_metric(fb, c, level=level, n_resamples=n_resamples, seed=seed)
-                    vals.append(ci.value), lo.append(ci.lo), hi.append(ci.hi)
-                else:
-                    vals.append(math.nan), lo.append(math.nan), hi.append(math.nan)
-            summ[f"{fb}_pooled"], summ[f"{fb}_ci_lo"], summ[f"{fb}_ci_hi"] = vals, lo, hi
-        meta = comp.datasets.get(dkey, {})
-        n_scans = int(summ["n_scans"].max())
-        doc.h(2, f"Dataset {titles.get(dkey, dkey)}")
-        proto = meta.get("protocol") or {}
-        doc.p(f"Key `{dkey}` (in the CSV files); {n_scans} scans; labels: {'yes' if labelled else '**no** (label metrics unavailable)'}; "
-              f"protocol: {_protocol_text(proto)}; "
-              f"machines: {', '.join(sorted(comp.machines(dkey)))}"
-              + ("" if comparable else " — **timings are not comparable across these machines**") + ".")
-        summ.to_csv(tab_dir / f"{slug}_summary.csv", index=False)
-        pf = _per_frame_table(summ, labelled, comparable, titles.get(dkey, dkey), n_scans)
-        _in_sample_notes(pf, summ)
-        dr = comp.dataset_records(dkey)
-        for m, g in dr.groupby("method", sort=False):
-            bad = g[g["status"] != "ok"]
-            if not len(bad):
-                continue
-            err = str(bad["error"].iloc[0])
-            what = ("failed on every scan (not in the tables)" if len(bad) == len(g)
-                    else f"failed on {len(bad)} of {len(g)} scans (scored on the rest)")
-            pf.notes.append(f"**{comp.methods[m].label}** {what}: {err}")
-        doc.h(3, "Per-frame (seed-paper format)")
-        doc.table(pf)
-        for t, name in ((pf, "per_frame"),):
-            atomic_write_text(tab_dir / f"{slug}_{name}.csv", t.csv())
-            atomic_write_text(tab_dir / f"{slug}_{name}.tex", t.latex(label=f"tab:{slug}_{name}"))
-            tables += [tab_dir / f"{slug}_{name}.csv", tab_dir / f"{slug}_{name}.tex"]
-        methods = list(summ["method"])
-        labels = list(summ["label"])
-        if labelled:
-            pt = _pooled_table(summ, level, beta, titles.get(dkey, dkey))
-            doc.h(3, "Pooled with bootstrap confidence intervals")
-            doc.table(pt)
-            atomic_write_text(tab_dir / f"{slug}_pooled.csv", pt.csv())
-            atomic_write_text(tab_dir / f"{slug}_pooled.tex", pt.latex(label=f"tab:{slug}_pooled"))
-            tables += [tab_dir / f"{slug}_pooled.csv", tab_dir / f"{slug}_pooled.tex"]
-            rows = _paired(comp, dkey, summ, beta, level, n_resamples, seed)
-            if rows:
-                pd.DataFrame(rows).to_csv(tab_dir / f"{slug}_paired.csv", index=False)
-                tables.append(tab_dir / f"{slug}_paired.csv")
-                fvals = summ[f"{fb}_pooled"].astype(float)
-                if fvals.notna().any():
-                    best = summ.loc[fvals.idxmax(), "label"]
-                    doc.h(3, f"Is A better than the best? (paired bootstrap, F{beta:g})")
-                    doc.table(_paired_table(rows, best, beta, level, titles.get(dkey, dkey)))
-            # Figures
-            doc.h(3, "Figures")
-            p_ci = list(zip(summ["precision_ci_lo"], summ["precision_ci_hi"], strict=True))
-            r_ci = list(zip(summ["recall_ci_lo"], summ["recall_ci_hi"], strict=True))
-            f = plots.pr_scatter(labels, summ["precision_pooled"].to_numpy(float), summ["recall_pooled"].to_numpy(float),
-                                 fig_dir / f"{slug}_pr_scatter.png", p_ci=p_ci, r_ci=r_ci,
-                                 title=f"{dkey}: pooled precision vs recall, {100 * level:g}% bootstrap CIs")
-            doc.img(f, f"{dkey}: pooled precision–recall per filter with bootstrap CIs and F1/F3/F5 iso-curves")
-            figures.append(f)
-            f = plots.fbeta_vs_hz(labels, summ[f"{fb}_pooled"].to_numpy(float), summ["hz"].to_numpy(float), beta,
-                                  fig_dir / f"{slug}_f{beta:g}_vs_hz.png", comparable=comparable,
-                                  title=f"{dkey}: pooled F{beta:g} vs throughput")
-            doc.img(f, f"{dkey}: pooled F{beta:g} vs Hz with the Pareto front"
-                    + ("" if comparable else " (timings NOT comparable: different machines)"))
-            figures.append(f)
-        else:
-            doc.h(3, "Figures")
-        rb = _range_bins(comp, dkey, methods, labelled)
-        if rb:
-            bins = next(iter(rb.values()))["bins"]
-            table = {lab: {k: v for k, v in e.items() if k != "bins"} for lab, e in rb.items()}
-            f = plots.range_bin_plot(list(rb), table, bins, fig_dir / f"{slug}_range_bins.png", labelled=labelled,
-                                     title=f"{dkey}: " + ("recall and precision pooled within 3-D range bins"
-                                                          if labelled else "removed fraction by 3-D range bin (no labels)"))
-            doc.img(f, f"{dkey}: " + ("recall and precision by range bin" if labelled else "removed fraction by range bin"))
-            figures.append(f)
-        per_scan = {}
-        for m, lab in zip(methods, labels, strict=True):
-            c = comp.counts(dkey, m)
-            metrics = ("precision", "recall", "f1", "iou") if labelled else ()
-            for name in metrics:
-                per_scan.setdefault(name, {})[lab] = metric_from_counts(name, c["tp"], c["fp"], c["fn"])
-            per_scan.setdefault("removed_fraction", {})[lab] = removed_fraction_per_scan(c["n_pred_snow"], c["n_points"])
-        f = plots.per_scan_plot(labels, per_scan, fig_dir / f"{slug}_per_scan.png",
-                                title=f"{dkey}: per-scan (per-frame) distributions; triangle = mean")
-        doc.img(f, f"{dkey}: per-scan metric distributions")
-        figures.append(f)
-        bev = _bev(comp, dkey, methods, bev_scan, fig_dir, slug)
-        if bev:
-            doc.img(bev[0], f"{dkey}: bird's-eye view of scan index {bev[1]} before and after each filter"
-                    + (" (TP red, FP orange, FN blue, kept grey)" if labelled else " (removed red)"))
-            figures.append(bev[0])
-        if labelled:
-            curves = _pr_curves(comp, dkey, summ)
-            if curves:
-                f = plots.pr_curve_plot(curves, fig_dir / f"{slug}_pr_curves.png",
-                                        title=f"{dkey}: PR curves from stored scores (dot = operating point)")
-                doc.img(f, f"{dkey}: precision–recall curves of filters that give scores (dot = the filter's own "
-                        "mask; a dot off its curve means the mask is not a plain threshold of the score, "
-                        "e.g. extra range/height/intensity conditions)")
-                figures.append(f)
+    with StepProgress(len(dkeys), "snowbench report", quiet=quiet) as steps:
+        for dkey in dkeys:
+            steps.start(f"dataset {titles.get(dkey, dkey)}")
+            _dataset_section(doc, comp, dkey, titles, steps, figures, tables, fig_dir, tab_dir, fb, beta, level,
+                             n_resamples, seed, bev_scan)
+            steps.finish_item()
     md = out / "report.md"
     atomic_write_text(md, doc.markdown(out))
     res = {"dir": out, "markdown": md, "figures": figures, "tables": tables, "html": None}

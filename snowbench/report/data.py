@@ -132,18 +132,24 @@ class Comparison:
         return pd.DataFrame(summ).reset_index(drop=True)
 
 
-def _label_methods(entries: list[tuple[object, str, dict]], dsets: list[set] | None = None) -> list[str]:
-    """Readable labels: card title, then the params that differ, then the run id -- each only
-    where two methods that share a dataset would otherwise print the same label."""
+def _label_methods(entries: list[tuple[object, str, dict]], dsets: list[set] | None = None,
+                   run_numbers: dict | None = None) -> list[str]:
+    """Readable labels: the card title and every parameter that differs from the filter's
+    default (:func:`snowbench.tables.filter_label`, weight files by name); where two methods
+    that share a dataset would still print the same label, the parameters that differ between
+    them, then the run's number in the report's Runs table (``[run 2]``)."""
+    from snowbench.tables import filter_label
+
     dsets = dsets or [set() for _ in entries]
 
     def clash(i: int, j: int) -> bool:
         return not dsets[i] or not dsets[j] or bool(dsets[i] & dsets[j])
 
     titles = [(m.get("card", {}) or {}).get("title") or m.get("name") or fk for _, fk, m in entries]
-    labels = list(titles)
+    labels = [filter_label(m, m.get("name") or fk, title=t) for (_, fk, m), t in zip(entries, titles, strict=True)]
+    base = list(labels)
     for i in range(len(entries)):
-        same = [j for j in range(len(entries)) if titles[j] == titles[i] and clash(i, j)]
+        same = [j for j in range(len(entries)) if base[j] == base[i] and clash(i, j)]
         if len(same) < 2:
             continue
         params = [entries[j][2].get("params", {}) or {} for j in same]
@@ -156,7 +162,8 @@ def _label_methods(entries: list[tuple[object, str, dict]], dsets: list[set] | N
     for i in range(len(entries)):
         if any(j != i and labels[j] == labels[i] and clash(i, j) for j in range(len(entries))):
             run = entries[i][0]
-            final[i] = f"{labels[i]} [{run.manifest.get('run_id', Path(run.path).name)}]"
+            n = (run_numbers or {}).get(id(run))
+            final[i] = f"{labels[i]} [run {n}]" if n else f"{labels[i]} [{run.manifest.get('run_id', Path(run.path).name)}]"
     return final
 
 
@@ -196,7 +203,7 @@ def load_comparison(run_refs, runs_dir=None) -> Comparison:
             if prev is not None and prev.get("fingerprint") != dm.get("fingerprint"):
                 warnings.append(f"dataset {dk}: runs read different data (fingerprints differ); compare with care")
             datasets.setdefault(dk, dm)
-    labels = _label_methods(entries, dsets)
+    labels = _label_methods(entries, dsets, {id(r): i + 1 for i, r in enumerate(runs)})
     methods = {}
     for (run, fk, meta), lab in zip(entries, labels, strict=True):
         rid = run.manifest.get("run_id", Path(run.path).name)

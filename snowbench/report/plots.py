@@ -13,7 +13,7 @@ import numpy as np
 
 from snowbench.metrics import f_iso_precision, metric_from_counts
 
-__all__ = ["pr_scatter", "fbeta_vs_hz", "pareto_front", "range_bin_plot", "per_scan_plot", "bev_plot",
+__all__ = ["coincident_offsets", "pr_scatter", "fbeta_vs_hz", "pareto_front", "range_bin_plot", "per_scan_plot", "bev_plot",
            "pr_curve_plot", "pr_curve_from_samples"]
 
 DPI = 100  # module default; `snowbench report --dpi` overrides it
@@ -48,6 +48,47 @@ def _colors(n: int):
     return [cmap(i % cmap.N) for i in range(n)]
 
 
+def _legend_outside(ax, **kw) -> None:
+    """The legend to the right of the axes, so that it never covers a point."""
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, **kw)
+
+
+def coincident_offsets(x, y, step_pt: float = 7.0) -> list[float]:
+    """Horizontal display offsets (points) that draw methods at the same (x, y) side by side:
+    0 for a point of its own; for k methods at one point, offsets centred on it."""
+    groups: dict[tuple, list[int]] = {}
+    for i, (a, b) in enumerate(zip(x, y, strict=True)):
+        if np.isfinite(a) and np.isfinite(b):
+            groups.setdefault((round(float(a), 9), round(float(b), 9)), []).append(i)
+    off = [0.0] * len(x)
+    for members in groups.values():
+        k = len(members)
+        for j, i in enumerate(members):
+            off[i] = (j - (k - 1) / 2) * step_pt
+    return off
+
+
+def _shared_note(labels, x, y) -> dict[int, str]:
+    """Legend suffix of methods drawn at one point: ``(same point as B)``."""
+    groups: dict[tuple, list[int]] = {}
+    for i, (a, b) in enumerate(zip(x, y, strict=True)):
+        if np.isfinite(a) and np.isfinite(b):
+            groups.setdefault((round(float(a), 9), round(float(b), 9)), []).append(i)
+    out = {}
+    for members in groups.values():
+        if len(members) > 1:
+            for i in members:
+                others = ", ".join(str(labels[j]) for j in members if j != i)
+                out[i] = f" (same point as {others}; drawn side by side)"
+    return out
+
+
+def _offset(ax, fig, dx_pt: float):
+    import matplotlib.transforms as mtransforms
+
+    return mtransforms.offset_copy(ax.transData, fig=fig, x=dx_pt, y=0.0, units="points")
+
+
 def pr_scatter(labels, precision, recall, path, p_ci=None, r_ci=None, betas=(1, 3, 5), title="") -> Path:
     """Pooled precision vs recall per method, with F-beta iso-curves (F = 0.2 … 0.9)."""
     plt = _plt()
@@ -63,6 +104,8 @@ def pr_scatter(labels, precision, recall, path, p_ci=None, r_ci=None, betas=(1, 
             if ok.size and b == betas[0]:
                 ax.text(r[ok[-1]], p[ok[-1]], f"F{b}={f}", fontsize=6, color="0.5", ha="right", va="bottom")
     cols = _colors(len(labels))
+    offs = coincident_offsets(recall, precision)
+    notes = _shared_note(labels, recall, precision)
     for i, lab in enumerate(labels):
         if not (np.isfinite(precision[i]) and np.isfinite(recall[i])):
             continue
@@ -71,15 +114,15 @@ def pr_scatter(labels, precision, recall, path, p_ci=None, r_ci=None, betas=(1, 
             xerr = [[recall[i] - r_ci[i][0]], [r_ci[i][1] - recall[i]]]
         if p_ci is not None and np.all(np.isfinite(p_ci[i])):
             yerr = [[precision[i] - p_ci[i][0]], [p_ci[i][1] - precision[i]]]
-        ax.errorbar(recall[i], precision[i], xerr=xerr, yerr=yerr, fmt="o", color=cols[i], label=lab,
-                    capsize=2, ms=6)
+        ax.errorbar(recall[i], precision[i], xerr=xerr, yerr=yerr, fmt="o", color=cols[i], label=lab + notes.get(i, ""),
+                    capsize=2, ms=6, transform=_offset(ax, fig, offs[i]) if offs[i] else ax.transData)
     ax.set_xlim(0, 1.02)
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("recall (pooled over all points)")
     ax.set_ylabel("precision (pooled over all points)")
     ls = ", ".join(f"F{b} {styles.get(b, '-.')}" for b in betas)
     ax.set_title(title or f"Precision–recall (bars: bootstrap CI over scans; iso-curves {ls})", fontsize=9)
-    ax.legend(fontsize=7, loc="lower left")
+    _legend_outside(ax)
     ax.grid(alpha=0.2)
     return _save(fig, path)
 
@@ -100,9 +143,12 @@ def fbeta_vs_hz(labels, fbeta, hz, beta, path, comparable=True, title="") -> Pat
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
     cols = _colors(len(labels))
+    offs = coincident_offsets(np.log10(np.where(np.asarray(hz, float) > 0, hz, np.nan)), fbeta)
+    notes = _shared_note(labels, np.log10(np.where(np.asarray(hz, float) > 0, hz, np.nan)), fbeta)
     for i, lab in enumerate(labels):
         if np.isfinite(fbeta[i]) and np.isfinite(hz[i]) and hz[i] > 0:
-            ax.scatter(hz[i], fbeta[i], color=cols[i], label=lab, s=36, zorder=3)
+            ax.scatter(hz[i], fbeta[i], color=cols[i], label=lab + notes.get(i, ""), s=36, zorder=3,
+                       transform=_offset(ax, fig, offs[i]) if offs[i] else ax.transData)
     front = pareto_front(hz, fbeta)
     if len(front) > 1:
         ax.step([hz[i] for i in front], [fbeta[i] for i in front], where="post", color="k", lw=1, alpha=0.6,
@@ -116,7 +162,7 @@ def fbeta_vs_hz(labels, fbeta, hz, beta, path, comparable=True, title="") -> Pat
     if not comparable:
         t += " — timings from different machines: NOT comparable"
     ax.set_title(t, fontsize=9)
-    ax.legend(fontsize=7, loc="lower left")
+    _legend_outside(ax)
     ax.grid(alpha=0.2, which="both")
     return _save(fig, path)
 
@@ -143,21 +189,33 @@ def range_bin_plot(labels, table, bins, path, labelled=True, title="") -> Path:
     return _save(fig, path)
 
 
+def _horizontal() -> dict:
+    """boxplot's keyword for horizontal boxes (``orientation`` since Matplotlib 3.10, ``vert`` before)."""
+    import matplotlib
+
+    major, minor = (int(x) for x in matplotlib.__version__.split(".")[:2])
+    return {"orientation": "horizontal"} if (major, minor) >= (3, 10) else {"vert": False}
+
+
 def per_scan_plot(labels, values: dict, path, title="") -> Path:
-    """``values[metric][label]`` -> per-scan values; one box plot panel per metric (per-frame)."""
+    """``values[metric][label]`` -> per-scan values; one box plot panel per metric (per-frame).
+    Boxes are horizontal, one row per method, labelled with the tables' row labels (unrotated,
+    on the first panel of each row of panels)."""
     plt = _plt()
     metrics = list(values)
     ncol = min(2, len(metrics))
     nrow = math.ceil(len(metrics) / ncol)
-    w = max(3.0, 0.42 * len(labels) + 1.0)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(w * ncol, 3.3 * nrow), squeeze=False, layout="constrained")
+    h = max(2.2, 0.28 * len(labels) + 1.2)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol + 1.6, h * nrow), squeeze=False, layout="constrained",
+                             sharey=True)
+    pos = np.arange(len(labels), 0, -1)  # first method on top, as in the tables
     for ax, m in zip(axes.flat, metrics, strict=False):
         data = [np.asarray(values[m][lab], float) for lab in labels]
         data = [d[np.isfinite(d)] for d in data]
-        ax.boxplot([d if d.size else [np.nan] for d in data], showmeans=True)
-        ax.set_xticks(np.arange(1, len(labels) + 1), labels, rotation=60, ha="right", fontsize=7)
+        ax.boxplot([d if d.size else [np.nan] for d in data], positions=pos, showmeans=True, widths=0.6, **_horizontal())
+        ax.set_yticks(pos, [str(lab) for lab in labels], fontsize=7)
         ax.set_title(f"{m.replace('_', ' ')} per scan", fontsize=9)
-        ax.grid(alpha=0.2, axis="y")
+        ax.grid(alpha=0.2, axis="x")
     for ax in list(axes.flat)[len(metrics):]:
         ax.axis("off")
     fig.suptitle(title or "Per-scan (per-frame) distributions; triangle = mean", fontsize=9)
@@ -250,6 +308,6 @@ def pr_curve_plot(curves: dict, path, title="") -> Path:
     ax.set_xlabel("recall (pooled)")
     ax.set_ylabel("precision (pooled)")
     ax.set_title(title or "PR curves from stored scores (dot = the filter's own operating point)", fontsize=9)
-    ax.legend(fontsize=7, loc="lower left")
+    _legend_outside(ax)
     ax.grid(alpha=0.2)
     return _save(fig, path)

@@ -10,12 +10,14 @@ import base64
 import html
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 __all__ = ["Col", "Table", "Doc", "fmt", "fmt_pm", "fmt_ci"]
 
 NA = "n/a"
+_NUMBER_TEXT = re.compile(r"^[-+−]?(\d|\.\d)")  # cell text that starts with a number
 
 
 def _isnum(x) -> bool:
@@ -89,7 +91,8 @@ class Table:
             elif j == 0 or c.code:
                 out.append("l")
             else:
-                numeric = any(_isnum(r[j][1]) for r in self.rows) or all(r[j][0] in (NA, "") for r in self.rows)
+                numeric = any(_isnum(r[j][1]) or _NUMBER_TEXT.match(r[j][0]) for r in self.rows) \
+                    or all(r[j][0] in (NA, "") for r in self.rows)
                 out.append("r" if numeric else "l")
         return out
 
