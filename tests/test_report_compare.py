@@ -83,14 +83,36 @@ def test_timings_only_compared_on_the_same_machine(base, tmp_path):
     assert {c.check for c in _fails(compare_runs(base, same, max_time_ratio=2.0))} == {"ms_median"}
 
 
-def test_missing_filter_and_missing_scans_fail(base, tmp_path):
+def test_missing_filter_and_missing_scans_fail_with_require_all(base, tmp_path):
     fewer = {k: v for k, v in reportkit.FILTERS.items() if not k.startswith("lowint")}
     run = reportkit.write_run(tmp_path / "run", run_id="r2", unlabelled=False, filters=fewer)
-    fails = _fails(compare_runs(base, run))
+    fails = _fails(compare_runs(base, run, require_all=True))
     assert any(c.filter == "lowint" and c.check == "present" for c in fails)
     short = reportkit.write_run(tmp_path / "short", run_id="r3", unlabelled=False, n_scans=3)
-    fails = _fails(compare_runs(base, short))
+    fails = _fails(compare_runs(base, short, require_all=True))
     assert {c.check for c in fails} >= {"scans"}
+
+
+def test_subset_run_compares_what_both_hold_and_names_the_rest(base, tmp_path, capsys):
+    """Issue 26: a run of fewer filters (and scans) passes on what it shares with the baseline;
+    the baseline's other filters are named as not compared. A drifted common filter still fails."""
+    fewer = {k: v for k, v in reportkit.FILTERS.items() if not k.startswith("lowint")}
+    run = reportkit.write_run(tmp_path / "run", run_id="r2", unlabelled=False, filters=fewer, n_scans=3)
+    checks = compare_runs(base, run)
+    assert not _fails(checks)
+    compared = {c.filter for c in checks if c.check == "per-scan counts"}
+    assert compared == {"none"}  # rand is not deterministic: compared within tolerances instead
+    assert {c.filter for c in checks if c.check == "f1"} >= {"rand"}
+    assert compare_main([str(base), str(run), "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "not compared (baseline only): 1 filter(s): lowint" in out.splitlines()[-1]
+    assert compare_main([str(base), str(run), "-q", "--require-all"]) == 1
+
+    def drift(fk, dk, i, rec):
+        if fk.startswith("none") and i == 0:
+            rec.update(n_pred_snow=1, fp=(rec["fp"] or 0) + 1, tn=rec["tn"] - 1)
+    bad = reportkit.write_run(tmp_path / "bad", run_id="r4", unlabelled=False, filters=fewer, tweak=drift)
+    assert [c.check for c in _fails(compare_runs(base, bad))] == ["per-scan counts"]
 
 
 def test_changed_parameter_is_matched_by_name_and_fails(base, tmp_path):
@@ -140,7 +162,8 @@ def test_real_runner_output_round_trip(tmp_path):
 
     res = build_report([a, c], tmp_path / "rep", n_resamples=50, quiet=True)
     md = res["markdown"].read_text()
-    assert "Random (seed=0)" in md and "Random (seed=1)" in md  # labels show the differing parameter
+    # labels name the parameter that differs from the default (seed 0 is the default)
+    assert "Random (seed=1)" in md and "Random (seed=0)" not in md and "| Random |" in md
 
 
 def test_learned_filter_on_gpu_is_judged_by_tolerance(tmp_path):

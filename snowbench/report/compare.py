@@ -20,11 +20,13 @@ read, 0 otherwise):
   carry the same ``machine.machine_id``; otherwise reported as "not comparable". Timing
   ratios fail only when ``--max-time-ratio`` is given (shared machines make timings noisy,
   so CI should opt in deliberately).
-- **Coverage**: a baseline filter, dataset or scan missing from the run, a scan that failed in
-  the run but not in the baseline, a changed parameter set (matched by filter name) or a
-  changed dataset fingerprint is a failure. Filters only in the run are reported as new, and
-  scans only in the run as not compared: every check of a filter and dataset (pooled metrics
-  included) uses the scans both runs have.
+- **Coverage**: by default only what both runs hold is compared: a baseline filter, dataset or
+  scan missing from the run is reported as *not compared* (a note naming it), so a run of three
+  filters checks against a baseline of twelve. ``--require-all`` makes each of those a
+  failure. Always a failure: a scan that failed in the run but not in the baseline, a changed
+  parameter set (matched by filter name) or a changed dataset fingerprint. Filters only in the
+  run are reported as new, and scans only in the run as not compared: every check of a filter
+  and dataset (pooled metrics included) uses the scans both runs have.
 """
 
 from __future__ import annotations
@@ -83,8 +85,9 @@ def _pooled(g) -> dict:
     return out
 
 
-def _match_filters(bman: dict, rman: dict, checks: list[Check]) -> list[tuple[str, str]]:
-    """Pairs (baseline filter_key, run filter_key); records failures for unmatched ones."""
+def _match_filters(bman: dict, rman: dict, checks: list[Check], require_all: bool = False) -> list[tuple[str, str]]:
+    """Pairs (baseline filter_key, run filter_key); a baseline filter absent from the run is a
+    "not compared" note (a failure with ``require_all``)."""
     bf, rf = bman.get("filters", {}) or {}, rman.get("filters", {}) or {}
     pairs, used = [], set()
     for bk, bm in bf.items():
@@ -106,8 +109,9 @@ def _match_filters(bman: dict, rman: dict, checks: list[Check]) -> list[tuple[st
             pairs.append((bk, rk))
             used.add(rk)
         else:
-            checks.append(Check(name, "*", "present", bk, "missing", result=FAIL,
-                                detail=f"filter {bk} is in the baseline but not in the run"))
+            checks.append(Check(name, "*", "present", bk, "missing", result=FAIL if require_all else INFO,
+                                detail=f"filter {bk} is in the baseline but not in the run"
+                                       + ("" if require_all else ": not compared (--require-all: a failure)")))
     for rk, rm in rf.items():
         if rk not in used and rk not in bf:
             checks.append(Check(rm.get("name", rk), "*", "present", "missing", rk, result=INFO,
@@ -116,8 +120,10 @@ def _match_filters(bman: dict, rman: dict, checks: list[Check]) -> list[tuple[st
 
 
 def compare_runs(baseline, run, tolerances: dict | None = None, max_time_ratio: float | None = None,
-                 quiet=None) -> list[Check]:
-    """All checks of ``run`` against ``baseline`` (RunResult objects or paths/ids)."""
+                 quiet=None, require_all: bool = False) -> list[Check]:
+    """All checks of ``run`` against ``baseline`` (RunResult objects or paths/ids). Filters,
+    datasets and scans of the baseline that the run lacks are "not compared" notes, or
+    failures with ``require_all``."""
     from snowbench import results as R
 
     try:
@@ -134,7 +140,8 @@ def compare_runs(baseline, run, tolerances: dict | None = None, max_time_ratio: 
     dkeys = list(dict.fromkeys(list(bd) + list(brec["dataset_key"].dropna().unique())))
     for dk in dkeys:
         if dk not in rd and dk not in set(rrec["dataset_key"].dropna()):
-            checks.append(Check("*", dk, "present", dk, "missing", result=FAIL, detail=f"dataset {dk} not in the run"))
+            checks.append(Check("*", dk, "present", dk, "missing", result=FAIL if require_all else INFO,
+                                detail=f"dataset {dk} not in the run" + ("" if require_all else ": not compared")))
         elif bd.get(dk, {}).get("fingerprint") != rd.get(dk, {}).get("fingerprint"):
             checks.append(Check("*", dk, "fingerprint", str(bd.get(dk, {}).get("fingerprint")),
                                 str(rd.get(dk, {}).get("fingerprint")), result=FAIL,
@@ -142,7 +149,7 @@ def compare_runs(baseline, run, tolerances: dict | None = None, max_time_ratio: 
     bmach = str((bman.get("machine") or {}).get("machine_id", "?b"))
     rmach = str((rman.get("machine") or {}).get("machine_id", "?r"))
     same_machine = bmach == rmach
-    pairs = _match_filters(bman, rman, checks)
+    pairs = _match_filters(bman, rman, checks, require_all)
     for bk, rk in progress(pairs, desc="compare", quiet=quiet):
         bmeta = (bman.get("filters") or {}).get(bk, {})
         rmeta = (rman.get("filters") or {}).get(rk, {})
@@ -158,12 +165,18 @@ def compare_runs(baseline, run, tolerances: dict | None = None, max_time_ratio: 
             # A learned filter run on a GPU is not bit-reproducible (cuDNN kernels, atomics),
             # whatever its card says about CPU runs: judge it by tolerances.
             on_gpu = any(str(d).startswith("cuda") for d in (*bg.get("device", []), *rg.get("device", [])))
+            if not len(rg) and not require_all:
+                if dk in rd or dk in set(rrec["dataset_key"].dropna()):
+                    checks.append(Check(name, dk, "present", bk, "missing", result=INFO,
+                                        detail=f"filter {rk} did not run on dataset {dk}: not compared"))
+                continue
             checks.extend(_compare_group(name, dk, bg, rg, det and not (learned and on_gpu), tol, same_machine,
-                                         bmach, rmach, max_time_ratio))
+                                         bmach, rmach, max_time_ratio, require_all))
     return checks
 
 
-def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_time_ratio) -> list[Check]:
+def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_time_ratio,
+                   require_all: bool = False) -> list[Check]:
     out = []
     bok = bg[bg["status"] == "ok"].set_index("scan_index")
     rall = rg.set_index("scan_index")
@@ -171,8 +184,9 @@ def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_t
     missing = sorted(set(bg["scan_index"]) - set(rg["scan_index"]))
     failed = sorted(set(bok.index) & set(rall.index) - set(rok.index))
     if missing:
-        out.append(Check(name, dk, "scans", str(len(bg)), str(len(rg)), result=FAIL,
-                         detail=f"{len(missing)} baseline scan(s) missing in the run (indices {missing[:5]})"))
+        out.append(Check(name, dk, "scans", str(len(bg)), str(len(rg)), result=FAIL if require_all else INFO,
+                         detail=f"{len(missing)} baseline scan(s) missing in the run (indices {missing[:5]})"
+                                + ("" if require_all else ": not compared")))
     if failed:
         err = str(rall.loc[failed[0], "error"]) if "error" in rall else ""
         out.append(Check(name, dk, "errors", "0", str(len(failed)), result=FAIL,
@@ -278,6 +292,9 @@ def compare_main(argv=None) -> int:
                          + ", ".join(f"{k}={v:g}" for k, v in DEFAULT_TOLERANCES.items()))
     ap.add_argument("--max-time-ratio", type=float, default=None,
                     help="fail when run/baseline median ms exceeds this on the same machine (default: report only)")
+    ap.add_argument("--require-all", action="store_true",
+                    help="fail when the run lacks a filter, dataset or scan of the baseline (default: compare what "
+                         "both runs hold and name the rest as not compared)")
     ap.add_argument("--failures-only", action="store_true", help="print only the failing rows of the table")
     ap.add_argument("--json", metavar="PATH", help="also write the checks as JSON")
     ap.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
@@ -287,7 +304,8 @@ def compare_main(argv=None) -> int:
     except argparse.ArgumentTypeError as exc:
         ap.error(str(exc))
     try:
-        checks = compare_runs(args.baseline, args.run, tol, args.max_time_ratio, quiet=True if args.quiet else None)
+        checks = compare_runs(args.baseline, args.run, tol, args.max_time_ratio, quiet=True if args.quiet else None,
+                              require_all=args.require_all)
     except ReportError as exc:
         print(f"snowbench compare: error: {exc}", file=sys.stderr)
         return 2
@@ -314,14 +332,20 @@ def compare_main(argv=None) -> int:
 
 
 def coverage_text(checks: list[Check]) -> str:
-    """What the checks compared, and what they left out (scans only in the run, new filters)."""
+    """What the checks compared, and what they left out (baseline filters, datasets or scans the
+    run lacks, scans only in the run, new filters)."""
     pairs = {(c.filter, c.dataset) for c in checks if c.check == "removed_fraction"}
     scans = [c for c in checks if c.check == "per-scan counts"]
     n_scans = max((int(c.baseline.split()[0]) for c in scans if c.baseline.split()[0].isdigit()), default=None)
     text = f"compared {len(pairs)} filter × dataset pair(s)" + (f" on up to {n_scans} scan(s) each" if n_scans else "")
-    left = [c for c in checks if c.result == INFO and c.check in ("scans", "present", "errors")]
+    absent = [c.filter for c in checks if c.result == INFO and c.check == "present" and c.run == "missing"
+              and c.dataset == "*"]
+    if absent:
+        text += f"; not compared (baseline only): {len(absent)} filter(s): {', '.join(absent)}"
+    left = [c for c in checks if c.result == INFO and c.check in ("scans", "present", "errors")
+            and not (c.check == "present" and c.run == "missing" and c.dataset == "*")]
     if left:
-        text += f"; not compared: {len(left)} item(s) (see notes)"
+        text += f"; not compared: {len(left)} other item(s) (see notes)"
     return text
 
 
