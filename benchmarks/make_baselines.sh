@@ -11,7 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 SB=${SNOWBENCH:-.venv/bin/snowbench}
 DATA=${SNOWBENCH_DATA:-../shared/data}
-FILTERS=${SNOWBENCH_BASELINE_FILTERS:-none,all,random,dror,dsor,lior,dlior,ddior,ror,sor,lisnownet,liornet}
+FILTERS=${SNOWBENCH_BASELINE_FILTERS:-none,all,random,zero_intensity,dror,dsor,lior,dlior,ddior,ror,sor,lisnownet,liornet}
 
 make_one() {
     local name=$1; shift
