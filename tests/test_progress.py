@@ -153,3 +153,23 @@ def test_eta_weights_remaining_scans_by_their_filters_measured_time():
     # 9 slow scans left at 1 s each (elapsed 2 s = the weighted work done): 9 s, not 2 s / 11 * 9
     assert t.eta_s() == pytest.approx(9.0)
     assert "ETA 9s" in t.line()
+
+
+@pytest.mark.slow
+def test_report_prints_progress_lines_off_a_terminal(tmp_path, monkeypatch, capsys):
+    """Issue 26: `snowbench report > log` was silent; off a terminal it writes lines like `run`."""
+    import reportkit
+
+    from snowbench.report.build import build_report
+
+    monkeypatch.delenv("CI", raising=False)
+    monkeypatch.setenv("SNOWBENCH_PROGRESS_S", "0")
+    build_report([reportkit.write_run(tmp_path / "run")], tmp_path / "r", n_resamples=20, html=False)
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("snowbench report: ")]
+    assert any("now figures" in ln and "1/2 (dataset toy)" in ln for ln in lines), lines
+    assert lines[-1].startswith("snowbench report: 2/2,")
+    stream = io.StringIO()
+    with prog.StepProgress(2, "x", quiet=True, interval_s=0, stream=stream) as st:
+        st.start("a")
+        st.now("b")
+    assert stream.getvalue() == "" and capsys.readouterr().err == ""

@@ -47,3 +47,26 @@ def test_pareto_front_matches_brute_force():
             np.isfinite(x[j]) and x[j] >= x[i] and y[j] >= y[i] and (x[j] > x[i] or y[j] > y[i])
             for j in range(8))]
         assert sorted(pareto_front(x, y)) == sorted(brute)
+
+
+def test_legends_sit_outside_the_axes_and_coincident_points_are_told_apart(tmp_path, monkeypatch):
+    """Issue 26: the F-vs-Hz legend covered points; two methods at one point hid each other."""
+    import numpy as np
+
+    from snowbench.report import plots
+
+    figs = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path, dpi=None: figs.append(fig) or path)
+    labels = [f"method {i}" for i in range(6)]
+    p = np.array([0.1, 0.5, 0.5, 0.9, 0.2, 0.05])
+    r = np.array([0.1, 0.7, 0.7, 0.9, 0.05, 0.02])
+    plots.pr_scatter(labels, p, r, tmp_path / "a.png")
+    plots.fbeta_vs_hz(labels, p, np.array([1, 10, 10, 100, 1000, 3]), 1.0, tmp_path / "b.png")
+    for fig in figs:
+        fig.canvas.draw()
+        ax = fig.axes[0]
+        box = ax.get_legend().get_window_extent()
+        assert box.x0 >= ax.get_window_extent().x1  # right of the axes: covers no point
+        legend = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert "method 1 (same point as method 2; drawn side by side)" in legend
+    assert plots.coincident_offsets(r, p) == [0.0, -3.5, 3.5, 0.0, 0.0, 0.0]

@@ -75,3 +75,34 @@ def test_cli_rows_and_counts_on_wads_mini(wads_root, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "snowbench.cli", "show", str(out), "--metrics", "p,nope"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "nope" in bad.stderr
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_three_filter_run_compares_against_the_checked_in_baseline(wads_root, tmp_path):
+    """Issue 26: `compare` of a 3-filter run against results/baselines/wads-mini passes on the
+    common filters and names the others as not compared (--require-all: fails)."""
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    base = repo / "results" / "baselines" / "wads-mini"
+    man = json.loads((base / "manifest.json").read_text())
+    root = next(iter(man["datasets"].values()))["params"]["root"]  # the same root string: the same dataset key
+    if not (repo / root).exists():
+        pytest.skip(f"the baseline's data root {root} is not beside this checkout")
+    out = tmp_path / "three"
+    run = subprocess.run([sys.executable, "-m", "snowbench.cli", "run", "--filters", "none,zero_intensity,dsor",
+                          "--dataset", "wads", "--data-root", root, "--max-scans", "3", "--keep-arrays", "0",
+                          "--no-scores", "--executor", "serial", "--quiet", "--out", str(out)],
+                         capture_output=True, text=True, cwd=repo)
+    assert run.returncode == 0, run.stderr
+    cmp = subprocess.run([sys.executable, "-m", "snowbench.cli", "compare", str(base), str(out), "-q"],
+                         capture_output=True, text=True, cwd=repo)
+    assert cmp.returncode == 0, cmp.stdout[-2000:]
+    last = cmp.stdout.strip().splitlines()[-1]
+    assert "compared 3 filter × dataset pair(s) on up to 3 scan(s) each" in last
+    absent = set(last.split("not compared (baseline only): ")[1].split(": ", 1)[1].split(", "))
+    assert absent == {f["name"] for f in man["filters"].values()} - {"none", "zero_intensity", "dsor"}
+    strict = subprocess.run([sys.executable, "-m", "snowbench.cli", "compare", str(base), str(out), "-q", "--require-all"],
+                            capture_output=True, text=True, cwd=repo)
+    assert strict.returncode == 1
