@@ -97,13 +97,14 @@ def test_dataset_title_names_root_and_non_default_params():
 
     meta = {"name": "wads", "params": {"root": "../shared/data/wads-mini", "split": "val", "subset": "test",
                                        "dedup": True, "frames": None, "sequences": None}}
-    assert dataset_title(meta, "wads-123abc") == "wads (../shared/data/wads-mini, split val)"
+    assert dataset_title(meta, "wads-123abc") == "wads (wads-mini, split val)"  # the root's last folder
+    assert dataset_title(meta, "wads-123abc", full_root=True) == "wads (../shared/data/wads-mini, split val)"
     meta2 = {"name": "wads", "params": dict(meta["params"], split=None, dedup=False)}
-    assert dataset_title(meta2, "wads-456def") == "wads (../shared/data/wads-mini, no dedup)"
-    assert dataset_title({}, "toy-1") == "toy-1"  # no manifest entry: the key
-    # two keys whose titles would coincide keep their keys
+    assert dataset_title(meta2, "wads-456def") == "wads (wads-mini, no dedup)"
+    assert dataset_title({}, "toy-1") == "dataset"  # no manifest entry: never the hash key
+    # two keys whose titles would coincide are numbered, not named by their keys
     same = {"name": "toy", "params": {}}
-    assert dataset_titles({"toy-a": same, "toy-b": same}) == {"toy-a": "toy [toy-a]", "toy-b": "toy [toy-b]"}
+    assert dataset_titles({"toy-a": same, "toy-b": same}) == {"toy-a": "toy #1", "toy-b": "toy #2"}
 
 
 def test_run_table_titled_by_dataset_csv_keeps_key(tmp_path, capsys):
