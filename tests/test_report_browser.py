@@ -151,6 +151,7 @@ def _run_with_hash_key_and_threads(path: Path) -> Path:
     return run
 
 
+@pytest.mark.slow
 def test_report_cells_and_titles_read_well_in_chromium(browser, tmp_path, monkeypatch):
     """Issue 26: no raw Python dict or Markdown backticks in cells, text left / numbers right,
     the command as code, and no dataset hash key in any heading, caption or figure title."""
