@@ -46,19 +46,23 @@ system-deps:
 demo: setup
 	$(VENV)/bin/snowbench run
 
+# Test processes (pytest-xdist): one per usable core, at most 4 (each loads torch and the data).
+TEST_JOBS ?= $(shell $(PYTHON) -c 'import os; print(min(4, len(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else 2)')
+PYTEST := $(PY) -m pytest -q -n $(TEST_JOBS)
+
 test: setup
-	$(PY) -m pytest -q
+	$(PYTEST)
 
 # The inner loop: no test marked slow, none that reads the real scans.
 test-fast: setup
-	$(PY) -m pytest -q -m "not slow and not data"
+	$(PYTEST) -m "not slow and not data"
 
 # Tests whose results depend on the CPU's kernels (marker `kernels`), once with the portable
 # kernels and once capped at AVX2, so an AVX-512 machine sees what an AVX2-only one computes.
 # ATEN_CPU_CAPABILITY caps torch's own kernels, ONEDNN_MAX_CPU_ISA its oneDNN convolutions.
 test-isa: setup
-	ATEN_CPU_CAPABILITY=default ONEDNN_MAX_CPU_ISA=SSE41 $(PY) -m pytest -q -m kernels
-	ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 $(PY) -m pytest -q -m kernels
+	ATEN_CPU_CAPABILITY=default ONEDNN_MAX_CPU_ISA=SSE41 $(PYTEST) -m kernels
+	ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 $(PYTEST) -m kernels
 
 # The suite against the newest releases that pyproject's ranges allow, in a separate venv:
 # drift of a dependency shows up here on purpose, not in `make test` by accident.
@@ -70,7 +74,7 @@ test-latest:
 	$(LATEST_VENV)/bin/python -m pip install -q $(TORCH_INDEX_FLAG) "$$(grep -E '^torch==' $(LOCK))"
 	$(LATEST_VENV)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e '.[$(EXTRAS)]'
 	$(LATEST_VENV)/bin/python -m pip list --format=freeze > $(LATEST_VENV)/versions.txt
-	SNOWBENCH_UNLOCKED=1 $(LATEST_VENV)/bin/python -m pytest -q
+	SNOWBENCH_UNLOCKED=1 $(LATEST_VENV)/bin/python -m pytest -q -n $(TEST_JOBS)
 
 # Regenerate the lock from pyproject's ranges (newest versions they allow) for CPython 3.11 on
 # x86-64 Linux with glibc >= 2.35, torch's CPU build included. Review the diff, then `make test`.

@@ -117,10 +117,13 @@ def test_every_dependency_of_the_setup_is_pinned_in_the_lock_within_its_range():
 @pytest.mark.skipif(bool(__import__("os").environ.get("SNOWBENCH_UNLOCKED")),
                     reason="make test-latest runs the newest versions on purpose (SNOWBENCH_UNLOCKED=1)")
 def test_the_environment_is_the_locked_one():
+    import sysconfig
     from importlib import metadata
 
     from packaging.utils import canonicalize_name
 
-    installed = {canonicalize_name(d.metadata["Name"]): d.version for d in metadata.distributions()}
+    # Only the environment's own site-packages: setuptools puts its vendored copies on sys.path.
+    site = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
+    installed = {canonicalize_name(d.metadata["Name"]): d.version for d in metadata.distributions(path=site)}
     wrong = {n: (v, installed.get(n)) for n, v in _lock().items() if installed.get(n) != v}
     assert not wrong, f"installed versions differ from requirements/lock.txt (run make setup): {wrong}"
