@@ -424,7 +424,7 @@ def test_synth_never_leaves_a_half_written_scan(tmp_path, monkeypatch, capsys):
 def test_builtin_names_are_pinned():
     from snowbench.registry import _BUILTIN_DATASETS, _BUILTIN_FILTERS, datasets, filters
 
-    assert set(_BUILTIN_FILTERS) == {"none", "all", "random", "dror", "dsor", "lior", "dlior", "ddior", "ror", "sor",
+    assert set(_BUILTIN_FILTERS) == {"none", "all", "random", "zero_intensity", "dror", "dsor", "lior", "dlior", "ddior", "ror", "sor",
                                      "lisnownet", "liornet"}
     assert set(_BUILTIN_DATASETS) == {"toy", "synthetic", "synthetic-default", "wads", "cadc", "kitti", "pointfiles"}
     assert set(_BUILTIN_FILTERS) <= set(filters.names())
