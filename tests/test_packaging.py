@@ -94,7 +94,6 @@ def _lock() -> dict[str, str]:
 
 def test_every_dependency_of_the_setup_is_pinned_in_the_lock_within_its_range():
     import tomllib
-
     from packaging.requirements import Requirement
     from packaging.utils import canonicalize_name
     from packaging.version import Version
