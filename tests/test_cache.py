@@ -234,6 +234,7 @@ def _run(args, out):
     return pd.read_csv(out / "records.csv")
 
 
+@pytest.mark.slow
 def test_no_cache_flag_reads_sources_and_counts_are_identical(cache_dir, wads_root, tmp_path, monkeypatch):
     cols = ["filter_key", "scan_index", "n_points", "n_pred_snow", "n_label_snow", "tp", "fp", "fn", "tn", "ignored"]
     off = _run(["--data-root", str(wads_root), "--no-cache"], tmp_path / "off")

@@ -47,6 +47,7 @@ def test_run_show_roundtrip(capsys, tmp_path):
     assert "random" in shown and "pooled" in shown
 
 
+@pytest.mark.slow
 def test_default_run_uses_builtin_default_dataset(capsys, tmp_path):
     from snowbench.registry import datasets
 

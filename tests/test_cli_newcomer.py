@@ -121,6 +121,7 @@ def test_run_table_titled_by_dataset_csv_keeps_key(tmp_path, capsys):
     assert "toy (n_scans 5): 5 scans" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_building_the_synthetic_default_set_says_so(tmp_path, capsys):
     from snowbench.registry import datasets
 

@@ -105,6 +105,7 @@ def test_dedup_rejects_nan():
         dedup_points(np.array([[0, 1, np.nan, 2]], np.float32))
 
 
+@pytest.mark.slow
 def test_dedup_equals_np_unique_on_real_frames(wads_root, cadc_root):
     from snowbench.datasets._io import read_bin
 

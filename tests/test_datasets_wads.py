@@ -162,6 +162,7 @@ def test_projection_on_real_scan(ds):
         assert np.all(r[back] <= r + 1e-6)  # the representative is never farther than the point
 
 
+@pytest.mark.slow
 def test_projection_collision_share_on_real_frames(ds):
     """The collision share that docs/sources.md#measured reports (14.1-16.5 % per frame)."""
     shares = []

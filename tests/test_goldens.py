@@ -41,11 +41,13 @@ def _check(name, golden, dataset, max_scans=None):
 
 
 @pytest.mark.parametrize("name", BUILTIN)
+@pytest.mark.slow
 def test_builtin_filter_matches_golden(name, snowbench_golden):
     _check(name, snowbench_golden, snowbench.create_dataset("toy", n_scans=3))
 
 
 @pytest.mark.data
 @pytest.mark.parametrize("name", BUILTIN)
+@pytest.mark.slow
 def test_builtin_filter_matches_golden_on_wads_mini(name, snowbench_golden, wads_root):
     _check(name, snowbench_golden, snowbench.create_dataset("wads", root=str(wads_root)), max_scans=1)

@@ -61,6 +61,7 @@ def _run(tmp_path, name, dataset, max_scans, **params):
 
 
 @pytest.mark.parametrize("name", ["liornet", "lisnownet"])
+@pytest.mark.slow
 def test_run_does_one_forward_per_scan(tmp_path, count_forwards, name):
     run_dir, manifest = _run(tmp_path, name, DatasetSpec.of("toy", n_scans=3), 3)
     assert manifest["status"] == "complete" and manifest["n_errors"] == 0
@@ -72,6 +73,7 @@ def test_run_does_one_forward_per_scan(tmp_path, count_forwards, name):
 
 @pytest.mark.data
 @pytest.mark.parametrize("name", ["liornet", "lisnownet"])
+@pytest.mark.slow
 def test_run_on_wads_mini_does_one_forward_per_scan(tmp_path, wads_root, count_forwards, name):
     _, manifest = _run(tmp_path, name, DatasetSpec.of("wads", root=str(wads_root)), 2)
     assert manifest["status"] == "complete" and manifest["n_errors"] == 0
@@ -97,6 +99,7 @@ def _lisnownet(**kw):
 
 
 @pytest.mark.data
+@pytest.mark.slow
 def test_liornet_masks_equal_the_reference_path_on_wads(wads_scan, count_forwards):
     from liornet.filter import predict_points
 
@@ -115,6 +118,7 @@ def test_liornet_masks_equal_the_reference_path_on_wads(wads_scan, count_forward
 
 
 @pytest.mark.data
+@pytest.mark.slow
 def test_liornet_bf16_backend_stays_within_the_accuracy_bound(wads_scan):
     # The bf16 path itself (the filter refuses it on CPUs without bf16 instructions, where torch
     # emulates it slowly; the numbers are the same either way, so the bound is checked anywhere).
@@ -145,6 +149,7 @@ def test_liornet_bf16_is_refused_where_the_cpu_would_emulate_it(monkeypatch, nat
 
 
 @pytest.mark.data
+@pytest.mark.slow
 def test_lisnownet_masks_equal_the_reference_path_on_wads(wads_scan):
     from snowbench.filters.lisnownet import FEATURE_CHANNELS, snow_rule
     from snowbench.filters.lisnownet.model import residual_image
@@ -167,6 +172,7 @@ def test_lisnownet_masks_equal_the_reference_path_on_wads(wads_scan):
     assert_masks_agree_off_threshold(ref_path, mask, ref_score, tau, SCORE_ATOL)
 
 
+@pytest.mark.slow
 def test_toy_masks_equal_the_reference_path():
     s = make_toy_scan(seed=4)
     for make in (_liornet, _lisnownet):
@@ -290,6 +296,7 @@ def test_thread_policy_divides_usable_cores_by_workers(monkeypatch):
 
 
 @pytest.mark.parametrize("make", [_liornet, _lisnownet])
+@pytest.mark.slow
 def test_filters_run_with_policy_threads_and_restore_torch(monkeypatch, make):
     from snowbench import threads
 

@@ -48,6 +48,7 @@ def test_bench_liornet_predict(benchmark, wads_frame, liornet_filter):
 
 
 @pytest.mark.benchmark(group="liornet-042231")
+@pytest.mark.slow
 def test_bench_liornet_network_forward(benchmark, wads_frame, liornet_filter):
     import torch
 
@@ -76,6 +77,7 @@ def test_bench_lior_same_frame(benchmark, wads_frame):
 
 
 @pytest.mark.benchmark(group="liornet-042231")
+@pytest.mark.slow
 def test_bench_liornet_predict_with_score_reference_path(benchmark, wads_frame):
     """The reference path (``backend="torch-reference"``: one projection and forward per pass,
     trained modules unchanged) beside the default path above, for the speed-up ratio."""

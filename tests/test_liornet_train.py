@@ -50,6 +50,7 @@ def test_network_shapes(backbone, ds):
         build_network("resnet")
 
 
+@pytest.mark.slow
 def test_training_loss_falls(scans):
     res = train(scans, TrainConfig(epochs=8, crops_per_scan=2, lr=3e-3, **TINY))
     first, last = res.history[0], res.history[-1]
@@ -71,6 +72,7 @@ def test_uncertainty_weights_move(scans):
     assert [cfg.uses_uncertainty(e) for e in range(5)] == [False, False, False, False, True]
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path, scans):
     cfg3 = TrainConfig(epochs=3, **TINY)
     out = tmp_path / "r.pt"
@@ -106,6 +108,7 @@ def test_checkpoint_errors(tmp_path, tiny_ckpt):
         f.predict_snow(make_toy_scan())
 
 
+@pytest.mark.slow
 def test_filter_on_small_scan(tiny_ckpt):
     from snowbench.projection import project_scan
 

@@ -414,6 +414,7 @@ def test_ring_count_not_multiple_of_16_is_padded(weights):
     assert mask.shape == score.shape == (len(s),) and np.isfinite(score).all()
 
 
+@pytest.mark.slow
 def test_score_after_predict_reuses_the_forward_pass_only_for_the_same_scan(weights, monkeypatch):
     f = LiSnowNet(weights=str(weights), width=512)
     s = make_toy_scan(seed=3)
@@ -473,6 +474,7 @@ def _official_state(model, c0=8):
     return out
 
 
+@pytest.mark.slow
 def test_official_train_checkpoint_loads_and_predicts_like_the_same_weights(tmp_path, weights):
     from collections import OrderedDict
 
@@ -555,6 +557,7 @@ def test_randomised_synthetic_scans_are_seeded_and_varied():
     assert all("semantic" not in s.meta for s in scans)  # label words stripped with the labels
 
 
+@pytest.mark.slow
 def test_streamed_mix_is_reproducible_validated_and_label_free(tmp_path, monkeypatch):
     a = _stream(tmp_path, "a.pt")
     b = _stream(tmp_path, "b.pt")
@@ -584,6 +587,7 @@ def test_streamed_mix_is_reproducible_validated_and_label_free(tmp_path, monkeyp
     assert c.extra["history"][-1]["val_recall"] != h["val_recall"]
 
 
+@pytest.mark.slow
 def test_streamed_training_resumes_to_the_same_weights(tmp_path):
     from snowbench.filters.lisnownet.train import train_main
 
@@ -632,6 +636,7 @@ def test_export_best_keeps_the_best_validation_epoch(tmp_path):
                        "--export-best", "val_nope"]) == 2
 
 
+@pytest.mark.slow
 def test_short_variant_of_the_shipped_recipe_is_bit_for_bit_reproducible(tmp_path, wads_root):
     """The shipped command (docs/lisnownet.md) with 2 training frames, 1 epoch, 1 validation frame."""
     from snowbench.filters.lisnownet.train import train_main

@@ -91,6 +91,7 @@ def test_entry_point_plugin(plugin_site, monkeypatch):
     assert dreg.create("demo_points", n_scans=3).scan_ids() == ["demo/0", "demo/1", "demo/2"]
 
 
+@pytest.mark.slow
 def test_cli_lists_plugin_and_survives_broken_one(plugin_site, tmp_path):
     env = {"PYTHONPATH": str(plugin_site), "PATH": "/usr/bin:/bin"}
     proc = subprocess.run([sys.executable, "-m", "snowbench.cli", "list", "filters"], capture_output=True,
@@ -109,6 +110,7 @@ def test_cli_lists_plugin_and_survives_broken_one(plugin_site, tmp_path):
     assert "†" not in proc.stdout and "‡" not in proc.stdout
 
 
+@pytest.mark.slow
 def test_plugin_declares_seen_data_through_public_api(plugin_site, tmp_path):
     """A third-party filter's FilterCard.seen_data and seen_data() override mark its rows."""
     import json
@@ -131,6 +133,7 @@ def test_plugin_declares_seen_data_through_public_api(plugin_site, tmp_path):
     assert plain == {"n_overlap": 0, "kinds": [], "marker": "", "detail": ""}
 
 
+@pytest.mark.slow
 def test_plugin_adds_subcommand_and_trainer(plugin_site, tmp_path):
     """A third-party distribution adds a subcommand and a trainer through entry points:
     `snowbench --help` lists the subcommand, both run, a broken one is reported in one line."""

@@ -112,6 +112,7 @@ def browser():
     return _chromium()
 
 
+@pytest.mark.slow
 def test_fresh_report_renders_in_chromium(browser, tmp_path):
     run = reportkit.write_run(tmp_path / "run")
     res = build_report([run], tmp_path / "r", n_resamples=50, quiet=True, html=True)

@@ -20,6 +20,7 @@ def run(tmp_path):
     return reportkit.write_run(tmp_path / "run")
 
 
+@pytest.mark.slow
 def test_report_writes_all_files_and_html_is_self_contained(run, tmp_path):
     out = tmp_path / "rep"
     assert report_main([str(run), "--out", str(out), "--resamples", "200", "--quiet"]) == 0
@@ -39,11 +40,13 @@ def test_report_writes_all_files_and_html_is_self_contained(run, tmp_path):
         assert (out / link).is_file(), link  # Markdown image links resolve relative to the report
 
 
+@pytest.mark.slow
 def test_default_output_dir_is_inside_the_first_run(run):
     res = build_report([run], n_resamples=50, quiet=True)
     assert res["dir"] == run / "report" and res["markdown"].is_file()
 
 
+@pytest.mark.slow
 def test_numbers_match_an_independent_computation_and_best_is_bold(run, tmp_path):
     res = build_report([run], tmp_path / "r", n_resamples=100, quiet=True)
     rec = pd.read_csv(run / "records.csv")
@@ -153,6 +156,7 @@ def test_same_filters_on_different_datasets_keep_plain_labels(tmp_path):
         "DROR (k=3)", "DROR (k=4)"]
 
 
+@pytest.mark.slow
 def test_run_given_by_id(tmp_path):
     reportkit.write_run(tmp_path / "runs" / "20261213T0800Z-aaaaaa", unlabelled=False)
     out = tmp_path / "rep"
@@ -181,6 +185,7 @@ def test_paired_bootstrap_only_pairs_the_same_scans(tmp_path):
     assert all(r["n_scans"] == 4 for r in same_run)
 
 
+@pytest.mark.slow
 def test_in_sample_rows_marked_in_every_format(tmp_path):
     import json
 

@@ -146,6 +146,7 @@ def test_bad_arguments(base, tmp_path, capsys):
         compare_main([str(base), str(base), "--tol", "bogus=1"])
 
 
+@pytest.mark.slow
 def test_real_runner_output_round_trip(tmp_path):
     """A run written by the real runner compares clean against a rerun and fails on a
     changed seed of the (deterministic, seeded) random filter."""

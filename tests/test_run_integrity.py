@@ -92,6 +92,7 @@ def test_second_writer_is_refused_and_the_first_run_is_complete(tmp_path, faulty
     assert again.returncode == 2 and f"--resume {out}" in again.stderr
 
 
+@pytest.mark.slow
 def test_kill_9_then_resume_from_the_directory_alone(tmp_path, faulty_env):
     out = tmp_path / "run"
     args = ["--filters", "none,faulty_sleepy,random", "--dataset", "toy", "--dataset-param", "n_scans=4",

@@ -65,6 +65,7 @@ def _train_liornet(tmp_path, wads_root, name, *extra):
     return out
 
 
+@pytest.mark.slow
 def test_user_checkpoint_marks_only_what_it_saw(tmp_path, wads_root):
     from snowbench.nn.checkpoint import load_checkpoint
     from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark

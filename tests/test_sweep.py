@@ -108,6 +108,7 @@ def _summary_markers(run_dir: Path) -> dict:
 
 
 @needs_wads
+@pytest.mark.slow
 def test_wads_sweep_chooses_on_train_reports_on_val_and_marks_tuning_rows(tmp_path, capsys):
     out = tmp_path / "sweep"
     code = main(["sweep", "dror", "--dataset", "wads", "--data-root", str(WADS), "--tune-split", "train",
@@ -147,6 +148,7 @@ def test_wads_sweep_chooses_on_train_reports_on_val_and_marks_tuning_rows(tmp_pa
 
 
 @needs_wads
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path, capsys):
     kw = dict(filter_name="dror", dataset=DatasetSpec.of("wads", root=str(WADS)), tune_split="train", eval_split="val",
               configs=[{"radius_multiplier": v} for v in (2.0, 2.5, 3.5)], objective=Objective("f3"), max_scans=2)

@@ -40,6 +40,7 @@ def test_both_trainers_have_the_same_function_api():
         assert hasattr(mod.TrainConfig, "to_dict")
 
 
+@pytest.mark.slow
 def test_lisnownet_function_equals_the_command(tmp_path):
     from snowbench.filters.lisnownet.train import TrainConfig, train, train_main
 
@@ -65,6 +66,7 @@ def test_lisnownet_function_equals_the_command(tmp_path):
         assert torch.equal(v, b.state_dict[k]), k
 
 
+@pytest.mark.slow
 def test_lisnownet_function_validates_and_exports_the_best_epoch(tmp_path):
     from snowbench.filters.lisnownet.train import TrainConfig, train
 
