@@ -36,12 +36,14 @@ def filt():
 
 
 @pytest.mark.benchmark(group="lisnownet-64x2048")
+@pytest.mark.slow
 def test_bench_lisnownet_filter(benchmark, filt, scan):
     mask = benchmark(filt.predict_snow, scan)
     assert mask.shape == (len(scan),) and mask.dtype == bool
 
 
 @pytest.mark.benchmark(group="lisnownet-64x2048")
+@pytest.mark.slow
 def test_bench_lisnownet_network(benchmark, filt, scan):
     from snowbench.filters.lisnownet import FEATURE_CHANNELS
     from snowbench.filters.lisnownet.model import residual_image
@@ -54,6 +56,7 @@ def test_bench_lisnownet_network(benchmark, filt, scan):
 
 
 @pytest.mark.benchmark(group="lisnownet-64x2048")
+@pytest.mark.slow
 def test_bench_lisnownet_published_shape_forward(benchmark):
     """A forward of the published shape and parameter count (benchmarks/_lisnownet_published.py)
     beside the filter above: LiSnowNet end to end / this forward is issue 13's ratio."""
@@ -74,6 +77,7 @@ def test_bench_lisnownet_published_shape_forward(benchmark):
 
 
 @pytest.mark.benchmark(group="lisnownet-64x2048")
+@pytest.mark.slow
 def test_bench_lisnownet_reference_path(benchmark, scan):
     from snowbench.filters.lisnownet import LiSnowNet
 

@@ -138,6 +138,7 @@ def _load_in_child(args):
     return len(s), int(s.label.sum()), float(s.xyz.astype(np.float64).sum())
 
 
+@pytest.mark.slow
 def test_concurrent_writers_of_one_key(cache_dir, wads_root):
     ctx = multiprocessing.get_context("spawn")
     n = 3

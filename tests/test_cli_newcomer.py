@@ -39,6 +39,7 @@ def test_method_help_lists_methods_on_several_lines(command, capsys):
     assert "METHOD" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_pseudolabels_usage_names_scan_once():
     pytest.importorskip("torch")
     proc = _cli("pseudolabels", "--help")
@@ -132,6 +133,7 @@ def test_building_the_synthetic_default_set_says_so(tmp_path, capsys):
     assert "generating" not in capsys.readouterr().err  # once: later uses read the files quietly
 
 
+@pytest.mark.slow
 def test_report_titles_name_the_dataset_and_keep_the_key(tmp_path, capsys):
     import pandas as pd
 

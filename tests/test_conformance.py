@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from tinynets import TINY
 
 import snowbench
 from snowbench.base import FilterCard, SnowFilter
@@ -9,16 +10,29 @@ from snowbench.testing import check_filter, parametrize_with_checks
 
 
 def _builtin_filters():
+    """Every available filter with its defaults; the learned ones with tiny random networks
+    (tests/tinynets.py): the kit checks contracts, not weights. With the shipped weights:
+    test_learned_conformance_with_shipped_weights."""
     out = []
     for e in snowbench.list_filters():
         if e.available:
-            out.append(snowbench.create_filter(e.name))
+            out.append(snowbench.create_filter(e.name, **(TINY[e.name]() if e.name in TINY else {})))
     return out
 
 
 @parametrize_with_checks(_builtin_filters())
 def test_builtin_conformance(filter, check):
     check(filter)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(TINY))
+def test_learned_conformance_with_shipped_weights(name):
+    entry = snowbench.registry.filters.entry(name)
+    if not entry.available:
+        pytest.skip(f"{name} unavailable: {entry.error}")
+    report = check_filter(snowbench.create_filter(name))
+    assert report.passed, report.format()
 
 
 def test_every_registered_builtin_is_available():

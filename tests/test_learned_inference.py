@@ -220,6 +220,7 @@ def test_liornet_pass_images_match_per_pass_projection():
 
 
 @pytest.mark.parametrize("backbone,deep", [("unet", False), ("unet", True), ("unetpp", False), ("unetpp", True)])
+@pytest.mark.slow
 def test_liornet_inference_network_computes_the_main_head(backbone, deep):
     from liornet.inference import inference_network
     from liornet.networks import build_network
@@ -244,6 +245,7 @@ def test_liornet_inference_network_computes_the_main_head(backbone, deep):
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in inf.modules())
 
 
+@pytest.mark.slow
 def test_lisnownet_inference_model_and_single_copy_padding():
     from snowbench.filters.lisnownet.model import (
         LiSnowNetModel,
@@ -319,6 +321,7 @@ def test_filters_run_with_policy_threads_and_restore_torch(monkeypatch, make):
     assert torch.get_num_threads() == old
 
 
+@pytest.mark.slow
 def test_manifest_records_the_thread_policy(tmp_path, monkeypatch):
     from snowbench.threads import WORKERS_ENV
 

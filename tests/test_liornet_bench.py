@@ -42,6 +42,7 @@ def liornet_filter():
 
 
 @pytest.mark.benchmark(group="liornet-042231")
+@pytest.mark.slow
 def test_bench_liornet_predict(benchmark, wads_frame, liornet_filter):
     mask = benchmark(liornet_filter.predict_snow, wads_frame)
     assert mask.shape == (len(wads_frame),) and mask.dtype == bool
@@ -90,6 +91,7 @@ def test_bench_liornet_predict_with_score_reference_path(benchmark, wads_frame):
 
 
 @pytest.mark.benchmark(group="liornet-042231")
+@pytest.mark.slow
 def test_bench_liornet_predict_with_score(benchmark, wads_frame, liornet_filter):
     mask, score = benchmark(liornet_filter.predict_with_score, wads_frame)
     assert mask.shape == score.shape == (len(wads_frame),)

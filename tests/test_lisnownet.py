@@ -210,6 +210,7 @@ def _toy_images(n=3, width=128):
     return torch.stack(imgs)
 
 
+@pytest.mark.slow
 def test_loss_falls_on_a_few_scans():
     torch.manual_seed(0)
     m = M.LiSnowNetModel()
@@ -304,13 +305,6 @@ def test_shipped_weights_load_and_run():
     assert f.predict_snow(s).shape == (len(s),)
 
 
-def test_conformance_kit_with_shipped_weights():
-    from snowbench.testing import check_filter
-
-    report = check_filter(LiSnowNet(width=512))
-    assert report.passed, report.format()
-
-
 def test_cadc_sized_image_runs(weights):
     rng = np.random.default_rng(0)
     xyz = rng.normal(size=(5000, 3)).astype(np.float32) * np.float32(8)
@@ -336,6 +330,7 @@ def _state(path):
     return load_checkpoint(path)
 
 
+@pytest.mark.slow
 def test_train_command_is_deterministic_resumable_and_label_free(tmp_path, monkeypatch):
     a = _state(_train(tmp_path, "a.pt"))
     b = _state(_train(tmp_path, "b.pt"))
@@ -620,6 +615,7 @@ def test_stream_errors_are_one_line(tmp_path, capsys):
     assert "unknown sensor 'hdl64'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_export_best_keeps_the_best_validation_epoch(tmp_path):
     full = _stream(tmp_path, "full.pt", "--epochs", "3", "--export", str(tmp_path / "best.pt"), "--export-best", "val_f1")
     best = _state(tmp_path / "best.pt")
@@ -668,6 +664,7 @@ def test_select_tau_picks_highest_recall_at_the_precision_floor():
     assert _select_tau(rec, (2e-3, 1e-3), 0.99)["val_sel_tau"] is None
 
 
+@pytest.mark.slow
 def test_checkpoint_tau_is_used_only_when_tau_is_none(tmp_path):
     m = M.LiSnowNetModel()
     ck = save_checkpoint(tmp_path / "t.pt", m, arch=m.arch(), extra={"tau_by_profile": {"wads64": 2e-3}})

@@ -169,6 +169,7 @@ def _write_wads(tmp_path) -> Path:
     return tmp_path
 
 
+@pytest.mark.slow
 def test_snowbench_run_scores_official_pixels_for_a_classical_filter(tmp_path):
     root = _write_wads(tmp_path)
     out = tmp_path / "run"

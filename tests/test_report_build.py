@@ -76,6 +76,7 @@ def test_numbers_match_an_independent_computation_and_best_is_bold(run, tmp_path
     assert r"$\pm$" in tex
 
 
+@pytest.mark.slow
 def test_unlabelled_dataset_reports_unavailable_not_zero(run, tmp_path):
     build_report([run], tmp_path / "r", n_resamples=50, quiet=True)
     t = pd.read_csv(tmp_path / "r/tables/blind_per_frame.csv", keep_default_na=False)
@@ -91,6 +92,7 @@ def test_unlabelled_dataset_reports_unavailable_not_zero(run, tmp_path):
     assert "no labels" in md
 
 
+@pytest.mark.slow
 def test_two_runs_on_different_machines_flag_timings(tmp_path):
     a = reportkit.write_run(tmp_path / "a", run_id="20261213T0800Z-aaaaaa", machine_id="m1", unlabelled=False)
     b = reportkit.write_run(tmp_path / "b", run_id="20261213T0900Z-bbbbbb", machine_id="m2", unlabelled=False)
@@ -103,6 +105,7 @@ def test_two_runs_on_different_machines_flag_timings(tmp_path):
     assert t["ms"].str.endswith("§").all()
 
 
+@pytest.mark.slow
 def test_same_machine_timings_ranked(tmp_path):
     a = reportkit.write_run(tmp_path / "a", run_id="r1", machine_id="m1", unlabelled=False)
     b = reportkit.write_run(tmp_path / "b", run_id="r2", machine_id="m1", unlabelled=False)
@@ -125,6 +128,7 @@ def test_best_marks_ties_and_ignores_nan():
     assert t.best_mask() == [[False, True, True], [False, True, False], [False, False, False]]
 
 
+@pytest.mark.slow
 def test_selectable_beta_adds_its_column_and_figure(run, tmp_path):
     res = build_report([run], tmp_path / "r", beta=2, n_resamples=50, quiet=True)
     assert (tmp_path / "r/figures/toy_f2_vs_hz.png").is_file()
@@ -211,6 +215,7 @@ def test_in_sample_rows_marked_in_every_format(tmp_path):
 
 
 @pytest.mark.parametrize("relative_out", [True, False])
+@pytest.mark.slow
 def test_markdown_image_links_resolve_from_the_report_folder(run, tmp_path, monkeypatch, relative_out):
     """Links work when report.md is opened from its own folder, whatever the cwd was."""
     monkeypatch.chdir(tmp_path)

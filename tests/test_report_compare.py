@@ -194,6 +194,7 @@ def test_learned_filter_on_gpu_is_judged_by_tolerance(tmp_path):
     assert not any(c.check == "per-scan counts" for c in checks) and any(c.tolerance == "±0.01" for c in checks)
 
 
+@pytest.mark.slow
 def test_dispatch_through_the_snowbench_cli(base, tmp_path, capsys):
     from snowbench.cli import main
 

@@ -69,6 +69,7 @@ def wads_copy(tmp_path: Path, frames=("042223", "042224")) -> Path:
 
 
 # ---- one writer per run directory ------------------------------------------------------------
+@pytest.mark.slow
 def test_second_writer_is_refused_and_the_first_run_is_complete(tmp_path, faulty_env):
     out = tmp_path / "run"
     first = subprocess.Popen([sys.executable, "-m", "snowbench.cli", "run", "--filters", "faulty_sleepy,none",
@@ -304,6 +305,7 @@ def test_every_scan_failed_exits_3_and_show_says_so(tmp_path, monkeypatch, capsy
     ("faulty_hard_exit", "exited with code 3"),
     ("faulty_segfault", "was killed by SIGSEGV"),
 ])
+@pytest.mark.slow
 def test_crashing_plugin_fails_only_its_unit(tmp_path, faulty_env, jobs, bad, needle):
     out = tmp_path / "out"
     r = sb(["run", "--filters", f"none,{bad},random", "--dataset", "toy", "--out", out, "--jobs", jobs, "--quiet"],
@@ -320,6 +322,7 @@ def test_crashing_plugin_fails_only_its_unit(tmp_path, faulty_env, jobs, bad, ne
         assert s.returncode == 3 and needle in s.stderr, s.stderr
 
 
+@pytest.mark.slow
 def test_hanging_plugin_is_killed_by_the_timeout(tmp_path, faulty_env):
     out = tmp_path / "out"
     # The subprocess's own timeout only guards against a hang; the behaviour is the message.
