@@ -20,6 +20,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH_PIP)
 	$(PY) -m pip install -q -e '.[torch,open3d,dask,dev]'
+	$(PY) -m pip install -q --no-deps -e plugins/snowbench-outdet
 	touch $(STAMP)
 
 # Open3D (open3d-cpu) needs the system library libusb-1.0 on Debian/Ubuntu.

@@ -30,8 +30,10 @@ with the bound shrunk by 1e-9 × the coordinates' magnitude, which covers float3
 rounding and float64 rounding of column edges. Squared distances are computed in float32 as
 ``((dx·dx) + dy·dy) + dz·dz`` with ``d· = p· − q·``, pykdtree's float32 order of operations
 (no FMA: numba does not contract without fastmath); ``tests/test_fast_knn.py`` checks them bit
-for bit against brute force and pykdtree. Only distances are returned: with ties, which
-neighbour is reported does not matter to the filters.
+for bit against brute force and pykdtree. By default only distances are returned; with
+``return_index`` the neighbours' indices come too, each row ordered by (squared distance,
+index), so which of several equidistant points is reported does not depend on the search order
+(3D-OutDet, whose network weighs each neighbour rank separately, needs the indices).
 
 The kernels are compiled on first use and cached on disk (``cache=True``; cold and cached
 first-call times in docs/fast-knn.md); this module imports numba at the top, so only
@@ -141,6 +143,33 @@ def _scan(sp, lo, hi, qx, qy, qz, best, k):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _scan_idx(sp, order, lo, hi, qx, qy, qz, best, best_i, k):
+    """:func:`_scan` that also keeps the neighbours' original indices, ``best`` ordered by
+    (squared distance, index): ties in distance go to the lower index, so the result does not
+    depend on the order in which columns are visited."""
+    worst = best[k - 1]
+    worst_i = best_i[k - 1]
+    for p in range(lo, hi):
+        dx = sp[p, 0] - qx
+        dy = sp[p, 1] - qy
+        dz = sp[p, 2] - qz
+        d = dx * dx
+        d = d + dy * dy
+        d = d + dz * dz
+        if d < worst or (d == worst and order[p] < worst_i):
+            idx = order[p]
+            j = k - 1
+            while j > 0 and (best[j - 1] > d or (best[j - 1] == d and best_i[j - 1] > idx)):
+                best[j] = best[j - 1]
+                best_i[j] = best_i[j - 1]
+                j -= 1
+            best[j] = d
+            best_i[j] = idx
+            worst = best[k - 1]
+            worst_i = best_i[k - 1]
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _lower(sc, lo, hi, v):
     """First slot in lo..hi whose third coordinate is >= v (sc ascending there)."""
     while lo < hi:
@@ -166,8 +195,10 @@ def _upper(sc, lo, hi, v):
 
 @njit(parallel=True, cache=True, nogil=True)
 def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, col_off, start_all,
-               sorted_all, sorted_c_all, order0, pending, bound2, cell_factor, n_threads, out):
-    """out[i, :] = the k smallest squared distances from point i to the cloud (inf if missing).
+               sorted_all, sorted_c_all, order_all, pending, bound2, cell_factor, n_threads, out, with_index, out_idx):
+    """out[i, :] = the k smallest squared distances from point i to the cloud (inf if missing);
+    with ``with_index``, out_idx[i, :] = their original indices (-1 if missing), ties in
+    distance ordered by index (:func:`_scan_idx`).
 
     Each query searches the ball of radius rho around itself: the columns of one level that
     come within rho of it in the grid plane, each cut on the third axis (columns are sorted on
@@ -189,8 +220,10 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
     # margin covers float64 rounding of the box edges: generous, and costs nothing
     rel = 1.0 - 1e-5
     rho_cap = np.inf if bound2 < 0.0 else math.sqrt(bound2)
+    order0 = order_all[0]
     for t in prange(n_threads):
         best = np.empty(k, dtype=np.float32)
+        best_i = np.empty(k, dtype=np.int32)
         for blk in range(t, n_blocks, n_threads):
             rho = hs[0]
             log_typ = 0.0
@@ -214,6 +247,7 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                 while True:
                     for j in range(k):
                         best[j] = inf32
+                        best_i[j] = 2147483647
                     lev = 0
                     while lev < n_levels - 1 and hs[lev] < cell_factor * rho:
                         lev += 1
@@ -246,7 +280,10 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                                 wz = math.sqrt(rho2 - e2)
                                 lo = _lower(sc, lo, hi, qc - wz)
                                 hi = _upper(sc, lo, hi, qc + wz)
-                            _scan(sp, lo, hi, qx, qy, qz, best, k)
+                            if with_index:
+                                _scan_idx(sp, order_all[lev], lo, hi, qx, qy, qz, best, best_i, k)
+                            else:
+                                _scan(sp, lo, hi, qx, qy, qz, best, k)
                     kth = np.float64(best[k - 1])
                     if rho - tol > far:
                         break  # the ball holds the whole cloud's bounding box
@@ -264,6 +301,9 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                     rho = min(rho, rho_cap)
                 for j in range(k):
                     out[i, j] = best[j]
+                if with_index:
+                    for j in range(k):
+                        out_idx[i, j] = best_i[j] if best[j] < inf32 else -1
                 # next query's first guess: a little above this one's k-th distance, but not
                 # above the recent typical one (a running geometric mean), so that one isolated
                 # point does not make its dense neighbour search a huge box
@@ -314,13 +354,17 @@ def _levels(lo: np.ndarray, hi: np.ndarray, cell_m: float):
 
 
 def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None = None,
-                    cell_m: float = DEFAULT_CELL_M, cell_factor: float = DEFAULT_CELL_FACTOR) -> np.ndarray:
+                    cell_m: float = DEFAULT_CELL_M, cell_factor: float = DEFAULT_CELL_FACTOR, *,
+                    return_index: bool = False):
     """Squared float32 distances (N, k) from every point of ``xyz`` to its k nearest points.
 
-    The point itself is included (column 0, distance 0), rows ascend, ``inf`` where the cloud
-    has fewer than k points. With ``distance_upper_bound`` (metres), entries whose squared
-    distance is not below ``float32(bound²)`` are ``inf`` (pykdtree's strict bound, bit for bit).
-    ``cell_m`` (level-0 column side, metres) changes the speed only.
+    The point itself is included (column 0, distance 0, unless an exact duplicate of lower
+    index takes that place), rows ascend, ``inf`` where the cloud has fewer than k points. With
+    ``distance_upper_bound`` (metres), entries whose squared distance is not below
+    ``float32(bound²)`` are ``inf`` (pykdtree's strict bound, bit for bit). ``cell_m``
+    (level-0 column side, metres) changes the speed only. With ``return_index``, also the
+    (N, k) int64 indices of those neighbours (``-1`` where missing), each row ordered by
+    (squared distance, index): equal distances go to the lower index.
     """
     pts = np.ascontiguousarray(np.asarray(xyz)[:, :3], dtype=np.float32)  # (N, 3) float32
     n = len(pts)
@@ -328,7 +372,8 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     if k < 1:
         raise ValueError(f"grid kNN: k must be >= 1, got {k}")
     if n == 0:
-        return np.zeros((0, k), dtype=np.float32)
+        empty = np.zeros((0, k), dtype=np.float32)
+        return (empty, np.zeros((0, k), dtype=np.int64)) if return_index else empty
     if not (cell_m > 0 and math.isfinite(cell_m)):
         raise ValueError(f"grid kNN: cell_m must be a finite number > 0, got {cell_m!r}")
     lo3, hi3, finite = _bbox(pts)  # (3,), (3,) float64
@@ -354,9 +399,13 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     out = np.empty((n, k), dtype=np.float32)  # (N, k) float32, squared
     c0, c1 = float(lo3[ax_c]), float(hi3[ax_c])
     pending = np.ones(n, dtype=np.bool_)  # (N,) every query (the kernel skips settled ones)
+    out_idx = np.empty((n, k) if return_index else (0, k), dtype=np.int64)  # (N, k) original indices
     _query_all(pts, k, ax_a, ax_b, ax_c, a0, float(hi3[ax_a]), b0, float(hi3[ax_b]), c0, c1,
-               hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all[0], pending,
-               bound2, float(cell_factor), n_threads, out)
+               hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all, pending,
+               bound2, float(cell_factor), n_threads, out, bool(return_index), out_idx)
     if distance_upper_bound is not None:
-        out[out >= thr] = np.inf
-    return out
+        beyond = out >= thr
+        out[beyond] = np.inf
+        if return_index:
+            out_idx[beyond] = -1
+    return (out, out_idx) if return_index else out

@@ -163,8 +163,45 @@ def knn_backend() -> str:
     return "numba"
 
 
+def _order_ties_by_index(d: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of (d, idx) reordered by (distance, index); missing entries (index -1, inf) last."""
+    key = np.where(idx < 0, np.iinfo(np.int64).max, idx)
+    order = np.argsort(key, axis=1, kind="stable")
+    d, idx = np.take_along_axis(d, order, 1), np.take_along_axis(idx, order, 1)
+    order = np.argsort(d, axis=1, kind="stable")
+    return np.take_along_axis(d, order, 1), np.take_along_axis(idx, order, 1)
+
+
+def _knn_index_ordered(tree, n: int, k: int, distance_upper_bound) -> tuple[np.ndarray, np.ndarray]:
+    """pykdtree kNN of the tree's own points with rows ordered by (squared distance, index).
+
+    pykdtree keeps an arbitrary subset of the points tied at the k-th distance, so rows whose
+    (k+1)-th distance equals their k-th are asked again with more neighbours until the tie is
+    inside the answer (or the whole cloud is)."""
+    kk = min(k + 1, n)
+    d, idx = knn(tree, kk, distance_upper_bound, sqr_dists=True, return_index=True)
+    d, idx = _order_ties_by_index(d, idx)
+    out_d, out_i = d[:, :k].copy(), idx[:, :k].copy()
+    if kk > k:
+        tied = np.flatnonzero((d[:, k] == d[:, k - 1]) & np.isfinite(d[:, k]))
+        while len(tied):
+            kk = min(2 * kk, n)
+            data = np.asarray(tree.data_pts).reshape(n, -1)
+            dt, it = knn(tree, kk, distance_upper_bound, query=data[tied], sqr_dists=True, return_index=True)
+            dt, it = _order_ties_by_index(dt, it)
+            out_d[tied], out_i[tied] = dt[:, :k], it[:, :k]
+            if kk >= n:
+                break
+            tied = tied[(dt[:, kk - 1] == dt[:, k - 1]) & np.isfinite(dt[:, kk - 1])]
+    if out_d.shape[1] < k:  # fewer points than k
+        pad = k - out_d.shape[1]
+        out_d = np.concatenate([out_d, np.full((len(out_d), pad), np.inf, np.float32)], 1)
+        out_i = np.concatenate([out_i, np.full((len(out_i), pad), -1, np.int64)], 1)
+    return out_d, out_i
+
+
 def knn_self(xyz, k: int, distance_upper_bound: float | None = None, *, sqr_dists: bool = False,
-             backend: str | None = None) -> np.ndarray:
+             backend: str | None = None, return_index: bool = False):
     """Distances from every point of ``xyz`` to its ``k`` nearest points of the cloud, itself included.
 
     The same result as ``knn(build_tree(xyz), k, distance_upper_bound, sqr_dists=...)`` — squared
@@ -176,6 +213,11 @@ def knn_self(xyz, k: int, distance_upper_bound: float | None = None, *, sqr_dist
 
     ``backend``: ``"numba"``, ``"pykdtree"`` or None (:func:`knn_backend`). numba's thread
     count follows ``OMP_NUM_THREADS`` when that is set, so ``--threads`` limits both backends.
+
+    ``return_index``: also return the (N, k) int64 neighbour indices (``-1`` where missing).
+    Each row is then ordered by (distance, index) on both backends, so equidistant neighbours
+    come in index order and both backends give the same indices (a point's exact duplicate of
+    lower index comes before the point itself).
     """
     k = int(k)
     if k < 1:
@@ -186,9 +228,15 @@ def knn_self(xyz, k: int, distance_upper_bound: float | None = None, *, sqr_dist
     if backend not in ("numba", "pykdtree"):
         raise ValueError(f"neighbour search: backend must be 'numba' or 'pykdtree', got {backend!r}")
     if len(pts) == 0:
-        return np.zeros((0, k), dtype=np.float32)
+        empty = np.zeros((0, k), dtype=np.float32)
+        return (empty, np.zeros((0, k), dtype=np.int64)) if return_index else empty
     if backend == "pykdtree":
-        return knn(build_tree(pts), k, distance_upper_bound, sqr_dists=sqr_dists)
+        if not return_index:
+            return knn(build_tree(pts), k, distance_upper_bound, sqr_dists=sqr_dists)
+        d, idx = _knn_index_ordered(build_tree(pts), len(pts), k, distance_upper_bound)
+        if not sqr_dists:
+            np.sqrt(d, out=d)
+        return d, idx
     import numba
 
     from ._gridknn import grid_knn_sqdist
@@ -196,10 +244,11 @@ def knn_self(xyz, k: int, distance_upper_bound: float | None = None, *, sqr_dist
     omp = os.environ.get("OMP_NUM_THREADS", "")
     if omp.isdigit() and int(omp) >= 1:
         numba.set_num_threads(min(int(omp), numba.config.NUMBA_NUM_THREADS))
-    d = grid_knn_sqdist(pts, k, distance_upper_bound)  # (N, k) float32, squared
+    res = grid_knn_sqdist(pts, k, distance_upper_bound, return_index=return_index)  # (N, k) float32, squared
+    d = res[0] if return_index else res
     if not sqr_dists:
         np.sqrt(d, out=d)
-    return d
+    return res
 
 
 def count_within(xyz, radius, tree=None) -> np.ndarray:

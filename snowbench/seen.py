@@ -1,7 +1,9 @@
 """Seen-data provenance: what a filter (or a dataset generator) saw, and whether a run's
 evaluated scans overlap it.
 
-A :class:`SeenData` record says which scans of which dataset were read, what was read
+A :class:`SeenData` record says which scans of which dataset were read (by scan id, or whole
+sequences: "trained on sequence 36 of WADS", for published weights whose authors name
+sequences, not frames), what was read
 (``"points"``, ``"labels"`` or ``"label_statistics"``) and in which role (``"trained"``,
 ``"tuned"``, ``"selected"``, ``"calibrated"``, ``"validated"``). Filters declare records in
 ``FilterCard.seen_data`` (defaults justified with labelled data) and learned filters add their
@@ -30,7 +32,7 @@ __all__ = [
     "SeenData", "Overlap", "READS", "ROLES", "MARK_TRAINED", "MARK_CALIBRATED", "MARKER_LEGEND",
     "marker_of", "overlap_with", "expand_transitive", "in_sample", "filter_seen_data",
     "dataset_seen_data", "filter_seen_records", "in_sample_from_meta", "seen_from_provenance", "provenance_of", "defaults_in_use",
-    "is_dataset", "require_source_provenance",
+    "is_dataset", "require_source_provenance", "sequence_of_scan_id",
     "wads_frames", "WADS_MINI_TRAIN", "WADS_MINI_VAL", "WADS_MINI_ALL", "WADS_MINI_FINGERPRINT",
 ]
 
@@ -58,6 +60,15 @@ WADS_MINI_ALL = WADS_MINI_TRAIN + WADS_MINI_VAL
 WADS_MINI_FINGERPRINT = "6b18b896006750d0"
 
 
+def sequence_of_scan_id(scan_id: str) -> str:
+    """The sequence part of a scan id: everything before its last ``"/"`` (``"36/042231"`` ->
+    ``"36"``; ``"synthetic/00/000012"`` -> ``"synthetic/00"``; an id without ``"/"`` has
+    sequence ``""``). WADS, CADC, KITTI-style and pointfiles datasets give ids
+    ``"SEQUENCE/FRAME"``; sequence-level :class:`SeenData` records match on this part."""
+    head, sep, _ = str(scan_id).rpartition("/")
+    return head if sep else ""
+
+
 @dataclass(frozen=True)
 class SeenData:
     """Scans of one dataset that a filter, checkpoint or generator saw.
@@ -68,6 +79,10 @@ class SeenData:
         Registry name of the dataset (``"wads"``, ``"synthetic-default"``).
     scan_ids : tuple of str
         The dataset's ``scan_ids()`` strings (``"36/042231"``); matched exactly.
+    sequences : tuple of str
+        Whole sequences seen (``("14", "36")``): every scan whose :func:`sequence_of_scan_id`
+        is one of them is covered, whichever frames a run evaluates. Default ``()``; a record
+        covers ``scan_ids`` and ``sequences`` together.
     read : {"points", "labels", "label_statistics"}
         What was read: points only, per-point labels, or aggregate label statistics.
     role : {"trained", "tuned", "selected", "calibrated", "validated"}
@@ -85,6 +100,7 @@ class SeenData:
     role: str
     what: str = ""
     fingerprint: str | None = None
+    sequences: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.dataset, str) or not self.dataset:
@@ -92,6 +108,9 @@ class SeenData:
         if isinstance(self.scan_ids, str):
             raise ValueError(f"SeenData({self.dataset}): scan_ids must be a sequence of scan ids, not one string")
         object.__setattr__(self, "scan_ids", tuple(str(s) for s in self.scan_ids))
+        if isinstance(self.sequences, str):
+            raise ValueError(f"SeenData({self.dataset}): sequences must be a sequence of sequence names, not one string")
+        object.__setattr__(self, "sequences", tuple(str(s) for s in self.sequences))
         if self.read not in READS:
             raise ValueError(f"SeenData({self.dataset}): read must be one of {', '.join(READS)}, got {self.read!r}")
         if self.role not in ROLES:
@@ -100,21 +119,30 @@ class SeenData:
             object.__setattr__(self, "fingerprint", str(self.fingerprint))
 
     def to_dict(self) -> dict:
-        return {"dataset": self.dataset, "scan_ids": list(self.scan_ids), "read": self.read, "role": self.role,
-                "what": self.what, "fingerprint": self.fingerprint}
+        """Plain dict (``sequences`` only when non-empty, so scan-level records keep their form)."""
+        d = {"dataset": self.dataset, "scan_ids": list(self.scan_ids), "read": self.read, "role": self.role,
+             "what": self.what, "fingerprint": self.fingerprint}
+        if self.sequences:
+            d["sequences"] = list(self.sequences)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> SeenData:
         if not isinstance(d, dict):
             raise ValueError(f"SeenData.from_dict: expected a dict, got {type(d).__name__}")
-        unknown = set(d) - {"dataset", "scan_ids", "read", "role", "what", "fingerprint"}
+        unknown = set(d) - {"dataset", "scan_ids", "read", "role", "what", "fingerprint", "sequences"}
         if unknown:
             raise ValueError(f"SeenData.from_dict: unknown field(s) {', '.join(sorted(unknown))}")
         missing = [k for k in ("dataset", "scan_ids", "read", "role") if k not in d]
         if missing:
             raise ValueError(f"SeenData.from_dict: missing field(s) {', '.join(missing)}")
         return cls(d["dataset"], tuple(d["scan_ids"]), d["read"], d["role"], d.get("what", "") or "",
-                   d.get("fingerprint"))
+                   d.get("fingerprint"), tuple(d.get("sequences", ()) or ()))
+
+    def covers(self, scan_id: str) -> bool:
+        """True when this record names ``scan_id`` or its sequence (same dataset assumed)."""
+        scan_id = str(scan_id)
+        return scan_id in self.scan_ids or (bool(self.sequences) and sequence_of_scan_id(scan_id) in self.sequences)
 
     @property
     def kind(self) -> str:
@@ -133,7 +161,7 @@ def marker_of(record: SeenData) -> str:
 
 
 def _key(r: SeenData) -> tuple:
-    return (r.dataset, r.scan_ids, r.read, r.role, r.what)
+    return (r.dataset, r.scan_ids, r.read, r.role, r.what, r.sequences)
 
 
 def expand_transitive(records: Iterable[SeenData],
@@ -161,7 +189,7 @@ def expand_transitive(records: Iterable[SeenData],
             for up in resolve(r.dataset) or ():
                 read = "points" if up.read == "points" else "label_statistics"
                 what = up.what if up.what.startswith("via ") else f"via {r.dataset}: {up.what}".rstrip(": ")
-                nxt.append(SeenData(up.dataset, up.scan_ids, read, "calibrated", what, up.fingerprint))
+                nxt.append(SeenData(up.dataset, up.scan_ids, read, "calibrated", what, up.fingerprint, up.sequences))
         frontier = nxt
         if not frontier:
             break
@@ -191,7 +219,8 @@ def _fmt_ids(ids: Sequence[str], limit: int = 4) -> str:
 def overlap_with(records: Iterable[SeenData], dataset: str, scan_ids: Iterable[str]) -> Overlap:
     """Pure overlap of ``records`` with ``scan_ids`` of ``dataset`` (no transitive expansion).
 
-    ``n_overlap`` counts evaluated scans that any record (validation included) names;
+    ``n_overlap`` counts evaluated scans that any record (validation included) names, by scan
+    id or by sequence (:meth:`SeenData.covers`);
     ``kinds`` lists each distinct kind (``"trained on points"``...); ``marker`` is ``"†"``,
     ``"‡"``, ``"†‡"`` or ``""``; ``detail`` says what overlaps, one clause per record.
     """
@@ -204,6 +233,8 @@ def overlap_with(records: Iterable[SeenData], dataset: str, scan_ids: Iterable[s
         if r.dataset != dataset:
             continue
         common = evaluated.intersection(r.scan_ids)
+        if r.sequences:
+            common |= {s for s in evaluated if sequence_of_scan_id(s) in r.sequences}
         if not common:
             continue
         hit |= common
