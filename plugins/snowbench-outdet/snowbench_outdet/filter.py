@@ -10,8 +10,9 @@ sporsho/3D_OutDet (commit 49c1a1a) compute it:
 2. neighbour feature ``distance + 1`` (metres + 1);
 3. x, y, z, intensity normalised per channel with the official constants
    (:data:`MEAN`, :data:`STD`; intensity on WADS's raw 0..255 scale);
-4. the network (:mod:`snowbench_outdet.model`), argmax of two logits, class 1 = snow
-   (WADS label 110). The score is the softmax probability of class 1.
+4. the network (:mod:`snowbench_outdet.model`; evaluated by the fused CPU kernel of
+   :mod:`snowbench_outdet.fast`), argmax of two logits, class 1 = snow (WADS label 110; a tie
+   goes to class 0, as ``torch.argmax``). The score is the softmax probability of class 1.
 
 The official evaluation scores de-duplicated WADS files (``dataset/remove_duplicate.py``:
 ``np.unique`` over x, y, z, intensity and label); snowbench's ``wads`` dataset de-duplicates
@@ -86,12 +87,9 @@ class OutDet(SnowFilter):
         checkpoint written by ``snowbench train outdet`` or an official state dict file (read
         with ``weights_only=True``).
     threads : int or None
-        torch CPU threads for the forward pass (set for the call, then restored); ``None``
+        CPU threads of the forward pass (numba, set for the call, then restored); ``None``
         (default) = the thread policy of :mod:`snowbench.threads` (usable cores // concurrent
         workers). The kNN follows ``OMP_NUM_THREADS`` (``snowbench run --threads``).
-    batch_points : int
-        Points per forward chunk, to bound memory (default 200000: a whole de-duplicated WADS
-        frame in one chunk; a project choice, not the paper's). Results do not depend on it.
     """
 
     #: Mask and score come from one forward pass.
@@ -116,10 +114,9 @@ class OutDet(SnowFilter):
                + "; not permutation-equivariant only where neighbours are equidistant (ranked by index)"),
     )
 
-    def __init__(self, weights: str = "outdet.pt", threads: int | None = None, batch_points: int = 200000) -> None:
+    def __init__(self, weights: str = "outdet.pt", threads: int | None = None) -> None:
         self.weights = weights
         self.threads = threads
-        self.batch_points = batch_points
 
     def validate_params(self) -> None:
         name = self.card.name
@@ -129,8 +126,6 @@ class OutDet(SnowFilter):
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, (int, np.integer))
                                          or self.threads < 1):
             raise FilterParamError(f"{name}: threads must be a positive integer or None, got {self.threads!r}")
-        if isinstance(self.batch_points, bool) or not isinstance(self.batch_points, (int, np.integer)) or self.batch_points < 1:
-            raise FilterParamError(f"{name}: batch_points must be a positive integer, got {self.batch_points!r}")
 
     # ---- weights -----------------------------------------------------------------------
     def weights_path(self) -> Path:
@@ -142,7 +137,10 @@ class OutDet(SnowFilter):
         if getattr(self, "net_", None) is not None and getattr(self, "loaded_from_", None) == str(self.weights_path()):
             return
         self.validate_params()
+        from . import fast
+
         self.net_, self.seen_ = _load(self.weights_path(), published=str(self.weights) in PUBLISHED)
+        self.eval_weights_ = fast.EvalWeights(self.net_)
         self.loaded_from_ = str(self.weights_path())
 
     def seen_data(self) -> tuple:
@@ -153,50 +151,17 @@ class OutDet(SnowFilter):
 
     # ---- inference -------------------------------------------------------------------------
     def _predict_and_score(self, scan):
-        import torch
+        from snowbench.threads import resolve_threads
 
-        from snowbench.threads import resolve_threads, torch_threads
+        from . import fast
 
         self.prepare()
         x, dist, ind = features(scan.xyz, scan.intensity_as("raw255"))
-        n = len(x)
-        with torch_threads(resolve_threads(self.threads)), torch.inference_mode():
-            xt, dt, it = torch.from_numpy(x), torch.from_numpy(dist), torch.from_numpy(ind)
-            step = int(self.batch_points)
-            if n <= step:
-                logits = self.net_.fast_logits(xt, dt, it)
-            else:  # chunks of query points; every chunk sees the whole cloud's features
-                logits = _chunked_logits(self.net_, xt, dt, it, step)
-            prob = torch.softmax(logits, dim=1)[:, 1].numpy()
-            mask = (logits.argmax(dim=1) == 1).numpy()
-        return mask.astype(bool), prob.astype(np.float32)
-
-
-def _chunked_logits(net, x, dist, ind, step):
-    """fast_logits over chunks of points: the first layer is computed for every point (the second
-    layer gathers any neighbour), then the rest chunk by chunk."""
-    import torch
-
-    blk = net.convs[0]
-    n = len(x)
-    h1 = torch.empty((n, blk.conv1.weight.shape[1]), dtype=torch.float32)
-    w1 = blk.conv1.flat_weight()
-    for s in range(0, n, step):
-        sl = slice(s, min(n, s + step))
-        g = torch.cat((x[ind[sl]], (blk.conv1.dw * dist[sl]).unsqueeze(-1)), dim=-1).reshape(len(ind[sl]), -1)
-        h = torch.addmm(blk.conv1.b, g, w1)
-        h1[sl] = torch.nn.functional.leaky_relu(torch.nn.functional.batch_norm(
-            h, blk.bn1.running_mean, blk.bn1.running_var, blk.bn1.weight, blk.bn1.bias, False, 0.0, blk.bn1.eps), 0.2)
-    out = torch.empty((n, net.fc.out_features), dtype=torch.float32)
-    w2 = blk.conv2.flat_weight()
-    for s in range(0, n, step):
-        sl = slice(s, min(n, s + step))
-        h = h1[ind[sl]].reshape(len(ind[sl]), -1) @ w2
-        h = torch.nn.functional.batch_norm(h, blk.bn2.running_mean, blk.bn2.running_var, blk.bn2.weight, blk.bn2.bias,
-                                           False, 0.0, blk.bn2.eps)
-        h = h.addmm_(x[sl], blk.downsample.weight[:, :, 0].t())
-        out[sl] = net.fc(torch.nn.functional.leaky_relu(h, 0.2))
-    return out
+        with fast.numba_threads(resolve_threads(self.threads)):
+            logits = fast.logits(self.eval_weights_, x, dist, ind)  # (N, 2) float32
+        z = (logits[:, 1] - logits[:, 0]).astype(np.float64)
+        prob = 1.0 / (1.0 + np.exp(-z))  # softmax probability of class 1
+        return logits[:, 1] > logits[:, 0], prob.astype(np.float32)
 
 
 def _sha256(path: Path) -> str:

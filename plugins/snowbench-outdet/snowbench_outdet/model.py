@@ -94,22 +94,3 @@ class OutDetNet(nn.Module):
 
     def forward(self, x: torch.Tensor, dist: torch.Tensor, ind: torch.Tensor) -> torch.Tensor:
         return self.fc(self.drop(self.convs[0](x, dist, ind)))
-
-    @torch.no_grad()
-    def fast_logits(self, x: torch.Tensor, dist: torch.Tensor, ind: torch.Tensor) -> torch.Tensor:
-        """Eval-mode logits through flattened matrix products (same operations as ``forward``
-        in eval mode, summed in another order: float32 results agree to rounding)."""
-        blk = self.convs[0]
-        n, k = ind.shape
-        g = torch.cat((x[ind], (blk.conv1.dw * dist).unsqueeze(-1)), dim=-1).reshape(n, -1)  # (N, K*5)
-        h = torch.addmm(blk.conv1.b, g, blk.conv1.flat_weight())
-        h = nn.functional.leaky_relu(_bn_eval(h, blk.bn1), 0.2)
-        h = h[ind].reshape(n, -1) @ blk.conv2.flat_weight()  # (N, 32)
-        h = _bn_eval(h, blk.bn2)
-        h = h.addmm_(x, blk.downsample.weight[:, :, 0].t())
-        h = nn.functional.leaky_relu(h, 0.2)
-        return self.fc(h)
-
-
-def _bn_eval(h: torch.Tensor, bn: nn.BatchNorm1d) -> torch.Tensor:
-    return nn.functional.batch_norm(h, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
