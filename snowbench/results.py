@@ -40,6 +40,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_save_npz",
     "atomic_path",
+    "check_writable",
     "RunLock",
     "RunLockedError",
     "load_run",
