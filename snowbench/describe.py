@@ -146,8 +146,11 @@ def describe(name: str) -> str:
                 out.append("  seen data       (scans that chose a default; runs mark rows evaluated on them)")
                 for s in seen:
                     ids = s.scan_ids if len(s.scan_ids) <= 4 else (*s.scan_ids[:2], "…", s.scan_ids[-1])
+                    where = ", ".join(ids)
+                    if s.sequences:
+                        where = ", ".join(x for x in (where, "sequences " + ", ".join(s.sequences)) if x)
                     what = f" — {s.what}" if s.what else ""
-                    out.append(f"    {s.role} on {s.read} of {s.dataset} {', '.join(ids)}{what}")
+                    out.append(f"    {s.role} on {s.read} of {s.dataset} {where}{what}")
             else:
                 out.append("  seen data       none declared by the card" + (
                     " (a checkpoint adds its own record when loaded)" if card.requires_training else ""))

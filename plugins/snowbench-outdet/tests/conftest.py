@@ -1,0 +1,16 @@
+"""Fixtures of the plugin's tests: wads-mini from ../shared/data beside the snowbench checkout
+(skipped with a reason when absent)."""
+
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def outdet_wads_root() -> Path:
+    root = SHARED_DATA / "wads-mini"
+    if not root.is_dir():
+        pytest.skip(f"real scans not found at {SHARED_DATA} (the ../shared/data folder beside the repository)")
+    return root
