@@ -30,8 +30,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=9)
     args = ap.parse_args()
-    import snowbench
     from _wads import wads_scans
+
+    import snowbench
 
     scan = wads_scans(frames=[FRAME])[0]
     jobs = {"outdet": snowbench.create_filter("outdet", threads=2), "Open3D ROR": snowbench.create_filter("ror")}
