@@ -69,9 +69,11 @@ def features(xyz: np.ndarray, intensity_raw255: np.ndarray, k: int = 9):
         missing = ind < 0
         ind = np.where(missing, ind[rows, last][:, None], ind)
         dist = np.where(missing, dist[rows, last][:, None], dist)
-    pts = np.concatenate([np.asarray(xyz, np.float32), np.asarray(intensity_raw255, np.float32)[:, None]], axis=1)
-    x = ((pts - MEAN) / STD).astype(np.float32)  # float64 arithmetic, as the official code
-    return x, (dist + np.float32(1.0)).astype(np.float32), ind
+    from . import fast
+
+    dist = np.ascontiguousarray(dist, dtype=np.float32)
+    x = fast.features(xyz, intensity_raw255, dist, MEAN, STD)  # float64 arithmetic, as the official code
+    return x, dist, ind
 
 
 class OutDet(SnowFilter):
@@ -156,8 +158,9 @@ class OutDet(SnowFilter):
         from . import fast
 
         self.prepare()
+        n_threads = resolve_threads(self.threads)
         x, dist, ind = features(scan.xyz, scan.intensity_as("raw255"))
-        with fast.numba_threads(resolve_threads(self.threads)):
+        with fast.numba_threads(n_threads), fast.torch_threads(n_threads):
             logits = fast.logits(self.eval_weights_, x, dist, ind)  # (N, 2) float32
         z = (logits[:, 1] - logits[:, 0]).astype(np.float64)
         prob = 1.0 / (1.0 + np.exp(-z))  # softmax probability of class 1
