@@ -12,6 +12,10 @@ The same operations as :meth:`snowbench_outdet.model.OutDetNet.forward` in eval 
 - BatchNorm as a per-channel scale and shift, the skip projection, LeakyReLU and the linear
   layer in a numba kernel per point.
 
+The kernels are serial and release the GIL; :func:`logits` runs them on a pool of Python
+threads (numba's parallel loops and torch's intra-op threads are two OpenMP pools that, on
+a loaded 2-core machine, spin against each other: several times slower).
+
 Float32 throughout; sums run in another order than the reference modules' (numba may use
 fused multiply-adds), so logits agree to rounding. :func:`features` computes the inputs in
 one numba pass with the float64 normalisation of the official code. Imports numba (compiled
@@ -23,22 +27,10 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-import numba
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["EvalWeights", "features", "logits", "numba_threads", "torch_threads"]
-
-
-@contextmanager
-def numba_threads(n: int) -> Iterator[int]:
-    """numba's thread count set to ``n`` (capped at its pool size) for the block, then restored."""
-    old = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        yield numba.get_num_threads()
-    finally:
-        numba.set_num_threads(old)
+__all__ = ["EvalWeights", "features", "logits", "torch_threads"]
 
 
 @contextmanager
@@ -81,54 +73,52 @@ def features(xyz: np.ndarray, intensity: np.ndarray, dist: np.ndarray, mean: np.
     return x
 
 
-@njit(parallel=True, cache=True, nogil=True, fastmath=_FM)
-def _layer1(x, ind, dist, w1x, dwv, b1, s1, t1, h1):
-    """h1 (N, C) = LeakyReLU(BN1(conv1)): bias, then per rank the distance term and the input
-    channels, accumulated in that order per output channel."""
-    n, k = ind.shape
+@njit(cache=True, nogil=True, fastmath=_FM)
+def _layer1(x, ind, dist, w1x, dwv, b1, s1, t1, i0, i1, h1):
+    """h1[i] = LeakyReLU(BN1(conv1)) for i0 <= i < i1: bias, then per rank the distance term and
+    the input channels, accumulated in that order per output channel."""
+    k = ind.shape[1]
     c = b1.shape[0]
     cin = x.shape[1]
-    n_blocks = (n + _BLOCK - 1) // _BLOCK
-    for blk in prange(n_blocks):
-        acc = np.empty(c, dtype=np.float32)
-        for i in range(blk * _BLOCK, min(n, (blk + 1) * _BLOCK)):
+    acc = np.empty(c, dtype=np.float32)
+    for i in range(i0, i1):
+        for o in range(c):
+            acc[o] = b1[o]
+        for j in range(k):
+            src = ind[i, j]
+            dj = dist[i, j]
             for o in range(c):
-                acc[o] = b1[o]
-            for j in range(k):
-                src = ind[i, j]
-                dj = dist[i, j]
+                acc[o] += dj * dwv[j, o]
+            for q in range(cin):
+                v = x[src, q]
                 for o in range(c):
-                    acc[o] += dj * dwv[j, o]
-                for q in range(cin):
-                    v = x[src, q]
-                    for o in range(c):
-                        acc[o] += v * w1x[j, q, o]
-            for o in range(c):
-                v = acc[o] * s1[o] + t1[o]
-                h1[i, o] = v if v >= 0 else np.float32(0.2) * v
+                    acc[o] += v * w1x[j, q, o]
+        for o in range(c):
+            v = acc[o] * s1[o] + t1[o]
+            h1[i, o] = v if v >= 0 else np.float32(0.2) * v
 
 
-@njit(parallel=True, cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _gather(h1, ind, i0, i1, g):
     """g[b, j * C + q] = h1[ind[i0 + b, j], q] for the chunk i0..i1-1 (the 9 neighbours' rows)."""
     k = ind.shape[1]
     c = h1.shape[1]
-    for b in prange(i1 - i0):
+    for b in range(i1 - i0):
         for j in range(k):
             src = ind[i0 + b, j]
             for q in range(c):
                 g[b, j * c + q] = h1[src, q]
 
 
-@njit(parallel=True, cache=True, nogil=True, fastmath=_FM)
+@njit(cache=True, nogil=True, fastmath=_FM)
 def _head(a, x, i0, s2, t2, wds, wfc, bfc, out):
     """out[i0 + b] = fc(LeakyReLU(BN2(a[b]) + downsample(x))) for the chunk's conv2 sums a."""
     nb, c = a.shape
     cin = x.shape[1]
     n_cls = bfc.shape[0]
-    for b in prange(nb):
+    z = np.empty(n_cls, dtype=np.float32)
+    for b in range(nb):
         i = i0 + b
-        z = np.empty(n_cls, dtype=np.float32)
         for m in range(n_cls):
             z[m] = bfc[m]
         for o in range(c):
@@ -170,25 +160,45 @@ def _bn(bn, a):
     return scale.astype(np.float32), (a(bn.bias) - a(bn.running_mean) * scale).astype(np.float32)
 
 
-def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray) -> np.ndarray:
+def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, threads: int = 1) -> np.ndarray:
     """(N, 2) float32 logits from x (N, 4), dist + 1 (N, K) and ind (N, K) int64.
 
-    Threads: numba's current count (:func:`numba_threads`) for the numba kernels, torch's
-    (:func:`torch_threads`) for the conv2 matrix product."""
+    ``threads`` Python threads share the points (conv1 over ranges of them; then conv2 and the
+    head over chunks of :data:`CHUNK`); the numba kernels and ``torch.mm`` release the GIL, and
+    torch's own intra-op threads are set to 1 meanwhile, so one pool of ``threads`` threads
+    does all the work (no second OpenMP pool spinning against it)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import torch
 
     n = len(x)
     c = w.b1.shape[0]
-    h1 = np.empty((n, c), dtype=np.float32)  # (N, C) layer-1 features
-    _layer1(x, ind, dist, w.w1x, w.dwv, w.b1, w.s1, w.t1, h1)
+    threads = max(1, min(int(threads), (n + CHUNK - 1) // CHUNK or 1))
+    h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
     out = np.empty((n, w.bfc.shape[0]), dtype=np.float32)
-    m = min(n, CHUNK)
-    g = np.empty((m, w.w2flat.shape[0]), dtype=np.float32)  # (chunk, K * C) neighbour rows
-    a = np.empty((m, c), dtype=np.float32)  # (chunk, C) conv2 sums
-    gt, at, w2 = torch.from_numpy(g), torch.from_numpy(a), torch.from_numpy(w.w2flat)
-    for i0 in range(0, n, CHUNK):
-        i1 = min(n, i0 + CHUNK)
-        _gather(h1, ind, i0, i1, g)
-        torch.mm(gt[:i1 - i0], w2, out=at[:i1 - i0])
-        _head(a[:i1 - i0], x, i0, w.s2, w.t2, w.wds, w.wfc, w.bfc, out)
+    w2 = torch.from_numpy(w.w2flat)
+    cuts = [n * t // threads for t in range(threads + 1)]
+
+    def conv1(t):
+        _layer1(x, ind, dist, w.w1x, w.dwv, w.b1, w.s1, w.t1, cuts[t], cuts[t + 1], h1)
+
+    def conv2(t):
+        m = min(n, CHUNK)
+        g = np.empty((m, w.w2flat.shape[0]), dtype=np.float32)  # (chunk, K * C) neighbour rows
+        a = np.empty((m, c), dtype=np.float32)  # (chunk, C) conv2 sums
+        gt, at = torch.from_numpy(g), torch.from_numpy(a)
+        for i0 in range(t * CHUNK, n, threads * CHUNK):  # chunks dealt round-robin
+            i1 = min(n, i0 + CHUNK)
+            _gather(h1, ind, i0, i1, g)
+            torch.mm(gt[:i1 - i0], w2, out=at[:i1 - i0])
+            _head(a[:i1 - i0], x, i0, w.s2, w.t2, w.wds, w.wfc, w.bfc, out)
+
+    with torch_threads(1):
+        if threads == 1:
+            conv1(0)
+            conv2(0)
+        else:
+            with ThreadPoolExecutor(threads) as pool:
+                list(pool.map(conv1, range(threads)))
+                list(pool.map(conv2, range(threads)))
     return out

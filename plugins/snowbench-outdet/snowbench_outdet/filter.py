@@ -89,9 +89,10 @@ class OutDet(SnowFilter):
         checkpoint written by ``snowbench train outdet`` or an official state dict file (read
         with ``weights_only=True``).
     threads : int or None
-        CPU threads of the forward pass (numba, set for the call, then restored); ``None``
-        (default) = the thread policy of :mod:`snowbench.threads` (usable cores // concurrent
-        workers). The kNN follows ``OMP_NUM_THREADS`` (``snowbench run --threads``).
+        CPU threads of the forward pass (a pool of Python threads running the numba kernels
+        and single-threaded ``torch.mm``); ``None`` (default) = the thread policy of
+        :mod:`snowbench.threads` (usable cores // concurrent workers). The kNN follows
+        ``OMP_NUM_THREADS`` (``snowbench run --threads``).
     """
 
     #: Mask and score come from one forward pass.
@@ -160,8 +161,7 @@ class OutDet(SnowFilter):
         self.prepare()
         n_threads = resolve_threads(self.threads)
         x, dist, ind = features(scan.xyz, scan.intensity_as("raw255"))
-        with fast.numba_threads(n_threads), fast.torch_threads(n_threads):
-            logits = fast.logits(self.eval_weights_, x, dist, ind)  # (N, 2) float32
+        logits = fast.logits(self.eval_weights_, x, dist, ind, threads=n_threads)  # (N, 2) float32
         z = (logits[:, 1] - logits[:, 0]).astype(np.float64)
         prob = 1.0 / (1.0 + np.exp(-z))  # softmax probability of class 1
         return logits[:, 1] > logits[:, 0], prob.astype(np.float32)
