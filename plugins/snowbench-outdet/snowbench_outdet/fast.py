@@ -46,7 +46,6 @@ def torch_threads(n: int) -> Iterator[int]:
         torch.set_num_threads(old)
 
 _BLOCK = 512
-_FM = {"contract"}  # fused multiply-add allowed; no reassociation
 #: Points per layer-2 chunk: a (chunk, 9 * 32) float32 gather buffer (~9 MB), reused.
 CHUNK = 8192
 
@@ -73,29 +72,19 @@ def features(xyz: np.ndarray, intensity: np.ndarray, dist: np.ndarray, mean: np.
     return x
 
 
-@njit(cache=True, nogil=True, fastmath=_FM)
-def _layer1(x, ind, dist, w1x, dwv, b1, s1, t1, i0, i1, h1):
-    """h1[i] = LeakyReLU(BN1(conv1)) for i0 <= i < i1: bias, then per rank the distance term and
-    the input channels, accumulated in that order per output channel."""
+@njit(cache=True, nogil=True)
+def _gather1(x, dist, ind, i0, i1, g):
+    """g[b, j * 5 + 0] = dist[i, j] and g[b, j * 5 + 1 + q] = x[ind[i, j], q] for i = i0 + b."""
     k = ind.shape[1]
-    c = b1.shape[0]
     cin = x.shape[1]
-    acc = np.empty(c, dtype=np.float32)
-    for i in range(i0, i1):
-        for o in range(c):
-            acc[o] = b1[o]
+    f = cin + 1
+    for b in range(i1 - i0):
+        i = i0 + b
         for j in range(k):
             src = ind[i, j]
-            dj = dist[i, j]
-            for o in range(c):
-                acc[o] += dj * dwv[j, o]
+            g[b, j * f] = dist[i, j]
             for q in range(cin):
-                v = x[src, q]
-                for o in range(c):
-                    acc[o] += v * w1x[j, q, o]
-        for o in range(c):
-            v = acc[o] * s1[o] + t1[o]
-            h1[i, o] = v if v >= 0 else np.float32(0.2) * v
+                g[b, j * f + 1 + q] = x[src, q]
 
 
 @njit(cache=True, nogil=True)
@@ -108,29 +97,6 @@ def _gather(h1, ind, i0, i1, g):
             src = ind[i0 + b, j]
             for q in range(c):
                 g[b, j * c + q] = h1[src, q]
-
-
-@njit(cache=True, nogil=True, fastmath=_FM)
-def _head(a, x, i0, s2, t2, wds, wfc, bfc, out):
-    """out[i0 + b] = fc(LeakyReLU(BN2(a[b]) + downsample(x))) for the chunk's conv2 sums a."""
-    nb, c = a.shape
-    cin = x.shape[1]
-    n_cls = bfc.shape[0]
-    z = np.empty(n_cls, dtype=np.float32)
-    for b in range(nb):
-        i = i0 + b
-        for m in range(n_cls):
-            z[m] = bfc[m]
-        for o in range(c):
-            p = np.float32(0.0)
-            for q in range(cin):
-                p += x[i, q] * wds[q, o]
-            v = a[b, o] * s2[o] + t2[o] + p
-            v = v if v >= 0 else np.float32(0.2) * v
-            for m in range(n_cls):
-                z[m] += v * wfc[o, m]
-        for m in range(n_cls):
-            out[i, m] = z[m]
 
 
 class EvalWeights:
@@ -146,6 +112,8 @@ class EvalWeights:
         self.w1x = np.ascontiguousarray(w1[:4].transpose(2, 0, 1))  # (K, 4, 32)
         self.dwv = np.ascontiguousarray(a(blk.conv1.dw)[:, None] * w1[4].T)  # (K, 32): dw_j * W[d, :, j]
         self.b1 = a(blk.conv1.b)
+        # conv1 as one (K * 5, 32) matrix: row j * 5 the distance channel, j * 5 + 1 + q input q
+        self.w1flat = np.ascontiguousarray(np.concatenate([self.dwv[:, None, :], self.w1x], axis=1).reshape(-1, w1.shape[1]))
         self.w2 = np.ascontiguousarray(a(blk.conv2.weight).transpose(2, 0, 1))  # (K, 32, 32)
         self.w2flat = self.w2.reshape(-1, self.w2.shape[2])  # (K * 32, 32): row j * 32 + q
         self.wds = np.ascontiguousarray(a(blk.downsample.weight)[:, :, 0].T)  # (4, 32)
@@ -163,42 +131,63 @@ def _bn(bn, a):
 def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, threads: int = 1) -> np.ndarray:
     """(N, 2) float32 logits from x (N, 4), dist + 1 (N, K) and ind (N, K) int64.
 
-    ``threads`` Python threads share the points (conv1 over ranges of them; then conv2 and the
-    head over chunks of :data:`CHUNK`); the numba kernels and ``torch.mm`` release the GIL, and
-    torch's own intra-op threads are set to 1 meanwhile, so one pool of ``threads`` threads
-    does all the work (no second OpenMP pool spinning against it)."""
+    ``threads`` Python threads take chunks of :data:`CHUNK` points in turn (conv1 for every
+    chunk, then conv2 and the head); the numba kernels and torch release the GIL, and torch's
+    own intra-op threads are set to 1 meanwhile, so one pool of ``threads`` threads does all
+    the work (no second OpenMP pool spinning against it)."""
+    import itertools
     from concurrent.futures import ThreadPoolExecutor
 
     import torch
+    import torch.nn.functional as fn
 
     n = len(x)
     c = w.b1.shape[0]
-    threads = max(1, min(int(threads), (n + CHUNK - 1) // CHUNK or 1))
+    n_chunks = (n + CHUNK - 1) // CHUNK
+    threads = max(1, min(int(threads), n_chunks))
+    m = min(n, CHUNK)
+    t = {k: torch.from_numpy(v) for k, v in vars(w).items()}
+    xt = torch.from_numpy(x)
     h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
-    out = np.empty((n, w.bfc.shape[0]), dtype=np.float32)
-    w2 = torch.from_numpy(w.w2flat)
-    cuts = [n * t // threads for t in range(threads + 1)]
+    h1t = torch.from_numpy(h1)
+    out = torch.empty((n, w.bfc.shape[0]), dtype=torch.float32)
 
-    def conv1(t):
-        _layer1(x, ind, dist, w.w1x, w.dwv, w.b1, w.s1, w.t1, cuts[t], cuts[t + 1], h1)
+    def conv1(chunks):
+        g = np.empty((m, w.w1flat.shape[0]), dtype=np.float32)  # (chunk, K * 5) distances and input rows
+        gt = torch.from_numpy(g)
+        for ci in chunks:
+            i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
+            _gather1(x, dist, ind, i0, i1, g)
+            h = h1t[i0:i1]
+            torch.addmm(t["b1"], gt[:i1 - i0], t["w1flat"], out=h)  # conv1: bias + per-rank products
+            fn.leaky_relu_(h.mul_(t["s1"]).add_(t["t1"]), 0.2)  # BN1, LeakyReLU
 
-    def conv2(t):
-        m = min(n, CHUNK)
+    def conv2(chunks):
         g = np.empty((m, w.w2flat.shape[0]), dtype=np.float32)  # (chunk, K * C) neighbour rows
-        a = np.empty((m, c), dtype=np.float32)  # (chunk, C) conv2 sums
-        gt, at = torch.from_numpy(g), torch.from_numpy(a)
-        for i0 in range(t * CHUNK, n, threads * CHUNK):  # chunks dealt round-robin
-            i1 = min(n, i0 + CHUNK)
+        a = torch.empty((m, c), dtype=torch.float32)  # (chunk, C) conv2 sums
+        gt = torch.from_numpy(g)
+        for ci in chunks:
+            i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
             _gather(h1, ind, i0, i1, g)
-            torch.mm(gt[:i1 - i0], w2, out=at[:i1 - i0])
-            _head(a[:i1 - i0], x, i0, w.s2, w.t2, w.wds, w.wfc, w.bfc, out)
+            ai = a[:i1 - i0]
+            torch.mm(gt[:i1 - i0], t["w2flat"], out=ai)  # conv2 (no bias)
+            ai.mul_(t["s2"]).add_(t["t2"]).addmm_(xt[i0:i1], t["wds"])  # BN2 + skip projection
+            fn.leaky_relu_(ai, 0.2)
+            torch.addmm(t["bfc"], ai, t["wfc"], out=out[i0:i1])  # dropout is identity in eval; fc
 
     with torch_threads(1):
         if threads == 1:
-            conv1(0)
-            conv2(0)
+            conv1(range(n_chunks))
+            conv2(range(n_chunks))
         else:
             with ThreadPoolExecutor(threads) as pool:
-                list(pool.map(conv1, range(threads)))
-                list(pool.map(conv2, range(threads)))
-    return out
+                for stage in (conv1, conv2):
+                    nxt = itertools.count()
+                    list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
+    return out.numpy()
+
+
+def _take(counter, n_items):
+    """The items 0..n_items-1 that this thread draws from the shared ``counter``."""
+    while (i := next(counter)) < n_items:
+        yield i
