@@ -1,25 +1,27 @@
-"""Eval-mode 3D-OutDet forward on the CPU (the filter's inference path): numba and one torch
-matrix product.
+"""Eval-mode 3D-OutDet forward on the CPU (the filter's inference path): numba gathers and
+torch matrix products, chunk by chunk.
 
-The same operations as :meth:`snowbench_outdet.model.OutDetNet.forward` in eval mode:
+The same operations as :meth:`snowbench_outdet.model.OutDetNet.forward` in eval mode, over
+chunks of :data:`CHUNK` points (the whole (N, 9, 32) tensor of the reference path, ~140 MB
+per WADS frame, is never built):
 
-- conv1 (45 products per output channel) in a numba kernel per point, reading its 9
-  neighbours' input rows directly;
-- conv2 (288 products per output channel, ~90 % of the arithmetic) as one matrix product
-  per chunk of :data:`CHUNK` points: numba gathers the chunk's (chunk, 9 * 32) neighbour rows
-  into a reused buffer, ``torch.mm`` multiplies it by the (288, 32) weight (the whole
-  (N, 9, 32) tensor of the reference path, ~140 MB per WADS frame, is never built);
-- BatchNorm as a per-channel scale and shift, the skip projection, LeakyReLU and the linear
-  layer in a numba kernel per point.
+- conv1: numba gathers each point's 9 (distance + 1, x, y, z, intensity) rows into a reused
+  (chunk, 45) buffer; ``torch.addmm`` multiplies it by the (45, 32) weight (the per-rank
+  ``dw`` folded into the distance rows) and adds the bias; BatchNorm as a per-channel scale
+  and shift, LeakyReLU(0.2);
+- conv2 (288 products per output channel, ~90 % of the arithmetic): numba gathers the 9
+  neighbours' conv1 rows into a reused (chunk, 288) buffer, ``torch.mm`` multiplies it by the
+  (288, 32) weight; BatchNorm, plus the skip projection, LeakyReLU, the linear layer.
 
-The kernels are serial and release the GIL; :func:`logits` runs them on a pool of Python
-threads (numba's parallel loops and torch's intra-op threads are two OpenMP pools that, on
-a loaded 2-core machine, spin against each other: several times slower).
+The numba kernels are serial and, like torch's operations, release the GIL; :func:`logits`
+runs the chunks on a pool of Python threads with torch's intra-op threads set to 1 (numba's
+parallel loops and torch's threads are two OpenMP pools that, on a loaded 2-core machine,
+spin against each other: several times slower).
 
-Float32 throughout; sums run in another order than the reference modules' (numba may use
-fused multiply-adds), so logits agree to rounding. :func:`features` computes the inputs in
-one numba pass with the float64 normalisation of the official code. Imports numba (compiled
-on first use, cached on disk); the filter imports this module on use.
+Float32 throughout; sums run in another order than the reference modules', so logits agree
+to rounding. :func:`features` computes the inputs in one numba pass with the float64
+normalisation of the official code. Imports numba (kernels compiled on first use, cached on
+disk); the filter imports this module on use.
 """
 
 from __future__ import annotations
@@ -45,9 +47,9 @@ def torch_threads(n: int) -> Iterator[int]:
     finally:
         torch.set_num_threads(old)
 
-_BLOCK = 512
-#: Points per layer-2 chunk: a (chunk, 9 * 32) float32 gather buffer (~9 MB), reused.
-CHUNK = 8192
+#: Points per chunk: a (chunk, 9 * 32) float32 gather buffer (~4.7 MB) per thread, reused
+#: (2048-4096 were fastest of 512-32768 on frame 042231; speed only).
+CHUNK = 4096
 
 
 @njit(parallel=True, cache=True, nogil=True)
