@@ -30,7 +30,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 __all__ = ["EvalWeights", "features", "logits", "torch_threads"]
 
@@ -52,11 +52,12 @@ def torch_threads(n: int) -> Iterator[int]:
 CHUNK = 4096
 
 
-@njit(parallel=True, cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def _features(xyz, inten, mean, std, dist, x):
-    """x[i] = float32((float64(p) - mean) / std) for p = x, y, z, intensity; dist += 1 in place."""
+    """x[i] = float32((float64(p) - mean) / std) for p = x, y, z, intensity; dist += 1 in place.
+    Serial: ~1 ms per WADS frame, less than starting numba's threads costs on a loaded machine."""
     n, k = dist.shape
-    for i in prange(n):
+    for i in range(n):
         for q in range(3):
             x[i, q] = np.float32((np.float64(xyz[i, q]) - mean[q]) / std[q])
         x[i, 3] = np.float32((np.float64(inten[i]) - mean[3]) / std[3])
