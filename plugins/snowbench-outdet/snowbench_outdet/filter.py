@@ -10,7 +10,7 @@ sporsho/3D_OutDet (commit 49c1a1a) compute it:
 2. neighbour feature ``distance + 1`` (metres + 1);
 3. x, y, z, intensity normalised per channel with the official constants
    (:data:`MEAN`, :data:`STD`; intensity on WADS's raw 0..255 scale);
-4. the network (:mod:`snowbench_outdet.model`; evaluated by the fused CPU kernel of
+4. the network (:mod:`snowbench_outdet.model`; evaluated on the CPU by
    :mod:`snowbench_outdet.fast`), argmax of two logits, class 1 = snow (WADS label 110; a tie
    goes to class 0, as ``torch.argmax``). The score is the softmax probability of class 1.
 

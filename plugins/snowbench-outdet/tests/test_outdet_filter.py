@@ -31,8 +31,8 @@ def test_pooled_counts_are_the_official_evaluations(outdet_wads_root):
 
 
 @pytest.mark.torch
-def test_fused_forward_equals_the_reference_modules():
-    """The filter's numba kernel against the torch modules (eval mode) on a toy scan."""
+def test_fast_forward_equals_the_reference_modules(monkeypatch):
+    """The filter's forward (fast.logits, 1 and 2 threads) against the torch modules (eval mode) on a toy scan."""
     from snowbench_outdet import fast
     from snowbench_outdet.filter import features
 
@@ -44,6 +44,10 @@ def test_fused_forward_equals_the_reference_modules():
         ref = f.net_(torch.from_numpy(x), torch.from_numpy(d), torch.from_numpy(i)).numpy()
     got = fast.logits(f.eval_weights_, x, d, i)
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4)
+    monkeypatch.setattr(fast, "CHUNK", 97)  # many chunks, a short last one, shared by 2 threads
+    assert len(x) > 3 * 97
+    for threads in (1, 2):
+        np.testing.assert_allclose(fast.logits(f.eval_weights_, x, d, i, threads=threads), ref, rtol=1e-5, atol=1e-4)
     assert np.array_equal(f.predict_snow(s), ref[:, 1] > ref[:, 0])
 
 
