@@ -21,7 +21,7 @@ setup: $(STAMP)
 
 # Every third-party version comes from the lock; the package itself is installed without
 # dependencies and without build isolation, so its build backend is the locked one too.
-$(STAMP): pyproject.toml $(LOCK)
+$(STAMP): pyproject.toml plugins/snowbench-outdet/pyproject.toml $(LOCK)
 	@$(MAKE) --no-print-directory system-deps
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -c 'import sys; v = "%d.%d" % sys.version_info[:2]; v == "3.11" or print(f"WARNING: the lock is for CPython 3.11, this is {v}; if an install fails, run make lock")'
@@ -29,6 +29,7 @@ $(STAMP): pyproject.toml $(LOCK)
 	$(PY) -m pip install -q $(TORCH_INDEX_FLAG) -r $(LOCK) || { \
 	  echo "make setup: installing $(LOCK) failed; if torch==2.13.0+cpu was not found, run: make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu"; exit 1; }
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e plugins/snowbench-outdet
 	$(PY) -m pip check
 	touch $(STAMP)
 

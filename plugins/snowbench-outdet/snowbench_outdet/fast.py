@@ -1,0 +1,196 @@
+"""Eval-mode 3D-OutDet forward on the CPU (the filter's inference path): numba gathers and
+torch matrix products, chunk by chunk.
+
+The same operations as :meth:`snowbench_outdet.model.OutDetNet.forward` in eval mode, over
+chunks of :data:`CHUNK` points (the whole (N, 9, 32) tensor of the reference path, ~140 MB
+per WADS frame, is never built):
+
+- conv1: numba gathers each point's 9 (distance + 1, x, y, z, intensity) rows into a reused
+  (chunk, 45) buffer; ``torch.addmm`` multiplies it by the (45, 32) weight (the per-rank
+  ``dw`` folded into the distance rows) and adds the bias; BatchNorm as a per-channel scale
+  and shift, LeakyReLU(0.2);
+- conv2 (288 products per output channel, ~90 % of the arithmetic): numba gathers the 9
+  neighbours' conv1 rows into a reused (chunk, 288) buffer, ``torch.mm`` multiplies it by the
+  (288, 32) weight; BatchNorm, plus the skip projection, LeakyReLU, the linear layer.
+
+The numba kernels are serial and, like torch's operations, release the GIL; :func:`logits`
+runs the chunks on a pool of Python threads with torch's intra-op threads set to 1 (numba's
+parallel loops and torch's threads are two OpenMP pools that, on a loaded 2-core machine,
+spin against each other: several times slower).
+
+Float32 throughout; sums run in another order than the reference modules', so logits agree
+to rounding. :func:`features` computes the inputs in one numba pass with the float64
+normalisation of the official code. Imports numba (kernels compiled on first use, cached on
+disk); the filter imports this module on use.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+from numba import njit
+
+__all__ = ["EvalWeights", "features", "logits", "torch_threads"]
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[int]:
+    """torch's intra-op thread count set to ``n`` for the block, then restored."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield torch.get_num_threads()
+    finally:
+        torch.set_num_threads(old)
+
+#: Points per chunk: a (chunk, 9 * 32) float32 gather buffer (~4.7 MB) per thread, reused
+#: (2048-4096 were fastest of 512-32768 on frame 042231; speed only).
+CHUNK = 4096
+
+
+@njit(cache=True, nogil=True)
+def _features(xyz, inten, mean, std, dist, x):
+    """x[i] = float32((float64(p) - mean) / std) for p = x, y, z, intensity; dist += 1 in place.
+    Serial: ~1 ms per WADS frame, less than starting numba's threads costs on a loaded machine."""
+    n, k = dist.shape
+    for i in range(n):
+        for q in range(3):
+            x[i, q] = np.float32((np.float64(xyz[i, q]) - mean[q]) / std[q])
+        x[i, 3] = np.float32((np.float64(inten[i]) - mean[3]) / std[3])
+        for j in range(k):
+            dist[i, j] = dist[i, j] + np.float32(1.0)
+
+
+def features(xyz: np.ndarray, intensity: np.ndarray, dist: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """(N, 4) float32 normalised inputs of xyz (N, 3) and intensity (N,); turns the (N, K)
+    float32 neighbour distances ``dist`` into ``dist + 1`` in place."""
+    xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+    inten = np.ascontiguousarray(intensity, dtype=np.float32)
+    x = np.empty((len(xyz), 4), dtype=np.float32)
+    _features(xyz, inten, np.asarray(mean, np.float64), np.asarray(std, np.float64), dist, x)
+    return x
+
+
+@njit(cache=True, nogil=True)
+def _gather1(x, dist, ind, i0, i1, g):
+    """g[b, j * 5 + 0] = dist[i, j] and g[b, j * 5 + 1 + q] = x[ind[i, j], q] for i = i0 + b."""
+    k = ind.shape[1]
+    cin = x.shape[1]
+    f = cin + 1
+    for b in range(i1 - i0):
+        i = i0 + b
+        for j in range(k):
+            src = ind[i, j]
+            g[b, j * f] = dist[i, j]
+            for q in range(cin):
+                g[b, j * f + 1 + q] = x[src, q]
+
+
+@njit(cache=True, nogil=True)
+def _gather(h1, ind, i0, i1, g):
+    """g[b, j * C + q] = h1[ind[i0 + b, j], q] for the chunk i0..i1-1 (the 9 neighbours' rows)."""
+    k = ind.shape[1]
+    c = h1.shape[1]
+    for b in range(i1 - i0):
+        for j in range(k):
+            src = ind[i0 + b, j]
+            for q in range(c):
+                g[b, j * c + q] = h1[src, q]
+
+
+class EvalWeights:
+    """The network's eval-mode constants as float32 numpy arrays (BatchNorm as scale/shift)."""
+
+    def __init__(self, net):
+        blk = net.convs[0]
+
+        def a(t):
+            return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float32)
+
+        w1 = a(blk.conv1.weight)  # (5, 32, K): 4 input channels + the distance channel
+        self.w1x = np.ascontiguousarray(w1[:4].transpose(2, 0, 1))  # (K, 4, 32)
+        self.dwv = np.ascontiguousarray(a(blk.conv1.dw)[:, None] * w1[4].T)  # (K, 32): dw_j * W[d, :, j]
+        self.b1 = a(blk.conv1.b)
+        # conv1 as one (K * 5, 32) matrix: row j * 5 the distance channel, j * 5 + 1 + q input q
+        self.w1flat = np.ascontiguousarray(np.concatenate([self.dwv[:, None, :], self.w1x], axis=1).reshape(-1, w1.shape[1]))
+        self.w2 = np.ascontiguousarray(a(blk.conv2.weight).transpose(2, 0, 1))  # (K, 32, 32)
+        self.w2flat = self.w2.reshape(-1, self.w2.shape[2])  # (K * 32, 32): row j * 32 + q
+        self.wds = np.ascontiguousarray(a(blk.downsample.weight)[:, :, 0].T)  # (4, 32)
+        self.s1, self.t1 = _bn(blk.bn1, a)
+        self.s2, self.t2 = _bn(blk.bn2, a)
+        self.wfc = np.ascontiguousarray(a(net.fc.weight).T)  # (32, 2)
+        self.bfc = a(net.fc.bias)
+
+
+def _bn(bn, a):
+    scale = a(bn.weight) / np.sqrt(a(bn.running_var) + np.float32(bn.eps))
+    return scale.astype(np.float32), (a(bn.bias) - a(bn.running_mean) * scale).astype(np.float32)
+
+
+def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, threads: int = 1) -> np.ndarray:
+    """(N, 2) float32 logits from x (N, 4), dist + 1 (N, K) and ind (N, K) int64.
+
+    ``threads`` Python threads take chunks of :data:`CHUNK` points in turn (conv1 for every
+    chunk, then conv2 and the head); the numba kernels and torch release the GIL, and torch's
+    own intra-op threads are set to 1 meanwhile, so one pool of ``threads`` threads does all
+    the work (no second OpenMP pool spinning against it)."""
+    import itertools
+    from concurrent.futures import ThreadPoolExecutor
+
+    import torch
+    import torch.nn.functional as fn
+
+    n = len(x)
+    c = w.b1.shape[0]
+    n_chunks = (n + CHUNK - 1) // CHUNK
+    threads = max(1, min(int(threads), n_chunks))
+    m = min(n, CHUNK)
+    t = {k: torch.from_numpy(v) for k, v in vars(w).items()}
+    xt = torch.from_numpy(x)
+    h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
+    h1t = torch.from_numpy(h1)
+    out = torch.empty((n, w.bfc.shape[0]), dtype=torch.float32)
+
+    def conv1(chunks):
+        g = np.empty((m, w.w1flat.shape[0]), dtype=np.float32)  # (chunk, K * 5) distances and input rows
+        gt = torch.from_numpy(g)
+        for ci in chunks:
+            i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
+            _gather1(x, dist, ind, i0, i1, g)
+            h = h1t[i0:i1]
+            torch.addmm(t["b1"], gt[:i1 - i0], t["w1flat"], out=h)  # conv1: bias + per-rank products
+            fn.leaky_relu_(h.mul_(t["s1"]).add_(t["t1"]), 0.2)  # BN1, LeakyReLU
+
+    def conv2(chunks):
+        g = np.empty((m, w.w2flat.shape[0]), dtype=np.float32)  # (chunk, K * C) neighbour rows
+        a = torch.empty((m, c), dtype=torch.float32)  # (chunk, C) conv2 sums
+        gt = torch.from_numpy(g)
+        for ci in chunks:
+            i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
+            _gather(h1, ind, i0, i1, g)
+            ai = a[:i1 - i0]
+            torch.mm(gt[:i1 - i0], t["w2flat"], out=ai)  # conv2 (no bias)
+            ai.mul_(t["s2"]).add_(t["t2"]).addmm_(xt[i0:i1], t["wds"])  # BN2 + skip projection
+            fn.leaky_relu_(ai, 0.2)
+            torch.addmm(t["bfc"], ai, t["wfc"], out=out[i0:i1])  # dropout is identity in eval; fc
+
+    with torch_threads(1):
+        if threads == 1:
+            conv1(range(n_chunks))
+            conv2(range(n_chunks))
+        else:
+            with ThreadPoolExecutor(threads) as pool:
+                for stage in (conv1, conv2):
+                    nxt = itertools.count()
+                    list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
+    return out.numpy()
+
+
+def _take(counter, n_items):
+    """The items 0..n_items-1 that this thread draws from the shared ``counter``."""
+    while (i := next(counter)) < n_items:
+        yield i
