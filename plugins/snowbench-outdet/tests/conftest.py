@@ -14,3 +14,12 @@ def outdet_wads_root() -> Path:
     if not root.is_dir():
         pytest.skip(f"real scans not found at {SHARED_DATA} (the ../shared/data folder beside the repository)")
     return root
+
+
+def pytest_collection_modifyitems(config, items):
+    # The filter's tests compare float results (the official pooled counts, the fast forward
+    # against the reference modules): snowbench's `make test-isa` reruns tests marked `kernels`
+    # under other CPU kernels. The marker is registered by snowbench's own pytest configuration.
+    for item in items:
+        if item.path.name == "test_outdet_filter.py":
+            item.add_marker(pytest.mark.kernels)
