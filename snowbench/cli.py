@@ -544,6 +544,21 @@ def cmd_show(args) -> int:
     return 0
 
 
+def _metrics_help() -> str:
+    """--metrics help from the metric table (snowbench.metrics.METRICS), short aliases shown."""
+    from snowbench.metrics import METRICS
+    from snowbench.tables import default_columns
+
+    def short(name: str) -> str:
+        m = METRICS.get(name)
+        return min((a for a in m.aliases if len(a) < len(name)), key=len, default=name) if m else name
+
+    names = [f"{m.name} ({', '.join(a for a in m.aliases if len(a) < len(m.name))})"
+             if any(len(a) < len(m.name) for a in m.aliases) else m.name for m in METRICS.values() if not m.is_f]
+    return (f"columns, e.g. p,r,f1,iou,ms: {', '.join(names)}, f<beta> (f2, f0.5), mean_f<beta> (mean of per-frame F), "
+            f"ms, hz, removed (default: {','.join(short(c) for c in default_columns())})")
+
+
 def add_table_options(sp, rows: bool = False) -> None:
     """--format, --metrics, --beta, --sort (and, for show, --filters) of the printed tables."""
     from snowbench.tables import FORMATS
@@ -551,10 +566,7 @@ def add_table_options(sp, rows: bool = False) -> None:
     sp.add_argument("--format", choices=FORMATS, default="table",
                     help="table (default, plain text), md (Markdown), csv (numbers, one row per method and view), "
                          "json (one object per row with every summary.csv field, plus label and dataset_title), latex")
-    sp.add_argument("--metrics", metavar="M,M,...",
-                    help="columns, e.g. p,r,f1,iou,ms: precision (p), recall (r), iou, fpr, fnr, f<beta> (f2, f0.5), "
-                         "mean_f<beta> (mean of per-frame F), ms, hz, removed (default: p,r,f1,f3,f5,iou,ms,hz,"
-                         "removed,mean_f1)")
+    sp.add_argument("--metrics", metavar="M,M,...", help=_metrics_help())
     sp.add_argument("--beta", type=float, metavar="B", help="add an F-beta column for this beta (e.g. 2)")
     sp.add_argument("--sort", metavar="M", help="order rows by this column, best first (e.g. f1, ms)")
     if rows:
@@ -583,6 +595,13 @@ def cmd_study(args, rest) -> int:
     from snowbench.registry import studies
 
     return int(_plugin(studies, args.method, "to study")(rest) or 0)
+
+
+def _objective_help() -> str:
+    """--objective help from the metric table: the metrics shown in "objective"."""
+    from snowbench.metrics import metrics_in
+
+    return ", ".join(f"{m} (default)" if m == "f1" else m for m in metrics_in("objective")) + " or f<beta> (e.g. f2, f0.5)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -649,7 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--trials", type=_int_at_least(1), help="random search: draw N configurations (seeded by --seed)")
     sp.add_argument("--tune-split", help="named split to choose the configuration on (e.g. wads: train)")
     sp.add_argument("--eval-split", help="named split to report the choice on (e.g. wads: val); disjoint from the tuning split")
-    sp.add_argument("--objective", default="f1", help="f1 (default), f3, f5, iou or f<beta> (e.g. f2, f0.5)")
+    sp.add_argument("--objective", default="f1", help=_objective_help())
     sp.add_argument("--min-recall", type=float, help="only configurations with at least this recall on the tuning split")
     sp.add_argument("--average", choices=["pooled", "per-frame"], default="pooled",
                     help="objective over one confusion matrix of all points (default) or per frame")

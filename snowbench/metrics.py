@@ -51,10 +51,17 @@ __all__ = [
     "per_frame",
     "f_of_means",
     "mean_f",
-    "DEFAULT_METRICS",
     "Metric",
     "METRICS",
+    "PLACES",
+    "DEFAULT_PLACES",
     "metric",
+    "register_metric",
+    "unregister_metric",
+    "default_metrics",
+    "metrics_in",
+    "MetricError",
+    "UnknownMetricError",
 ]
 
 COUNT_FIELDS = ("tp", "fp", "fn", "tn", "ignored")
@@ -97,6 +104,19 @@ def confusion_counts(is_snow: np.ndarray, label: np.ndarray) -> Counts:
     )
 
 
+#: Where a count metric can appear; a :class:`Metric` lists its places in ``shown_in``.
+#: Every registered metric is in every summary (``summary.csv``) whatever its places.
+PLACES = {
+    "table": "default columns of the `run`/`show` tables and of the report's per-frame table",
+    "report": "the report's pooled table, with bootstrap confidence intervals",
+    "compare": "`snowbench compare` drift checks, within the metric's tolerance",
+    "headline": "the report's per-scan figure and paired differences, the sweep's frontier columns",
+    "objective": "accepted as `snowbench sweep --objective`",
+}
+#: The places :func:`register_metric` gives a metric unless told otherwise.
+DEFAULT_PLACES = ("table", "report", "compare", "headline", "objective")
+
+
 @dataclass(frozen=True)
 class Metric:
     """One entry of the metric table: a count metric is its formula and how tables print it.
@@ -108,13 +128,22 @@ class Metric:
     label : str
         Column header of tables and reports (``Precision``, ``F1``).
     higher_is_better : bool
-        Direction for "best per column" and ``--sort``.
+        Direction for "best per column", ``--sort`` and sweep objectives.
     counts : callable
         ``(tp, fp, fn, tn) -> (numerator, denominator)``; works on numbers and numpy arrays.
     aliases : tuple of str
         Other names accepted on the command line (``p`` for precision).
     digits : int
         Decimals printed.
+    per_frame : str
+        What the per-frame view of a table prints: ``"mean ± std"`` over scans, or ``"mean"``
+        only (IoU, as the seed paper's table). F-scores (``f<beta>``) always print F of the
+        mean precision and mean recall (:func:`f_of_means`), whatever this says.
+    shown_in : tuple of str
+        Places of :data:`PLACES` the metric appears in by default.
+    tolerance : float
+        Absolute tolerance of ``snowbench compare`` on the pooled value (non-deterministic
+        filters; deterministic ones are checked on exact counts).
     """
 
     name: str
@@ -123,6 +152,9 @@ class Metric:
     counts: Callable
     aliases: tuple[str, ...] = ()
     digits: int = 3
+    per_frame: str = "mean ± std"
+    shown_in: tuple[str, ...] = ()
+    tolerance: float = 0.01
 
     @property
     def is_f(self) -> bool:
@@ -133,21 +165,14 @@ class Metric:
         return float(self.name[1:]) if self.is_f else None
 
 
+class MetricError(ValueError):
+    """A metric name that is unknown, or a table entry that cannot be registered."""
+
+
 def _fpr_counts(tp, fp, fn, tn):
     if tn is None:
-        raise ValueError("fpr needs tn counts")
+        raise MetricError("fpr needs tn counts")
     return fp, fp + tn
-
-
-#: The count metrics, by canonical name; F-beta for any beta comes from :func:`metric`.
-METRICS: dict[str, Metric] = {m.name: m for m in (
-    Metric("precision", "Precision", True, lambda tp, fp, fn, tn: (tp, tp + fp), ("p",)),
-    Metric("recall", "Recall", True, lambda tp, fp, fn, tn: (tp, tp + fn), ("r",)),
-    # Jaccard index of the snow class
-    Metric("iou", "IoU", True, lambda tp, fp, fn, tn: (tp, tp + fp + fn), ("jaccard",)),
-    Metric("fpr", "FPR", False, _fpr_counts),
-    Metric("fnr", "FNR", False, lambda tp, fp, fn, tn: (fn, fn + tp)),
-)}
 
 
 def _f_beta_counts(beta: float) -> Callable:
@@ -157,9 +182,93 @@ def _f_beta_counts(beta: float) -> Callable:
     return lambda tp, fp, fn, tn: ((1 + b2) * tp, (1 + b2) * tp + b2 * fn + fp)
 
 
+_SHOWN = ("table", "report", "compare")
+#: The metric table, by canonical name, in the order of summary columns and table columns.
+#: Every entry is in every summary; F-beta for any other beta comes from :func:`metric`.
+#: Add a count metric with :func:`register_metric`, not by editing other modules.
+METRICS: dict[str, Metric] = {m.name: m for m in (
+    Metric("precision", "Precision", True, lambda tp, fp, fn, tn: (tp, tp + fp), ("p",), shown_in=(*_SHOWN, "headline")),
+    Metric("recall", "Recall", True, lambda tp, fp, fn, tn: (tp, tp + fn), ("r",), shown_in=(*_SHOWN, "headline")),
+    Metric("f1", "F1", True, _f_beta_counts(1.0), shown_in=(*_SHOWN, "headline", "objective")),
+    Metric("f3", "F3", True, _f_beta_counts(3.0), shown_in=(*_SHOWN, "objective")),
+    Metric("f5", "F5", True, _f_beta_counts(5.0), shown_in=(*_SHOWN, "objective")),
+    # Jaccard index of the snow class; per frame the mean, as the seed paper's IoU column
+    Metric("iou", "IoU", True, lambda tp, fp, fn, tn: (tp, tp + fp + fn), ("jaccard",), per_frame="mean",
+           shown_in=(*_SHOWN, "headline", "objective")),
+    Metric("fpr", "FPR", False, _fpr_counts, shown_in=("report",)),
+    Metric("fnr", "FNR", False, lambda tp, fp, fn, tn: (fn, fn + tp)),
+)}
+
+#: Names a metric may not take: the run columns of tables (:data:`snowbench.tables.RUN_COLUMNS`
+#: and their aliases) and the summary's own columns.
+_RESERVED = {"ms", "hz", "removed", "latency", "removed_fraction", "rf", "objective"}
+
+
+def register_metric(name: str, label: str, counts: Callable, *, higher_is_better: bool = True,
+                    aliases: tuple[str, ...] = (), digits: int = 3, per_frame: str = "mean ± std",
+                    shown_in: tuple[str, ...] | None = None, tolerance: float = 0.01) -> Metric:
+    """Add a count metric to :data:`METRICS`; the one step that makes it appear everywhere.
+
+    From then on, in this process, it is in every summary (``summary.csv``: ``<name>_pooled``,
+    the per-frame mean, std and number of defined scans), accepted by ``--metrics``, ``--sort``
+    and ``--tol``, and shown in the places ``shown_in`` names (see :data:`PLACES`; default
+    :data:`DEFAULT_PLACES`, without ``"objective"`` for a metric where lower is better).
+    ``counts(tp, fp, fn, tn)`` returns ``(numerator, denominator)`` and must work on numbers
+    and numpy arrays alike; a denominator of 0 makes the value undefined (NaN). The other
+    arguments are the :class:`Metric` fields. Returns the new entry; :class:`MetricError`
+    when the name or an alias is taken or an argument is invalid.
+    """
+    name = str(name).strip().lower()
+    aliases = tuple(str(a).strip().lower() for a in aliases)
+    taken = set(METRICS) | {a for m in METRICS.values() for a in m.aliases} | _RESERVED
+    for n in (name, *aliases):
+        if not n or not n.replace("_", "").replace(".", "").isalnum():
+            raise MetricError(f"metric name {n!r}: use letters, digits, '_' and '.'")
+        if n in taken or n.startswith("mean_"):
+            raise MetricError(f"metric name {n!r} is taken (known: {', '.join(METRICS)}; reserved: mean_*, "
+                              f"{', '.join(sorted(_RESERVED))})")
+    if shown_in is None:
+        shown_in = tuple(p for p in DEFAULT_PLACES if higher_is_better or p != "objective")
+    bad = [p for p in shown_in if p not in PLACES]
+    if bad:
+        raise MetricError(f"metric {name!r}: unknown place(s) {', '.join(bad)}; places: {', '.join(PLACES)}")
+    if "objective" in shown_in and not higher_is_better:
+        raise MetricError(f"metric {name!r}: a sweep objective is maximised; {name} is lower-is-better")
+    if per_frame not in ("mean ± std", "mean"):
+        raise MetricError(f"metric {name!r}: per_frame must be 'mean ± std' or 'mean', got {per_frame!r}")
+    if not callable(counts):
+        raise MetricError(f"metric {name!r}: counts must be a function (tp, fp, fn, tn) -> (numerator, denominator)")
+    try:
+        num, den = counts(1, 1, 1, 1)
+        float(num), float(den)
+    except Exception as exc:  # noqa: BLE001 - any failure of the formula is the entry's fault
+        raise MetricError(f"metric {name!r}: counts(1, 1, 1, 1) must return (numerator, denominator): {exc}") from None
+    m = Metric(name, str(label), bool(higher_is_better), counts, aliases, int(digits), per_frame, tuple(shown_in),
+               float(tolerance))
+    METRICS[name] = m
+    return m
+
+
+def unregister_metric(name: str) -> Metric:
+    """Remove a metric added by :func:`register_metric` (KeyError for an unknown name)."""
+    return METRICS.pop(str(name).strip().lower())
+
+
+def default_metrics() -> tuple[str, ...]:
+    """Names of every metric of :data:`METRICS`, in table order: what every summary holds."""
+    return tuple(METRICS)
+
+
+def metrics_in(place: str) -> tuple[str, ...]:
+    """Names of the metrics shown in ``place`` (a key of :data:`PLACES`), in table order."""
+    if place not in PLACES:
+        raise MetricError(f"unknown place {place!r}; places: {', '.join(PLACES)}")
+    return tuple(n for n, m in METRICS.items() if place in m.shown_in)
+
+
 def metric(name: str) -> Metric:
     """The table entry of ``name`` (canonical name, alias, or ``f<beta>`` for any beta >= 0:
-    ``f2``, ``f0.5``); KeyError naming the known metrics otherwise."""
+    ``f2``, ``f0.5``); :class:`MetricError` (a KeyError too) naming the known metrics otherwise."""
     key = str(name).strip().lower()
     if key in METRICS:
         return METRICS[key]
@@ -172,8 +281,16 @@ def metric(name: str) -> Metric:
         except ValueError:
             beta = math.nan
         if beta >= 0 and math.isfinite(beta):
-            return Metric(f"f{beta:g}", f"F{beta:g}", True, _f_beta_counts(beta))
-    raise KeyError(f"unknown metric {name!r}; known: {', '.join(DEFAULT_METRICS)} or f<beta>")
+            return Metric(f"f{beta:g}", f"F{beta:g}", True, _f_beta_counts(beta),
+                          shown_in=("objective",) if beta > 0 else ())
+    raise UnknownMetricError(f"unknown metric {name!r}; known: {', '.join(default_metrics())} or f<beta>")
+
+
+class UnknownMetricError(MetricError, KeyError):
+    """A metric name :func:`metric` does not know (a KeyError, as a failed table lookup)."""
+
+    def __str__(self) -> str:  # the message, not KeyError's quoted repr
+        return str(self.args[0]) if self.args else ""
 
 
 def _num_den(name: str, tp, fp, fn, tn):
@@ -254,23 +371,23 @@ def f_iso_precision(f: float, recall, beta: float = 1.0) -> np.ndarray:
     return np.where(den > 0, f * r / np.where(den > 0, den, 1.0), np.nan)
 
 
-# The metrics every summary carries; any ``f<beta>`` is accepted too (``f2``, ``f0.5``).
-DEFAULT_METRICS = ("precision", "recall", "f1", "f3", "f5", "iou", "fpr", "fnr")
-
-
 def metric_value(name: str, c: Counts, zero_division="nan") -> float:
     """Metric ``name`` of counts ``c``; ``f<beta>`` works for any beta (``f2``, ``f0.5``)."""
     return _scalar(name, c, zero_division)
 
 
-def pooled(counts: list[Counts], metrics=DEFAULT_METRICS, zero_division="nan") -> dict[str, float]:
-    """Metrics of the summed counts ("micro", pooled over all points)."""
+def pooled(counts: list[Counts], metrics=None, zero_division="nan") -> dict[str, float]:
+    """Metrics of the summed counts ("micro", pooled over all points); ``metrics`` defaults to
+    every metric of the table (:func:`default_metrics`)."""
+    metrics = default_metrics() if metrics is None else metrics
     total = sum(counts, Counts())
     return {m: metric_value(m, total, zero_division) for m in metrics}
 
 
-def per_frame(counts: list[Counts], metrics=DEFAULT_METRICS, zero_division="nan") -> dict[str, dict]:
-    """Per-scan metrics aggregated as mean, std (ddof=1) and the number of defined scans."""
+def per_frame(counts: list[Counts], metrics=None, zero_division="nan") -> dict[str, dict]:
+    """Per-scan metrics aggregated as mean, std (ddof=1) and the number of defined scans
+    (``metrics`` defaults to :func:`default_metrics`)."""
+    metrics = default_metrics() if metrics is None else metrics
     out = {}
     for m in metrics:
         vals = np.array([metric_value(m, c, zero_division) for c in counts], dtype=float)

@@ -228,7 +228,7 @@ def _mean_col(m: str) -> str:
     return f"mean_{m}" if _is_f(m) else f"{m}_mean"
 
 
-def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan", in_sample: dict | None = None):
+def summarize(records, metrics=None, zero_division="nan", in_sample: dict | None = None):
     """Summary table (one row per filter config × dataset) derived from per-scan records.
 
     Per metric m: ``m_pooled`` (one confusion matrix), the per-frame mean (``precision_mean``,
@@ -238,10 +238,12 @@ def summarize(records, metrics=M.DEFAULT_METRICS, zero_division="nan", in_sample
     Label metrics are NaN ("unavailable") for unlabelled datasets, never 0. ``ms_median`` and
     ``hz`` come from the per-scan latencies (Hz = 1000 / median ms). With ``in_sample`` (a run
     manifest's entry) the rows get ``in_sample_marker``, ``in_sample_scans``,
-    ``in_sample_kind`` and ``in_sample_detail`` (:mod:`snowbench.seen`).
+    ``in_sample_kind`` and ``in_sample_detail`` (:mod:`snowbench.seen`). ``metrics`` defaults
+    to every metric of the table (:func:`snowbench.metrics.default_metrics`).
     """
     import pandas as pd
 
+    metrics = M.default_metrics() if metrics is None else tuple(metrics)
     rows = []
     ok = records[records["status"] == "ok"] if "status" in records else records
     for (fkey, dkey), g in ok.groupby(["filter_key", "dataset_key"], sort=False):
@@ -321,7 +323,7 @@ class RunResult:
         p = self.path / "range_bins.csv"
         return pd.read_csv(p) if p.exists() else pd.DataFrame()
 
-    def summary(self, metrics=M.DEFAULT_METRICS, zero_division="nan"):
+    def summary(self, metrics=None, zero_division="nan"):
         """:func:`summarize` of the records, with the manifest's in-sample columns."""
         return summarize(self.records, metrics, zero_division, in_sample=self.manifest.get("in_sample", {}))
 

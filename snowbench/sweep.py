@@ -7,7 +7,7 @@ sweep directory::
                     once known, the chosen configuration
     tune/           run: every configuration (and the defaults) on the tuning split
     eval/           run: the chosen configuration and the defaults on the evaluation split
-    frontier.csv    one row per configuration: P, R, F1, objective on the tuning split
+    frontier.csv    one row per configuration: P, R, F1, IoU, objective on the tuning split
     frontier.txt    the printed frontier table and the choice
     plots/          pr_frontier.png (defaults and choice marked), objective_vs_<param>.png
 
@@ -19,7 +19,8 @@ tuning scans, which the evaluation scans do not overlap, so its row there is unm
 the filter's own card says otherwise.
 
 Objectives are computed from the per-scan counts of ``tune/records.csv``: F1, F3, F5, IoU or
-F-beta (``f2``, ``f0.5``), pooled over all points (default) or per frame (F of the mean P and
+F-beta (``f2``, ``f0.5``) -- the metrics of :data:`snowbench.metrics.METRICS` shown in
+``"objective"`` -- pooled over all points (default) or per frame (F of the mean P and
 mean R, mean IoU), optionally subject to a minimum recall. A configuration with any failed
 scan is not eligible.
 """
@@ -51,9 +52,21 @@ SWEEP_FILE = "sweep.json"
 
 
 # ---- objective -------------------------------------------------------------------------------
+def frontier_metrics() -> tuple[str, ...]:
+    """Columns of the frontier: precision and recall (the P/R frontier itself), then the other
+    metrics of :data:`snowbench.metrics.METRICS` shown in ``"headline"``."""
+    return ("precision", "recall", *(m for m in M.metrics_in("headline") if m not in ("precision", "recall")))
+
+
+def objective_choices() -> str:
+    """The objectives ``--objective`` takes, in words: the metrics shown in ``"objective"``."""
+    return f"{', '.join(M.metrics_in('objective'))} or f<beta> (e.g. f2, f0.5)"
+
+
 @dataclass(frozen=True)
 class Objective:
-    """``metric`` (``f1``, ``f3``, ``f5``, ``iou`` or ``f<beta>``) of the tuning split, averaged
+    """``metric`` (a metric of :data:`snowbench.metrics.METRICS` shown in ``"objective"``, such
+    as ``f1``, ``f3``, ``f5``, ``iou``, or ``f<beta>``) of the tuning split, averaged
     ``"pooled"`` or ``"per-frame"``, among configurations with recall >= ``min_recall``."""
 
     metric: str = "f1"
@@ -66,43 +79,40 @@ class Objective:
         return f"{self.metric.upper()} {avg}{rec}"
 
     def scores(self, counts: list[M.Counts]) -> dict[str, float]:
-        """``precision``, ``recall``, ``f1``, ``iou`` and ``objective`` of per-scan counts."""
-        names = ("precision", "recall", "f1", "iou", self.metric)
+        """The :func:`frontier_metrics` and ``objective`` of per-scan counts (per frame: the
+        mean over scans; F-scores as F of the mean precision and mean recall)."""
+        cols = frontier_metrics()
+        names = (*cols, self.metric)
         if self.average == "pooled":
             vals = M.pooled(counts, names)
         else:
             frame = M.per_frame(counts, names)
             vals = {m: frame[m]["mean"] for m in names}
             for m in names:
-                if m.startswith("f"):  # the seed paper's per-frame F: F of the mean P and mean R
-                    vals[m] = M.f_of_means(vals["precision"], vals["recall"], float(m[1:]))
-        out = {k: vals[k] for k in ("precision", "recall", "f1", "iou")}
+                if M.metric(m).is_f:  # the seed paper's per-frame F: F of the mean P and mean R
+                    vals[m] = M.f_of_means(vals["precision"], vals["recall"], M.metric(m).beta)
+        out = {k: vals[k] for k in cols}
         out["objective"] = vals[self.metric]
         return out
 
 
 def parse_objective(text: str, *, average: str = "pooled", min_recall: float | None = None) -> Objective:
+    """An :class:`Objective` of ``text`` (a metric name or alias, ``f<beta>``, ``fbeta=<beta>``);
+    ValueError naming the choices otherwise."""
     t = str(text).strip().lower().replace("-", "")
     if t.startswith("fbeta"):
         t = "f" + t[5:].lstrip("=:")
-    ok = t == "iou" or (t.startswith("f") and _is_number(t[1:]) and float(t[1:]) > 0)
-    if not ok:
-        raise ValueError(f"unknown objective {text!r}; choose f1, f3, f5, iou or f<beta> (e.g. f2, f0.5)")
-    if t.startswith("f"):
-        t = f"f{float(t[1:]):g}"
+    try:
+        m = M.metric(t)
+    except KeyError:
+        m = None
+    if m is None or "objective" not in m.shown_in:
+        raise ValueError(f"unknown objective {text!r}; choose {objective_choices()}")
     if average not in ("pooled", "per-frame"):
         raise ValueError(f"average must be pooled or per-frame, got {average!r}")
     if min_recall is not None and not 0.0 <= float(min_recall) <= 1.0:
         raise ValueError(f"--min-recall must be between 0 and 1, got {min_recall}")
-    return Objective(t, average, None if min_recall is None else float(min_recall))
-
-
-def _is_number(s: str) -> bool:
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
+    return Objective(m.name, average, None if min_recall is None else float(min_recall))
 
 
 # ---- search space ----------------------------------------------------------------------------
@@ -294,7 +304,7 @@ def frontier_table(tune_dir: Path, spec: dict, objective: Objective):
         ok = g[g["status"] == "ok"]
         n_err = int((g["status"] != "ok").sum())
         counts = [M.Counts(*(int(r[c]) for c in ("tp", "fp", "fn", "tn", "ignored"))) for _, r in ok.iterrows()]
-        s = objective.scores(counts) if counts else {k: math.nan for k in ("precision", "recall", "f1", "iou", "objective")}
+        s = objective.scores(counts) if counts else {k: math.nan for k in (*frontier_metrics(), "objective")}
         full = {**spec["defaults"], **cfg}
         row = {"config": i, "filter_key": fkey, **{p: full.get(p) for p in params}, **s, "n_scans": int(len(ok)),
                "n_errors": n_err, "is_default": i == spec["default_index"]}
@@ -315,7 +325,8 @@ def format_frontier(df, spec: dict, objective: Objective, chosen_index: int | No
     from snowbench.tables import format_table
 
     params = spec["params"]
-    head = ["#", *params, "P", "R", "F1", "IoU", objective.metric.upper() + " (objective)", "mark"]
+    cols = frontier_metrics()
+    head = ["#", *params, "P", "R", *(M.metric(m).label for m in cols[2:]), objective.metric.upper() + " (objective)", "mark"]
     rows = []
     for _, r in df.iterrows():
         marks = []
@@ -328,7 +339,7 @@ def format_frontier(df, spec: dict, objective: Objective, chosen_index: int | No
         if not r["eligible"]:
             marks.append("ineligible" + (f" ({r['n_errors']} failed scans)" if r["n_errors"] else ""))
         rows.append([str(r["config"]), *(f"{r[p]:g}" if isinstance(r[p], float) else str(r[p]) for p in params),
-                     *(("n/a" if not np.isfinite(r[m]) else f"{r[m]:.3f}") for m in ("precision", "recall", "f1", "iou", "objective")),
+                     *(("n/a" if not np.isfinite(r[m]) else f"{r[m]:.3f}") for m in (*cols, "objective")),
                      ", ".join(marks)])
     title = (f"{spec['filter']} sweep on {spec['dataset']['name']} split {spec['tune_split']!r} "
              f"({spec['n_tune_scans']} scans, {len(spec['configs'])} configurations); objective: {objective.describe()}; "

@@ -15,13 +15,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from snowbench.metrics import DEFAULT_METRICS, METRICS, f_of_means, metric
+from snowbench.metrics import METRICS, default_metrics, f_of_means, metric, metrics_in
 from snowbench.report.render import Col, Table
 from snowbench.seen import MARKER_LEGEND
 
 __all__ = ["format_table", "format_summary", "dataset_title", "dataset_titles", "in_sample_footnotes", "mixed_machines_note",
            "filter_label", "row_labels", "parse_columns", "summary_metrics", "select_rows", "view_tables", "FORMATS",
-           "DEFAULT_COLUMNS", "RUN_COLUMNS"]
+           "RUN_COLUMNS", "default_columns", "known_columns", "column_spec"]
 
 
 def _num(x, digits=3) -> str:
@@ -61,17 +61,24 @@ def _marker(r) -> str:
 RUN_COLUMNS = {"ms": ("ms", "ms_median", 2, False), "hz": ("Hz", "hz", 1, True),
                "removed": ("removed", "removed_fraction", 3, None)}
 _RUN_ALIASES = {"latency": "ms", "removed_fraction": "removed", "rf": "removed"}
-#: What ``run`` and ``show`` print by default (``--metrics`` chooses others, ``--beta`` adds F-beta).
-DEFAULT_COLUMNS = ("precision", "recall", "f1", "f3", "f5", "iou", "ms", "hz", "removed", "mean_f1")
+#: Run columns and the mean of per-frame F1 that follow the metrics in the default columns.
+_DEFAULT_TAIL = ("ms", "hz", "removed", "mean_f1")
+
+
+def default_columns() -> tuple[str, ...]:
+    """What ``run`` and ``show`` print by default (``--metrics`` chooses others, ``--beta`` adds
+    F-beta): the metrics shown in ``"table"`` (:func:`snowbench.metrics.metrics_in`), then
+    ``ms``, ``hz``, ``removed`` and ``mean_f1``."""
+    return (*metrics_in("table"), *_DEFAULT_TAIL)
 
 
 def parse_columns(text: str | None = None, beta: float | None = None) -> list[str]:
     """``"p,r,f1,iou,ms"`` -> canonical column names (``precision``, ``recall``, ``f1``, ...):
     any metric of :data:`snowbench.metrics.METRICS` or its alias, ``f<beta>``, ``mean_f<beta>``
     (mean of per-frame F, per-frame view only), ``ms``, ``hz``, ``removed``. ``None`` gives
-    :data:`DEFAULT_COLUMNS`; ``beta`` appends ``f<beta>`` when missing. ValueError names an
+    :func:`default_columns`; ``beta`` appends ``f<beta>`` when missing. ValueError names an
     unknown one."""
-    names = list(DEFAULT_COLUMNS) if text is None else [t.strip().lower() for t in str(text).split(",") if t.strip()]
+    names = list(default_columns()) if text is None else [t.strip().lower() for t in str(text).split(",") if t.strip()]
     if not names:
         raise ValueError("--metrics is empty; give e.g. --metrics p,r,f1,iou,ms")
     out: list[str] = []
@@ -88,7 +95,7 @@ def parse_columns(text: str | None = None, beta: float | None = None) -> list[st
             try:
                 c = metric(n).name
             except KeyError:
-                raise ValueError(f"unknown metric {n!r} in --metrics; choose from {', '.join(_known())}") from None
+                raise ValueError(f"unknown metric {n!r} in --metrics; choose from {', '.join(known_columns())}") from None
         if c not in out:
             out.append(c)
     if beta is not None:
@@ -100,28 +107,33 @@ def parse_columns(text: str | None = None, beta: float | None = None) -> list[st
     return out
 
 
-def _known() -> list[str]:
-    return [f"{m.name} ({'/'.join(m.aliases)})" if m.aliases else m.name for m in METRICS.values()] + \
+def known_columns() -> list[str]:
+    """The names ``--metrics`` takes, as help and error messages list them (F-scores of the
+    metric table are covered by ``f<beta>``)."""
+    return [f"{m.name} ({'/'.join(m.aliases)})" if m.aliases else m.name for m in METRICS.values() if not m.is_f] + \
         ["f<beta>", "mean_f<beta>", *RUN_COLUMNS]
 
 
+
 def summary_metrics(columns) -> tuple[str, ...]:
-    """The metrics a summary needs for ``columns`` (DEFAULT_METRICS plus any other F-beta)."""
+    """The metrics a summary needs for ``columns`` (every metric of the table plus any other F-beta)."""
+    base = default_metrics()
     extra = []
     for c in columns:
         name = c[5:] if c.startswith("mean_") else c
-        if name not in RUN_COLUMNS and name not in DEFAULT_METRICS and name not in extra:
+        if name not in RUN_COLUMNS and name not in base and name not in extra:
             extra.append(name)
-    return (*DEFAULT_METRICS, *extra)
+    return (*base, *extra)
 
 
 def _is_label_column(c: str) -> bool:
     return c not in RUN_COLUMNS
 
 
-def _column(c: str, view: str):
-    """(Col, cell(row) -> (text, value)) of column ``c`` in ``view``; None where the view has
-    no such column (mean of per-frame F in the pooled view)."""
+def column_spec(c: str, view: str):
+    """(Col, cell(row) -> (text, value)) of column ``c`` (a :func:`parse_columns` name) in
+    ``view`` (``per-frame`` or ``pooled``) of a summary row; None where the view has no such
+    column (mean of per-frame F in the pooled view). The report's per-frame table uses it too."""
     if c in RUN_COLUMNS:
         head, col, digits, hib = RUN_COLUMNS[c]
         best = None if hib is None else ("max" if hib else "min")
@@ -140,8 +152,8 @@ def _column(c: str, view: str):
         # Seed-paper convention: F from the mean precision and mean recall (its DROR row,
         # P 0.764 R 0.745 -> F1 0.754, satisfies this).
         return Col(f"{m.label} of means", best), lambda r: (_num(_f_of_means(r, m.beta), m.digits), _val(_f_of_means(r, m.beta)))
-    if m.name == "iou":  # the per-frame mean, as the seed paper's IoU column
-        return Col(m.label, best), lambda r: (_num(r.get("iou_mean"), m.digits), _val(r.get("iou_mean")))
+    if m.per_frame == "mean":  # the per-frame mean only (IoU, as the seed paper's IoU column)
+        return Col(m.label, best), lambda r: (_num(r.get(f"{m.name}_mean"), m.digits), _val(r.get(f"{m.name}_mean")))
     return Col(f"{m.label} ± std", best), \
         lambda r: (_pm(r.get(f"{m.name}_mean"), r.get(f"{m.name}_std"), m.digits), _val(r.get(f"{m.name}_mean")))
 
@@ -237,7 +249,7 @@ def _sort_rows(g, sort: str | None, view: str):
     if not sort:
         return g
     c = parse_columns(sort)[0]
-    col, cell = _column(c, "per-frame" if c.startswith("mean_") else view)
+    col, cell = column_spec(c, "per-frame" if c.startswith("mean_") else view)
     vals = [cell(r)[1] for _, r in g.iterrows()]
     desc = col.best != "min"
     order = sorted(range(len(vals)), key=lambda i: (math.isnan(vals[i]), -vals[i] if desc and not math.isnan(vals[i])
@@ -252,7 +264,7 @@ def view_tables(g, view: str, columns, labels: dict[str, str], sort: str | None 
     cols = [c for c in columns if labelled or not _is_label_column(c)]
     if not cols:
         cols = list(RUN_COLUMNS)
-    specs = [s for s in (_column(c, view) for c in cols) if s is not None]
+    specs = [s for s in (column_spec(c, view) for c in cols) if s is not None]
     t = Table([Col("Method")] + [s[0] for s in specs])
     for _, r in _sort_rows(g, sort, view).iterrows():
         t.add([labels.get(r["filter_key"], r["filter"]) + _marker(r), *(cell(r) for _, cell in specs)])
@@ -368,7 +380,7 @@ def format_summary(summary, titles: dict[str, str] | None = None, filters: dict 
     ``titles`` names each dataset key (:func:`dataset_titles` of the run's manifest);
     ``filters`` (the manifest's ``filters``) names each row by :func:`filter_label`;
     ``fmt`` is one of :data:`FORMATS`; ``columns`` (:func:`parse_columns`; default
-    :data:`DEFAULT_COLUMNS`), ``sort`` (a column, best first) and ``select`` (comma-separated
+    :func:`default_columns`), ``sort`` (a column, best first) and ``select`` (comma-separated
     filter names or keys) choose what is shown. ``json``: a list with one object per row and
     every ``summary.csv`` field, plus ``label`` and ``dataset_title``.
     """
@@ -376,7 +388,7 @@ def format_summary(summary, titles: dict[str, str] | None = None, filters: dict 
         raise ValueError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     if summary is None or len(summary) == 0:
         return "[]" if fmt == "json" else "(no results)"
-    columns = list(columns) if columns is not None else list(DEFAULT_COLUMNS)
+    columns = list(columns) if columns is not None else list(default_columns())
     labels = row_labels(summary, filters)
     summary = select_rows(summary, select, labels)
     if sort:
@@ -414,7 +426,7 @@ def _csv_rows(g, view, columns, labels, sort, name, dkey) -> list[dict]:
         row = {"dataset": name, "dataset_key": dkey, "view": view, "method": labels.get(r["filter_key"], r["filter"]),
                "filter_key": r["filter_key"], "in_sample_marker": _marker(r)}
         for c in cols:
-            spec = _column(c, view)
+            spec = column_spec(c, view)
             if spec is None:
                 continue
             head, cell = spec

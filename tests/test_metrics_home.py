@@ -35,7 +35,7 @@ def test_scalar_and_vectorised_forms_are_identical():
     rng = np.random.default_rng(5)
     cs = _random_counts(rng, 200)
     arr = {f: np.array([getattr(c, f) for c in cs]) for f in ("tp", "fp", "fn", "tn")}
-    for m in (*M.DEFAULT_METRICS, "f2", "f0.5"):
+    for m in (*M.default_metrics(), "f2", "f0.5"):
         vec = M.metric_from_counts(m, arr["tp"], arr["fp"], arr["fn"], arr["tn"])
         for c, v in zip(cs, vec, strict=True):
             assert _same(M.metric_value(m, c), float(v)), (m, c)
@@ -71,7 +71,7 @@ def test_summary_report_and_compare_numbers_are_the_metrics_module():
     row = summarize(rec).iloc[0]
     pool = M.pooled(cs)
     frame = M.per_frame(cs)
-    for m in M.DEFAULT_METRICS:
+    for m in M.default_metrics():
         assert _same(row[f"{m}_pooled"], pool[m]), m
         col = f"mean_{m}" if m in ("f1", "f3", "f5") else f"{m}_mean"
         assert _same(row[col], frame[m]["mean"]), m
@@ -83,7 +83,7 @@ def test_summary_report_and_compare_numbers_are_the_metrics_module():
     cmp = compare._pooled(rec)
     for m in ("precision", "recall", "f1", "f3", "iou", "fpr"):
         assert _same(stats.bootstrap_metric(m, cdict, n_resamples=10).value, pool[m]), m
-        if m in compare.LABEL_METRICS:
+        if m in compare.label_metrics():
             assert _same(cmp[m], pool[m]), m
 
 

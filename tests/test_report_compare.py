@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 import reportkit
 
-from snowbench.report.compare import DEFAULT_TOLERANCES, FAIL, compare_main, compare_runs
+from snowbench.report.compare import FAIL, compare_main, compare_runs, default_tolerances
 
 
 @pytest.fixture
@@ -56,17 +56,17 @@ def _expected_recall_delta(base, run):
 def test_learned_filter_passes_within_tolerance_and_fails_beyond(base, tmp_path):
     small = reportkit.write_run(tmp_path / "small", run_id="r2", unlabelled=False, tweak=_learned_shift(1))
     d = _expected_recall_delta(base, small)
-    assert 0 < abs(d) < DEFAULT_TOLERANCES["recall"]
+    assert 0 < abs(d) < default_tolerances()["recall"]
     assert not _fails(compare_runs(base, small))  # a non-deterministic filter may move a little
     big = reportkit.write_run(tmp_path / "big", run_id="r3", unlabelled=False, tweak=_learned_shift(8))
     d = _expected_recall_delta(base, big)
-    assert abs(d) > DEFAULT_TOLERANCES["recall"]
+    assert abs(d) > default_tolerances()["recall"]
     fails = _fails(compare_runs(base, big))
     assert {c.check for c in fails} >= {"recall"} and {c.filter for c in fails} == {"rand"}
     rec = [c for c in fails if c.check == "recall"][0]
     assert float(rec.delta) == pytest.approx(d, abs=1e-4)
     # A looser stated tolerance lets the same change pass.
-    assert not _fails(compare_runs(base, big, {m: 0.2 for m in DEFAULT_TOLERANCES}))
+    assert not _fails(compare_runs(base, big, {m: 0.2 for m in default_tolerances()}))
 
 
 def test_timings_only_compared_on_the_same_machine(base, tmp_path):

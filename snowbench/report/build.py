@@ -22,14 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from snowbench.metrics import metric_from_counts, removed_fraction_per_scan
+from snowbench.metrics import metric, metric_from_counts, metrics_in, removed_fraction_per_scan
 from snowbench.progress import StepProgress
 from snowbench.report import plots
 from snowbench.report.data import Comparison, ReportError, load_comparison
-from snowbench.report.render import Col, Doc, Table, fmt, fmt_ci, fmt_pm
+from snowbench.report.render import Col, Doc, Table, fmt, fmt_ci
 from snowbench.report.stats import DEFAULT_RESAMPLES, bootstrap_metric, paired_difference
 from snowbench.results import atomic_write_text
-from snowbench.tables import dataset_titles
+from snowbench.tables import column_spec, dataset_titles
 
 __all__ = ["build_report", "report_main"]
 
@@ -120,25 +120,40 @@ def _in_sample_notes(t: Table, summ) -> None:
         t.notes += [line for _, line in lines]
 
 
+def _after_f_scores(names, *extra) -> list[str]:
+    """Metric ``names`` with ``extra`` columns right after their first run of F-scores (at the
+    end when there is none): where the report puts mean F1 and an extra F-beta."""
+    names = list(names)
+    i = next((k for k, n in enumerate(names) if metric(n).is_f), len(names))
+    while i < len(names) and metric(names[i]).is_f:
+        i += 1
+    return names[:i] + [e for e in extra if e not in names] + names[i:]
+
+
+def per_frame_columns() -> list[str]:
+    """Label columns of the per-frame table: the metrics of the table shown in ``"table"``
+    (:func:`snowbench.metrics.metrics_in`), with the mean of per-frame F1 after the F-scores."""
+    return _after_f_scores(metrics_in("table"), "mean_f1")
+
+
+def pooled_columns(beta: float) -> list[str]:
+    """Metrics of the pooled table: those shown in ``"report"``, with F-beta of ``beta``
+    after the F-scores when it is not one of them."""
+    return _after_f_scores(metrics_in("report"), _fb(beta))
+
+
 def _per_frame_table(summ, labelled: bool, comparable: bool, dkey: str, n_scans: int) -> Table:
     ms_best = "min" if comparable else None
     hz_best = "max" if comparable else None
-    lb = "max" if labelled else None
-    label_cols = [Col("Precision ± std", lb), Col("Recall ± std", lb),
-                  Col("F1 of means", lb, "F1 of means"), Col("F3 of means", lb, "F3 of means"),
-                  Col("F5 of means", lb, "F5 of means"), Col("Mean F1 ± std", lb), Col("IoU", lb)] if labelled else []
+    # the columns of `snowbench show` (snowbench.tables.column_spec), headers capitalised
+    specs = [column_spec(c, "per-frame") for c in per_frame_columns()] if labelled else []
+    label_cols = [Col(col.name[:1].upper() + col.name[1:], col.best) for col, _ in specs]
     t = Table([Col("Method"), *label_cols, Col("Removed %", align="r"),
                Col("ms", ms_best), Col("Hz", hz_best), Col("In-sample")],
               caption=f"{dkey}: {n_scans} scans — per-frame (macro) metrics, seed-paper format")
     dag = "" if comparable else " §"
     for _, r in summ.iterrows():
-        if labelled:
-            cells = [(fmt_pm(r.precision_mean, r.precision_std), r.precision_mean),
-                     (fmt_pm(r.recall_mean, r.recall_std), r.recall_mean)]
-            cells += [(fmt(r[f"f{b}_of_means"]), r[f"f{b}_of_means"]) for b in (1, 3, 5)]
-            cells += [(fmt_pm(r.mean_f1, r.f1_std), r.mean_f1), (fmt(r.iou_mean), r.iou_mean)]
-        else:
-            cells = []  # no labels: no label columns (runtime and removed fraction only)
+        cells = [cell(r) for _, cell in specs]  # no labels: no label columns (runtime and removed fraction only)
         t.add([_marked(r), *cells, (fmt(100 * r.removed_fraction, 2), None),
                (fmt(r.ms_median, 2) + dag, r.ms_median), (fmt(r.hz, 1) + dag, r.hz), _in_sample_cell(r)])
     t.notes.append("Per-frame (macro): precision and recall are mean ± sample std over scans; \"F of means\" "
@@ -156,20 +171,17 @@ def _per_frame_table(summ, labelled: bool, comparable: bool, dkey: str, n_scans:
 
 
 def _pooled_table(summ, level: float, beta: float, dkey: str) -> Table:
-    fb = _fb(beta)
-    extra = [] if beta in (1, 3, 5) else [fb]
+    names = pooled_columns(beta)
     pct = f"{100 * level:g}%"
-    names = {"iou": "IoU", "fpr": "FPR"}
-    cols = [Col("Method")] + [Col(f"{names.get(m, m.capitalize())} [{pct} CI]",
-                                  "min" if m == "fpr" else "max", None)
-                              for m in ("precision", "recall", "f1", "f3", "f5", *extra, "iou", "fpr")]
+    cols = [Col("Method")] + [Col(f"{metric(m).label} [{pct} CI]", "max" if metric(m).higher_is_better else "min", None)
+                              for m in names]
     cols += [Col("Scans"), Col("Errors"), Col("In-sample")]
     t = Table(cols, caption=f"{dkey}: pooled (micro) metrics — one confusion matrix over all points")
     for _, r in summ.iterrows():
         cells = []
-        for m in ("precision", "recall", "f1", "f3", "f5", *extra, "iou", "fpr"):
+        for m in names:
             v = r[f"{m}_pooled"]
-            cells.append((fmt_ci(v, r.get(f"{m}_ci_lo"), r.get(f"{m}_ci_hi")), v))
+            cells.append((fmt_ci(v, r.get(f"{m}_ci_lo"), r.get(f"{m}_ci_hi"), metric(m).digits), v))
         t.add([_marked(r), *cells, str(int(r.n_scans)), str(int(r.n_errors)), _in_sample_cell(r)])
     t.notes.append(f"Pooled: counts summed over all scans, then the metric. Brackets: {pct} percentile "
                    "bootstrap interval over scans (scans resampled with replacement, the pooled metric "
@@ -193,7 +205,7 @@ def _paired(comp: Comparison, dkey: str, summ, beta: float, level: float, n_resa
         if not len(common):
             continue
         row = {"a": comp.methods[a].label, "b": comp.methods[b].label, "n_scans": len(common)}
-        for m in (fb, "precision", "recall", "iou"):
+        for m in (fb, *(h for h in metrics_in("headline") if not metric(h).is_f)):
             d = paired_difference(m, ca.loc[common], cb.loc[common], level=level, n_resamples=n_resamples, seed=seed)
             row.update({f"d_{m}": d.diff, f"d_{m}_lo": d.lo, f"d_{m}_hi": d.hi, f"p_a_better_{m}": d.p_a_better})
         rows.append(row)
@@ -303,7 +315,7 @@ def _dataset_section(doc, comp, dkey, titles, steps, figures, tables, fig_dir, t
         return
     labelled = comp.labelled(dkey)
     comparable = comp.timings_comparable(dkey)
-    if fb not in ("f1", "f3", "f5"):
+    if fb not in metrics_in("report"):  # the summary has CIs of those already
         vals, lo, hi = [], [], []
         for m in summ["method"]:
             c = comp.counts(dkey, m)
@@ -388,9 +400,9 @@ def _dataset_section(doc, comp, dkey, titles, steps, figures, tables, fig_dir, t
     per_scan = {}
     for m, lab in zip(methods, labels, strict=True):
         c = comp.counts(dkey, m)
-        metrics = ("precision", "recall", "f1", "iou") if labelled else ()
+        metrics = metrics_in("headline") if labelled else ()
         for name in metrics:
-            per_scan.setdefault(name, {})[lab] = metric_from_counts(name, c["tp"], c["fp"], c["fn"])
+            per_scan.setdefault(name, {})[lab] = metric_from_counts(name, c["tp"], c["fp"], c["fn"], c["tn"])
         per_scan.setdefault("removed_fraction", {})[lab] = removed_fraction_per_scan(c["n_pred_snow"], c["n_points"])
     f = plots.per_scan_plot(labels, per_scan, fig_dir / f"{slug}_per_scan.png",
                             title=f"{title}: per-scan (per-frame) distributions; triangle = mean")

@@ -9,8 +9,9 @@ read, 0 otherwise):
   any difference is a behaviour change (or a changed dataset/protocol).
 - **Non-deterministic filters** (``card.deterministic`` false, or a learned filter whose
   records say it ran on a CUDA device in either run): pooled metrics within stated absolute tolerances,
-  default ``|Δ| ≤ 0.01`` for precision, recall, F1/F3/F5 and IoU and ``|Δ| ≤ 0.005`` for the
-  removed fraction. Why these numbers: GPU kernels (cuDNN algorithm choice, atomic adds) and
+  default ``|Δ| ≤ 0.01`` for precision, recall, F1/F3/F5 and IoU (the metrics of
+  :data:`snowbench.metrics.METRICS` shown in ``"compare"``, each with its own ``tolerance``) and
+  ``|Δ| ≤ 0.005`` for the removed fraction. Why these numbers: GPU kernels (cuDNN algorithm choice, atomic adds) and
   different thread counts change float summation order, which flips a few borderline points
   per scan -- typically well under 0.1 % of the snow points, i.e. Δ ~ 1e-3 on pooled metrics.
   A real change (another threshold, a swapped weight file, a broken pre-processing step)
@@ -39,15 +40,26 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from snowbench.metrics import metric_from_counts, removed_fraction
+from snowbench.metrics import METRICS, metric_from_counts, metrics_in, removed_fraction
 from snowbench.progress import progress
 from snowbench.report.data import ReportError
 
-__all__ = ["compare_runs", "compare_main", "Check", "DEFAULT_TOLERANCES", "COUNT_COLUMNS"]
+__all__ = ["compare_runs", "compare_main", "Check", "COUNT_COLUMNS", "label_metrics",
+           "default_tolerances"]
 
 COUNT_COLUMNS = ("n_points", "n_pred_snow", "tp", "fp", "fn", "tn", "ignored")
-LABEL_METRICS = ("precision", "recall", "f1", "f3", "f5", "iou")
-DEFAULT_TOLERANCES = {**{m: 0.01 for m in LABEL_METRICS}, "removed_fraction": 0.005}
+REMOVED_FRACTION_TOLERANCE = 0.005
+
+
+def label_metrics() -> tuple[str, ...]:
+    """The pooled metrics compare checks: those of the metric table shown in ``"compare"``."""
+    return metrics_in("compare")
+
+
+def default_tolerances() -> dict[str, float]:
+    """Each checked metric's own tolerance (:attr:`snowbench.metrics.Metric.tolerance`), and the
+    removed fraction's."""
+    return {**{m: METRICS[m].tolerance for m in label_metrics()}, "removed_fraction": REMOVED_FRACTION_TOLERANCE}
 
 PASS, FAIL, INFO = "ok", "FAIL", "info"
 
@@ -77,8 +89,9 @@ def _pooled(g) -> dict:
     """Pooled metrics and removed fraction of ok records ``g``."""
     out = {"removed_fraction": removed_fraction(g["n_pred_snow"].sum(), g["n_points"].sum())}
     labelled = len(g) > 0 and bool(g["tp"].notna().all())
-    for m in LABEL_METRICS:
-        out[m] = float(metric_from_counts(m, g["tp"].sum(), g["fp"].sum(), g["fn"].sum())) if labelled else math.nan
+    for m in label_metrics():
+        out[m] = float(metric_from_counts(m, g["tp"].sum(), g["fp"].sum(), g["fn"].sum(), g["tn"].sum())) \
+            if labelled else math.nan
     lat = g["latency_ms"].to_numpy(float)
     lat = lat[np.isfinite(lat)]
     out["ms_median"] = float(np.median(lat)) if lat.size else math.nan
@@ -132,7 +145,7 @@ def compare_runs(baseline, run, tolerances: dict | None = None, max_time_ratio: 
         brec, rrec = b.records, r.records
     except (FileNotFoundError, ValueError) as exc:
         raise ReportError(str(exc)) from None
-    tol = dict(DEFAULT_TOLERANCES)
+    tol = default_tolerances()
     tol.update(tolerances or {})
     bman, rman = b.manifest, r.manifest
     checks: list[Check] = []
@@ -229,7 +242,7 @@ def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_t
             out.append(Check(name, dk, "per-scan counts", f"{len(common)} scans",
                              "identical" + (f" ({len(common)} of {len(rg)})" if len(rg) != len(common) else ""),
                              tolerance="exact"))
-    for m in (*LABEL_METRICS, "removed_fraction"):
+    for m in (*label_metrics(), "removed_fraction"):
         vb, vr = pb[m], pr[m]
         if math.isnan(vb) and math.isnan(vr):
             continue
@@ -271,9 +284,10 @@ def _parse_tol(items) -> dict:
     out = {}
     for it in items or []:
         k, sep, v = it.partition("=")
-        if not sep or k not in DEFAULT_TOLERANCES:
+        known = default_tolerances()
+        if not sep or k not in known:
             raise argparse.ArgumentTypeError(
-                f"--tol expects METRIC=VALUE with METRIC in {', '.join(DEFAULT_TOLERANCES)}, got {it!r}")
+                f"--tol expects METRIC=VALUE with METRIC in {', '.join(known)}, got {it!r}")
         try:
             out[k] = float(v)
         except ValueError:
@@ -289,7 +303,7 @@ def compare_main(argv=None) -> int:
     ap.add_argument("run", metavar="RUN", help="run directory or run id")
     ap.add_argument("--tol", action="append", metavar="METRIC=VALUE",
                     help="absolute tolerance for non-deterministic filters (repeatable); defaults: "
-                         + ", ".join(f"{k}={v:g}" for k, v in DEFAULT_TOLERANCES.items()))
+                         + ", ".join(f"{k}={v:g}" for k, v in default_tolerances().items()))
     ap.add_argument("--max-time-ratio", type=float, default=None,
                     help="fail when run/baseline median ms exceeds this on the same machine (default: report only)")
     ap.add_argument("--require-all", action="store_true",

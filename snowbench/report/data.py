@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from snowbench.metrics import metrics_in
 from snowbench.report.stats import (
     DEFAULT_RESAMPLES,
     DEFAULT_SEED,
@@ -19,10 +20,8 @@ from snowbench.report.stats import (
     bootstrap_metric,
 )
 
-__all__ = ["Method", "Comparison", "load_comparison", "CI_METRICS", "ReportError"]
+__all__ = ["Method", "Comparison", "load_comparison", "ReportError"]
 
-# Pooled metrics that get bootstrap CIs in the report.
-CI_METRICS = ("precision", "recall", "f1", "f3", "f5", "iou", "fpr")
 
 
 class ReportError(ValueError):
@@ -116,7 +115,7 @@ class Comparison:
         for k in ("in_sample_marker", "in_sample_scans", "in_sample_kind", "in_sample_detail"):
             summ[k] = [c[k] for c in cols]
         labelled = self.labelled(dkey)
-        for m in CI_METRICS:
+        for m in metrics_in("report"):  # the pooled metrics of the report get bootstrap CIs
             lo, hi = [], []
             for meth in summ["method"]:
                 c = self.counts(dkey, meth)
