@@ -358,20 +358,57 @@ def cmd_run(args) -> int:
     return EXIT_SCAN_ERRORS if errs and not args.allow_errors else EXIT_OK
 
 
-def _executor(args):
-    from snowbench.executors import make_executor
+def _flag(option: str) -> str:
+    """The flag of an executor option of snowbench.executors.make_executor: ``x_y`` is ``--x-y``."""
+    return "--" + option.replace("_", "-")
 
-    return make_executor(args.jobs, kind=args.executor, timeout_s=args.timeout_s or None,
-                         dask_scheduler=args.dask_scheduler, dask_workers=args.dask_workers,
-                         dask_retries=args.dask_retries)
+
+#: The CLI's words for the executor settings make_executor refuses, by (kind, code).
+_EXECUTOR_MESSAGES = {
+    ("serial", "jobs"): "the serial executor runs one unit at a time: use --jobs 1, or --executor process",
+    ("dask", "jobs"): "--jobs is for the process executor; with --executor dask use --dask-workers N",
+    ("dask", "scheduler_and_workers"): "give either --dask-scheduler (an existing cluster) or --dask-workers (a local one), "
+                                       "not both",
+    ("dask", "retries_with_scheduler"): "--dask-retries sets the retry limit of a local cluster; with --dask-scheduler the "
+                                        "scheduler's distributed.scheduler.allowed-failures applies (set it where it starts)",
+}
+
+
+def _executor_options(args) -> dict:
+    """The options of every registered executor kind that this parser has flags for."""
+    from snowbench.executors import EXECUTORS
+
+    return {o: getattr(args, o) for e in EXECUTORS.values() for o in e.options if hasattr(args, o)}
+
+
+def _executor(args):
+    """make_executor from --executor, --jobs, --timeout-s and the executors' own options; its
+    refusals are said in flags."""
+    from snowbench.executors import EXECUTORS, ExecutorConfigError, make_executor
+
+    options = _executor_options(args)
+    try:
+        return make_executor(args.jobs, kind=args.executor, timeout_s=args.timeout_s or None, **options)
+    except ExecutorConfigError as exc:
+        if exc.code == "foreign_options":
+            given = [o for o, v in options.items() if v is not None]
+            owner = next((e for e in EXECUTORS.values() if set(given) <= set(e.options)), None)
+            if owner is not None:
+                flags = [_flag(o) for o in owner.options]
+                listed = ", ".join(flags[:-1]) + " and " + flags[-1] if len(flags) > 1 else flags[0]
+                raise CLIError(f"{listed} need{'s' if len(flags) == 1 else ''} --executor {owner.name}") from None
+        raise CLIError(_EXECUTOR_MESSAGES.get((exc.kind, exc.code), str(exc))) from None
 
 
 def add_executor_options(sp) -> None:
-    """--executor, --jobs, --timeout-s and the Dask options (shared by run and sweep)."""
-    sp.add_argument("--executor", choices=["process", "serial", "dask"], default="process",
-                    help="process (default): supervised worker processes, a crash or hang fails one unit only; "
-                         "serial: in this process, no isolation or timeout; dask: one task per unit on a Dask "
-                         "cluster (pip install 'snowbench[dask]')")
+    """--executor (the kinds of snowbench.executors.EXECUTORS), --jobs, --timeout-s and the Dask
+    options (shared by run and sweep)."""
+    from snowbench.executors import EXECUTORS
+
+    kinds = list(EXECUTORS)
+    sp.add_argument("--executor", choices=kinds, default=kinds[0],
+                    help="; ".join(f"{e.name}{' (default)' if e.name == kinds[0] else ''}: {e.help}"
+                                   for e in EXECUTORS.values()))
     sp.add_argument("--jobs", type=_int_at_least(1), default=1, help="worker processes (timings you publish: use 1)")
     sp.add_argument("--timeout-s", type=_positive_seconds, default=600.0,
                     help="process and dask executors: stop a unit that makes no progress on one scan for this long "
