@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from snowbench.errors import SnowbenchError
 from snowbench.scan import Scan
 
 __all__ = [
@@ -37,15 +38,15 @@ __all__ = [
 ]
 
 
-class MissingInputError(ValueError):
+class MissingInputError(SnowbenchError, ValueError):
     """The scan lacks an input the filter needs (e.g. intensity)."""
 
 
-class FilterParamError(ValueError):
+class FilterParamError(SnowbenchError, ValueError):
     """A hyperparameter is out of range or of the wrong type."""
 
 
-class NotFittedError(RuntimeError):
+class NotFittedError(SnowbenchError, RuntimeError):
     """A filter that needs training or weights was used before ``fit``/``load``."""
 
 

@@ -23,12 +23,14 @@ source fingerprint are checked; an entry that fails is removed and rebuilt, neve
 
 Size bound: ``SNOWBENCH_CACHE_SIZE`` (bytes, or with a K/M/G suffix; default 4G); after each
 write the least recently used entries (by the time of their last hit) are removed until the
-cache fits. ``SNOWBENCH_NO_CACHE=1`` (``snowbench run --no-cache``) disables the cache: scans
-are then built from the sources on every load, exactly as without this module.
+cache fits. ``SNOWBENCH_NO_CACHE=1`` in the environment, or :func:`use_cache` ``(False)`` around
+the loads (``run_benchmark(cache=False)``, ``snowbench run --no-cache``), disables the cache:
+scans are then built from the sources on every load, exactly as without this module.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -44,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["cache_root", "cache_enabled", "cache_max_bytes", "cached_scan", "scan_key", "source_fingerprint",
+__all__ = ["cache_root", "cache_enabled", "use_cache", "cache_max_bytes", "cached_scan", "scan_key", "source_fingerprint",
            "clear_cache", "CACHE_FORMAT"]
 
 log = logging.getLogger("snowbench.cache")
@@ -66,8 +68,26 @@ def cache_root() -> Path:
     return Path(base).expanduser() / CACHE_FORMAT
 
 
+_SWITCH: list[bool] = []  # the settings of the use_cache() blocks this process is inside
+
+
+@contextlib.contextmanager
+def use_cache(enabled: bool = True):
+    """Inside this block, ``enabled=False`` turns the cache off for this process (the runner
+    wraps a run with ``cache=False`` and each of its units in it); ``True`` leaves it as the
+    environment says."""
+    _SWITCH.append(bool(enabled))
+    try:
+        yield
+    finally:
+        _SWITCH.pop()
+
+
 def cache_enabled() -> bool:
-    """False when ``SNOWBENCH_NO_CACHE`` is set to anything but ``""``/``0`` (``run --no-cache``)."""
+    """False inside :func:`use_cache` ``(False)``, or when ``SNOWBENCH_NO_CACHE`` is set to
+    anything but ``""``/``0``."""
+    if _SWITCH and not _SWITCH[-1]:
+        return False
     return os.environ.get("SNOWBENCH_NO_CACHE", "").strip().lower() in ("", "0", "false", "no")
 
 

@@ -12,6 +12,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from snowbench.errors import SnowbenchError
+
 __all__ = ["main"]
 
 EPILOG = """examples:
@@ -30,6 +32,7 @@ RUN_EPILOG = """exit status:
   2    bad input found before any work (usage, names, parameters, data files, checkpoints,
        a run directory that is in use or cannot be resumed)
   3    the run completed but some scans or units failed (named on stderr; --allow-errors: 0)
+  70   internal error: a bug in snowbench or a plugin (-v prints the traceback)
   130  interrupted: finished units are kept, and the resume command is printed
 """
 
@@ -46,7 +49,7 @@ COMMAND_HELP = {  # the core's own delegated commands (plugins: their function's
 }
 
 
-class CLIError(Exception):
+class CLIError(SnowbenchError):
     """Bad command-line input; printed as one line."""
 
 
@@ -228,11 +231,8 @@ def _filter_specs(args, stored_names: list[str] | None = None):
         raise CLIError(f"--set names filter(s) not in this run: {', '.join(sorted(unknown))} (run has: {', '.join(names)})")
     specs = []
     for n in names:
-        params = dict(overrides.get(n, {}))
-        cls = reg.get(n)
-        if args.seed is not None and "seed" in cls._param_names() and "seed" not in params:
-            params["seed"] = args.seed
-        specs.append(FilterSpec.of(n, **params))
+        reg.get(n)  # unavailable: its import error, before any work
+        specs.append(FilterSpec.of(n, **overrides.get(n, {})))  # run_benchmark(seed=) seeds them
     return specs
 
 
@@ -297,8 +297,10 @@ _INVOCATION_FLAGS = {"filters": "--filters", "set": "--set", "dataset": "--datas
                      "dataset_param": "--dataset-param", "split": "--split", "no_dedup": "--no-dedup", "max_scans": "--max-scans",
                      "keep_arrays": "--keep-arrays", "warmup": "--warmup", "no_scores": "--no-scores",
                      "seed": "--seed"}
-RUN_DEFAULTS = {"max_scans": None, "keep_arrays": 1, "warmup": 1, "seed": 0}
+# seed None: filters keep their own seeds (run_benchmark records 0)
+RUN_DEFAULTS = {"max_scans": None, "keep_arrays": 1, "warmup": 1, "seed": None}
 EXIT_OK, EXIT_ENV, EXIT_USAGE, EXIT_SCAN_ERRORS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_INTERNAL = 70  # a bug in snowbench or a plugin (sysexits' EX_SOFTWARE)
 
 
 def _resolved_invocation(args) -> dict:
@@ -329,8 +331,6 @@ def cmd_run(args) -> int:
     from snowbench.results import load_run
     from snowbench.runner import RunInterrupted, run_benchmark
 
-    if args.no_cache:
-        os.environ["SNOWBENCH_NO_CACHE"] = "1"  # read by snowbench.cache, inherited by worker processes
     if args.resume and args.out:
         raise CLIError("give either --out (a new run) or --resume RUN_DIR (continue one), not both")
     _table_options(args)  # a bad --metrics is named before any work
@@ -343,7 +343,7 @@ def cmd_run(args) -> int:
                 inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,
                 resume=bool(args.resume), executor=executor, max_scans=inv["max_scans"],
                 keep_arrays=inv["keep_arrays"], warmup=inv["warmup"], scores=inv["scores"], seed=inv["seed"],
-                progress=_progress(args.quiet),
+                progress=_progress(args.quiet), cache=not args.no_cache,
             )
     except RunInterrupted as exc:
         print(f"snowbench: interrupted; {exc.n_done} of {exc.n_units} work units are kept. Continue with:\n"
@@ -800,10 +800,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _guard(fn, verbose: bool = False) -> int:
-    """Run a command; any expected failure becomes one line on stderr and an exit status."""
-    from snowbench.base import FilterParamError, MissingInputError
-    from snowbench.registry import DuplicateNameError, UnknownNameError
-
+    """Run a command; an expected failure becomes one line on stderr and an exit status: the
+    harness's own errors (snowbench.errors.SnowbenchError), ValueError and ImportError (bad
+    input or a missing optional library, as plugins and readers report them) exit 2, the
+    environment (OSError, MemoryError) 1 (a missing file 2). Anything else is a bug: an
+    internal error, exit 70; ``-v`` prints the traceback of every error."""
     code = EXIT_USAGE
     try:
         return fn()
@@ -815,27 +816,32 @@ def _guard(fn, verbose: bool = False) -> int:
         except OSError:
             pass
         return EXIT_ENV
-    except CLIError as exc:
-        msg = str(exc)
-    except (UnknownNameError, DuplicateNameError, FilterParamError, MissingInputError) as exc:
-        msg = str(exc)
+    except (SnowbenchError, ValueError, ImportError) as exc:
+        err, msg = exc, str(exc) or type(exc).__name__
     except OSError as exc:
         # Unwritable/full disk, not a directory, missing file: the environment, not the input.
         code = EXIT_USAGE if isinstance(exc, (FileNotFoundError, NotADirectoryError)) else EXIT_ENV
         where = f" ({exc.filename})" if getattr(exc, "filename", None) and str(exc.filename) not in str(exc) else ""
-        msg = f"{exc}{where}"
+        err, msg = exc, f"{exc}{where}"
     except MemoryError as exc:
-        code, msg = EXIT_ENV, f"out of memory{f': {exc}' if str(exc) else ''}"
-    except (ValueError, TypeError, KeyError, IndexError, ImportError, RuntimeError) as exc:
-        msg = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
-        if not msg:
-            msg = type(exc).__name__
+        err, code, msg = exc, EXIT_ENV, f"out of memory{f': {exc}' if str(exc) else ''}"
+    except Exception as exc:  # noqa: BLE001 - a bug: said as one, not as bad input
+        _traceback(exc, verbose)
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"snowbench: internal error: {type(exc).__name__}{f': {first}' if first else ''} "
+              f"(a bug; {'the traceback is above' if verbose else 'rerun with -v for the traceback'})", file=sys.stderr)
+        return EXIT_INTERNAL
+    _traceback(err, verbose)
+    print(f"snowbench: error: {msg.splitlines()[0] if msg else 'failed'}", file=sys.stderr)
+    return code
+
+
+def _traceback(exc: BaseException, verbose: bool) -> None:
+    """The traceback of ``exc``, under -v."""
     if verbose:
         import traceback
 
-        traceback.print_exc()
-    print(f"snowbench: error: {msg.splitlines()[0] if msg else 'failed'}", file=sys.stderr)
-    return code
+        traceback.print_exception(type(exc), exc, exc.__traceback__)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -13,13 +13,18 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import ClassVar
 
+from snowbench.errors import SnowbenchError
 from snowbench.scan import Scan
 
-__all__ = ["DatasetCard", "Dataset", "DatasetError"]
+__all__ = ["DatasetCard", "Dataset", "DatasetError", "ScanIndexError"]
 
 
-class DatasetError(ValueError):
+class DatasetError(SnowbenchError, ValueError):
     """A dataset's files are missing, truncated or inconsistent; the message names the file."""
+
+
+class ScanIndexError(SnowbenchError, IndexError):
+    """A scan index outside the dataset."""
 
 
 @dataclass(frozen=True)
@@ -96,7 +101,7 @@ class Dataset:
     def __getitem__(self, index: int) -> Scan:
         n = len(self)
         if not -n <= index < n:
-            raise IndexError(f"{self.card.name}: scan index {index} out of range (0..{n - 1})")
+            raise ScanIndexError(f"{self.card.name}: scan index {index} out of range (0..{n - 1})")
         return self.load(index % n)
 
     def __iter__(self) -> Iterator[Scan]:

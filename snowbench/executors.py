@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from typing import Any
 
+from snowbench.errors import SnowbenchError
+
 __all__ = ["UnitResult", "Executor", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "WORKERS_ENV",
            "EXECUTORS", "ExecutorKind", "ExecutorConfigError", "register_executor", "unregister_executor",
            "DEFAULT_TIMEOUT_S", "DEFAULT_DASK_RETRIES", "describe_exit", "code_identity", "WorkerMismatchError"]
@@ -85,11 +87,10 @@ class Executor:
     jobs = 1
     isolated = False
     timeout_s: float | None = None
-    #: Optional ``on_scan(unit_id, scan_index)``, set by the caller: told when a unit starts a
-    #: scan, where the executor can see it (serial, process; Dask reports finished units only).
-    on_scan: Callable | None = None
-
-    def map_unordered(self, fn: Callable, units: Iterable) -> Iterator:
+    def map_unordered(self, fn: Callable, units: Iterable, on_scan: Callable[[str, int], None] | None = None) -> Iterator:
+        """Results of ``fn(unit)`` for every unit, as they finish. ``on_scan(unit_id,
+        scan_index)``, when given, is told when a unit starts a scan (serial and process
+        executors in the coordinator's thread, Dask from its event loop thread)."""
         raise NotImplementedError
 
     def start(self, fn: Callable, preload: Iterable[str] = ()) -> None:
@@ -122,12 +123,12 @@ class SerialExecutor(Executor):
 
     kind = "serial"
 
-    def map_unordered(self, fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
         old = os.environ.get(WORKERS_ENV)
         os.environ[WORKERS_ENV] = "1"
         try:
             for u in units:
-                cb = self.on_scan
+                cb = on_scan
                 yield fn(u) if cb is None else fn(u, on_scan=lambda i, _uid=u.unit_id, _cb=cb: _cb(_uid, i))
         finally:
             if old is None:
@@ -215,6 +216,7 @@ class ProcessExecutor(Executor):
 
     kind = "process"
     isolated = True
+    _on_scan: Callable | None = None
 
     def __init__(self, jobs: int = 1, timeout_s: float | None = DEFAULT_TIMEOUT_S) -> None:
         if int(jobs) < 1:
@@ -246,7 +248,8 @@ class ProcessExecutor(Executor):
         at = "while setting up its unit" if w.scan is None else f"on scan index {w.scan}"
         return f"filter {u.filter.name!r} ({u.filter_key}) {at} (dataset {u.dataset_key})"
 
-    def map_unordered(self, fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
+        self._on_scan = on_scan  # told by _drain of each scan a worker starts
         ctx = multiprocessing.get_context("spawn")
         pending: deque = deque(units)
         idle: list[_Worker] = [w for w in self._ready if w.fn is fn and w.proc.is_alive()]
@@ -307,8 +310,8 @@ class ProcessExecutor(Executor):
             kind, _uid, payload = msg
             if kind == "scan":
                 w.scan, w.since = payload, time.monotonic()
-                if self.on_scan is not None:
-                    self.on_scan(_uid, payload)
+                if self._on_scan is not None:
+                    self._on_scan(_uid, payload)
             elif kind == "done":
                 return payload
             elif kind == "error":
@@ -327,7 +330,7 @@ DEFAULT_DASK_RETRIES = 2
 _PATH_PARAM = re.compile(r"(?:^|_)(?:root|path|dir|file|weights|checkpoint)$")
 
 
-class WorkerMismatchError(RuntimeError):
+class WorkerMismatchError(SnowbenchError, RuntimeError):
     """A Dask worker runs other snowbench code, or sees other data, than the coordinator."""
 
 
@@ -619,7 +622,7 @@ class DaskExecutor(Executor):
                 self.client_.wait_for_workers(1, timeout=self.connect_timeout_s)
             except (TimeoutError, OSError):
                 self.close()
-                raise RuntimeError(f"no Dask worker joined the scheduler {self.scheduler} within "
+                raise NoWorkersError(f"no Dask worker joined the scheduler {self.scheduler} within "
                                    f"{self.connect_timeout_s:g} s; start some with "
                                    f"`dask worker {self.scheduler} --nthreads 1 --nworkers K`") from None
         self.allowed_failures_ = int(self.client_.run_on_scheduler(_scheduler_allowed_failures))
@@ -689,7 +692,7 @@ class DaskExecutor(Executor):
         return {**ident, "datasets": datasets, "jobs_by_host": jobs_by_host, "token": f"{token}-{uuid.uuid4().hex[:6]}"}
 
     # -- running --------------------------------------------------------------------------------
-    def map_unordered(self, fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
         units = list(units)
         if not units:
             return
@@ -715,7 +718,7 @@ class DaskExecutor(Executor):
             # Workers log an event before each scan; the handler runs on the client's event loop
             # thread, so the progress tracker it calls is thread-safe. Every event is progress
             # for the no-progress deadline too, so the coordinator always listens.
-            callback = self.on_scan
+            callback = on_scan
             self._last_progress = time.monotonic()
 
             def on_event(event, _cb=callback, _batch=batch) -> None:
@@ -804,7 +807,7 @@ class DaskExecutor(Executor):
 _POLL_S = 0.2
 
 
-class DaskClusterError(ConnectionError):
+class DaskClusterError(SnowbenchError, ConnectionError):
     """The Dask cluster can no longer run the units: no worker left, or no progress at all for
     longer than the no-progress deadline. Units already finished are stored; resume the run."""
 
@@ -852,7 +855,11 @@ def _scheduler_allowed_failures(dask_scheduler) -> int:
     return dask_scheduler.allowed_failures
 
 
-class ExecutorConfigError(ValueError):
+class NoWorkersError(SnowbenchError, RuntimeError):
+    """A Dask cluster without workers to run units on."""
+
+
+class ExecutorConfigError(SnowbenchError, ValueError):
     """Executor settings that do not go together, said in the terms of :func:`make_executor`
     (``kind``, ``jobs``, option names). ``code`` names the case and ``kind`` the executor, so a
     caller can phrase it in its own terms (the CLI names its flags)."""

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from snowbench.errors import SnowbenchError
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW
 
 __all__ = [
@@ -165,7 +166,7 @@ class Metric:
         return float(self.name[1:]) if self.is_f else None
 
 
-class MetricError(ValueError):
+class MetricError(SnowbenchError, ValueError):
     """A metric name that is unknown, or a table entry that cannot be registered."""
 
 

@@ -18,12 +18,12 @@ from __future__ import annotations
 import os
 import sys
 import threading
-from collections.abc import Iterable, Iterator
-from typing import TypeVar
+from collections.abc import Callable, Iterable, Iterator
+from typing import Protocol, TypeVar, runtime_checkable
 
 T = TypeVar("T")
 
-__all__ = ["progress", "progress_enabled", "RunProgress", "StepProgress"]
+__all__ = ["progress", "progress_enabled", "RunProgress", "StepProgress", "ScanProgress", "ScanTracker", "tracker_for"]
 
 
 def _ci_set() -> bool:
@@ -72,6 +72,49 @@ def progress(
 def _clock(seconds: float) -> str:
     s = int(round(seconds))
     return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else (f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s")
+
+
+class ScanTracker(Protocol):
+    """Follows one run's units: ``on_scan(unit_id, scan_index)`` (or None) is handed to the
+    executor, and ``wrap(results)`` passes the finished units' results through."""
+
+    on_scan: Callable[[str, int], None] | None
+
+    def wrap(self, results: Iterable) -> Iterator: ...
+
+
+@runtime_checkable
+class ScanProgress(Protocol):
+    """Per-scan progress of a run (:class:`RunProgress` is one): ``track(units)`` returns a
+    :class:`ScanTracker` for them, or None when silenced."""
+
+    def track(self, units) -> ScanTracker | None: ...
+
+
+class _UnitTracker:
+    """A :class:`ScanTracker` over finished units only: ``progress(results, total, desc)``."""
+
+    on_scan = None
+
+    def __init__(self, progress_fn: Callable | None, total: int, desc: str) -> None:
+        self.progress_fn, self.total, self.desc = progress_fn, total, desc
+
+    def wrap(self, results: Iterable) -> Iterator:
+        if self.progress_fn is None:
+            return iter(results)
+        return iter(self.progress_fn(results, total=self.total, desc=self.desc))
+
+
+def tracker_for(progress_arg, units: list, desc: str = "snowbench run") -> ScanTracker:
+    """The tracker of ``units`` for what ``run_benchmark(progress=)`` was given: a
+    :class:`ScanProgress` tracks scans; a plain wrapper ``f(iterable, total=, desc=)`` (such as
+    :func:`progress`), or a silenced ScanProgress called that way, counts finished units;
+    None shows nothing."""
+    if isinstance(progress_arg, ScanProgress):
+        tracker = progress_arg.track(units)
+        if tracker is not None:
+            return tracker
+    return _UnitTracker(progress_arg, len(units), desc)
 
 
 class RunProgress:

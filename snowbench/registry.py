@@ -34,6 +34,8 @@ from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
+from snowbench.errors import SnowbenchError
+
 __all__ = [
     "Registry",
     "RegistryEntry",
@@ -49,15 +51,19 @@ __all__ = [
 ]
 
 
-class DuplicateNameError(ValueError):
+class DuplicateNameError(SnowbenchError, ValueError):
     """Two origins registered the same name."""
 
 
-class UnknownNameError(KeyError):
+class UnknownNameError(SnowbenchError, KeyError):
     """No entry of that name; the message suggests close matches."""
 
     def __str__(self) -> str:  # KeyError quotes its message otherwise
         return str(self.args[0])
+
+
+class UnknownParameterError(SnowbenchError, TypeError):
+    """A parameter the filter or dataset does not take."""
 
 
 @dataclass
@@ -213,7 +219,7 @@ class Registry:
             unknown = []
         if unknown:
             valid = [p for p in sig.parameters if p != "self"]
-            raise TypeError(
+            raise UnknownParameterError(
                 f"{self.kind} {name!r} has no parameter(s) {', '.join(map(repr, unknown))}; valid: {', '.join(valid) or '(none)'}"
             )
         return cls(**params)

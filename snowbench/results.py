@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from snowbench import metrics as M
+from snowbench.errors import SnowbenchError
 
 __all__ = [
     "RANGE_BINS",
@@ -129,7 +130,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         fh.write(data)
 
 
-class RunLockedError(RuntimeError):
+class RunLockedError(SnowbenchError, RuntimeError):
     """Another process writes this run directory."""
 
 

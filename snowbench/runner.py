@@ -35,6 +35,8 @@ import numpy as np
 
 from snowbench import metrics as M
 from snowbench.base import SnowFilter
+from snowbench.cache import use_cache
+from snowbench.errors import SnowbenchError
 from snowbench.executors import (
     DEFAULT_TIMEOUT_S,
     Executor,
@@ -43,6 +45,7 @@ from snowbench.executors import (
     UnitResult,
     make_executor,
 )
+from snowbench.progress import ScanProgress, tracker_for
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.registry import datasets as dataset_registry
 from snowbench.registry import filters as filter_registry
@@ -63,7 +66,7 @@ from snowbench.timing import timed_call
 __all__ = [
     "FilterSpec", "DatasetSpec", "WorkUnit", "UnitResult", "Executor", "SerialExecutor",
     "ProcessExecutor", "run_benchmark", "run_unit", "RunError", "RunLockedError", "RunInterrupted",
-    "make_executor", "preflight", "read_invocation", "DEFAULT_TIMEOUT_S",
+    "make_executor", "preflight", "read_invocation", "seed_filters", "DEFAULT_TIMEOUT_S",
 ]
 
 log = logging.getLogger("snowbench.runner")
@@ -71,7 +74,7 @@ log = logging.getLogger("snowbench.runner")
 SCORE_SAMPLE_PER_SCAN = 20000  # points per scan kept (uniformly at random) for PR curves
 
 
-class RunError(RuntimeError):
+class RunError(SnowbenchError, RuntimeError):
     """A run cannot start or resume (bad specs, a run directory that does not match)."""
 
 
@@ -124,6 +127,7 @@ class WorkUnit:
     warmup: int = 1
     scores: bool = True
     run_id: str = ""
+    cache: bool = True                  # False: every scan built from its sources (snowbench.cache.use_cache)
 
     @property
     def unit_id(self) -> str:
@@ -168,6 +172,11 @@ def run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None = None) -> Un
     what a worker is doing). A filter that raises, or calls ``sys.exit``, fails its scan only;
     Ctrl-C still stops the run.
     """
+    with use_cache(unit.cache):
+        return _run_unit(unit, on_scan)
+
+
+def _run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None) -> UnitResult:
     res = UnitResult(unit.unit_id)
     try:
         filt = unit.filter.build()
@@ -286,7 +295,8 @@ def _load_parts(run_dir: Path) -> dict[str, dict]:
 
 
 def plan_units(filters: list[tuple[FilterSpec, str]], dsets: list[tuple[DatasetSpec, str, Any]], *,
-               max_scans: int | None, keep_arrays: int, warmup: int, scores: bool, run_id: str) -> list[WorkUnit]:
+               max_scans: int | None, keep_arrays: int, warmup: int, scores: bool, run_id: str,
+               cache: bool = True) -> list[WorkUnit]:
     units = []
     for dspec, dkey, ds in dsets:
         n = len(ds) if max_scans is None else min(len(ds), int(max_scans))
@@ -297,7 +307,7 @@ def plan_units(filters: list[tuple[FilterSpec, str]], dsets: list[tuple[DatasetS
         for fspec, fkey in filters:
             for seq, idxs in by_seq.items():
                 units.append(WorkUnit(fspec, fkey, dspec, dkey, seq, tuple(idxs),
-                                      tuple(i for i in keep if i in idxs), warmup, scores, run_id))
+                                      tuple(i for i in keep if i in idxs), warmup, scores, run_id, cache))
     return units
 
 
@@ -461,10 +471,11 @@ def run_benchmark(
     keep_arrays: int = 1,
     warmup: int = 1,
     scores: bool = True,
-    seed: int = 0,
+    seed: int | None = None,
     command: str | None = None,
-    progress: Callable | None = None,
+    progress: ScanProgress | Callable | None = None,
     seen_data: dict | None = None,
+    cache: bool = True,
 ) -> Path:
     """Run every filter on every dataset; return the run directory.
 
@@ -481,24 +492,52 @@ def run_benchmark(
     ``seen_data`` maps filter specs (or filter keys) to :class:`~snowbench.seen.SeenData`
     records added to those the filters declare, e.g. the scans a sweep tuned a configuration
     on; they count in the manifest's in-sample table and are stored in the invocation.
+
+    ``progress``: a :class:`~snowbench.progress.ScanProgress` (per-scan progress, e.g.
+    :class:`~snowbench.progress.RunProgress`), a wrapper ``f(iterable, total=, desc=)`` of the
+    finished units, or None.
+
+    ``seed``: every filter whose class takes a ``seed`` parameter and whose spec sets none is
+    built with this seed (:func:`seed_filters`); ``None`` leaves the filters' own default seeds
+    (the manifest then records 0). ``cache=False`` builds every scan from its sources, in this
+    process and in every unit (:func:`snowbench.cache.use_cache`).
     """
     executor = executor or SerialExecutor()
-    fspecs = list(filters)
-    dspecs = list(datasets)
     _check_count("max_scans", max_scans, 1, none_ok=True)
     _check_count("keep_arrays", keep_arrays, 0)
     _check_count("warmup", warmup, 0)
-    _check_count("seed", seed, 0)
+    _check_count("seed", seed, 0, none_ok=True)
+    fspecs = seed_filters(filters, seed)
+    dspecs = list(datasets)
     try:
-        return _run(fspecs, dspecs, runs_dir=runs_dir, run_dir=run_dir, resume=resume, executor=executor,
-                    max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, scores=scores, seed=seed,
-                    command=command, progress=progress, seen_data=seen_data)
+        with use_cache(cache):
+            return _run(fspecs, dspecs, runs_dir=runs_dir, run_dir=run_dir, resume=resume, executor=executor,
+                        max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, scores=scores,
+                        seed=0 if seed is None else seed, command=command, progress=progress, seen_data=seen_data,
+                        cache=cache)
     finally:
         executor.shutdown()
 
 
+def seed_filters(filters: Iterable[FilterSpec], seed: int | None) -> list[FilterSpec]:
+    """``filters`` with ``seed`` added to the parameters of each one whose class takes a
+    ``seed`` and whose spec sets none (all unchanged for ``seed=None``)."""
+    out = []
+    for fs in filters:
+        params = dict(fs.params)
+        if seed is not None and "seed" not in params:
+            try:
+                takes_seed = "seed" in filter_registry.get(fs.name)._param_names()
+            except Exception:  # noqa: BLE001 - an unknown or broken filter: preflight names it
+                takes_seed = False
+            if takes_seed:
+                fs = FilterSpec.of(fs.name, **params, seed=seed)
+        out.append(fs)
+    return out
+
+
 def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep_arrays, warmup, scores, seed,
-         command, progress, seen_data=None) -> Path:
+         command, progress, seen_data=None, cache=True) -> Path:
     fentries, fmeta, dentries, dmeta = preflight(fspecs, dspecs, max_scans=max_scans, executor=executor)
     executor.check_specs(fspecs, dspecs)  # e.g. a relative data root that remote workers cannot read
     invocation = {"filters": [{"name": fs.name, "params": dict(fs.params)} for fs in fspecs],
@@ -552,29 +591,21 @@ def _run(fspecs, dspecs, *, runs_dir, run_dir, resume, executor, max_scans, keep
         write_json(run_dir / "manifest.json", manifest)
 
         units = plan_units(fentries, dentries, max_scans=max_scans, keep_arrays=keep_arrays,
-                           warmup=warmup, scores=scores, run_id=run_id)
+                           warmup=warmup, scores=scores, run_id=run_id, cache=cache)
         done = _load_parts(run_dir)
         todo = [u for u in units if u.unit_id not in done]
         log.info("run %s: %d units (%d already done)", run_id, len(units), len(units) - len(todo))
         n_done = len(units) - len(todo)
         try:
-            # Per-scan progress when the caller gave a RunProgress (snowbench.progress), else per unit.
-            tracker = progress.track(todo) if hasattr(progress, "track") else None
-            executor.on_scan = tracker.on_scan if tracker is not None else None
-            it = executor.map_unordered(run_unit, todo)
-            if tracker is not None:
-                it = tracker.wrap(it)
-            elif progress is not None:
-                it = progress(it, total=len(todo), desc="snowbench run")
-            for res in it:
+            # Per-scan progress when the caller gave a ScanProgress (snowbench.progress), else per unit.
+            tracker = tracker_for(progress, todo)
+            for res in tracker.wrap(executor.map_unordered(run_unit, todo, on_scan=tracker.on_scan)):
                 _write_part(run_dir, res)
                 n_done += 1
                 if res.error:
                     log.warning("unit %s failed: %s", res.unit_id, res.error)
         except KeyboardInterrupt:
             raise RunInterrupted(run_dir, n_done, len(units)) from None
-        finally:
-            executor.on_scan = None
         _finalize(run_dir, manifest, units)
     finally:
         lock.release()

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from snowbench.errors import SnowbenchError
 from snowbench.sensors import INTENSITY_SCALES, SensorProfile
 
 __all__ = ["Scan", "SNOW", "NOT_SNOW", "IGNORED", "ScanError"]
@@ -21,7 +22,7 @@ NOT_SNOW = 0
 IGNORED = -1
 
 
-class ScanError(ValueError):
+class ScanError(SnowbenchError, ValueError):
     """A scan's arrays are malformed (shape, dtype, non-finite values, mismatched lengths)."""
 
 

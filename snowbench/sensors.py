@@ -24,6 +24,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from snowbench.errors import SnowbenchError
+
 __all__ = [
     "SensorProfile",
     "IntensityScale",
@@ -217,13 +219,20 @@ VLP32C = SensorProfile(
 PROFILES: dict[str, SensorProfile] = {"wads64": WADS64, "vlp32c": VLP32C}
 
 
+class UnknownProfileError(SnowbenchError, KeyError):
+    """A sensor profile name that is not built in."""
+
+    def __str__(self) -> str:  # KeyError quotes its message otherwise
+        return str(self.args[0]) if self.args else ""
+
+
 def get_profile(name: str) -> SensorProfile:
     """Look a built-in profile up by name; unknown names list the known ones."""
     try:
         return PROFILES[name]
     except KeyError:
         hint = " ('generic' is measured from data: use snowbench.sensors.estimate_profile(xyz))" if name == "generic" else ""
-        raise KeyError(f"unknown sensor profile {name!r}; known: {', '.join(sorted(PROFILES))}{hint}") from None
+        raise UnknownProfileError(f"unknown sensor profile {name!r}; known: {', '.join(sorted(PROFILES))}{hint}") from None
 
 
 # ---- profiles measured from data ---------------------------------------------------------------

@@ -11,7 +11,7 @@ class InterruptAfter(SerialExecutor):
     def __init__(self, n: int) -> None:
         self.n = n
 
-    def map_unordered(self, fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
         for i, u in enumerate(units):
             if i == self.n:
                 raise KeyboardInterrupt

@@ -237,9 +237,10 @@ def _run(args, out):
 def test_no_cache_flag_reads_sources_and_counts_are_identical(cache_dir, wads_root, tmp_path, monkeypatch):
     cols = ["filter_key", "scan_index", "n_points", "n_pred_snow", "n_label_snow", "tp", "fp", "fn", "tn", "ignored"]
     off = _run(["--data-root", str(wads_root), "--no-cache"], tmp_path / "off")
-    assert os.environ.get("SNOWBENCH_NO_CACHE") == "1" and not _entries(cache_dir)
-    assert not cache.cache_enabled()
-    monkeypatch.delenv("SNOWBENCH_NO_CACHE")
+    # the flag reached the worker processes as an argument of their units, not through the
+    # environment, and ends with the run
+    assert "SNOWBENCH_NO_CACHE" not in os.environ and not _entries(cache_dir)
+    assert cache.cache_enabled()
     on = _run(["--data-root", str(wads_root)], tmp_path / "on")
     assert len(_entries(cache_dir)) == 2
     hit = _run(["--data-root", str(wads_root)], tmp_path / "hit")

@@ -28,8 +28,8 @@ class CountingExecutor(SerialExecutor):
     def __init__(self) -> None:
         self.units: list[str] = []
 
-    def map_unordered(self, fn, units):
-        for res in super().map_unordered(fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
+        for res in super().map_unordered(fn, units, on_scan):
             self.units.append(res.unit_id)
             yield res
 

@@ -65,7 +65,7 @@ def _run(kind, rp, tmp_path, n_scans=3):
 def test_run_progress_lines_off_a_terminal_name_filter_dataset_scan(kind, tmp_path, monkeypatch):
     monkeypatch.setenv("CI", "1")  # no bar: the line mode
     stream = io.StringIO()
-    ex = _run(kind, prog.RunProgress(interval_s=0, stream=stream), tmp_path)
+    _run(kind, prog.RunProgress(interval_s=0, stream=stream), tmp_path)
     lines = stream.getvalue().splitlines()
     # every scan start of both units is seen (the process executor relays its workers' messages)
     for f in ("none", "random"):
@@ -74,7 +74,6 @@ def test_run_progress_lines_off_a_terminal_name_filter_dataset_scan(kind, tmp_pa
     assert lines[-1].startswith("snowbench run: 6/6 scans (100%)")
     done = [int(ln.split(": ")[1].split("/")[0]) for ln in lines]
     assert done == sorted(done)
-    assert ex.on_scan is None  # the runner leaves the executor as it found it
 
 
 def test_run_progress_line_interval_limits_output(tmp_path, monkeypatch):

@@ -28,6 +28,7 @@ from typing import Any
 
 import torch
 
+from snowbench.errors import SnowbenchError
 from snowbench.results import atomic_path
 
 __all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError", "save_checkpoint", "load_checkpoint", "load_state_into",
@@ -37,7 +38,7 @@ CHECKPOINT_FORMAT = "snowbench-checkpoint/1"
 _REQUIRED = ("format", "arch", "state_dict", "epoch")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(SnowbenchError, ValueError):
     """A checkpoint file is missing, unreadable or does not fit the model; the message names the file."""
 
 

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from snowbench.errors import SnowbenchError
 from snowbench.metrics import metrics_in
 from snowbench.report.stats import (
     DEFAULT_RESAMPLES,
@@ -24,7 +25,7 @@ __all__ = ["Method", "Comparison", "load_comparison", "ReportError"]
 
 
 
-class ReportError(ValueError):
+class ReportError(SnowbenchError, ValueError):
     """A run cannot be reported or compared (missing files, inconsistent runs)."""
 
 
