@@ -12,6 +12,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from snowbench.errors import SnowbenchError
+
 __all__ = ["main"]
 
 EPILOG = """examples:
@@ -30,6 +32,7 @@ RUN_EPILOG = """exit status:
   2    bad input found before any work (usage, names, parameters, data files, checkpoints,
        a run directory that is in use or cannot be resumed)
   3    the run completed but some scans or units failed (named on stderr; --allow-errors: 0)
+  70   internal error: a bug in snowbench or a plugin (-v prints the traceback)
   130  interrupted: finished units are kept, and the resume command is printed
 """
 
@@ -46,7 +49,7 @@ COMMAND_HELP = {  # the core's own delegated commands (plugins: their function's
 }
 
 
-class CLIError(Exception):
+class CLIError(SnowbenchError):
     """Bad command-line input; printed as one line."""
 
 
@@ -228,11 +231,8 @@ def _filter_specs(args, stored_names: list[str] | None = None):
         raise CLIError(f"--set names filter(s) not in this run: {', '.join(sorted(unknown))} (run has: {', '.join(names)})")
     specs = []
     for n in names:
-        params = dict(overrides.get(n, {}))
-        cls = reg.get(n)
-        if args.seed is not None and "seed" in cls._param_names() and "seed" not in params:
-            params["seed"] = args.seed
-        specs.append(FilterSpec.of(n, **params))
+        reg.get(n)  # unavailable: its import error, before any work
+        specs.append(FilterSpec.of(n, **overrides.get(n, {})))  # run_benchmark(seed=) seeds them
     return specs
 
 
@@ -297,8 +297,10 @@ _INVOCATION_FLAGS = {"filters": "--filters", "set": "--set", "dataset": "--datas
                      "dataset_param": "--dataset-param", "split": "--split", "no_dedup": "--no-dedup", "max_scans": "--max-scans",
                      "keep_arrays": "--keep-arrays", "warmup": "--warmup", "no_scores": "--no-scores",
                      "seed": "--seed"}
-RUN_DEFAULTS = {"max_scans": None, "keep_arrays": 1, "warmup": 1, "seed": 0}
+# seed None: filters keep their own seeds (run_benchmark records 0)
+RUN_DEFAULTS = {"max_scans": None, "keep_arrays": 1, "warmup": 1, "seed": None}
 EXIT_OK, EXIT_ENV, EXIT_USAGE, EXIT_SCAN_ERRORS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_INTERNAL = 70  # a bug in snowbench or a plugin (sysexits' EX_SOFTWARE)
 
 
 def _resolved_invocation(args) -> dict:
@@ -329,8 +331,6 @@ def cmd_run(args) -> int:
     from snowbench.results import load_run
     from snowbench.runner import RunInterrupted, run_benchmark
 
-    if args.no_cache:
-        os.environ["SNOWBENCH_NO_CACHE"] = "1"  # read by snowbench.cache, inherited by worker processes
     if args.resume and args.out:
         raise CLIError("give either --out (a new run) or --resume RUN_DIR (continue one), not both")
     _table_options(args)  # a bad --metrics is named before any work
@@ -343,7 +343,7 @@ def cmd_run(args) -> int:
                 inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,
                 resume=bool(args.resume), executor=executor, max_scans=inv["max_scans"],
                 keep_arrays=inv["keep_arrays"], warmup=inv["warmup"], scores=inv["scores"], seed=inv["seed"],
-                progress=_progress(args.quiet),
+                progress=_progress(args.quiet), cache=not args.no_cache,
             )
     except RunInterrupted as exc:
         print(f"snowbench: interrupted; {exc.n_done} of {exc.n_units} work units are kept. Continue with:\n"
@@ -358,20 +358,57 @@ def cmd_run(args) -> int:
     return EXIT_SCAN_ERRORS if errs and not args.allow_errors else EXIT_OK
 
 
-def _executor(args):
-    from snowbench.executors import make_executor
+def _flag(option: str) -> str:
+    """The flag of an executor option of snowbench.executors.make_executor: ``x_y`` is ``--x-y``."""
+    return "--" + option.replace("_", "-")
 
-    return make_executor(args.jobs, kind=args.executor, timeout_s=args.timeout_s or None,
-                         dask_scheduler=args.dask_scheduler, dask_workers=args.dask_workers,
-                         dask_retries=args.dask_retries)
+
+#: The CLI's words for the executor settings make_executor refuses, by (kind, code).
+_EXECUTOR_MESSAGES = {
+    ("serial", "jobs"): "the serial executor runs one unit at a time: use --jobs 1, or --executor process",
+    ("dask", "jobs"): "--jobs is for the process executor; with --executor dask use --dask-workers N",
+    ("dask", "scheduler_and_workers"): "give either --dask-scheduler (an existing cluster) or --dask-workers (a local one), "
+                                       "not both",
+    ("dask", "retries_with_scheduler"): "--dask-retries sets the retry limit of a local cluster; with --dask-scheduler the "
+                                        "scheduler's distributed.scheduler.allowed-failures applies (set it where it starts)",
+}
+
+
+def _executor_options(args) -> dict:
+    """The options of every registered executor kind that this parser has flags for."""
+    from snowbench.executors import EXECUTORS
+
+    return {o: getattr(args, o) for e in EXECUTORS.values() for o in e.options if hasattr(args, o)}
+
+
+def _executor(args):
+    """make_executor from --executor, --jobs, --timeout-s and the executors' own options; its
+    refusals are said in flags."""
+    from snowbench.executors import EXECUTORS, ExecutorConfigError, make_executor
+
+    options = _executor_options(args)
+    try:
+        return make_executor(args.jobs, kind=args.executor, timeout_s=args.timeout_s or None, **options)
+    except ExecutorConfigError as exc:
+        if exc.code == "foreign_options":
+            given = [o for o, v in options.items() if v is not None]
+            owner = next((e for e in EXECUTORS.values() if set(given) <= set(e.options)), None)
+            if owner is not None:
+                flags = [_flag(o) for o in owner.options]
+                listed = ", ".join(flags[:-1]) + " and " + flags[-1] if len(flags) > 1 else flags[0]
+                raise CLIError(f"{listed} need{'s' if len(flags) == 1 else ''} --executor {owner.name}") from None
+        raise CLIError(_EXECUTOR_MESSAGES.get((exc.kind, exc.code), str(exc))) from None
 
 
 def add_executor_options(sp) -> None:
-    """--executor, --jobs, --timeout-s and the Dask options (shared by run and sweep)."""
-    sp.add_argument("--executor", choices=["process", "serial", "dask"], default="process",
-                    help="process (default): supervised worker processes, a crash or hang fails one unit only; "
-                         "serial: in this process, no isolation or timeout; dask: one task per unit on a Dask "
-                         "cluster (pip install 'snowbench[dask]')")
+    """--executor (the kinds of snowbench.executors.EXECUTORS), --jobs, --timeout-s and the Dask
+    options (shared by run and sweep)."""
+    from snowbench.executors import EXECUTORS
+
+    kinds = list(EXECUTORS)
+    sp.add_argument("--executor", choices=kinds, default=kinds[0],
+                    help="; ".join(f"{e.name}{' (default)' if e.name == kinds[0] else ''}: {e.help}"
+                                   for e in EXECUTORS.values()))
     sp.add_argument("--jobs", type=_int_at_least(1), default=1, help="worker processes (timings you publish: use 1)")
     sp.add_argument("--timeout-s", type=_positive_seconds, default=600.0,
                     help="process and dask executors: stop a unit that makes no progress on one scan for this long "
@@ -544,6 +581,21 @@ def cmd_show(args) -> int:
     return 0
 
 
+def _metrics_help() -> str:
+    """--metrics help from the metric table (snowbench.metrics.METRICS), short aliases shown."""
+    from snowbench.metrics import METRICS
+    from snowbench.tables import default_columns
+
+    def short(name: str) -> str:
+        m = METRICS.get(name)
+        return min((a for a in m.aliases if len(a) < len(name)), key=len, default=name) if m else name
+
+    names = [f"{m.name} ({', '.join(a for a in m.aliases if len(a) < len(m.name))})"
+             if any(len(a) < len(m.name) for a in m.aliases) else m.name for m in METRICS.values() if not m.is_f]
+    return (f"columns, e.g. p,r,f1,iou,ms: {', '.join(names)}, f<beta> (f2, f0.5), mean_f<beta> (mean of per-frame F), "
+            f"ms, hz, removed (default: {','.join(short(c) for c in default_columns())})")
+
+
 def add_table_options(sp, rows: bool = False) -> None:
     """--format, --metrics, --beta, --sort (and, for show, --filters) of the printed tables."""
     from snowbench.tables import FORMATS
@@ -551,10 +603,7 @@ def add_table_options(sp, rows: bool = False) -> None:
     sp.add_argument("--format", choices=FORMATS, default="table",
                     help="table (default, plain text), md (Markdown), csv (numbers, one row per method and view), "
                          "json (one object per row with every summary.csv field, plus label and dataset_title), latex")
-    sp.add_argument("--metrics", metavar="M,M,...",
-                    help="columns, e.g. p,r,f1,iou,ms: precision (p), recall (r), iou, fpr, fnr, f<beta> (f2, f0.5), "
-                         "mean_f<beta> (mean of per-frame F), ms, hz, removed (default: p,r,f1,f3,f5,iou,ms,hz,"
-                         "removed,mean_f1)")
+    sp.add_argument("--metrics", metavar="M,M,...", help=_metrics_help())
     sp.add_argument("--beta", type=float, metavar="B", help="add an F-beta column for this beta (e.g. 2)")
     sp.add_argument("--sort", metavar="M", help="order rows by this column, best first (e.g. f1, ms)")
     if rows:
@@ -583,6 +632,13 @@ def cmd_study(args, rest) -> int:
     from snowbench.registry import studies
 
     return int(_plugin(studies, args.method, "to study")(rest) or 0)
+
+
+def _objective_help() -> str:
+    """--objective help from the metric table: the metrics shown in "objective"."""
+    from snowbench.metrics import metrics_in
+
+    return ", ".join(f"{m} (default)" if m == "f1" else m for m in metrics_in("objective")) + " or f<beta> (e.g. f2, f0.5)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -649,7 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--trials", type=_int_at_least(1), help="random search: draw N configurations (seeded by --seed)")
     sp.add_argument("--tune-split", help="named split to choose the configuration on (e.g. wads: train)")
     sp.add_argument("--eval-split", help="named split to report the choice on (e.g. wads: val); disjoint from the tuning split")
-    sp.add_argument("--objective", default="f1", help="f1 (default), f3, f5, iou or f<beta> (e.g. f2, f0.5)")
+    sp.add_argument("--objective", default="f1", help=_objective_help())
     sp.add_argument("--min-recall", type=float, help="only configurations with at least this recall on the tuning split")
     sp.add_argument("--average", choices=["pooled", "per-frame"], default="pooled",
                     help="objective over one confusion matrix of all points (default) or per frame")
@@ -744,10 +800,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _guard(fn, verbose: bool = False) -> int:
-    """Run a command; any expected failure becomes one line on stderr and an exit status."""
-    from snowbench.base import FilterParamError, MissingInputError
-    from snowbench.registry import DuplicateNameError, UnknownNameError
-
+    """Run a command; an expected failure becomes one line on stderr and an exit status: the
+    harness's own errors (snowbench.errors.SnowbenchError), ValueError and ImportError (bad
+    input or a missing optional library, as plugins and readers report them) exit 2, the
+    environment (OSError, MemoryError) 1 (a missing file 2). Anything else is a bug: an
+    internal error, exit 70; ``-v`` prints the traceback of every error."""
     code = EXIT_USAGE
     try:
         return fn()
@@ -759,27 +816,32 @@ def _guard(fn, verbose: bool = False) -> int:
         except OSError:
             pass
         return EXIT_ENV
-    except CLIError as exc:
-        msg = str(exc)
-    except (UnknownNameError, DuplicateNameError, FilterParamError, MissingInputError) as exc:
-        msg = str(exc)
+    except (SnowbenchError, ValueError, ImportError) as exc:
+        err, msg = exc, str(exc) or type(exc).__name__
     except OSError as exc:
         # Unwritable/full disk, not a directory, missing file: the environment, not the input.
         code = EXIT_USAGE if isinstance(exc, (FileNotFoundError, NotADirectoryError)) else EXIT_ENV
         where = f" ({exc.filename})" if getattr(exc, "filename", None) and str(exc.filename) not in str(exc) else ""
-        msg = f"{exc}{where}"
+        err, msg = exc, f"{exc}{where}"
     except MemoryError as exc:
-        code, msg = EXIT_ENV, f"out of memory{f': {exc}' if str(exc) else ''}"
-    except (ValueError, TypeError, KeyError, IndexError, ImportError, RuntimeError) as exc:
-        msg = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
-        if not msg:
-            msg = type(exc).__name__
+        err, code, msg = exc, EXIT_ENV, f"out of memory{f': {exc}' if str(exc) else ''}"
+    except Exception as exc:  # noqa: BLE001 - a bug: said as one, not as bad input
+        _traceback(exc, verbose)
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"snowbench: internal error: {type(exc).__name__}{f': {first}' if first else ''} "
+              f"(a bug; {'the traceback is above' if verbose else 'rerun with -v for the traceback'})", file=sys.stderr)
+        return EXIT_INTERNAL
+    _traceback(err, verbose)
+    print(f"snowbench: error: {msg.splitlines()[0] if msg else 'failed'}", file=sys.stderr)
+    return code
+
+
+def _traceback(exc: BaseException, verbose: bool) -> None:
+    """The traceback of ``exc``, under -v."""
     if verbose:
         import traceback
 
-        traceback.print_exc()
-    print(f"snowbench: error: {msg.splitlines()[0] if msg else 'failed'}", file=sys.stderr)
-    return code
+        traceback.print_exception(type(exc), exc, exc.__traceback__)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -38,7 +38,10 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from typing import Any
 
+from snowbench.errors import SnowbenchError
+
 __all__ = ["UnitResult", "Executor", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "WORKERS_ENV",
+           "EXECUTORS", "ExecutorKind", "ExecutorConfigError", "register_executor", "unregister_executor",
            "DEFAULT_TIMEOUT_S", "DEFAULT_DASK_RETRIES", "describe_exit", "code_identity", "WorkerMismatchError"]
 
 #: Environment variable that tells a unit how many units run at once on this machine (learned
@@ -84,11 +87,10 @@ class Executor:
     jobs = 1
     isolated = False
     timeout_s: float | None = None
-    #: Optional ``on_scan(unit_id, scan_index)``, set by the caller: told when a unit starts a
-    #: scan, where the executor can see it (serial, process; Dask reports finished units only).
-    on_scan: Callable | None = None
-
-    def map_unordered(self, fn: Callable, units: Iterable) -> Iterator:
+    def map_unordered(self, fn: Callable, units: Iterable, on_scan: Callable[[str, int], None] | None = None) -> Iterator:
+        """Results of ``fn(unit)`` for every unit, as they finish. ``on_scan(unit_id,
+        scan_index)``, when given, is told when a unit starts a scan (serial and process
+        executors in the coordinator's thread, Dask from its event loop thread)."""
         raise NotImplementedError
 
     def start(self, fn: Callable, preload: Iterable[str] = ()) -> None:
@@ -121,12 +123,12 @@ class SerialExecutor(Executor):
 
     kind = "serial"
 
-    def map_unordered(self, fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
         old = os.environ.get(WORKERS_ENV)
         os.environ[WORKERS_ENV] = "1"
         try:
             for u in units:
-                cb = self.on_scan
+                cb = on_scan
                 yield fn(u) if cb is None else fn(u, on_scan=lambda i, _uid=u.unit_id, _cb=cb: _cb(_uid, i))
         finally:
             if old is None:
@@ -214,6 +216,7 @@ class ProcessExecutor(Executor):
 
     kind = "process"
     isolated = True
+    _on_scan: Callable | None = None
 
     def __init__(self, jobs: int = 1, timeout_s: float | None = DEFAULT_TIMEOUT_S) -> None:
         if int(jobs) < 1:
@@ -245,7 +248,8 @@ class ProcessExecutor(Executor):
         at = "while setting up its unit" if w.scan is None else f"on scan index {w.scan}"
         return f"filter {u.filter.name!r} ({u.filter_key}) {at} (dataset {u.dataset_key})"
 
-    def map_unordered(self, fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
+        self._on_scan = on_scan  # told by _drain of each scan a worker starts
         ctx = multiprocessing.get_context("spawn")
         pending: deque = deque(units)
         idle: list[_Worker] = [w for w in self._ready if w.fn is fn and w.proc.is_alive()]
@@ -306,8 +310,8 @@ class ProcessExecutor(Executor):
             kind, _uid, payload = msg
             if kind == "scan":
                 w.scan, w.since = payload, time.monotonic()
-                if self.on_scan is not None:
-                    self.on_scan(_uid, payload)
+                if self._on_scan is not None:
+                    self._on_scan(_uid, payload)
             elif kind == "done":
                 return payload
             elif kind == "error":
@@ -326,7 +330,7 @@ DEFAULT_DASK_RETRIES = 2
 _PATH_PARAM = re.compile(r"(?:^|_)(?:root|path|dir|file|weights|checkpoint)$")
 
 
-class WorkerMismatchError(RuntimeError):
+class WorkerMismatchError(SnowbenchError, RuntimeError):
     """A Dask worker runs other snowbench code, or sees other data, than the coordinator."""
 
 
@@ -618,7 +622,7 @@ class DaskExecutor(Executor):
                 self.client_.wait_for_workers(1, timeout=self.connect_timeout_s)
             except (TimeoutError, OSError):
                 self.close()
-                raise RuntimeError(f"no Dask worker joined the scheduler {self.scheduler} within "
+                raise NoWorkersError(f"no Dask worker joined the scheduler {self.scheduler} within "
                                    f"{self.connect_timeout_s:g} s; start some with "
                                    f"`dask worker {self.scheduler} --nthreads 1 --nworkers K`") from None
         self.allowed_failures_ = int(self.client_.run_on_scheduler(_scheduler_allowed_failures))
@@ -688,7 +692,7 @@ class DaskExecutor(Executor):
         return {**ident, "datasets": datasets, "jobs_by_host": jobs_by_host, "token": f"{token}-{uuid.uuid4().hex[:6]}"}
 
     # -- running --------------------------------------------------------------------------------
-    def map_unordered(self, fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
         units = list(units)
         if not units:
             return
@@ -714,7 +718,7 @@ class DaskExecutor(Executor):
             # Workers log an event before each scan; the handler runs on the client's event loop
             # thread, so the progress tracker it calls is thread-safe. Every event is progress
             # for the no-progress deadline too, so the coordinator always listens.
-            callback = self.on_scan
+            callback = on_scan
             self._last_progress = time.monotonic()
 
             def on_event(event, _cb=callback, _batch=batch) -> None:
@@ -803,7 +807,7 @@ class DaskExecutor(Executor):
 _POLL_S = 0.2
 
 
-class DaskClusterError(ConnectionError):
+class DaskClusterError(SnowbenchError, ConnectionError):
     """The Dask cluster can no longer run the units: no worker left, or no progress at all for
     longer than the no-progress deadline. Units already finished are stored; resume the run."""
 
@@ -851,27 +855,105 @@ def _scheduler_allowed_failures(dask_scheduler) -> int:
     return dask_scheduler.allowed_failures
 
 
+class NoWorkersError(SnowbenchError, RuntimeError):
+    """A Dask cluster without workers to run units on."""
+
+
+class ExecutorConfigError(SnowbenchError, ValueError):
+    """Executor settings that do not go together, said in the terms of :func:`make_executor`
+    (``kind``, ``jobs``, option names). ``code`` names the case and ``kind`` the executor, so a
+    caller can phrase it in its own terms (the CLI names its flags)."""
+
+    def __init__(self, message: str, code: str, kind: str | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.kind = kind
+
+
+@dataclass(frozen=True)
+class ExecutorKind:
+    """One entry of :data:`EXECUTORS`: how to build an executor of this kind.
+
+    ``factory(jobs, timeout_s, **options)`` returns the :class:`Executor`; it receives only the
+    ``options`` this kind declares, each as given (``None`` when not given), and raises
+    :class:`ExecutorConfigError` for settings it cannot honour. ``help`` is one phrase for
+    listings (``snowbench run --help``)."""
+
+    name: str
+    factory: Callable[..., Executor]
+    help: str
+    options: tuple[str, ...] = ()
+
+
+def _serial(jobs: int, timeout_s: float | None) -> Executor:
+    if int(jobs) != 1:
+        raise ExecutorConfigError("the serial executor runs one unit at a time: use jobs=1, or kind='process'",
+                                  "jobs", "serial")
+    return SerialExecutor()
+
+
+def _process(jobs: int, timeout_s: float | None) -> Executor:
+    return ProcessExecutor(jobs, timeout_s)
+
+
+def _dask(jobs: int, timeout_s: float | None, dask_scheduler=None, dask_workers=None, dask_retries=None) -> Executor:
+    if dask_scheduler and dask_workers:
+        raise ExecutorConfigError("give either dask_scheduler (an existing cluster) or dask_workers (a local one), not both",
+                                  "scheduler_and_workers", "dask")
+    if dask_scheduler and dask_retries is not None:
+        raise ExecutorConfigError("dask_retries sets the retry limit of a local cluster; with dask_scheduler the "
+                                  "scheduler's distributed.scheduler.allowed-failures applies (set it where it starts)",
+                                  "retries_with_scheduler", "dask")
+    if int(jobs) != 1:
+        raise ExecutorConfigError("jobs is for the process executor; the dask executor's processes are dask_workers",
+                                  "jobs", "dask")
+    return DaskExecutor(dask_scheduler, dask_workers or 2, timeout_s=timeout_s,
+                        retries=DEFAULT_DASK_RETRIES if dask_retries is None else dask_retries)
+
+
+#: The executors by kind, in the order listings show them; the first is the CLI's default.
+#: Add one with :func:`register_executor`.
+EXECUTORS: dict[str, ExecutorKind] = {e.name: e for e in (
+    ExecutorKind("process", _process, "supervised worker processes, a crash or hang fails one unit only"),
+    ExecutorKind("serial", _serial, "in this process, no isolation or timeout"),
+    ExecutorKind("dask", _dask, "one task per unit on a Dask cluster (pip install 'snowbench[dask]')",
+                 ("dask_scheduler", "dask_workers", "dask_retries")),
+)}
+
+
+def register_executor(name: str, factory: Callable[..., Executor], help: str, options: tuple[str, ...] = ()) -> ExecutorKind:
+    """Add an executor kind: :func:`make_executor` builds it and ``snowbench run/sweep
+    --executor NAME`` offers it (parsers built after this call). See :class:`ExecutorKind` for
+    ``factory``, ``help`` and ``options``; ValueError when ``name`` is taken."""
+    if name in EXECUTORS:
+        raise ValueError(f"executor {name!r} is already registered")
+    if not re.fullmatch(r"[a-z][a-z0-9_-]*", name):
+        raise ValueError(f"executor name {name!r}: use lower-case letters, digits, '-' and '_'")
+    entry = ExecutorKind(name, factory, str(help), tuple(options))
+    EXECUTORS[name] = entry
+    return entry
+
+
+def unregister_executor(name: str) -> ExecutorKind:
+    """Remove an executor kind added by :func:`register_executor` (KeyError when unknown)."""
+    return EXECUTORS.pop(name)
+
+
 def make_executor(jobs: int = 1, *, kind: str = "process", timeout_s: float | None = DEFAULT_TIMEOUT_S,
-                  dask_scheduler: str | None = None, dask_workers: int | None = None,
-                  dask_retries: int | None = None) -> Executor:
-    """``"serial"`` (in-process), ``"process"`` (supervised workers) or ``"dask"`` (a
-    ``LocalCluster`` of ``dask_workers`` processes, or the scheduler at ``dask_scheduler``)."""
-    if kind != "dask" and (dask_scheduler or dask_workers or dask_retries is not None):
-        raise ValueError("--dask-scheduler, --dask-workers and --dask-retries need --executor dask")
-    if kind == "dask":
-        if dask_scheduler and dask_workers:
-            raise ValueError("give either --dask-scheduler (an existing cluster) or --dask-workers (a local one), not both")
-        if dask_scheduler and dask_retries is not None:
-            raise ValueError("--dask-retries sets the retry limit of a local cluster; with --dask-scheduler the "
-                             "scheduler's distributed.scheduler.allowed-failures applies (set it where it starts)")
-        if int(jobs) != 1:
-            raise ValueError("--jobs is for the process executor; with --executor dask use --dask-workers N")
-        return DaskExecutor(dask_scheduler, dask_workers or 2, timeout_s=timeout_s,
-                            retries=DEFAULT_DASK_RETRIES if dask_retries is None else dask_retries)
-    if kind == "serial":
-        if int(jobs) != 1:
-            raise ValueError("the serial executor runs one unit at a time: use --jobs 1, or --executor process")
-        return SerialExecutor()
-    if kind == "process":
-        return ProcessExecutor(jobs, timeout_s)
-    raise ValueError(f"unknown executor {kind!r}; choose serial, process or dask")
+                  **options) -> Executor:
+    """An executor of ``kind`` (a key of :data:`EXECUTORS`: ``"serial"`` in-process,
+    ``"process"`` supervised workers, ``"dask"`` a ``LocalCluster`` of ``dask_workers``
+    processes or the scheduler at ``dask_scheduler``, with ``dask_retries``). Options left
+    ``None`` count as not given; one that ``kind`` does not take raises
+    :class:`ExecutorConfigError` (code ``"foreign_options"``), as does an unknown ``kind``
+    (code ``"unknown"``)."""
+    entry = EXECUTORS.get(kind)
+    if entry is None:
+        raise ExecutorConfigError(f"unknown executor {kind!r}; choose {', '.join(EXECUTORS)}", "unknown", kind)
+    given = {k: v for k, v in options.items() if v is not None}
+    foreign = [k for k in given if k not in entry.options]
+    if foreign:
+        owners = [e.name for e in EXECUTORS.values() if set(foreign) <= set(e.options)]
+        raise ExecutorConfigError(f"executor {kind!r} takes no option {', '.join(foreign)}"
+                                  + (f" (options of kind={owners[0]!r})" if owners else ""), "foreign_options", kind)
+    return entry.factory(jobs, timeout_s, **{k: options.get(k) for k in entry.options})
