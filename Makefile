@@ -74,6 +74,7 @@ test-latest:
 	$(LATEST_VENV)/bin/python -m pip install -q --upgrade pip
 	$(LATEST_VENV)/bin/python -m pip install -q $(TORCH_INDEX_FLAG) "$$(grep -E '^torch==' $(LOCK))"
 	$(LATEST_VENV)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e '.[$(EXTRAS)]'
+	$(LATEST_VENV)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e plugins/snowbench-outdet
 	$(LATEST_VENV)/bin/python -m pip list --format=freeze > $(LATEST_VENV)/versions.txt
 	SNOWBENCH_UNLOCKED=1 $(LATEST_VENV)/bin/python -m pytest -q -n $(TEST_JOBS)
 

@@ -46,16 +46,18 @@ def cadc_root(shared_data) -> Path:
     return shared_data / "cadc-mini"
 
 
-# Test modules whose results depend on the CPU's floating-point kernels (torch's ATen and oneDNN
-# kernels, numpy's SIMD loops, numba's code): learned filters and training, the range-image
-# projection, the neighbour searches of the classical filters, the synthetic generator, the
-# goldens. `make test-isa` reruns exactly these (marker `kernels`) capped at AVX2 and at torch's
-# portable kernels, so a machine with wider vectors sees what an AVX2-only one would compute.
+# Test modules that compare float results across code paths or against recorded values, where
+# the CPU's floating-point kernels (torch's ATen and oneDNN kernels, numpy's SIMD loops, numba's
+# code) could decide the last bits: learned inference against its reference path, the goldens,
+# the range-image projection, the classical filters and neighbour searches against brute force,
+# the synthetic generator's recorded digest. `make test-isa` reruns exactly these (marker
+# `kernels`) capped at AVX2 and at torch's portable kernels, so a machine with wider vectors
+# sees what an AVX2-only one would compute. Training determinism and resume (same kernels in
+# both runs of a test) are properties of the code and are not rerun.
 KERNEL_MODULES = frozenset({
     "test_conformance.py", "test_datasets_io.py", "test_dror_dsor.py", "test_fast_knn.py", "test_goldens.py",
     "test_learned_inference.py", "test_lior_family.py", "test_liornet_losses.py", "test_liornet_pseudolabels.py",
-    "test_liornet_train.py", "test_lisnownet.py", "test_nn.py", "test_projection.py", "test_synthetic.py",
-    "test_train_api.py", "test_train_resume.py",
+    "test_liornet_train.py", "test_nn.py", "test_projection.py", "test_synthetic.py",
 })
 
 
