@@ -30,7 +30,7 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
 class _Counting(SerialExecutor):
     n = 0
 
-    def map_unordered(self, fn, units):
+    def map_unordered(self, fn, units, on_scan=None):
         for u in units:
             self.n += 1
             yield fn(u)
