@@ -49,7 +49,7 @@ demo: setup
 
 # Test processes (pytest-xdist): one per usable core, at most 4 (each loads torch and the data).
 TEST_JOBS ?= $(shell $(PYTHON) -c 'import os; print(min(4, len(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else 2)')
-PYTEST := $(PY) -m pytest -q -n $(TEST_JOBS)
+PYTEST := $(PY) -m pytest -q -n $(TEST_JOBS) --dist loadgroup
 
 test: setup
 	$(PYTEST)
@@ -71,12 +71,12 @@ LATEST_VENV ?= .venv-latest
 test-latest:
 	rm -rf $(LATEST_VENV)
 	$(PYTHON) -m venv $(LATEST_VENV)
-	$(LATEST_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LATEST_VENV)/bin/python -m pip install -q --upgrade pip setuptools wheel
 	$(LATEST_VENV)/bin/python -m pip install -q $(TORCH_INDEX_FLAG) "$$(grep -E '^torch==' $(LOCK))"
 	$(LATEST_VENV)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e '.[$(EXTRAS)]'
 	$(LATEST_VENV)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e plugins/snowbench-outdet
 	$(LATEST_VENV)/bin/python -m pip list --format=freeze > $(LATEST_VENV)/versions.txt
-	SNOWBENCH_UNLOCKED=1 $(LATEST_VENV)/bin/python -m pytest -q -n $(TEST_JOBS)
+	SNOWBENCH_UNLOCKED=1 $(LATEST_VENV)/bin/python -m pytest -q -n $(TEST_JOBS) --dist loadgroup
 
 # Regenerate the lock from pyproject's ranges (newest versions they allow) for CPython 3.11 on
 # x86-64 Linux with glibc >= 2.35, torch's CPU build included. Review the diff, then `make test`.

@@ -13,6 +13,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# The wheel is built in place (build/, *.egg-info in the checkout): under pytest-xdist every test
+# of this module runs in one worker (make test passes --dist loadgroup), never two builds at once.
+pytestmark = pytest.mark.xdist_group("wheel-build-in-checkout")
+
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
