@@ -177,7 +177,8 @@ def test_no_worker_left_stops_the_run_instead_of_waiting(tmp_path, faulty_plugin
     from snowbench.executors import DaskClusterError
 
     with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
-        cluster = LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None, silence_logs=40)
+        cluster = LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None, silence_logs=40,
+                               scheduler_kwargs={"dashboard_address": ":0"})  # any free port, never 8787
     c = Client(cluster.scheduler_address, set_as_default=False)
     removed = threading.Event()
 
