@@ -122,51 +122,80 @@ def _build_all(pts, zperm, ax_a, ax_b, ax_c, a0, b0, hs, nas, nbs, col_off, star
                          order_all[lev], sorted_all[lev], sorted_c_all[lev])
 
 
+#: Candidates of a column window are filtered in runs of this many (:func:`_scan`).
+RUN = 64
+
+
 @njit(cache=True, nogil=True, inline="always")
-def _scan(sp, lo, hi, qx, qy, qz, best, k):
-    """Insert the squared float32 distances of sorted points lo..hi-1 into best (k ascending)."""
+def _scan(sp, lo, hi, qx, qy, qz, best, k, cd):
+    """Insert the squared float32 distances of sorted points lo..hi-1 into best (k ascending).
+
+    In runs of :data:`RUN` points: the distances below the current k-th one are first copied
+    to ``cd`` without a branch, then inserted. Only points that would pass the test in a plain
+    loop are inserted, in the same order (the k-th distance only falls), so ``best`` ends the
+    same; the insertion test's mispredicted branches are what this saves."""
     worst = best[k - 1]
-    for p in range(lo, hi):
-        dx = sp[p, 0] - qx
-        dy = sp[p, 1] - qy
-        dz = sp[p, 2] - qz
-        d = dx * dx
-        d = d + dy * dy
-        d = d + dz * dz
-        if d < worst:
-            j = k - 1
-            while j > 0 and best[j - 1] > d:
-                best[j] = best[j - 1]
-                j -= 1
-            best[j] = d
-            worst = best[k - 1]
+    p0 = lo
+    while p0 < hi:
+        p1 = min(hi, p0 + RUN)
+        m = 0
+        for p in range(p0, p1):
+            dx = sp[p, 0] - qx
+            dy = sp[p, 1] - qy
+            dz = sp[p, 2] - qz
+            d = dx * dx
+            d = d + dy * dy
+            d = d + dz * dz
+            cd[m] = d
+            m += 1 if d < worst else 0
+        for u in range(m):
+            d = cd[u]
+            if d < worst:
+                j = k - 1
+                while j > 0 and best[j - 1] > d:
+                    best[j] = best[j - 1]
+                    j -= 1
+                best[j] = d
+                worst = best[k - 1]
+        p0 = p1
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _scan_idx(sp, order, lo, hi, qx, qy, qz, best, best_i, k):
+def _scan_idx(sp, order, lo, hi, qx, qy, qz, best, best_i, k, cd, cp):
     """:func:`_scan` that also keeps the neighbours' original indices, ``best`` ordered by
     (squared distance, index): ties in distance go to the lower index, so the result does not
-    depend on the order in which columns are visited."""
+    depend on the order in which columns are visited. ``cp`` holds the runs' candidate slots."""
     worst = best[k - 1]
     worst_i = best_i[k - 1]
-    for p in range(lo, hi):
-        dx = sp[p, 0] - qx
-        dy = sp[p, 1] - qy
-        dz = sp[p, 2] - qz
-        d = dx * dx
-        d = d + dy * dy
-        d = d + dz * dz
-        if d < worst or (d == worst and order[p] < worst_i):
-            idx = order[p]
-            j = k - 1
-            while j > 0 and (best[j - 1] > d or (best[j - 1] == d and best_i[j - 1] > idx)):
-                best[j] = best[j - 1]
-                best_i[j] = best_i[j - 1]
-                j -= 1
-            best[j] = d
-            best_i[j] = idx
-            worst = best[k - 1]
-            worst_i = best_i[k - 1]
+    p0 = lo
+    while p0 < hi:
+        p1 = min(hi, p0 + RUN)
+        m = 0
+        for p in range(p0, p1):
+            dx = sp[p, 0] - qx
+            dy = sp[p, 1] - qy
+            dz = sp[p, 2] - qz
+            d = dx * dx
+            d = d + dy * dy
+            d = d + dz * dz
+            cd[m] = d
+            cp[m] = p
+            m += 1 if d <= worst else 0
+        for u in range(m):
+            d = cd[u]
+            p = cp[u]
+            if d < worst or (d == worst and order[p] < worst_i):
+                idx = order[p]
+                j = k - 1
+                while j > 0 and (best[j - 1] > d or (best[j - 1] == d and best_i[j - 1] > idx)):
+                    best[j] = best[j - 1]
+                    best_i[j] = best_i[j - 1]
+                    j -= 1
+                best[j] = d
+                best_i[j] = idx
+                worst = best[k - 1]
+                worst_i = best_i[k - 1]
+        p0 = p1
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -224,6 +253,8 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
     for t in prange(n_threads):
         best = np.empty(k, dtype=np.float32)
         best_i = np.empty(k, dtype=np.int32)
+        cd = np.empty(RUN, dtype=np.float32)  # a run's candidate distances (_scan)
+        cp = np.empty(RUN, dtype=np.int32)  # and their slots
         for blk in range(t, n_blocks, n_threads):
             rho = hs[0]
             log_typ = 0.0
@@ -244,9 +275,19 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                 fc = max(qc - c0, c1 - qc)
                 far = math.sqrt(fa * fa + fb * fb + fc * fc)  # to the farthest bounding-box corner
                 rho = min(rho, rho_cap)
+                use_sent = True
                 while True:
+                    # a sentinel of rho² in every slot: points outside the ball are never
+                    # inserted (fewer insertions, fewer mispredicted branches). Exact: a pass is
+                    # accepted only with its k-th distance below (rho - tol)² (1 - 1e-5) < rho²,
+                    # so every sentinel has been displaced by then; a sentinel left in the k-th
+                    # slot means "fewer than k points seen within rho", and the next passes of
+                    # this query go without one (as before: their k-th distance sets the next rho).
+                    sent = np.float32(rho * rho) if use_sent else inf32
+                    if not sent < inf32:
+                        sent = inf32
                     for j in range(k):
-                        best[j] = inf32
+                        best[j] = sent
                         best_i[j] = 2147483647
                     lev = 0
                     while lev < n_levels - 1 and hs[lev] < cell_factor * rho:
@@ -281,10 +322,12 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                                 lo = _lower(sc, lo, hi, qc - wz)
                                 hi = _upper(sc, lo, hi, qc + wz)
                             if with_index:
-                                _scan_idx(sp, order_all[lev], lo, hi, qx, qy, qz, best, best_i, k)
+                                _scan_idx(sp, order_all[lev], lo, hi, qx, qy, qz, best, best_i, k, cd, cp)
                             else:
-                                _scan(sp, lo, hi, qx, qy, qz, best, k)
-                    kth = np.float64(best[k - 1])
+                                _scan(sp, lo, hi, qx, qy, qz, best, k, cd)
+                    left = (best_i[k - 1] == 2147483647) if with_index else (best[k - 1] == sent)
+                    kth = np.inf if left else np.float64(best[k - 1])
+                    use_sent = use_sent and not left
                     if rho - tol > far:
                         break  # the ball holds the whole cloud's bounding box
                     re = rho - tol
@@ -300,6 +343,9 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                         rho = 2.0 * rho + 1e-30
                     rho = min(rho, rho_cap)
                 for j in range(k):
+                    # sentinels left after a whole-cloud or bounded search: no such neighbour
+                    if (best_i[j] == 2147483647) if with_index else (best[j] == sent):
+                        best[j] = inf32
                     out[i, j] = best[j]
                 if with_index:
                     for j in range(k):
