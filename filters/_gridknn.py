@@ -24,6 +24,10 @@ Structure
   plane), so no unseen point is within rho. Settled when the k-th squared distance is below
   rho²; else searched again with rho = that k-th distance (then settled for sure) or 2·rho.
   The first rho is 1.25 × the previous query's k-th distance, capped by a running typical value.
+- Each pass starts its k slots at the sentinel rho² (points outside the ball are never
+  inserted), and a column's window is scanned in runs of :data:`RUN` points: distances first,
+  the ones below the current k-th kept without a branch, then inserted. The insertion test's
+  mispredicted branches, not the distances, were most of the scan's time.
 
 Exactness: stopping needs the k-th squared float32 distance below the bound² times (1 − 1e-5),
 with the bound shrunk by 1e-9 × the coordinates' magnitude, which covers float32 distance
