@@ -279,15 +279,16 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                 fc = max(qc - c0, c1 - qc)
                 far = math.sqrt(fa * fa + fb * fb + fc * fc)  # to the farthest bounding-box corner
                 rho = min(rho, rho_cap)
-                use_sent = True
+                sent_left = 2  # passes that may still start with a sentinel
                 while True:
                     # a sentinel of rho² in every slot: points outside the ball are never
                     # inserted (fewer insertions, fewer mispredicted branches). Exact: a pass is
                     # accepted only with its k-th distance below (rho - tol)² (1 - 1e-5) < rho²,
                     # so every sentinel has been displaced by then; a sentinel left in the k-th
-                    # slot means "fewer than k points seen within rho", and the next passes of
-                    # this query go without one (as before: their k-th distance sets the next rho).
-                    sent = np.float32(rho * rho) if use_sent else inf32
+                    # slot means "fewer than k points seen within rho": rho grows by an estimate
+                    # from the count seen, and after two such passes the query's later passes go
+                    # without a sentinel (as before: their k-th distance sets the next rho).
+                    sent = np.float32(rho * rho) if sent_left > 0 else inf32
                     if not sent < inf32:
                         sent = inf32
                     for j in range(k):
@@ -331,7 +332,8 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                                 _scan(sp, lo, hi, qx, qy, qz, best, k, cd)
                     left = (best_i[k - 1] == 2147483647) if with_index else (best[k - 1] == sent)
                     kth = np.inf if left else np.float64(best[k - 1])
-                    use_sent = use_sent and not left
+                    if left:
+                        sent_left -= 1
                     if rho - tol > far:
                         break  # the ball holds the whole cloud's bounding box
                     re = rho - tol
@@ -344,7 +346,14 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
                     if kth < np.inf:
                         rho = math.sqrt(kth) * (1.0 + 1e-4) + 2.0 * tol + 1e-30
                     else:
-                        rho = 2.0 * rho + 1e-30
+                        # m < k points seen within rho: grow rho as if they lay on a surface
+                        # (area ~ count), by 1.15·sqrt(k / m), at most 2×
+                        m = 0
+                        for j in range(k):
+                            if best[j] < sent:
+                                m += 1
+                        grow = 2.0 if m == 0 else min(2.0, 1.15 * math.sqrt(k / m))
+                        rho = grow * rho + 1e-30
                     rho = min(rho, rho_cap)
                 for j in range(k):
                     # sentinels left after a whole-cloud or bounded search: no such neighbour
