@@ -39,6 +39,7 @@ def wads_frame():
     return Scan(xyz=pts[:, :3], intensity=pts[:, 3], profile=WADS64, source_id="wads/36/042223")
 
 
+@pytest.mark.slow  # the first filter of a fresh checkout pays the numba JIT compile (about 10 s)
 @pytest.mark.benchmark(group="classical-042223")
 @pytest.mark.parametrize("name", CLASSICAL)
 def test_bench_filter(benchmark, wads_frame, name):
