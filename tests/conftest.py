@@ -61,7 +61,14 @@ KERNEL_MODULES = frozenset({
 })
 
 
+# A test that reads the real scans through these fixtures (directly or through another fixture)
+# is marked `data` without saying so itself, so `make test-fast` never waits for real frames.
+DATA_FIXTURES = frozenset({"shared_data", "wads_root", "cadc_root"})
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path.name in KERNEL_MODULES:
             item.add_marker(pytest.mark.kernels)
+        if DATA_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.data)
