@@ -324,6 +324,7 @@ def test_open3d_ror_sor_match_their_documented_rules(seed):
 
 
 @pytest.mark.open3d
+@pytest.mark.slow
 def test_open3d_masks_are_the_complement_of_open3d_indices_on_a_real_frame():
     o3d = pytest.importorskip("open3d")
     scan = frame()

@@ -60,6 +60,7 @@ def test_training_loss_falls(scans):
     assert all(h["log_sigma_intensity"] == 0.0 for h in res.history)
 
 
+@pytest.mark.slow
 def test_uncertainty_weights_move(scans):
     res = train(scans, TrainConfig(epochs=3, uw="all", lr=1e-2, **TINY))
     sig = np.array([[h[f"log_sigma_{t}"] for t in ("intensity", "reflectivity", "edge", "sparsity", "threshold")]
@@ -200,6 +201,7 @@ def test_pseudolabels_cli_on_bin_with_labels(tmp_path, capsys):
     assert f"ground truth: {int((s.label == 1).sum())} snow points" in out
 
 
+@pytest.mark.slow
 def test_study_cli_prints_paper_tables(capsys):
     from liornet.cli import study_main
 

@@ -243,6 +243,7 @@ def _collided_scan():
                 profile=WADS64, source_id="toy/collide")
 
 
+@pytest.mark.slow
 def test_filter_decides_every_point_including_collided(weights):
     s = _collided_scan()
     f = LiSnowNet(weights=str(weights), width=512)
@@ -359,6 +360,7 @@ def test_train_command_is_deterministic_resumable_and_label_free(tmp_path, monke
         assert torch.equal(a.state_dict[k], c.state_dict[k]), k
 
 
+@pytest.mark.slow
 def test_train_resume_continues_to_same_weights(tmp_path):
     from snowbench.filters.lisnownet.train import train_main
 

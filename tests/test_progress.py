@@ -108,6 +108,7 @@ def test_eta_from_finished_scans():
     assert t.line().startswith("x: 2/8 scans (25%), 40s elapsed, ETA 2m00s; now dror on wads, scan 3/4")
 
 
+@pytest.mark.slow
 def test_cli_run_off_a_terminal_prints_progress_lines(tmp_path):
     """`snowbench run > log`: stderr is no terminal, so progress comes as lines (here every 0 s)."""
     import os

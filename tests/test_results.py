@@ -121,6 +121,7 @@ def test_failing_scan_is_recorded_not_fatal(tmp_path, monkeypatch):
     assert (rec[rec["filter"] == "none"]["status"] == "ok").all()
 
 
+@pytest.mark.slow
 def test_process_pool_gives_the_serial_results(tmp_path):
     """Units rebuilt in spawned workers (no shared memory) give exactly the serial counts."""
     from snowbench.runner import ProcessExecutor

@@ -381,6 +381,7 @@ def test_full_disk_during_a_run_is_one_line_and_keeps_finished_parts(tmp_path, c
     assert main(["run", "--resume", str(out), "--quiet"]) == 0
 
 
+@pytest.mark.slow
 def test_broken_pipe_is_quiet(tmp_path):
     out = tmp_path / "out"
     assert sb(["run", "--filters", "none,all,random", "--dataset", "toy", "--out", out, "--quiet"]).returncode == 0
