@@ -131,6 +131,18 @@ RUN = 64
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _sqdist(sp, p, qx, qy, qz):
+    """Squared float32 distance of sorted point p to the query, summed x, y, z in that order
+    (the distances that tests/test_fast_knn.py checks bit for bit against pykdtree)."""
+    dx = sp[p, 0] - qx
+    dy = sp[p, 1] - qy
+    dz = sp[p, 2] - qz
+    d = dx * dx
+    d = d + dy * dy
+    return d + dz * dz
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _scan(sp, lo, hi, qx, qy, qz, best, k, cd):
     """Insert the squared float32 distances of sorted points lo..hi-1 into best (k ascending).
 
@@ -144,12 +156,7 @@ def _scan(sp, lo, hi, qx, qy, qz, best, k, cd):
         p1 = min(hi, p0 + RUN)
         m = 0
         for p in range(p0, p1):
-            dx = sp[p, 0] - qx
-            dy = sp[p, 1] - qy
-            dz = sp[p, 2] - qz
-            d = dx * dx
-            d = d + dy * dy
-            d = d + dz * dz
+            d = _sqdist(sp, p, qx, qy, qz)
             cd[m] = d
             m += 1 if d < worst else 0
         for u in range(m):
@@ -176,12 +183,7 @@ def _scan_idx(sp, order, lo, hi, qx, qy, qz, best, best_i, k, cd, cp):
         p1 = min(hi, p0 + RUN)
         m = 0
         for p in range(p0, p1):
-            dx = sp[p, 0] - qx
-            dy = sp[p, 1] - qy
-            dz = sp[p, 2] - qz
-            d = dx * dx
-            d = d + dy * dy
-            d = d + dz * dz
+            d = _sqdist(sp, p, qx, qy, qz)
             cd[m] = d
             cp[m] = p
             m += 1 if d <= worst else 0
