@@ -31,6 +31,7 @@ $(STAMP): pyproject.toml plugins/snowbench-outdet/pyproject.toml $(LOCK)
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e plugins/snowbench-outdet
 	$(PY) -m pip check
+	$(PY) tools/warm_numba.py
 	touch $(STAMP)
 
 # Open3D (open3d-cpu) needs the system library libusb-1.0 on Debian/Ubuntu.
