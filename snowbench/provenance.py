@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import platform
@@ -62,8 +63,10 @@ def thread_info(executor_jobs: int | None = None) -> dict:
     return info
 
 
+@functools.lru_cache(maxsize=1)
 def _cpuinfo() -> tuple[str, frozenset]:
-    """(model name, feature flags) of the first CPU in /proc/cpuinfo; ("", {}) elsewhere."""
+    """(model name, feature flags) of the first CPU in /proc/cpuinfo; ("", {}) elsewhere.
+    Read once per process: the flags cannot change, and every golden case and bf16 check asks."""
     model, flags = "", frozenset()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
