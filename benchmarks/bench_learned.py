@@ -87,10 +87,12 @@ def _jobs(scan):
     lior_ref = LIORNetFilter(backend="torch-reference")
     # The filter refuses bf16 on a CPU without bfloat16 instructions; its network is still timed
     # (emulated) so the cost of emulation is on record.
+    # The bf16 network is the float32 inference copy under autocast, so it is timed on lior's.
     bf16_native = native_bf16()
-    lior_bf16 = LIORNetFilter(backend="torch-bf16" if bf16_native else "torch")
+    lior_bf16 = LIORNetFilter(backend="torch-bf16") if bf16_native else None
     ror = filters.create("ror")
-    for f in (lsn, lsn_ref, lior, lior_ref, lior_bf16):
+    learned = tuple(f for f in (lsn, lsn_ref, lior, lior_ref, lior_bf16) if f is not None)
+    for f in learned:
         f.prepare()
     res = residual_image(lsn.infer_model_, img_lsn)
     z, inten, rng = scan.xyz[:, 2], scan.intensity_as("unit"), scan.range
@@ -138,11 +140,10 @@ def _jobs(scan):
         "LIORNet end to end": lambda: lior.predict_with_score(scan),
         "LIORNet end to end, reference path": lambda: lior_ref.predict_with_score(scan),
         "LIORNet network, bf16" + ("" if bf16_native else " (emulated: no bf16 instructions)"):
-            lambda: forward_probabilities(lior_bf16.infer_net_, images, backend="torch-bf16"),
+            lambda: forward_probabilities(lior.infer_net_, images, backend="torch-bf16"),
     }
     if bf16_native:
         jobs["LIORNet end to end, bf16"] = lambda: lior_bf16.predict_with_score(scan)
-    learned = (lsn, lsn_ref, lior, lior_ref, lior_bf16)
     return jobs, learned, len(passes)
 
 
