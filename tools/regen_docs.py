@@ -58,6 +58,8 @@ class Block:
 BLOCKS: dict[str, Block] = {
     "wads-mini-baseline": Block("results/baselines/wads-mini",
                                 about="every built-in filter, first 3 wads-mini frames (benchmarks/make_baselines.sh)"),
+    "wads-mini-all-filters": Block("results/examples/wads-mini-all-filters",
+                                   about="every built-in filter on all 12 wads-mini frames (its COMMAND.md)"),
     "synthetic-default-baseline": Block("results/baselines/synthetic-default",
                                         about="every built-in filter, first 4 synthetic-default scans (benchmarks/make_baselines.sh)"),
 }
