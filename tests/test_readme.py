@@ -77,10 +77,25 @@ def test_readme_has_the_guide_sections_in_order():
     assert positions == sorted(positions), f"README sections out of order: {found}"
 
 
+def _section(text: str, title: str) -> str:
+    start = text.index("## " + title)
+    end = text.find("\n## ", start + 1)
+    return text[start:end if end >= 0 else len(text)]
+
+
+def test_quick_start_gives_the_two_commands_and_they_exist():
+    """Set up + run the main job on the built-in default data; set up + run the tests."""
+    section = _section(README.read_text(encoding="utf-8"), "Quick start")
+    makefile = (ROOT / "Makefile").read_text(encoding="utf-8")
+    for target in ("demo", "test"):
+        assert f"make {target}" in section, f"the quick start does not give `make {target}`"
+        assert re.search(rf"^{target}: setup\b", makefile, re.M), f"Makefile target {target} does not depend on setup"
+    demo = makefile.split("\ndemo:", 1)[1].split("\n\n", 1)[0]
+    assert "snowbench run" in demo, "make demo does not run `snowbench run` (every available filter on the default data)"
+
+
 def test_reading_a_table_explains_views_markers_and_publishable_numbers():
-    text = README.read_text(encoding="utf-8")
-    start = text.index("## Reading a table")
-    section = text[start:text.index("\n## ", start + 1)]
+    section = _section(README.read_text(encoding="utf-8"), "Reading a table")
     for word in ("Per-frame", "Pooled", "†", "‡", "publishable", "n/a", "zero_intensity"):
         assert word in section, f"'Reading a table' does not mention {word!r}"
 
