@@ -106,6 +106,13 @@ def test_every_relative_link_in_readme_and_docs_resolves():
     assert not bad, "links to missing files or headings:\n" + "\n".join(bad)
 
 
+def test_every_docs_page_is_linked_from_the_readme():
+    """"Where to read more" reaches every page, so nothing moved out of the README is lost."""
+    linked = {(README.parent / t.partition("#")[0]).resolve() for _, t in relative_links(README)}
+    missing = [p.name for p in sorted((ROOT / "docs").glob("*.md")) if p.resolve() not in linked]
+    assert not missing, f"docs pages the README does not link (add a row to 'Where to read more'): {missing}"
+
+
 def test_the_link_check_can_fail(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     (tmp_path / "docs").mkdir()
