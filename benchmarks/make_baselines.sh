@@ -56,3 +56,5 @@ if [[ $want == all || $want == wads-mini ]]; then
         echo "skip wads-mini: $DATA/wads-mini not found (set SNOWBENCH_DATA)" >&2
     fi
 fi
+# The docs quote tables of these runs between regen markers: rewrite them from the new runs.
+"${SNOWBENCH_PYTHON:-.venv/bin/python}" tools/regen_docs.py
