@@ -44,6 +44,38 @@ def _as_float32(name: str, a: Any, source: str) -> np.ndarray:
     return arr
 
 
+def _checked_per_point(name: str, a: Any, n: int, source: str) -> np.ndarray:
+    """A read-only (n,) float32 view of a per-point float array (intensity, reflectivity)."""
+    arr = _as_float32(name, a, source)
+    if arr.shape != (n,):
+        raise ScanError(f"scan {source!r}: {name} must have shape ({n},) to match xyz, got {arr.shape}")
+    return _readonly(arr)
+
+
+def _checked_ring(a: Any, n: int, source: str) -> np.ndarray:
+    """A read-only (n,) int16 view of the ring indices."""
+    ring = np.asarray(a)
+    if ring.dtype.kind not in "iu":
+        raise ScanError(f"scan {source!r}: ring must be integer, got dtype {ring.dtype}")
+    if ring.shape != (n,):
+        raise ScanError(f"scan {source!r}: ring must have shape ({n},), got {ring.shape}")
+    return _readonly(ring.astype(np.int16, copy=False))
+
+
+def _checked_label(a: Any, n: int, source: str) -> np.ndarray:
+    """A read-only (n,) int8 view of the ground truth (1 snow, 0 not snow, -1 ignored)."""
+    lab = np.asarray(a)
+    if lab.shape != (n,):
+        raise ScanError(f"scan {source!r}: label must have shape ({n},) to match xyz, got {lab.shape}")
+    if lab.dtype == bool:
+        lab = lab.astype(np.int8)
+    if lab.dtype.kind not in "iu":
+        raise ScanError(f"scan {source!r}: label must be integer or bool, got dtype {lab.dtype}")
+    if lab.size and not np.isin(lab, (SNOW, NOT_SNOW, IGNORED)).all():
+        raise ScanError(f"scan {source!r}: label values must be 1 (snow), 0 (not snow) or -1 (ignored)")
+    return _readonly(lab.astype(np.int8, copy=False))
+
+
 @dataclass(frozen=True, eq=False)
 class Scan:
     """One sweep of a spinning LiDAR.
@@ -91,31 +123,12 @@ class Scan:
         if self.intensity_scale not in INTENSITY_SCALES:
             raise ScanError(f"scan {src!r}: intensity_scale must be one of {INTENSITY_SCALES}, got {self.intensity_scale!r}")
         for name in ("intensity", "reflectivity"):
-            a = getattr(self, name)
-            if a is None:
-                continue
-            arr = _as_float32(name, a, src)
-            if arr.shape != (n,):
-                raise ScanError(f"scan {src!r}: {name} must have shape ({n},) to match xyz, got {arr.shape}")
-            object.__setattr__(self, name, _readonly(arr))
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _checked_per_point(name, getattr(self, name), n, src))
         if self.ring is not None:
-            ring = np.asarray(self.ring)
-            if ring.dtype.kind not in "iu":
-                raise ScanError(f"scan {src!r}: ring must be integer, got dtype {ring.dtype}")
-            if ring.shape != (n,):
-                raise ScanError(f"scan {src!r}: ring must have shape ({n},), got {ring.shape}")
-            object.__setattr__(self, "ring", _readonly(ring.astype(np.int16, copy=False)))
+            object.__setattr__(self, "ring", _checked_ring(self.ring, n, src))
         if self.label is not None:
-            lab = np.asarray(self.label)
-            if lab.shape != (n,):
-                raise ScanError(f"scan {src!r}: label must have shape ({n},) to match xyz, got {lab.shape}")
-            if lab.dtype == bool:
-                lab = lab.astype(np.int8)
-            if lab.dtype.kind not in "iu":
-                raise ScanError(f"scan {src!r}: label must be integer or bool, got dtype {lab.dtype}")
-            if lab.size and not np.isin(lab, (SNOW, NOT_SNOW, IGNORED)).all():
-                raise ScanError(f"scan {src!r}: label values must be 1 (snow), 0 (not snow) or -1 (ignored)")
-            object.__setattr__(self, "label", _readonly(lab.astype(np.int8, copy=False)))
+            object.__setattr__(self, "label", _checked_label(self.label, n, src))
         if self.profile is not None and not isinstance(self.profile, SensorProfile):
             raise ScanError(f"scan {src!r}: profile must be a SensorProfile, got {type(self.profile).__name__}")
 
