@@ -111,6 +111,124 @@ def scan_seed(base_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(base_seed), int(index)]).generate_state(1, np.uint64)[0] >> 1)
 
 
+def _check_rate_and_seed(snowfall_mmh, seed) -> float:
+    try:
+        rate = float(snowfall_mmh)
+    except (TypeError, ValueError):
+        rate = float("nan")
+    if not np.isfinite(rate) or rate < 0 or 0 < rate < MIN_SNOWFALL_MMH:
+        raise ValueError(f"snowfall_mmh must be 0 (no snow) or a number >= {MIN_SNOWFALL_MMH:g} mm/h, got {snowfall_mmh!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return rate
+
+
+@dataclass
+class _Rays:
+    """The firing grid of one scan and its echo candidates, flattened to R*A rays (ring-major).
+
+    Candidates (rows of ``cand_r`` / ``cand_rho`` / ``sem_surf``): 0 strongest flake, 1 first
+    surface, 2 surface behind foliage, 3 farthest flake."""
+
+    cfg: SynthConfig
+    prof: SensorProfile
+    elev: np.ndarray      # (R,) radians
+    az: np.ndarray        # (A,) radians
+    alpha: float          # snow extinction, 1/m
+    rng: np.random.Generator
+    cand_r: np.ndarray = None      # (4, R*A) metres
+    cand_rho: np.ndarray = None    # (4, R*A)
+    sem_surf: np.ndarray = None    # (4, R*A) uint32
+
+    @property
+    def ring_idx(self) -> np.ndarray:
+        return np.repeat(np.arange(len(self.elev)), len(self.az))   # (R*A,)
+
+    @property
+    def col_idx(self) -> np.ndarray:
+        return np.tile(np.arange(len(self.az)), len(self.elev))     # (R*A,)
+
+    def surface_power(self, t, rho_eff, beam):
+        cfg = self.cfg
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            p = rho_eff * beam.overlap(t) * np.exp(-2 * self.alpha * t) / t ** 2
+        ok = np.isfinite(t) & (t <= self.prof.max_range_m) & (p >= cfg.p_threshold)
+        return np.where(ok, p, 0.0)
+
+    def echoes(self, sel, which):
+        """Points of the echoes ``which`` (R*A,) on the rays ``sel`` (R*A,) bool."""
+        cfg, rng_n, alpha = self.cfg, self.rng, self.alpha
+        ray = np.nonzero(sel)[0]
+        w = which[ray]
+        n = len(ray)
+        rr = self.cand_r[w, ray] + rng_n.normal(0.0, cfg.range_noise_m, n)
+        rr = np.maximum(np.round(rr / cfg.range_resolution_m) * cfg.range_resolution_m, cfg.range_resolution_m)
+        inten = cfg.intensity_gain * self.cand_rho[w, ray] * np.exp(-2 * alpha * rr) * (cfg.r_ref_m / rr) ** (2.0 - cfg.range_compensation)
+        inten = inten * (1.0 + cfg.intensity_noise_rel * rng_n.standard_normal(n)) + cfg.intensity_noise_abs * rng_n.standard_normal(n)
+        inten = np.clip(np.floor(inten), 0, 255)
+        if self.prof.intensity_scale == "unit":
+            inten = inten / 255.0
+        e, a = self.elev[self.ring_idx[ray]], self.az[self.col_idx[ray]]
+        xyz = np.column_stack([rr * np.cos(e) * np.cos(a), rr * np.cos(e) * np.sin(a), rr * np.sin(e)])
+        sem = np.where(_CAND_SNOW[w], SNOW_ID, self.sem_surf[w, ray]).astype(np.uint32)
+        return np.column_stack([xyz, inten]).astype(np.float32), sem, ray   # (n, 4), (n,), (n,)
+
+
+_CAND_SNOW = np.array([True, False, False, True])  # which echo candidates are flakes
+
+
+def _surface_echoes(hits, rays: _Rays, beam):
+    """(t1, rho1, p1, t2, rho2, p2) per ray. Foliage intercepts a fraction f ~ U(0.3, 1) of the
+    beam; the rest goes on to the first solid surface behind, which may answer as a second
+    (last) echo."""
+    cfg, n_ray = rays.cfg, hits.t.size
+    t1 = hits.t.reshape(-1)                                            # (R*A,)
+    porous = hits.porous.reshape(-1)
+    f_leaf = np.where(porous, rays.rng.uniform(0.3, 1.0, n_ray), 1.0)
+    m = cfg.incidence_exponent
+    rho1 = hits.rho.reshape(-1) * hits.cosi.reshape(-1) ** m * f_leaf
+    t2 = np.where(porous, hits.t2.reshape(-1), np.inf)
+    rho2 = hits.rho2.reshape(-1) * hits.cosi2.reshape(-1) ** m * (1.0 - f_leaf)
+    return t1, rho1, rays.surface_power(t1, rho1, beam), t2, rho2, rays.surface_power(t2, rho2, beam)
+
+
+def _snow_echoes(t1, psd, beam, cfg: SynthConfig, alpha: float, rng: np.random.Generator):
+    """(s_r, s_p, s_rho, l_r, l_rho) per ray: the strongest and the farthest detectable flake in
+    front of the first surface (zeros where none, or without snow)."""
+    n_ray = len(t1)
+    s_r, s_p, s_rho = np.zeros(n_ray), np.zeros(n_ray), np.zeros(n_ray)
+    l_r, l_rho = np.zeros(n_ray), np.zeros(n_ray)
+    if psd is None:
+        return s_r, s_p, s_rho, l_r, l_rho
+    sampler = SnowSampler(psd, beam, cfg.rho_particle, cfg.p_threshold, alpha)
+    b, r, pw, frac = sampler.sample(t1, rng)
+    if len(b):
+        o = np.lexsort((-pw, b))
+        first = np.r_[True, b[o][1:] != b[o][:-1]]
+        sb = b[o][first]
+        s_r[sb], s_p[sb], s_rho[sb] = r[o][first], pw[o][first], cfg.rho_particle * frac[o][first]
+        o2 = np.lexsort((-r, b))
+        f2 = np.r_[True, b[o2][1:] != b[o2][:-1]]
+        lb = b[o2][f2]
+        l_r[lb], l_rho[lb] = r[o2][f2], cfg.rho_particle * frac[o2][f2]
+    return s_r, s_p, s_rho, l_r, l_rho
+
+
+def _reported(rays: _Rays, dual: bool, has, strongest, last, same):
+    """(points, semantic, ray, echo) the sensor reports: the strongest echo and (dual) the last
+    one, an exact copy where strongest == last."""
+    pts1, sem1, ray1 = rays.echoes(has, strongest)
+    if not dual:
+        return pts1, sem1, ray1, np.zeros(len(pts1), int)
+    dup = same[ray1]
+    pts2, sem2, ray2 = rays.echoes(has & ~same, last)
+    pts = np.concatenate([pts1, pts1[dup], pts2])
+    sem = np.concatenate([sem1, sem1[dup], sem2])
+    ray = np.concatenate([ray1, ray1[dup], ray2])
+    echo = np.concatenate([np.zeros(len(pts1), int), np.ones(int(dup.sum()) + len(pts2), int)])
+    return pts, sem, ray, echo
+
+
 def generate_points(seed: int, snowfall_mmh: float = DEFAULT_SNOWFALL_MMH, profile=WADS64,
                     dual_returns: bool | None = None, config="wads-like") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Raw points of one scan, as a sensor file would hold them.
@@ -122,15 +240,7 @@ def generate_points(seed: int, snowfall_mmh: float = DEFAULT_SNOWFALL_MMH, profi
     """
     cfg = _config(config)
     prof = _profile(profile)
-    try:
-        rate = float(snowfall_mmh)
-    except (TypeError, ValueError):
-        rate = float("nan")
-    if not np.isfinite(rate) or rate < 0 or 0 < rate < MIN_SNOWFALL_MMH:
-        raise ValueError(f"snowfall_mmh must be 0 (no snow) or a number >= {MIN_SNOWFALL_MMH:g} mm/h, got {snowfall_mmh!r}")
-    snowfall_mmh = rate
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    snowfall_mmh = _check_rate_and_seed(snowfall_mmh, seed)
     dual = prof.dual_return if dual_returns is None else bool(dual_returns)
     ss_scene, ss_cast, ss_snow, ss_noise = np.random.SeedSequence(int(seed)).spawn(4)
     rng_scene = np.random.default_rng(ss_scene)
@@ -139,7 +249,6 @@ def generate_points(seed: int, snowfall_mmh: float = DEFAULT_SNOWFALL_MMH, profi
     elev = np.deg2rad(prof.elevation_table())                          # (R,)
     n_az = int(round(360.0 / prof.azimuth_resolution_deg))
     az = np.deg2rad((np.arange(n_az) + rng_scene.random()) * prof.azimuth_resolution_deg)  # (A,)
-    R, A = len(elev), n_az
     hits = cast_rays(scene, elev, az, prof.mounting_height_m, np.random.default_rng(ss_cast))
 
     beam = cfg.beam()
@@ -148,42 +257,9 @@ def generate_points(seed: int, snowfall_mmh: float = DEFAULT_SNOWFALL_MMH, profi
         alpha = psd.extinction_per_m(cfg.q_ext)
     else:
         psd, alpha = None, 0.0
-    n_ray = R * A
-    rng_n = np.random.default_rng(ss_noise)
-
-    def surface_power(t, rho_eff):
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            p = rho_eff * beam.overlap(t) * np.exp(-2 * alpha * t) / t ** 2
-        ok = np.isfinite(t) & (t <= prof.max_range_m) & (p >= cfg.p_threshold)
-        return np.where(ok, p, 0.0)
-
-    # Surface echoes. Foliage intercepts a fraction f ~ U(0.3, 1) of the beam; the rest goes on
-    # to the first solid surface behind, which may answer as a second (last) echo.
-    t1 = hits.t.reshape(-1)                                            # (R*A,)
-    porous = hits.porous.reshape(-1)
-    f_leaf = np.where(porous, rng_n.uniform(0.3, 1.0, n_ray), 1.0)
-    m = cfg.incidence_exponent
-    rho1 = hits.rho.reshape(-1) * hits.cosi.reshape(-1) ** m * f_leaf
-    t2 = np.where(porous, hits.t2.reshape(-1), np.inf)
-    rho2 = hits.rho2.reshape(-1) * hits.cosi2.reshape(-1) ** m * (1.0 - f_leaf)
-    p1 = surface_power(t1, rho1)
-    p2 = surface_power(t2, rho2)
-
-    # Snow: strongest and farthest detectable flake in front of the first surface.
-    s_r, s_p, s_rho = np.zeros(n_ray), np.zeros(n_ray), np.zeros(n_ray)
-    l_r, l_rho = np.zeros(n_ray), np.zeros(n_ray)
-    if psd is not None:
-        sampler = SnowSampler(psd, beam, cfg.rho_particle, cfg.p_threshold, alpha)
-        b, r, pw, frac = sampler.sample(t1, np.random.default_rng(ss_snow))
-        if len(b):
-            o = np.lexsort((-pw, b))
-            first = np.r_[True, b[o][1:] != b[o][:-1]]
-            sb = b[o][first]
-            s_r[sb], s_p[sb], s_rho[sb] = r[o][first], pw[o][first], cfg.rho_particle * frac[o][first]
-            o2 = np.lexsort((-r, b))
-            f2 = np.r_[True, b[o2][1:] != b[o2][:-1]]
-            lb = b[o2][f2]
-            l_r[lb], l_rho[lb] = r[o2][f2], cfg.rho_particle * frac[o2][f2]
+    rays = _Rays(cfg, prof, elev, az, alpha, np.random.default_rng(ss_noise))
+    t1, rho1, p1, t2, rho2, p2 = _surface_echoes(hits, rays, beam)
+    s_r, s_p, s_rho, l_r, l_rho = _snow_echoes(t1, psd, beam, cfg, alpha, np.random.default_rng(ss_snow))
 
     # Echo candidates: 0 strongest flake, 1 first surface, 2 surface behind foliage,
     # 3 farthest flake. The sensor reports the strongest echo and (dual) the last one.
@@ -192,43 +268,13 @@ def generate_points(seed: int, snowfall_mmh: float = DEFAULT_SNOWFALL_MMH, profi
     strongest = np.argmax(power, axis=0)                               # 0, 1 or 2
     last = np.where(p2 > 0, 2, np.where(p1 > 0, 1, np.where(s_p > 0, 3, -1)))
     same = (last == strongest) | ((last == 3) & (strongest == 0) & (l_r == s_r))
-    cand_r = np.stack([s_r, t1, t2, l_r])                              # (4, R*A)
-    cand_rho = np.stack([s_rho, rho1, rho2, l_rho])
-    sem_surf = np.stack([hits.sem.reshape(-1), hits.sem.reshape(-1), hits.sem2.reshape(-1), hits.sem.reshape(-1)])
-    cand_snow = np.array([True, False, False, True])
+    rays.cand_r = np.stack([s_r, t1, t2, l_r])                         # (4, R*A)
+    rays.cand_rho = np.stack([s_rho, rho1, rho2, l_rho])
+    sem = hits.sem.reshape(-1)
+    rays.sem_surf = np.stack([sem, sem, hits.sem2.reshape(-1), sem])
 
-    ring_idx = np.repeat(np.arange(R), A)                              # (R*A,)
-    col_idx = np.tile(np.arange(A), R)
-
-    def echoes(sel, which):
-        """Points of the echoes ``which`` (R*A,) on the rays ``sel`` (R*A,) bool."""
-        ray = np.nonzero(sel)[0]
-        w = which[ray]
-        n = len(ray)
-        rr = cand_r[w, ray] + rng_n.normal(0.0, cfg.range_noise_m, n)
-        rr = np.maximum(np.round(rr / cfg.range_resolution_m) * cfg.range_resolution_m, cfg.range_resolution_m)
-        inten = cfg.intensity_gain * cand_rho[w, ray] * np.exp(-2 * alpha * rr) * (cfg.r_ref_m / rr) ** (2.0 - cfg.range_compensation)
-        inten = inten * (1.0 + cfg.intensity_noise_rel * rng_n.standard_normal(n)) + cfg.intensity_noise_abs * rng_n.standard_normal(n)
-        inten = np.clip(np.floor(inten), 0, 255)
-        if prof.intensity_scale == "unit":
-            inten = inten / 255.0
-        e, a = elev[ring_idx[ray]], az[col_idx[ray]]
-        xyz = np.column_stack([rr * np.cos(e) * np.cos(a), rr * np.cos(e) * np.sin(a), rr * np.sin(e)])
-        sem = np.where(cand_snow[w], SNOW_ID, sem_surf[w, ray]).astype(np.uint32)
-        return np.column_stack([xyz, inten]).astype(np.float32), sem, ray   # (n, 4), (n,), (n,)
-
-    pts1, sem1, ray1 = echoes(has, strongest)
-    if dual:
-        # Second echo: an exact copy where strongest == last, else the last echo itself.
-        dup = same[ray1]
-        pts2, sem2, ray2 = echoes(has & ~same, last)
-        pts = np.concatenate([pts1, pts1[dup], pts2])
-        sem = np.concatenate([sem1, sem1[dup], sem2])
-        ray = np.concatenate([ray1, ray1[dup], ray2])
-        echo = np.concatenate([np.zeros(len(pts1), int), np.ones(int(dup.sum()) + len(pts2), int)])
-    else:
-        pts, sem, ray = pts1, sem1, ray1
-        echo = np.zeros(len(pts1), int)
+    pts, sem, ray, echo = _reported(rays, dual, has, strongest, last, same)
     # File order: by firing column, then ring, then echo (as a spinning sensor streams them).
+    ring_idx, col_idx = rays.ring_idx, rays.col_idx
     order = np.lexsort((echo, ring_idx[ray], col_idx[ray]))
     return pts[order], sem[order], ring_idx[ray][order].astype(np.int16)

@@ -66,121 +66,172 @@ class Scene:
     yaw: float               # street direction relative to the sensor's x axis, radians
 
 
-def make_street_scene(rng: np.random.Generator) -> Scene:
-    """A random street: road, verges, two building rows with gaps, cars, poles, trees."""
-    boxes, bsem, brho, bkap = [], [], [], []
-    cyls, csem, crho, ckap = [], [], [], []
-    patches = []
-    road_y = float(rng.uniform(-2.0, 2.0))
-    hw = float(rng.uniform(3.5, 6.0))
-    extent = 140.0  # street half length, metres
+EXTENT_M = 140.0  # street half length, metres
 
-    def add_box(x0, x1, y0, y1, z0, z1, sem, rho, kappa=0.0):
-        boxes.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), z0, z1))
-        bsem.append(sem)
-        brho.append(rho)
-        bkap.append(kappa)
 
-    def add_cyl(cx, cy, r, z0, z1, sem, rho, kappa=0.0):
-        cyls.append((cx, cy, r, z0, z1))
-        csem.append(sem)
-        crho.append(rho)
-        ckap.append(kappa)
+class _SceneBuilder:
+    """Collects the prisms of one street; every method draws from ``rng`` in a fixed order,
+    so one seed always gives one scene."""
 
-    def add_tree(cx, cy):
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.boxes, self.bsem, self.brho, self.bkap = [], [], [], []
+        self.cyls, self.csem, self.crho, self.ckap = [], [], [], []
+        self.patches = []
+        self.road_y = float(rng.uniform(-2.0, 2.0))
+        self.hw = float(rng.uniform(3.5, 6.0))
+
+    def add_box(self, x0, x1, y0, y1, z0, z1, sem, rho, kappa=0.0):
+        self.boxes.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), z0, z1))
+        self.bsem.append(sem)
+        self.brho.append(rho)
+        self.bkap.append(kappa)
+
+    def add_cyl(self, cx, cy, r, z0, z1, sem, rho, kappa=0.0):
+        self.cyls.append((cx, cy, r, z0, z1))
+        self.csem.append(sem)
+        self.crho.append(rho)
+        self.ckap.append(kappa)
+
+    def add_tree(self, cx, cy):
+        rng = self.rng
         trunk_h = rng.uniform(1.8, 3.2)
-        add_cyl(cx, cy, rng.uniform(0.1, 0.3), 0.0, trunk_h, SEMANTIC["trunk"], rng.uniform(0.15, 0.3))
+        self.add_cyl(cx, cy, rng.uniform(0.1, 0.3), 0.0, trunk_h, SEMANTIC["trunk"], rng.uniform(0.15, 0.3))
         crown_r = rng.uniform(1.5, 4.0)
-        add_cyl(cx, cy, crown_r, trunk_h - 0.4, trunk_h + rng.uniform(3.0, 10.0),
-                SEMANTIC["vegetation"], rng.uniform(0.2, 0.4), kappa=rng.uniform(0.6, 2.0))
-        patches.append((cx, cy, 0.7 * crown_r))
+        self.add_cyl(cx, cy, crown_r, trunk_h - 0.4, trunk_h + rng.uniform(3.0, 10.0),
+                     SEMANTIC["vegetation"], rng.uniform(0.2, 0.4), kappa=rng.uniform(0.6, 2.0))
+        self.patches.append((cx, cy, 0.7 * crown_r))
 
-    for side in (-1.0, 1.0):
-        edge = road_y + side * hw                        # road edge on this side
-        setback = rng.uniform(5.0, 20.0)                 # verge / sidewalk width
+    def add_car(self, x0, y_centre, length, width, rho, cab_x0, cab_x1):
+        """A car body from ``x0`` and its cabin from ``cab_x0`` to ``cab_x1`` (0.6x the paint's
+        reflectance: glass)."""
+        rng = self.rng
+        self.add_box(x0, x0 + length, y_centre - width / 2, y_centre + width / 2, 0.25,
+                     rng.uniform(0.8, 1.0), SEMANTIC["car"], rho)
+        self.add_box(cab_x0, cab_x1, y_centre - width / 2 + 0.1,
+                     y_centre + width / 2 - 0.1, 0.9, rng.uniform(1.4, 1.6), SEMANTIC["car"], rho * 0.6)
+
+    def side(self, side: float) -> None:
+        """Buildings, parked cars, poles and trees on one side (-1 or +1) of the road."""
+        edge = self.road_y + side * self.hw              # road edge on this side
+        setback = self.rng.uniform(5.0, 20.0)            # verge / sidewalk width
         front = edge + side * setback                    # building line
-        # Buildings with gaps; a gap may hold trees or a building further back.
-        x = -extent
-        while x < extent:
+        self.buildings(side, front)
+        self.parked_cars(side, edge)
+        self.poles(side, edge)
+        self.street_trees(side, edge, setback)
+
+    def buildings(self, side: float, front: float) -> None:
+        """Buildings with gaps; a gap may hold trees or a building further back."""
+        rng = self.rng
+        x = -EXTENT_M
+        while x < EXTENT_M:
             length = rng.uniform(8.0, 35.0)
             if rng.random() < 0.5:
-                depth = rng.uniform(8.0, 25.0)
-                off = rng.uniform(0.0, 3.0)
-                y0 = front + side * off
-                add_box(x, x + length, y0, y0 + side * depth, 0.0, rng.uniform(3.0, 12.0),
-                        SEMANTIC["building"], rng.uniform(0.2, 0.5))
-                if rng.random() < 0.25:  # hedge in front of the building
-                    add_box(x + 1.0, x + length - 1.0, y0 - side * 1.2, y0 - side * 0.4, 0.0,
-                            rng.uniform(0.8, 1.6), SEMANTIC["vegetation"], rng.uniform(0.2, 0.4),
-                            kappa=rng.uniform(1.5, 3.0))
+                self.front_building(side, front, x, length)
             else:
                 back = front + side * rng.uniform(10.0, 40.0)
-                add_box(x, x + length, back, back + side * rng.uniform(8.0, 20.0), 0.0,
-                        rng.uniform(4.0, 20.0), SEMANTIC["building"], rng.uniform(0.2, 0.5))
+                self.add_box(x, x + length, back, back + side * rng.uniform(8.0, 20.0), 0.0,
+                             rng.uniform(4.0, 20.0), SEMANTIC["building"], rng.uniform(0.2, 0.5))
                 for tx in np.arange(x + 3.0, x + length - 2.0, rng.uniform(5.0, 10.0)):
                     if rng.random() < 0.6:
-                        add_tree(tx + rng.uniform(-1, 1), front + side * rng.uniform(2.0, 8.0))
+                        self.add_tree(tx + rng.uniform(-1, 1), front + side * rng.uniform(2.0, 8.0))
             x += length + (rng.uniform(2.0, 15.0) if rng.random() < 0.5 else 0.0)
-        # Parked cars just inside the road edge (kept clear of the sensor at the origin).
+
+    def front_building(self, side: float, front: float, x: float, length: float) -> None:
+        rng = self.rng
+        depth = rng.uniform(8.0, 25.0)
+        off = rng.uniform(0.0, 3.0)
+        y0 = front + side * off
+        self.add_box(x, x + length, y0, y0 + side * depth, 0.0, rng.uniform(3.0, 12.0),
+                     SEMANTIC["building"], rng.uniform(0.2, 0.5))
+        if rng.random() < 0.25:  # hedge in front of the building
+            self.add_box(x + 1.0, x + length - 1.0, y0 - side * 1.2, y0 - side * 0.4, 0.0,
+                         rng.uniform(0.8, 1.6), SEMANTIC["vegetation"], rng.uniform(0.2, 0.4),
+                         kappa=rng.uniform(1.5, 3.0))
+
+    def parked_cars(self, side: float, edge: float) -> None:
+        """Parked cars just inside the road edge (kept clear of the sensor at the origin)."""
+        rng = self.rng
         y_car = edge - side * 1.1
         p_park = rng.uniform(0.0, 0.5)  # parking occupancy of this side
-        if abs(y_car) > 2.3:
-            x = -70.0 + rng.uniform(0, 6)
-            while x < 70.0:
-                if rng.random() < p_park:
-                    length, width = rng.uniform(3.9, 5.0), rng.uniform(1.7, 1.95)
-                    rho = rng.uniform(0.05, 0.6)
-                    add_box(x, x + length, y_car - width / 2, y_car + width / 2, 0.25,
-                            rng.uniform(0.8, 1.0), SEMANTIC["car"], rho)
-                    cab = 0.55 * length
-                    add_box(x + 0.2 * length, x + 0.2 * length + cab, y_car - width / 2 + 0.1,
-                            y_car + width / 2 - 0.1, 0.9, rng.uniform(1.4, 1.6), SEMANTIC["car"], rho * 0.6)
-                    x += length + rng.uniform(0.8, 3.0)
-                else:
-                    x += rng.uniform(4.0, 10.0)
-        # Poles (some with a sign plate) and street trees on the verge.
-        vy = edge + side * rng.uniform(0.5, 1.5)
-        x = -extent + rng.uniform(0, 20)
-        while x < extent:
-            add_cyl(x, vy, rng.uniform(0.07, 0.15), 0.0, rng.uniform(4.0, 9.0), SEMANTIC["pole"],
-                    rng.uniform(0.1, 0.25))
-            if rng.random() < 0.3:
-                add_box(x - 0.3, x + 0.3, vy - 0.03, vy + 0.03, 2.0, 2.6, SEMANTIC["traffic-sign"],
-                        rng.uniform(0.3, 0.8))
-            x += rng.uniform(15.0, 35.0)
-        x = -extent + rng.uniform(0, 10)
-        while x < extent:
-            if rng.random() < 0.45:
-                add_tree(x, edge + side * rng.uniform(1.5, max(1.6, setback - 1.0)))
-            x += rng.uniform(7.0, 16.0)
-    # Far field (forest edges, distant blocks) all around, 60-150 m away: WADS labels such
-    # returns 0 (unlabelled, median range about 76 m in wads-mini).
-    n_far = 24
-    ang = (np.arange(n_far) + rng.uniform(0, 1, n_far)) * (2 * np.pi / n_far)
-    dist = rng.uniform(40.0, 120.0, n_far)
-    for a_, d_ in zip(ang, dist, strict=True):
-        if rng.random() < 0.8:
-            cx, cy = d_ * np.cos(a_), road_y + d_ * np.sin(a_)
-            if abs(cy - road_y) < hw + 2:  # keep the road itself open
-                continue
-            add_cyl(cx, cy, rng.uniform(8.0, 20.0), 0.0, rng.uniform(10.0, 30.0), SEMANTIC["unlabeled"],
-                    rng.uniform(0.2, 0.4), kappa=rng.uniform(0.3, 1.0))
-    # Traffic on the road (kept at least 6 m ahead or behind the sensor).
-    for _ in range(int(rng.integers(0, 3))):
-        x0 = rng.choice([-1.0, 1.0]) * rng.uniform(6.0, 40.0)
-        lane = road_y + rng.choice([-1.0, 1.0]) * hw * 0.5
-        length, width = rng.uniform(3.9, 5.0), rng.uniform(1.7, 1.95)
-        rho = rng.uniform(0.05, 0.6)
-        add_box(x0, x0 + length, lane - width / 2, lane + width / 2, 0.25, rng.uniform(0.8, 1.0), SEMANTIC["car"], rho)
-        add_box(x0 + 0.2 * length, x0 + 0.75 * length, lane - width / 2 + 0.1, lane + width / 2 - 0.1,
-                0.9, rng.uniform(1.4, 1.6), SEMANTIC["car"], rho * 0.6)
+        if abs(y_car) <= 2.3:
+            return
+        x = -70.0 + rng.uniform(0, 6)
+        while x < 70.0:
+            if rng.random() < p_park:
+                length, width = rng.uniform(3.9, 5.0), rng.uniform(1.7, 1.95)
+                rho = rng.uniform(0.05, 0.6)
+                self.add_car(x, y_car, length, width, rho, x + 0.2 * length, x + 0.2 * length + 0.55 * length)
+                x += length + rng.uniform(0.8, 3.0)
+            else:
+                x += rng.uniform(4.0, 10.0)
 
-    f = lambda a, w=6: np.asarray(a, dtype=np.float64).reshape(-1, w)  # noqa: E731
-    return Scene(
-        boxes=f(boxes), box_sem=np.asarray(bsem, np.uint32), box_rho=np.asarray(brho), box_kappa=np.asarray(bkap),
-        cyls=f(cyls, 5), cyl_sem=np.asarray(csem, np.uint32), cyl_rho=np.asarray(crho), cyl_kappa=np.asarray(ckap),
-        road_y=road_y, road_half_width=hw, patches=f(patches, 3), yaw=float(rng.uniform(0, 2 * np.pi)),
-    )
+    def poles(self, side: float, edge: float) -> None:
+        """Poles on the verge, some with a sign plate."""
+        rng = self.rng
+        vy = edge + side * rng.uniform(0.5, 1.5)
+        x = -EXTENT_M + rng.uniform(0, 20)
+        while x < EXTENT_M:
+            self.add_cyl(x, vy, rng.uniform(0.07, 0.15), 0.0, rng.uniform(4.0, 9.0), SEMANTIC["pole"],
+                         rng.uniform(0.1, 0.25))
+            if rng.random() < 0.3:
+                self.add_box(x - 0.3, x + 0.3, vy - 0.03, vy + 0.03, 2.0, 2.6, SEMANTIC["traffic-sign"],
+                             rng.uniform(0.3, 0.8))
+            x += rng.uniform(15.0, 35.0)
+
+    def street_trees(self, side: float, edge: float, setback: float) -> None:
+        rng = self.rng
+        x = -EXTENT_M + rng.uniform(0, 10)
+        while x < EXTENT_M:
+            if rng.random() < 0.45:
+                self.add_tree(x, edge + side * rng.uniform(1.5, max(1.6, setback - 1.0)))
+            x += rng.uniform(7.0, 16.0)
+
+    def far_field(self, n_far: int = 24) -> None:
+        """Forest edges and distant blocks all around, 40-120 m away: WADS labels such
+        returns 0 (unlabelled, median range about 76 m in wads-mini)."""
+        rng, road_y = self.rng, self.road_y
+        ang = (np.arange(n_far) + rng.uniform(0, 1, n_far)) * (2 * np.pi / n_far)
+        dist = rng.uniform(40.0, 120.0, n_far)
+        for a_, d_ in zip(ang, dist, strict=True):
+            if rng.random() < 0.8:
+                cx, cy = d_ * np.cos(a_), road_y + d_ * np.sin(a_)
+                if abs(cy - road_y) < self.hw + 2:  # keep the road itself open
+                    continue
+                self.add_cyl(cx, cy, rng.uniform(8.0, 20.0), 0.0, rng.uniform(10.0, 30.0), SEMANTIC["unlabeled"],
+                             rng.uniform(0.2, 0.4), kappa=rng.uniform(0.3, 1.0))
+
+    def traffic(self) -> None:
+        """Cars on the road, kept at least 6 m ahead or behind the sensor."""
+        rng = self.rng
+        for _ in range(int(rng.integers(0, 3))):
+            x0 = rng.choice([-1.0, 1.0]) * rng.uniform(6.0, 40.0)
+            lane = self.road_y + rng.choice([-1.0, 1.0]) * self.hw * 0.5
+            length, width = rng.uniform(3.9, 5.0), rng.uniform(1.7, 1.95)
+            rho = rng.uniform(0.05, 0.6)
+            self.add_car(x0, lane, length, width, rho, x0 + 0.2 * length, x0 + 0.75 * length)
+
+    def scene(self) -> Scene:
+        def f(a, w=6):
+            return np.asarray(a, dtype=np.float64).reshape(-1, w)
+
+        return Scene(
+            boxes=f(self.boxes), box_sem=np.asarray(self.bsem, np.uint32), box_rho=np.asarray(self.brho),
+            box_kappa=np.asarray(self.bkap), cyls=f(self.cyls, 5), cyl_sem=np.asarray(self.csem, np.uint32),
+            cyl_rho=np.asarray(self.crho), cyl_kappa=np.asarray(self.ckap), road_y=self.road_y,
+            road_half_width=self.hw, patches=f(self.patches, 3), yaw=float(self.rng.uniform(0, 2 * np.pi)),
+        )
+
+
+def make_street_scene(rng: np.random.Generator) -> Scene:
+    """A random street: road, verges, two building rows with gaps, cars, poles, trees."""
+    b = _SceneBuilder(rng)
+    for side in (-1.0, 1.0):
+        b.side(side)
+    b.far_field()
+    b.traffic()
+    return b.scene()
 
 
 @dataclass
