@@ -33,6 +33,10 @@ __all__ = [
     "VLP32C",
     "PROFILES",
     "get_profile",
+    "register_sensor",
+    "unregister_sensor",
+    "SensorProfileError",
+    "UnknownProfileError",
     "ring_from_elevation",
     "estimate_profile",
     "estimate_ring_table",
@@ -216,21 +220,73 @@ VLP32C = SensorProfile(
            "ground plane of cadc-mini"),
 )
 
+#: The sensor-profile registry: name -> profile. The built-ins are these two; a third party adds
+#: one with :func:`register_sensor` (``sensor=NAME`` / ``profile=NAME`` of every reader, the
+#: synthetic generator's ``sensor=`` and :func:`get_profile` then find it).
 PROFILES: dict[str, SensorProfile] = {"wads64": WADS64, "vlp32c": VLP32C}
+#: Names that are not registry entries: ``"generic"`` is measured from data (:func:`estimate_profile`).
+_RESERVED_NAMES = ("generic",)
+
+
+class SensorProfileError(SnowbenchError, ValueError):
+    """A profile that cannot be registered (name taken or malformed, fields invalid)."""
 
 
 class UnknownProfileError(SnowbenchError, KeyError):
-    """A sensor profile name that is not built in."""
+    """A sensor profile name that is not registered."""
 
     def __str__(self) -> str:  # KeyError quotes its message otherwise
         return str(self.args[0]) if self.args else ""
 
 
+def register_sensor(name: str, profile: SensorProfile | None = None, **fields) -> SensorProfile:
+    """Add a sensor profile to :data:`PROFILES` under ``name`` and return it.
+
+    Give either a ready :class:`SensorProfile` (its ``name`` must be ``name``) or its fields as
+    keyword arguments (``elevation_deg``, ``azimuth_resolution_deg``, ``mounting_height_m``,
+    ``max_range_m``, ``intensity_scale``, optionally ``frequency_hz``, ``range_image_width``,
+    ``dual_return``, ``notes``). From then on, in this process, ``get_profile(name)`` and every
+    dataset's ``sensor=``/``profile=`` parameter accept the name. :class:`SensorProfileError`
+    (one line) when the name is taken, reserved or malformed, or the fields are invalid.
+    """
+    if not isinstance(name, str) or not name.replace("-", "").replace("_", "").isalnum() or name != name.lower():
+        raise SensorProfileError(f"sensor profile name {name!r}: use lower-case letters, digits, '-' and '_'")
+    if name in PROFILES or name in _RESERVED_NAMES:
+        raise SensorProfileError(f"sensor profile {name!r} is taken (registered: {', '.join(sorted(PROFILES))}; "
+                                 f"reserved: {', '.join(_RESERVED_NAMES)})")
+    if (profile is None) == (not fields):
+        raise SensorProfileError(f"sensor profile {name!r}: give either profile= or the profile's fields, not both or neither")
+    if profile is None:
+        try:
+            profile = SensorProfile(name=name, **fields)
+        except TypeError as exc:
+            raise SensorProfileError(f"sensor profile {name!r}: {exc}") from None
+        except ValueError as exc:
+            raise SensorProfileError(str(exc)) from None
+    elif not isinstance(profile, SensorProfile):
+        raise SensorProfileError(f"sensor profile {name!r}: profile must be a SensorProfile, got {type(profile).__name__}")
+    elif profile.name != name:
+        raise SensorProfileError(f"sensor profile {name!r}: the profile is named {profile.name!r}; register it under its own name")
+    PROFILES[name] = profile
+    return profile
+
+
+def unregister_sensor(name: str) -> SensorProfile:
+    """Remove a profile added by :func:`register_sensor` (built-ins stay); returns it."""
+    if name in ("wads64", "vlp32c"):
+        raise SensorProfileError(f"sensor profile {name!r} is built in and cannot be removed")
+    try:
+        return PROFILES.pop(name)
+    except KeyError:
+        raise UnknownProfileError(f"unknown sensor profile {name!r}; known: {', '.join(sorted(PROFILES))}") from None
+
+
 def get_profile(name: str) -> SensorProfile:
-    """Look a built-in profile up by name; unknown names list the known ones."""
+    """Look a registered profile up by name; an unknown name raises a one-line
+    :class:`UnknownProfileError` listing the known ones."""
     try:
         return PROFILES[name]
-    except KeyError:
+    except (KeyError, TypeError):
         hint = " ('generic' is measured from data: use snowbench.sensors.estimate_profile(xyz))" if name == "generic" else ""
         raise UnknownProfileError(f"unknown sensor profile {name!r}; known: {', '.join(sorted(PROFILES))}{hint}") from None
 
