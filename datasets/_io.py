@@ -287,12 +287,15 @@ def select_frames(items: Sequence[tuple[str, str]], frames, where: str) -> list[
 
 def build_scan(raw: np.ndarray, *, dedup: bool, profile, intensity_scale: str, source_id: str,
                label_raw: np.ndarray | None = None, label: np.ndarray | None = None,
-               meta: dict | None = None):
+               meta: dict | None = None, label_word: np.ndarray | None = None):
     """A :class:`Scan` from raw (N, >=4) points: optional de-duplication, ring from the profile.
 
-    ``label_raw`` (N,) is any per-raw-point array carried through de-duplication into
-    ``meta["semantic"]``; ``label`` (N,) int8 is the ground truth (1 snow, 0 not, -1 ignored).
-    De-duplication compares all columns, like ``np.unique(points, axis=0)``.
+    ``label_raw`` (N,) is any per-raw-point array (the semantic ids) carried through
+    de-duplication into ``meta["semantic"]``; ``label_word`` (N,) the full label words, into
+    ``meta["raw_label"]``; ``label`` (N,) int8 is the ground truth (1 snow, 0 not, -1 ignored).
+    Each kept point takes the values of its first raw copy. De-duplication compares all
+    columns, like ``np.unique(points, axis=0)``; ``meta["dedup_label_conflicts"]`` counts the
+    raw rows whose ``label_raw`` (else ``label``) differs from their kept point's.
     """
     from snowbench.scan import Scan
     from snowbench.sensors import ring_from_elevation
@@ -308,8 +311,11 @@ def build_scan(raw: np.ndarray, *, dedup: bool, profile, intensity_scale: str, s
                 raw_index=raw_index, raw_inverse=raw_inverse)
     if label_raw is not None:
         meta["semantic"] = label_raw[raw_index]
+    if label_word is not None:
+        meta["raw_label"] = label_word[raw_index]
     if label is not None:
-        meta["dedup_label_conflicts"] = int(np.count_nonzero(label != label[raw_index][raw_inverse])) if dedup else 0
+        per_row = label_raw if label_raw is not None else label
+        meta["dedup_label_conflicts"] = int(np.count_nonzero(per_row != per_row[raw_index][raw_inverse])) if dedup else 0
         label = label[raw_index]
     xyz = np.ascontiguousarray(pts[:, :3])  # (N, 3) float32
     intensity = pts[:, 3] if pts.shape[1] > 3 else None  # (N,) float32

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.sensors import SensorProfile, get_profile
 
@@ -91,45 +90,42 @@ class CADCDataset(Dataset):
                 return d
         return None
 
-    def _discover(self) -> list[tuple[str, str]]:
+    def _find_drives(self) -> dict[str, Path]:
+        """``"date/drive"`` -> point folder; ``root`` is a drive, a date or the dataset root."""
         root = self._root
-        found: dict[str, Path] = {}
-        # root = a drive, a date, or the dataset root: try the three depths.
         if self._data_dir(root) is not None:
-            found[f"{root.parent.name}/{root.name}"] = self._data_dir(root)
-        else:
-            for depth_dirs in ([root], sorted(p for p in root.iterdir() if p.is_dir())):
-                for date in depth_dirs:
-                    if not date.is_dir():
-                        continue
-                    for drive in sorted(p for p in date.iterdir() if p.is_dir()):
-                        d = self._data_dir(drive)
-                        if d is not None:
-                            found[f"{date.name}/{drive.name}"] = d
-                if found:
-                    break
-        if not found:
-            where = " or ".join(str(CADC_SOURCES[s]) for s in (("raw", "labeled") if self.source == "auto" else (self.source,)))
-            raise DatasetError(f"cadc: no drive folder with {where} under {root}")
-        names = list(found)
-        if self.drives is not None:
-            want = [self.drives] if isinstance(self.drives, str) else list(self.drives)
-            pick = []
-            for w in want:
-                w = str(w)
-                hit = [n for n in names if n == w or n.split("/")[-1] == w]
-                if not hit:
-                    raise DatasetError(f"cadc: unknown drive {w!r} under {root} (present: {', '.join(names)})")
-                pick += [h for h in hit if h not in pick]
-            names = pick
+            return {f"{root.parent.name}/{root.name}": self._data_dir(root)}
+        for dates in ([root], sorted(p for p in root.iterdir() if p.is_dir())):
+            found = {f"{date.name}/{drive.name}": self._data_dir(drive)
+                     for date in dates for drive in sorted(p for p in date.iterdir() if p.is_dir())
+                     if self._data_dir(drive) is not None}
+            if found:
+                return found
+        where = " or ".join(str(CADC_SOURCES[s]) for s in (("raw", "labeled") if self.source == "auto" else (self.source,)))
+        raise DatasetError(f"cadc: no drive folder with {where} under {root}")
+
+    def _pick_drives(self, names: list[str]) -> list[str]:
+        if self.drives is None:
+            return names
+        want = [self.drives] if isinstance(self.drives, str) else list(self.drives)
+        pick: list[str] = []
+        for w in map(str, want):
+            hit = [n for n in names if n == w or n.split("/")[-1] == w]
+            if not hit:
+                raise DatasetError(f"cadc: unknown drive {w!r} under {self._root} (present: {', '.join(names)})")
+            pick += [h for h in hit if h not in pick]
+        return pick
+
+    def _discover(self) -> list[tuple[str, str]]:
+        found = self._find_drives()
         items = []
-        for n in names:
+        for n in self._pick_drives(list(found)):
             stems = sorted(p.stem for p in found[n].glob("*.bin"))
             if not stems:
                 raise DatasetError(f"cadc: no .bin files in {found[n]}")
             self._dirs[n] = found[n]
             items += [(n, s) for s in stems]
-        return select_frames(items, self.frames, str(root))
+        return select_frames(items, self.frames, str(self._root))
 
     def scan_ids(self) -> list[str]:
         return [f"{q}/{s}" for q, s in self._items]
@@ -141,15 +137,11 @@ class CADCDataset(Dataset):
         q, s = self._items[index]
         return (self._dirs[q] / f"{s}.bin",)
 
-    def load(self, index: int):
-        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled."""
-        paths = self.paths(index)
-        protocol = {"dedup": bool(self.dedup), "profile": self._profile, "item": list(self._items[index]),
-                    "paths": [str(p) for p in paths]}
-        return cached_scan("cadc", paths, protocol, lambda: self._load_uncached(index), profile=self._profile,
-                           code_modules=(__name__,))
+    def cache_protocol(self, index: int) -> dict:
+        return {"dedup": bool(self.dedup), "profile": self._profile, "item": list(self._items[index]),
+                "paths": [str(p) for p in self.paths(index)]}
 
-    def _load_uncached(self, index: int):
+    def read(self, index: int):
         (path,) = self.paths(index)
         raw = read_bin(path)  # (N, 4) float32
         if raw[:, 3].min() < 0 or raw[:, 3].max() > 1:

@@ -39,9 +39,8 @@ def check_point_file_header(path) -> None:
         raise DatasetError(f"not a PCD file (no PCD header): {path}")
 
 
-def read_point_file(path, intensity_field: str | None = "intensity", label_field: str | None = None):
-    """(xyz (N, 3) float32, intensity (N,) float32 or None, labels (N,) uint32 or None) of a PCD/PLY file."""
-    path = Path(path)
+def _read_cloud(path: Path):
+    """The Open3D tensor point cloud of a PCD/PLY file, with at least one point."""
     if not path.is_file():
         raise DatasetError(f"point file not found: {path}")
     if path.stat().st_size == 0:
@@ -53,6 +52,22 @@ def read_point_file(path, intensity_field: str | None = "intensity", label_field
     pc = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in pc.point or pc.point.positions.shape[0] == 0:
         raise DatasetError(f"point file holds no points or could not be parsed: {path}")
+    return pc
+
+
+def _check_finite(path: Path, xyz: np.ndarray, inten: np.ndarray | None) -> None:
+    for name, a in (("xyz", xyz), ("intensity", inten)):
+        if a is not None and not np.all(np.isfinite(a)):
+            bad = int(np.count_nonzero(~np.isfinite(a).reshape(len(a), -1).all(axis=1)))
+            raise DatasetError(f"point file holds {bad} point(s) with NaN or inf in {name}: {path}")
+    if inten is not None and inten.shape[0] != xyz.shape[0]:
+        raise DatasetError(f"point file has {inten.shape[0]} intensities for {xyz.shape[0]} points: {path}")
+
+
+def read_point_file(path, intensity_field: str | None = "intensity", label_field: str | None = None):
+    """(xyz (N, 3) float32, intensity (N,) float32 or None, labels (N,) uint32 or None) of a PCD/PLY file."""
+    path = Path(path)
+    pc = _read_cloud(path)
     xyz = pc.point.positions.numpy().astype(np.float32).reshape(-1, 3)  # (N, 3) float32
     inten = None
     if intensity_field and intensity_field in pc.point:
@@ -62,12 +77,7 @@ def read_point_file(path, intensity_field: str | None = "intensity", label_field
         if label_field not in pc.point:
             raise DatasetError(f"point file has no per-point {label_field!r} attribute: {path}")
         labels = pc.point[label_field].numpy().reshape(-1).astype(np.uint32)  # (N,) uint32
-    for name, a in (("xyz", xyz), ("intensity", inten)):
-        if a is not None and not np.all(np.isfinite(a)):
-            bad = int(np.count_nonzero(~np.isfinite(a).reshape(len(a), -1).all(axis=1)))
-            raise DatasetError(f"point file holds {bad} point(s) with NaN or inf in {name}: {path}")
-    if inten is not None and inten.shape[0] != xyz.shape[0]:
-        raise DatasetError(f"point file has {inten.shape[0]} intensities for {xyz.shape[0]} points: {path}")
+    _check_finite(path, xyz, inten)
     return xyz, inten, labels
 
 
@@ -159,20 +169,30 @@ class PointFileDataset(Dataset):
                 raise DatasetError(f"pointfiles: cannot estimate a generic profile: {exc}") from None
         return self._profile
 
-    def load(self, index: int):
+    def cache_profile(self) -> SensorProfile:
+        """The profile; a ``generic`` one is estimated once, from the first file."""
+        if self._profile is None:
+            x0, i0, _ = read_point_file(self.paths(0)[0], self.intensity_field)
+            self._profile_from(x0, i0)
+        return self._profile
+
+    def cache_protocol(self, index: int) -> dict:
+        return {"dedup": bool(self.dedup), "profile": self.cache_profile(), "intensity_scale": self.intensity_scale,
+                "intensity_field": self.intensity_field, "label_field": self.label_field,
+                "label_map": {k: v for k, v in (self._cfg or {}).items() if k != "_source"},
+                "item": list(self._items[index]), "paths": [str(p) for p in self.paths(index)]}
+
+    def read(self, index: int):
         (path,) = self.paths(index)
         xyz, inten, labels = read_point_file(path, self.intensity_field, self.label_field)
-        if self._profile is None:
-            if index == 0:
-                self._profile_from(xyz, inten)
-            else:
-                x0, i0, _ = read_point_file(self.paths(0)[0], self.intensity_field)
-                self._profile_from(x0, i0)
+        if self._profile is None and index == 0:
+            self._profile_from(xyz, inten)
+        profile = self.cache_profile()
         raw = xyz if inten is None else np.column_stack([xyz, inten]).astype(np.float32)  # (N, 3|4)
         label = apply_label_map(labels, self._cfg) if labels is not None else None
         q, s = self._items[index]
-        scale = self.intensity_scale or self._profile.intensity_scale
-        return build_scan(raw, dedup=self.dedup, profile=self._profile, intensity_scale=scale,
+        scale = self.intensity_scale or profile.intensity_scale
+        return build_scan(raw, dedup=self.dedup, profile=profile, intensity_scale=scale,
                           source_id=f"pointfiles/{q}/{s}", label_raw=labels, label=label,
                           meta={"dataset": "pointfiles", "sequence": q, "frame": s, "path": str(path)})
 

@@ -26,10 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from snowbench.cache import cached_scan
 from snowbench.dataset import Dataset, DatasetCard, DatasetError
 from snowbench.scan import Scan
-from snowbench.seen import WADS_MINI_ALL, WADS_MINI_FINGERPRINT, SeenData
+from snowbench.seen import SeenData
 from snowbench.sensors import PROFILES, WADS64
 
 from .synth_cli import synth_main
@@ -52,6 +51,7 @@ from .synth_scan import (
     read_semantickitti,
     write_semantickitti,
 )
+from .wads import WADS_MINI_ALL, WADS_MINI_FINGERPRINT
 
 __all__ = [
     "SynthConfig", "CONFIGS", "generate_scan", "generate_points", "write_semantickitti",
@@ -135,16 +135,18 @@ class SyntheticDataset(Dataset):
     def sequence_of(self, index: int) -> str:
         return f"{index // int(self.n_scans):02d}"
 
-    def load(self, index: int) -> Scan:
-        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled:
-        keyed by the parameters, the index, numpy's version and the generator's code."""
-        protocol = {"params": self.get_params(), "index": int(index), "numpy": np.__version__,
-                    "generator_version": GENERATOR_VERSION}
-        return cached_scan("synthetic", [], protocol, lambda: self._load_uncached(index),
-                           profile=PROFILES[self.sensor],
-                           code_modules=_GENERATOR_MODULES)
+    cache_code_modules = _GENERATOR_MODULES
 
-    def _load_uncached(self, index: int) -> Scan:
+    def cache_protocol(self, index: int) -> dict:
+        """The scan cache's key: the parameters, the index, numpy's version and the generator's
+        version (its code is in the key through ``cache_code_modules``)."""
+        return {"params": self.get_params(), "index": int(index), "numpy": np.__version__,
+                "generator_version": GENERATOR_VERSION}
+
+    def cache_profile(self):
+        return PROFILES[self.sensor]
+
+    def read(self, index: int) -> Scan:
         k, i = divmod(int(index), int(self.n_scans))
         return generate_scan(scan_seed(self.seed, i), self._rates[k], PROFILES[self.sensor], self.dual_returns,
                              dedup=self.dedup, config=self.config, source_id=self.scan_ids()[index])
@@ -304,16 +306,21 @@ class DefaultSyntheticDataset(Dataset):
         self._ready = root
         return root
 
-    def load(self, index: int) -> Scan:
-        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled."""
+    cache_code_modules = ("snowbench.datasets.synth_scan",)
+
+    def paths(self, index: int) -> tuple[Path, Path]:
+        """(point file, label file) of scan ``index`` (the set is generated first if needed)."""
         self.ensure()
         bin_path = self._path(index)
-        paths = [bin_path, bin_path.parent.parent / "labels" / (bin_path.stem + ".label")]
-        protocol = {"dedup": bool(self.dedup), "index": int(index), "paths": [str(p) for p in paths]}
-        return cached_scan("synthetic-default", paths, protocol, lambda: self._load_uncached(index),
-                           profile=WADS64, code_modules=(__name__, "snowbench.datasets.synth_scan"))
+        return bin_path, bin_path.parent.parent / "labels" / (bin_path.stem + ".label")
 
-    def _load_uncached(self, index: int) -> Scan:
+    def cache_protocol(self, index: int) -> dict:
+        return {"dedup": bool(self.dedup), "index": int(index), "paths": [str(p) for p in self.paths(index)]}
+
+    def cache_profile(self):
+        return WADS64
+
+    def read(self, index: int) -> Scan:
         pts, sem = read_semantickitti(self._path(index))
         from snowbench.sensors import ring_from_elevation
         ring, _ = ring_from_elevation(pts[:, :3], WADS64.elevation_table())

@@ -58,5 +58,8 @@ class ToyDataset(Dataset):
     def sequence_of(self, index):
         return "toy"
 
-    def load(self, index):
+    def cache_protocol(self, index):
+        return None  # built in code in milliseconds: nothing to cache
+
+    def read(self, index):
         return make_toy_scan(seed=self.seed * 1000 + index, source_id=self.scan_ids()[index])

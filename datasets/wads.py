@@ -1,5 +1,10 @@
 """WADS (Winter Adverse Driving dataSet, Kurup & Bos, Michigan Tech) in the SemanticKITTI layout.
 
+The reader is the KITTI-style reader (:class:`snowbench.datasets.kitti.KittiStyleDataset`)
+configured by ``configs/wads.yaml``: its label map (110 -> snow), sensor (``wads64``), intensity
+scale and columns, and the split presets below (``release_sequences``, ``splits``,
+``role_splits``). This module adds WADS's selection options and protocol flags on top.
+
 Layout: ``ROOT/sequences/SS/velodyne/FFFFFF.bin`` and ``ROOT/sequences/SS/labels/FFFFFF.label``
 (``ROOT`` may also be the ``sequences`` folder itself). ``.bin`` = float32 x 4 (x, y, z,
 intensity 0..255 as whole numbers); ``.label`` = uint32 per point, semantic id = ``label & 0xFFFF``.
@@ -36,55 +41,57 @@ from pathlib import Path
 
 import numpy as np
 
-from snowbench.cache import cached_scan
-from snowbench.dataset import Dataset, DatasetCard, DatasetError
+from snowbench.dataset import DatasetCard, DatasetError
 from snowbench.protocols import check_eval_protocol
-from snowbench.scan import IGNORED, NOT_SNOW, SNOW, Scan
-from snowbench.sensors import SensorProfile, get_profile, ring_from_elevation
+from snowbench.scan import IGNORED
+from snowbench.sensors import SensorProfile, get_profile
 
-from ._io import (
-    dedup_points,
-    files_fingerprint,
-    preflight_files,
-    read_bin,
-    read_label,
-    select_frames,
-)
+from ._io import load_label_map, select_frames
+from .kitti import KittiStyleDataset
 
-__all__ = ["WADSDataset", "WADS_SEQUENCES", "WADS_SPLITS", "WADS_ROLE_SPLITS", "SNOW_ID", "ACCUMULATED_SNOW_ID", "resolve_sequences_root"]
+__all__ = ["WADSDataset", "WADS_SEQUENCES", "WADS_SPLITS", "WADS_ROLE_SPLITS", "SNOW_ID", "ACCUMULATED_SNOW_ID",
+           "resolve_sequences_root", "wads_frames", "WADS_MINI_TRAIN", "WADS_MINI_VAL", "WADS_MINI_ALL",
+           "WADS_MINI_FINGERPRINT"]
 
 SNOW_ID = 110
 ACCUMULATED_SNOW_ID = 111
 
-# The 20 sequences of the public WADS release.
-WADS_SEQUENCES = ("11", "12", "13", "14", "15", "16", "17", "18", "20", "22", "23", "24", "26",
-                  "28", "30", "34", "35", "36", "37", "76")
+#: The WADS config (configs/wads.yaml): label map, sensor and the split presets below.
+CONFIG = load_label_map("wads")
 
-# Split presets. lisnownet: umautobots/lisnownet tools/datasets/wads.py (37 dropped as a copy of
-# 36). outdet: test/val from 3D-OutDet (docs/sources.md#3d-outdet); its train list here is "every
-# other sequence", **unverified** against the 3D-OutDet code.
+#: The 20 sequences of the public WADS release.
+WADS_SEQUENCES: tuple[str, ...] = tuple(CONFIG["release_sequences"])
+
+#: Sequence-level split presets (``split=NAME``, part chosen by ``subset=``); see configs/wads.yaml.
 WADS_SPLITS: dict[str, dict[str, tuple[str, ...]]] = {
-    "lisnownet": {
-        "train": ("11", "12", "13", "14", "16", "17", "18", "20", "23", "24", "26", "28", "34", "35", "36", "76"),
-        "test": ("15", "22", "30"),
-    },
-    "outdet": {
-        "train": ("14", "15", "18", "20", "24", "28", "34", "36", "37"),
-        "val": ("11", "16"),
-        "test": ("12", "13", "17", "22", "23", "26", "30", "35", "76"),
-    },
-}
+    name: {part: tuple(seqs) for part, seqs in parts.items()} for name, parts in CONFIG["splits"].items()}
+
+#: Frame-level role splits of the wads-mini frames (``split="train"`` / ``"val"``, CLI ``--split``).
+WADS_ROLE_SPLITS: dict[str, tuple[str, ...]] = {name: tuple(frames) for name, frames in CONFIG["role_splits"].items()}
 
 
-# Frame-level role splits of the wads-mini frames (sequence 36, 042223-042234), selected by name
-# (``split="train"`` / ``"val"``, CLI ``--split``). ``val`` frames are validation frames: the
-# recipe changes and defaults declared in the filters' cards were chosen while looking at them
-# (docs/liornet.md, docs/classical-lior.md). There is no test split in the repository: a test set
-# is what a user brings (any other WADS frames).
-WADS_ROLE_SPLITS: dict[str, tuple[str, ...]] = {
-    "train": ("36/042223-042230",),
-    "val": ("36/042231-042234",),
-}
+def wads_frames(sequence: str, first: int, last: int) -> tuple[str, ...]:
+    """WADS scan ids ``"SS/FFFFFF"`` of frames ``first..last`` (inclusive) of one sequence."""
+    return tuple(f"{sequence}/{i:06d}" for i in range(int(first), int(last) + 1))
+
+
+def _role_ids(ranges) -> tuple[str, ...]:
+    """The scan ids of role-split ranges ``"SS/FIRST-LAST"``."""
+    out: tuple[str, ...] = ()
+    for r in ranges:
+        seq, _, span = r.partition("/")
+        lo, _, hi = span.partition("-")
+        out += wads_frames(seq, int(lo), int(hi or lo))
+    return out
+
+
+#: The 12 labelled wads-mini frames and their role splits (``wads`` ``split="train"/"val"``), as
+#: scan ids; the seen-data records of filters tuned or calibrated on them use these.
+WADS_MINI_TRAIN = _role_ids(WADS_ROLE_SPLITS["train"])
+WADS_MINI_VAL = _role_ids(WADS_ROLE_SPLITS["val"])
+WADS_MINI_ALL = WADS_MINI_TRAIN + WADS_MINI_VAL
+#: ``WADSDataset(root=wads-mini).fingerprint()`` of all 12 frames (names and sizes).
+WADS_MINI_FINGERPRINT = str(CONFIG["role_splits_fingerprint"])
 
 
 def resolve_sequences_root(root) -> Path:
@@ -103,8 +110,8 @@ def _norm_seq(s) -> str:
     return f"{int(s):02d}" if s.isdigit() else s
 
 
-class WADSDataset(Dataset):
-    """Labelled WADS scans, read lazily.
+class WADSDataset(KittiStyleDataset):
+    """Labelled WADS scans, read lazily (the KITTI-style reader with configs/wads.yaml).
 
     Parameters
     ----------
@@ -114,7 +121,8 @@ class WADSDataset(Dataset):
         ``"lisnownet"`` / ``"outdet"``: a papers' sequence-level preset, part chosen by
         ``subset``. ``"train"`` / ``"val"``: the frame-level role splits of the wads-mini
         frames (:data:`WADS_ROLE_SPLITS`: 36/042223-042230 and 36/042231-042234; ``subset`` is
-        ignored). ``None`` takes every sequence found under ``root``.
+        ignored). ``None`` takes every sequence found under ``root``. The presets are the
+        ``splits`` and ``role_splits`` of configs/wads.yaml.
     subset : {"train", "val", "test"}
         Part of a paper preset (default ``"test"``); ignored otherwise. ``lisnownet`` has no
         ``val``.
@@ -134,7 +142,7 @@ class WADSDataset(Dataset):
         With a preset, skip preset sequences absent under ``root`` instead of failing (the
         protocol then lists only the sequences read). Default False.
     profile : str
-        Sensor profile name, default ``"wads64"``.
+        Sensor profile name, default ``"wads64"`` (any name of :data:`snowbench.sensors.PROFILES`).
     """
 
     card = DatasetCard(
@@ -146,6 +154,8 @@ class WADSDataset(Dataset):
         license="CC BY-NC-SA 4.0",
         notes="positive class 110 (falling snow); 111 (accumulated snow) is not snow",
     )
+    _labels_hint = ""
+    _every_sequence_has_files = True
 
     def __init__(self, root=None, split=None, subset="test", sequences=None, frames=None,
                  dedup=True, lisnownet_relabel=False, allow_missing=False, profile="wads64",
@@ -167,146 +177,111 @@ class WADSDataset(Dataset):
                                "(the official evaluation de-duplicates and relabels on its own)")
         self.allow_missing = allow_missing
         self.profile = profile
-        self._profile: SensorProfile = profile if isinstance(profile, SensorProfile) else get_profile(profile)
+        self.velodyne_dir, self.labels_dir = "velodyne", "labels"
+        # An unknown profile name stays an UnknownProfileError (a KeyError), as before.
+        prof: SensorProfile = profile if isinstance(profile, SensorProfile) else get_profile(profile)
+        self._configure(CONFIG, prof, None, None)
         self._missing: list[str] = []
         self._seq_root = resolve_sequences_root(root)
+        self._root = self._fp_root = self._seq_root
+        self._dirs: dict[str, tuple[Path, Path]] = {}
         self._items = self._discover()  # list of (sequence, stem)
 
     # ---- discovery -------------------------------------------------------------------------
     def _role_frames(self) -> tuple[str, ...] | None:
         return WADS_ROLE_SPLITS.get(self.split) if isinstance(self.split, str) else None
 
+    def _role_sequences(self, role: tuple[str, ...], present: list[str]) -> list[str]:
+        if self.frames is not None:
+            raise DatasetError(f"wads: split {self.split!r} already selects frames {', '.join(role)}; "
+                               f"give either split= or frames=, not both")
+        want = sorted({f.split("/")[0] for f in role})
+        missing = [q for q in want if q not in present]
+        if missing:
+            raise DatasetError(f"wads: split {self.split!r} is the wads-mini frames {', '.join(role)}; "
+                               f"sequence {', '.join(missing)} not found under {self._seq_root}")
+        return want
+
+    def _preset_sequences(self, present: list[str]) -> list[str]:
+        if self.split not in WADS_SPLITS:
+            raise DatasetError(f"wads: unknown split {self.split!r}; known: {', '.join(WADS_SPLITS)} "
+                               f"(sequence presets, with subset=) or {', '.join(WADS_ROLE_SPLITS)} (wads-mini frames)")
+        parts = WADS_SPLITS[self.split]
+        if self.subset not in parts:
+            raise DatasetError(f"wads: split {self.split!r} has no subset {self.subset!r}; it has {', '.join(parts)}")
+        want = list(parts[self.subset])
+        missing = [s for s in want if s not in present]
+        if missing and not self.allow_missing:
+            raise DatasetError(
+                f"wads: split {self.split}/{self.subset} needs sequence(s) {', '.join(missing)}, "
+                f"not found under {self._seq_root} (pass allow_missing=True to use the rest)"
+            )
+        self._missing = missing
+        want = [s for s in want if s in present]
+        if not want:
+            raise DatasetError(f"wads: none of split {self.split}/{self.subset}'s sequences is under {self._seq_root}")
+        return want
+
+    def _explicit_sequences(self, present: list[str]) -> list[str]:
+        items = [self.sequences] if isinstance(self.sequences, (str, int)) else list(self.sequences)
+        want = [_norm_seq(s) for s in items]
+        for s in want:
+            if s not in present:
+                raise DatasetError(f"wads: unknown sequence {s!r}: no folder {self._seq_root / s / 'velodyne'} "
+                                   f"(present: {', '.join(present) or 'none'})")
+        return want
+
     def _wanted_sequences(self, present: list[str]) -> list[str]:
         if self.split is not None and self.sequences is not None:
             raise DatasetError("wads: give either split= or sequences=, not both")
         role = self._role_frames()
         if role is not None:
-            if self.frames is not None:
-                raise DatasetError(f"wads: split {self.split!r} already selects frames {', '.join(role)}; "
-                                   f"give either split= or frames=, not both")
-            want = sorted({f.split("/")[0] for f in role})
-            missing = [q for q in want if q not in present]
-            if missing:
-                raise DatasetError(f"wads: split {self.split!r} is the wads-mini frames {', '.join(role)}; "
-                                   f"sequence {', '.join(missing)} not found under {self._seq_root}")
-            return want
+            return self._role_sequences(role, present)
         if self.split is not None:
-            if self.split not in WADS_SPLITS:
-                raise DatasetError(f"wads: unknown split {self.split!r}; known: {', '.join(WADS_SPLITS)} "
-                                   f"(sequence presets, with subset=) or {', '.join(WADS_ROLE_SPLITS)} (wads-mini frames)")
-            parts = WADS_SPLITS[self.split]
-            if self.subset not in parts:
-                raise DatasetError(
-                    f"wads: split {self.split!r} has no subset {self.subset!r}; it has {', '.join(parts)}"
-                )
-            want = list(parts[self.subset])
-            missing = [s for s in want if s not in present]
-            if missing and not self.allow_missing:
-                raise DatasetError(
-                    f"wads: split {self.split}/{self.subset} needs sequence(s) {', '.join(missing)}, "
-                    f"not found under {self._seq_root} (pass allow_missing=True to use the rest)"
-                )
-            self._missing = missing
-            want = [s for s in want if s in present]
-            if not want:
-                raise DatasetError(f"wads: none of split {self.split}/{self.subset}'s sequences is under {self._seq_root}")
-            return want
+            return self._preset_sequences(present)
         if self.sequences is not None:
-            items = [self.sequences] if isinstance(self.sequences, (str, int)) else list(self.sequences)
-            want = [_norm_seq(s) for s in items]
-            for s in want:
-                if s not in present:
-                    raise DatasetError(
-                        f"wads: unknown sequence {s!r}: no folder {self._seq_root / s / 'velodyne'} "
-                        f"(present: {', '.join(present) or 'none'})"
-                    )
-            return want
+            return self._explicit_sequences(present)
         if not present:
             raise DatasetError(f"wads: no sequence folder with a velodyne/ subfolder under {self._seq_root}")
         return present
 
+    def _select_role_frames(self, items: list[tuple[str, str]], role: tuple[str, ...]) -> list[tuple[str, str]]:
+        try:
+            chosen = select_frames(items, list(role), str(self._seq_root))
+        except DatasetError as exc:
+            raise DatasetError(f"wads: split {self.split!r} needs the wads-mini frames {', '.join(role)}: {exc}") from None
+        want = len(_role_ids(role))
+        if len(chosen) != want:
+            raise DatasetError(f"wads: split {self.split!r} needs all {want} wads-mini frames {', '.join(role)}; "
+                               f"found {len(chosen)} under {self._seq_root}")
+        return chosen
+
     def _discover(self) -> list[tuple[str, str]]:
         present = sorted(p.name for p in self._seq_root.iterdir() if (p / "velodyne").is_dir())
-        items: list[tuple[str, str]] = []
-        for seq in self._wanted_sequences(present):
-            vel = self._seq_root / seq / "velodyne"
-            lab = self._seq_root / seq / "labels"
-            if not lab.is_dir():
-                raise DatasetError(f"wads: labels folder not found: {lab}")
-            stems = sorted(p.stem for p in vel.glob("*.bin"))
-            if not stems:
-                raise DatasetError(f"wads: no .bin files in {vel}")
-            items += [(seq, s) for s in stems]
+        wanted = self._wanted_sequences(present)
+        for seq in wanted:
+            self._dirs[seq] = (self._seq_root / seq / "velodyne", self._seq_root / seq / "labels")
+        items = self._list_frames(wanted)
         role = self._role_frames()
         if role is not None:
-            try:
-                chosen = select_frames(items, list(role), str(self._seq_root))
-            except DatasetError as exc:
-                raise DatasetError(f"wads: split {self.split!r} needs the wads-mini frames {', '.join(role)}: {exc}") from None
-            want = sum(int(hi) - int(lo) + 1 for lo, hi in (f.split("/")[1].split("-") for f in role))
-            if len(chosen) != want:
-                raise DatasetError(f"wads: split {self.split!r} needs all {want} wads-mini frames {', '.join(role)}; "
-                                   f"found {len(chosen)} under {self._seq_root}")
-            return chosen
+            return self._select_role_frames(items, role)
         return select_frames(items, self.frames, str(self._seq_root))
 
-    # ---- Dataset API -------------------------------------------------------------------------
-    def scan_ids(self) -> list[str]:
-        return [f"{q}/{s}" for q, s in self._items]
+    # ---- reading -----------------------------------------------------------------------------
+    def _ground_truth(self, semantic: np.ndarray, raw: np.ndarray) -> np.ndarray:
+        """The label map's ground truth; with ``lisnownet_relabel``, 110 points with raw
+        intensity > 1 are ignored (-1)."""
+        label = super()._ground_truth(semantic, raw)
+        if self.lisnownet_relabel:
+            label[(semantic == SNOW_ID) & (raw[:, 3] > 1)] = IGNORED
+        return label
 
-    def sequence_of(self, index: int) -> str:
-        return self._items[index][0]
+    def cache_protocol(self, index: int) -> dict:
+        return {**super().cache_protocol(index), "lisnownet_relabel": bool(self.lisnownet_relabel)}
 
     def paths(self, index: int) -> tuple[Path, Path]:
         """(point file, label file) of scan ``index``."""
-        q, s = self._items[index]
-        return (self._seq_root / q / "velodyne" / f"{s}.bin", self._seq_root / q / "labels" / f"{s}.label")
-
-    def load(self, index: int) -> Scan:
-        """Scan ``index``, through the on-disk scan cache (:mod:`snowbench.cache`) when enabled."""
-        paths = self.paths(index)
-        protocol = {"dedup": bool(self.dedup), "lisnownet_relabel": bool(self.lisnownet_relabel),
-                    "profile": self._profile, "item": list(self._items[index]), "paths": [str(p) for p in paths]}
-        return cached_scan("wads", paths, protocol, lambda: self._load_uncached(index), profile=self._profile,
-                           code_modules=(__name__,))
-
-    def _load_uncached(self, index: int) -> Scan:
-        bin_path, label_path = self.paths(index)
-        raw = read_bin(bin_path)  # (N_raw, 4) float32
-        raw_label = read_label(label_path, raw.shape[0])  # (N_raw,) uint32
-        n_raw = raw.shape[0]
-        if self.dedup:
-            pts, raw_index, raw_inverse = dedup_points(raw)  # (N, 4), (N,), (N_raw,)
-            raw_sem = (raw_label & 0xFFFF).astype(np.uint16)
-            sem = raw_sem[raw_index]
-            word = raw_label[raw_index]  # (N,) uint32 of the first raw copy, as np.unique(return_index=True)
-            conflicts = int(np.count_nonzero(raw_sem != sem[raw_inverse]))
-        else:
-            pts = raw
-            raw_index = np.arange(n_raw, dtype=np.int64)
-            raw_inverse = raw_index
-            sem = (raw_label & 0xFFFF).astype(np.uint16)
-            word = raw_label
-            conflicts = 0
-        xyz = pts[:, :3]  # (N, 3) float32
-        intensity = pts[:, 3]  # (N,) float32, 0..255
-        label = np.where(sem == SNOW_ID, SNOW, NOT_SNOW).astype(np.int8)  # (N,)
-        if self.lisnownet_relabel:
-            label[(sem == SNOW_ID) & (intensity > 1)] = IGNORED
-        ring, residual = ring_from_elevation(xyz, self._profile.elevation_table())
-        q, s = self._items[index]
-        meta = {
-            "dataset": "wads", "sequence": q, "frame": s, "path": str(bin_path),
-            "n_raw_points": int(n_raw), "n_duplicates": int(n_raw - pts.shape[0]),
-            "raw_index": raw_index, "raw_inverse": raw_inverse, "semantic": sem, "raw_label": word,
-            "dedup_label_conflicts": conflicts,
-            "ring_residual_max_deg": float(residual.max()) if residual.size else 0.0,
-        }
-        return Scan(xyz=xyz, intensity=intensity, intensity_scale="raw255", ring=ring, label=label,
-                    profile=self._profile, source_id=f"wads/{q}/{s}", meta=meta)
-
-    def preflight(self, indices) -> None:
-        preflight_files((self.paths(i) for i in indices), 4)
+        return super().paths(index)
 
     def protocol(self) -> dict:
         return {
@@ -319,12 +294,7 @@ class WADSDataset(Dataset):
             "lisnownet_relabel": bool(self.lisnownet_relabel),
             "relabel_rule": "110 with raw intensity > 1 -> ignored" if self.lisnownet_relabel else "none",
             "eval_protocol": self.eval_protocol,
-            "scored": {"points": "every point",
-                       "pixels_nearest": "points that won their pixel in snowbench's projection (nearest wins)",
-                       "lisnownet_official": "range-image pixels as umautobots/lisnownet eval.py (far-to-near interleaved "
-                                             "writes, last wins; 110 with intensity/255 > 1/255 counted as negative; "
-                                             "full 32-bit label == 110; per-frame std ddof=0 in official_per_frame)",
-                       }[self.eval_protocol],
+            "scored": _SCORED[self.eval_protocol],
             "split": self.split,
             "subset": self.subset if self.split in WADS_SPLITS else None,
             "sequences": sorted({q for q, _ in self._items}),
@@ -334,9 +304,11 @@ class WADSDataset(Dataset):
             "sensor": self._profile.name,
         }
 
-    def fingerprint(self) -> str:
-        files = [p for i in range(len(self._items)) for p in self.paths(i)]
-        return files_fingerprint(files, self._seq_root)
 
-    def __len__(self) -> int:
-        return len(self._items)
+_SCORED = {
+    "points": "every point",
+    "pixels_nearest": "points that won their pixel in snowbench's projection (nearest wins)",
+    "lisnownet_official": "range-image pixels as umautobots/lisnownet eval.py (far-to-near interleaved "
+                          "writes, last wins; 110 with intensity/255 > 1/255 counted as negative; "
+                          "full 32-bit label == 110; per-frame std ddof=0 in official_per_frame)",
+}

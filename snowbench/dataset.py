@@ -4,6 +4,12 @@ A dataset knows its length and scan ids without loading points, yields :class:`S
 lazily, takes its configuration as explicit keyword arguments (``get_params`` round-trips, so
 a worker process can rebuild it from its spec), and reports the protocol flags that change
 scores (de-duplication, relabelling) so that results record them.
+
+A reader implements ``scan_ids()``, ``paths(i)`` (the files behind scan ``i``) and ``read(i)``
+(build scan ``i`` from them); the base class's ``load(i)`` puts ``read`` behind the on-disk
+scan cache (:mod:`snowbench.cache`), keyed by the files of ``paths(i)`` and
+``cache_protocol(i)``. A reader that overrides ``load`` itself (an in-code scene) skips the
+cache.
 """
 
 from __future__ import annotations
@@ -11,10 +17,12 @@ from __future__ import annotations
 import inspect
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import ClassVar
 
 from snowbench.errors import SnowbenchError
 from snowbench.scan import Scan
+from snowbench.sensors import SensorProfile
 
 __all__ = ["DatasetCard", "Dataset", "DatasetError", "ScanIndexError"]
 
@@ -47,9 +55,13 @@ class DatasetCard:
 
 
 class Dataset:
-    """Base class of datasets. Subclasses implement ``scan_ids`` and ``load(i)``."""
+    """Base class of datasets. Subclasses implement ``scan_ids``, ``paths(i)`` and ``read(i)``
+    (or ``load(i)`` directly, which bypasses the scan cache)."""
 
     card: ClassVar[DatasetCard] = DatasetCard(name="base", title="base")
+    #: Modules, besides the reader's own, whose code shapes a scan (their bytes are part of every
+    #: cache key, so editing them invalidates the cached scans).
+    cache_code_modules: ClassVar[tuple[str, ...]] = ()
 
     @classmethod
     def _param_names(cls) -> list[str]:
@@ -62,8 +74,49 @@ class Dataset:
     def scan_ids(self) -> list[str]:
         raise NotImplementedError
 
+    def paths(self, index: int) -> tuple[Path | None, ...]:
+        """The source files behind scan ``index``, as ``Path`` objects (``None`` for an optional
+        file that this dataset does not read, e.g. a label file without a label map). They key
+        the scan cache; ``()`` (the default) = a scan read from no file (generated in code)."""
+        return ()
+
+    def read(self, index: int) -> Scan:
+        """Build scan ``index`` from its sources, without the cache (what a reader implements)."""
+        raise NotImplementedError(f"{type(self).__name__} implements neither read(index) nor load(index)")
+
+    def cache_protocol(self, index: int) -> dict | None:
+        """Everything besides the bytes of ``paths(index)`` that shapes scan ``index``'s arrays,
+        for the cache key; ``None`` = do not cache. Default: the dataset's parameters, the scan
+        id and the source paths."""
+        return {"params": self.get_params(), "scan_id": self.scan_ids()[index],
+                "paths": [str(p) for p in self.paths(index) if p is not None]}
+
+    def cache_profile(self) -> SensorProfile | None:
+        """The sensor profile a cached scan is given back with (profiles are not stored in the
+        cache). Default: the ``_profile`` attribute the readers set, else ``None``."""
+        return getattr(self, "_profile", None)
+
     def load(self, index: int) -> Scan:
-        raise NotImplementedError
+        """Scan ``index``: :meth:`read` through the on-disk scan cache (:mod:`snowbench.cache`)
+        when it is enabled and :meth:`cache_protocol` is not ``None``."""
+        protocol = self.cache_protocol(index)
+        if protocol is None:
+            return self._load_uncached(index)
+        from snowbench.cache import cached_scan
+
+        sources = [p for p in self.paths(index) if p is not None]
+        return cached_scan(self.card.name, sources, protocol, lambda: self._load_uncached(index),
+                           profile=self.cache_profile(),
+                           code_modules=self._code_modules())
+
+    def _code_modules(self) -> tuple[str, ...]:
+        """This module, the modules of the reader's classes (its MRO) and ``cache_code_modules``."""
+        mro = [c.__module__ for c in type(self).__mro__ if c.__module__ not in ("builtins", __name__)]
+        return tuple(dict.fromkeys((__name__, *mro, *self.cache_code_modules)))
+
+    def _load_uncached(self, index: int) -> Scan:
+        # The name the cache tests and older callers use for the uncached build.
+        return self.read(index)
 
     def preflight(self, indices) -> None:
         """Cheap checks of the files behind scans ``indices`` before a run starts (sizes, label

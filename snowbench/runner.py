@@ -333,7 +333,7 @@ def _check_count(name: str, value, lo: int, *, none_ok: bool = False) -> None:
 def _data_stamp(ds, n: int) -> str:
     """(name, size, mtime) of the files behind the first ``n`` scans: catches a file rewritten
     with the same size, which the size-based fingerprint cannot."""
-    if not hasattr(ds, "paths"):
+    if not hasattr(ds, "paths") or not any(ds.paths(i) for i in range(n)):  # no files (generated in code)
         return ds.fingerprint()
     h = hashlib.sha256()
     for i in range(n):

@@ -33,7 +33,6 @@ __all__ = [
     "marker_of", "overlap_with", "expand_transitive", "in_sample", "filter_seen_data",
     "dataset_seen_data", "filter_seen_records", "in_sample_from_meta", "seen_from_provenance", "provenance_of", "defaults_in_use",
     "is_dataset", "require_source_provenance", "sequence_of_scan_id",
-    "wads_frames", "WADS_MINI_TRAIN", "WADS_MINI_VAL", "WADS_MINI_ALL", "WADS_MINI_FINGERPRINT",
 ]
 
 READS = ("points", "labels", "label_statistics")
@@ -47,17 +46,17 @@ MARKER_LEGEND = {
 }
 
 
-def wads_frames(sequence: str, first: int, last: int) -> tuple[str, ...]:
-    """WADS scan ids ``"SS/FFFFFF"`` of frames ``first..last`` (inclusive) of one sequence."""
-    return tuple(f"{sequence}/{i:06d}" for i in range(int(first), int(last) + 1))
+# The wads-mini split constants live with the dataset (snowbench.datasets.wads, from
+# configs/wads.yaml); these names stay importable from here for older callers.
+_MOVED_TO_WADS = ("wads_frames", "WADS_MINI_TRAIN", "WADS_MINI_VAL", "WADS_MINI_ALL", "WADS_MINI_FINGERPRINT")
 
 
-#: The 12 labelled wads-mini frames and their role splits (``wads`` ``split="train"/"val"``).
-WADS_MINI_TRAIN = wads_frames("36", 42223, 42230)
-WADS_MINI_VAL = wads_frames("36", 42231, 42234)
-WADS_MINI_ALL = WADS_MINI_TRAIN + WADS_MINI_VAL
-#: ``WADSDataset(root=wads-mini).fingerprint()`` of all 12 frames (names and sizes).
-WADS_MINI_FINGERPRINT = "6b18b896006750d0"
+def __getattr__(name: str):
+    if name in _MOVED_TO_WADS:
+        from snowbench.datasets import wads
+
+        return getattr(wads, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def sequence_of_scan_id(scan_id: str) -> str:

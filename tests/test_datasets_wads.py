@@ -132,7 +132,7 @@ def test_rebuild_pickle_and_laziness(monkeypatch):
     assert clone.fingerprint() == again.fingerprint() == d.fingerprint()
     assert np.array_equal(clone.load(1).xyz, d.load(1).xyz)
     # Nothing is read before load(): a reader that explodes is never called by the cheap calls.
-    import snowbench.datasets.wads as mod
+    import snowbench.datasets.kitti as mod  # the WADS reader is the KITTI-style reader
 
     def boom(*a, **k):
         raise AssertionError("points read too early")

@@ -43,3 +43,31 @@ learning_map:
   110: 1   # falling snow: the positive class
   111: 0   # accumulated snow is a surface a filter must keep
 learning_map_default: 0
+
+# ---- WADS's own selection options (read by snowbench.datasets.wads.WADSDataset) -------------
+# The 20 sequences of the public WADS release.
+release_sequences: ["11", "12", "13", "14", "15", "16", "17", "18", "20", "22", "23", "24", "26",
+                    "28", "30", "34", "35", "36", "37", "76"]
+# Sequence-level split presets (split=NAME; the part is chosen by subset=). lisnownet:
+# umautobots/lisnownet tools/datasets/wads.py (37 dropped as a copy of 36). outdet: test/val
+# from 3D-OutDet (docs/sources.md#3d-outdet); its train list here is "every other sequence",
+# **unverified** against the 3D-OutDet code.
+splits:
+  lisnownet:
+    train: ["11", "12", "13", "14", "16", "17", "18", "20", "23", "24", "26", "28", "34", "35", "36", "76"]
+    test: ["15", "22", "30"]
+  outdet:
+    train: ["14", "15", "18", "20", "24", "28", "34", "36", "37"]
+    val: ["11", "16"]
+    test: ["12", "13", "17", "22", "23", "26", "30", "35", "76"]
+# Frame-level role splits of the 12 wads-mini frames (sequence 36, 042223-042234), selected by
+# name (split="train" / "val", CLI --split); frames as "SEQUENCE/FIRST-LAST" (inclusive). The
+# val frames are validation frames: the recipe changes and defaults declared in the filters'
+# cards were chosen while looking at them (docs/liornet.md, docs/classical-lior.md). There is no
+# test split: a test set is what a user brings (any other WADS frames).
+role_splits:
+  train: ["36/042223-042230"]
+  val: ["36/042231-042234"]
+# fingerprint() of the wads dataset over all 12 wads-mini frames (file names and sizes), as the
+# seen-data records of the filters calibrated on them carry it.
+role_splits_fingerprint: "6b18b896006750d0"
