@@ -22,7 +22,7 @@ from typing import ClassVar
 
 from snowbench.errors import SnowbenchError
 from snowbench.scan import Scan
-from snowbench.sensors import SensorProfile
+from snowbench.sensors import PROFILES, SensorProfile
 
 __all__ = ["DatasetCard", "Dataset", "DatasetError", "ScanIndexError"]
 
@@ -93,8 +93,13 @@ class Dataset:
 
     def cache_profile(self) -> SensorProfile | None:
         """The sensor profile a cached scan is given back with (profiles are not stored in the
-        cache). Default: the ``_profile`` attribute the readers set, else ``None``."""
-        return getattr(self, "_profile", None)
+        cache); :meth:`load` refuses a ``read`` whose scan carries another one. Default: the
+        ``_profile`` attribute the built-in readers set, else the registered profile named by
+        ``card.sensor``, else ``None``."""
+        prof = getattr(self, "_profile", None)
+        if prof is None and self.card.sensor in PROFILES:
+            prof = PROFILES[self.card.sensor]
+        return prof
 
     def load(self, index: int) -> Scan:
         """Scan ``index``: :meth:`read` through the on-disk scan cache (:mod:`snowbench.cache`)
@@ -105,9 +110,18 @@ class Dataset:
         from snowbench.cache import cached_scan
 
         sources = [p for p in self.paths(index) if p is not None]
-        return cached_scan(self.card.name, sources, protocol, lambda: self._load_uncached(index),
-                           profile=self.cache_profile(),
-                           code_modules=self._code_modules())
+        profile = self.cache_profile()
+
+        def build() -> Scan:
+            scan = self._load_uncached(index)
+            if scan.profile != profile:
+                raise DatasetError(f"{self.card.name}: read({index}) gave a scan with sensor profile "
+                                   f"{getattr(scan.profile, 'name', None)!r} but cache_profile() is "
+                                   f"{getattr(profile, 'name', None)!r}: a cached copy would come back with the "
+                                   f"wrong one; override cache_profile()")
+            return scan
+
+        return cached_scan(self.card.name, sources, protocol, build, profile=profile, code_modules=self._code_modules())
 
     def _code_modules(self) -> tuple[str, ...]:
         """This module, the modules of the reader's classes (its MRO) and ``cache_code_modules``."""
