@@ -6,12 +6,10 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from snowbench.datasets.wads import WADS_MINI_ALL, WADS_MINI_TRAIN, WADS_MINI_VAL
 
 import snowbench
 from snowbench.seen import (
-    WADS_MINI_ALL,
-    WADS_MINI_TRAIN,
-    WADS_MINI_VAL,
     SeenData,
     expand_transitive,
     in_sample,
@@ -89,6 +87,30 @@ def test_generator_declares_its_calibration():
         (rec,) = snowbench.dataset_registry.get(name).card.seen_data
         assert (rec.dataset, rec.read, rec.role) == ("wads", "label_statistics", "calibrated")
         assert rec.scan_ids == WADS_MINI_ALL and len(rec.scan_ids) == 12
+
+
+def test_wads_mini_constants_live_with_the_dataset():
+    import snowbench.datasets.wads as wads
+
+    import snowbench.seen as seen
+
+    assert WADS_MINI_TRAIN == tuple(f"36/{i:06d}" for i in range(42223, 42231))
+    assert WADS_MINI_VAL == tuple(f"36/{i:06d}" for i in range(42231, 42235))
+    assert WADS_MINI_ALL == WADS_MINI_TRAIN + WADS_MINI_VAL
+    assert wads.wads_frames("36", 42223, 42225) == ("36/042223", "36/042224", "36/042225")
+    # seen.py holds the seen-data model only, and still answers the moved names for older imports
+    for name in ("WADS_MINI_TRAIN", "WADS_MINI_VAL", "WADS_MINI_ALL", "WADS_MINI_FINGERPRINT", "wads_frames"):
+        assert name not in seen.__all__ and name not in vars(seen)
+        assert getattr(seen, name) is getattr(wads, name)
+    with pytest.raises(AttributeError, match="no attribute 'WADS_MINI_TEST'"):
+        seen.WADS_MINI_TEST  # noqa: B018
+
+
+@pytest.mark.data
+def test_wads_mini_fingerprint_is_the_datasets(wads_root):
+    from snowbench.datasets.wads import WADS_MINI_FINGERPRINT
+
+    assert snowbench.create_dataset("wads", root=str(wads_root)).fingerprint() == WADS_MINI_FINGERPRINT
 
 
 def test_named_splits_select_the_wads_mini_frames(wads_root):
