@@ -97,13 +97,11 @@ def patched(variant: str, stages: Stages, cache_dir: Path):
     os.environ["SNOWBENCH_CACHE"] = str(cache_dir)
     if variant == "before":
         os.environ["SNOWBENCH_NO_CACHE"] = "1"
-        put(io_mod, "dedup_points", np_unique_dedup)
-        put(wads, "dedup_points", np_unique_dedup)
+        put(io_mod, "dedup_points", np_unique_dedup)  # the WADS reader de-duplicates through _io.build_scan
         put(runner, "atomic_save_npz", compressed_save)
     else:
         os.environ.pop("SNOWBENCH_NO_CACHE", None)
     put(io_mod, "dedup_points", stages.wrap("dedup", io_mod.dedup_points))
-    put(wads, "dedup_points", stages.wrap("dedup", wads.dedup_points))
     for cls in (wads.WADSDataset, syn.DefaultSyntheticDataset):
         put(cls, "load", stages.wrap("load", cls.load))
     put(SnowFilter, "score_snow", stages.wrap("score", SnowFilter.score_snow))
