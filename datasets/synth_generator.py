@@ -136,9 +136,9 @@ class _Rays:
     az: np.ndarray        # (A,) radians
     alpha: float          # snow extinction, 1/m
     rng: np.random.Generator
-    cand_r: np.ndarray = None      # (4, R*A) metres
-    cand_rho: np.ndarray = None    # (4, R*A)
-    sem_surf: np.ndarray = None    # (4, R*A) uint32
+    cand_r: np.ndarray | None = None      # (4, R*A) metres, set once the echoes are known
+    cand_rho: np.ndarray | None = None    # (4, R*A)
+    sem_surf: np.ndarray | None = None    # (4, R*A) uint32
 
     @property
     def ring_idx(self) -> np.ndarray:
