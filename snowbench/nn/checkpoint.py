@@ -14,7 +14,8 @@ A checkpoint is one ``torch.save`` file holding a plain dict::
 Files are read with ``torch.load(weights_only=True)``, so a checkpoint can never run code, and
 ``arch``/``extra`` must therefore hold only plain Python values (dict, list, tuple, str, int,
 float, bool, None). Every failure (missing, truncated, corrupt, not a snowbench checkpoint,
-wrong architecture, wrong tensor keys or shapes) raises :class:`CheckpointError`, a
+wrong architecture, wrong tensor keys or shapes, a NaN or infinite value in any floating-point
+tensor of the weights, BatchNorm running statistics included) raises :class:`CheckpointError`, a
 ``ValueError`` with a one-line message that names the file. ``provenance`` is optional
 (files written before it existed read back with ``{}``); when present every ``seen`` entry must
 be a valid :class:`snowbench.seen.SeenData` dict.
@@ -31,7 +32,7 @@ import torch
 from snowbench.errors import SnowbenchError
 from snowbench.results import atomic_path
 
-__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError", "save_checkpoint", "load_checkpoint", "load_state_into",
+__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError", "check_finite", "save_checkpoint", "load_checkpoint", "load_state_into",
            "state_dict_digest", "rewrite_provenance"]
 
 CHECKPOINT_FORMAT = "snowbench-checkpoint/1"
@@ -199,7 +200,8 @@ def load_state_into(model: torch.nn.Module, ckpt: Checkpoint) -> None:
     """Load ``ckpt.state_dict`` into ``model`` after checking tensor keys and shapes.
 
     Raises :class:`CheckpointError` naming the file and the first differences (missing keys,
-    unexpected keys, shape mismatches) instead of torch's multi-line ``RuntimeError``.
+    unexpected keys, shape mismatches) instead of torch's multi-line ``RuntimeError``, and naming
+    the file and the tensor when any tensor holds a NaN or an infinity (:func:`check_finite`).
     """
     want = model.state_dict()
     have = ckpt.state_dict
@@ -216,7 +218,26 @@ def load_state_into(model: torch.nn.Module, ckpt: Checkpoint) -> None:
         problems.append(f"{len(bad)} shape mismatch(es) (e.g. {k}: {tuple(have[k].shape)} in file, {tuple(want[k].shape)} expected)")
     if problems:
         raise CheckpointError(f"checkpoint {ckpt.path}: weights do not fit {type(model).__name__}: {'; '.join(problems)}")
+    check_finite(have, ckpt.path)
     model.load_state_dict(have, strict=True)
+
+
+def check_finite(state_dict: dict, path) -> None:
+    """Raise :class:`CheckpointError` naming ``path`` and the first tensor (in file order) that
+    holds a NaN or an infinity, with how many of its values are non-finite. Every floating-point
+    (and complex) tensor is checked, buffers such as BatchNorm's ``running_mean`` and
+    ``running_var`` included; integer tensors (``num_batches_tracked``) cannot hold either."""
+    bad = []
+    for key, t in state_dict.items():
+        if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex()):
+            n_bad = int(t.numel() - torch.isfinite(t).sum())
+            if n_bad:
+                bad.append((key, n_bad, t.numel()))
+    if bad:
+        key, n_bad, n = bad[0]
+        more = f"; {len(bad) - 1} more tensor(s) too" if len(bad) > 1 else ""
+        raise CheckpointError(f"checkpoint {path}: tensor {key} has {n_bad} non-finite value(s) (NaN or inf) of {n}; "
+                              f"the weights are unusable{more}")
 
 
 def state_dict_digest(state_dict: dict) -> str:
