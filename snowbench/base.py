@@ -12,7 +12,8 @@ explicit keyword argument with a default (units in the name, stored unchanged, n
 
 The public ``predict_snow``/``score_snow`` wrap those hooks: they validate parameters, check
 that the scan carries the inputs the card requires, short-cut empty scans, and verify that the
-returned mask has the right dtype and shape.
+returned mask has the right dtype and shape and the score the right shape and only finite
+values (:func:`check_outputs`, which the runner also applies to whatever a filter returns).
 """
 
 from __future__ import annotations
@@ -34,6 +35,10 @@ __all__ = [
     "MissingInputError",
     "FilterParamError",
     "NotFittedError",
+    "FilterOutputError",
+    "check_mask",
+    "check_score",
+    "check_outputs",
     "params_hash",
 ]
 
@@ -48,6 +53,42 @@ class FilterParamError(SnowbenchError, ValueError):
 
 class NotFittedError(SnowbenchError, RuntimeError):
     """A filter that needs training or weights was used before ``fit``/``load``."""
+
+
+class FilterOutputError(SnowbenchError, ValueError):
+    """A filter returned a score holding NaN or infinity (a fault of the filter, on that scan)."""
+
+
+def check_mask(name: str, mask, n: int) -> np.ndarray:
+    """``mask`` as an array, after checking it is bool of shape ``(n,)`` (TypeError naming the
+    filter ``name`` otherwise)."""
+    mask = np.asarray(mask)
+    if mask.dtype != bool or mask.shape != (n,):
+        raise TypeError(f"{name}: the mask must be a bool array of shape ({n},), got {mask.dtype} {mask.shape}")
+    return mask
+
+
+def check_score(name: str, score, n: int) -> np.ndarray:
+    """``score`` as float32, after checking it is a real number array of shape ``(n,)``
+    (TypeError otherwise) whose values are all finite once in float32
+    (:class:`FilterOutputError` with the count and the first index otherwise)."""
+    score = np.asarray(score)
+    if score.dtype.kind not in "biuf":
+        raise TypeError(f"{name}: the score must be a float32 array of shape ({n},), got dtype {score.dtype}")
+    if score.shape != (n,):
+        raise TypeError(f"{name}: the score must have shape ({n},), got {score.shape}")
+    with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf, refused below
+        score = score.astype(np.float32, copy=False)
+    bad = np.flatnonzero(~np.isfinite(score))
+    if bad.size:
+        raise FilterOutputError(f"{name}: the score holds {bad.size} non-finite value(s) (NaN or inf) of {n}, "
+                                f"first at point {int(bad[0])} ({score[bad[0]]})")
+    return score
+
+
+def check_outputs(name: str, mask, score, n: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(mask, score)`` checked by :func:`check_mask` and, unless None, :func:`check_score`."""
+    return check_mask(name, mask, n), (None if score is None else check_score(name, score, n))
 
 
 @dataclass(frozen=True)
@@ -187,16 +228,10 @@ class SnowFilter:
         return cls._score is not SnowFilter._score or cls._predict_and_score is not SnowFilter._predict_and_score
 
     def _checked_mask(self, mask, n: int) -> np.ndarray:
-        mask = np.asarray(mask)
-        if mask.dtype != bool or mask.shape != (n,):
-            raise TypeError(f"{self.card.name}: the mask must be a bool array of shape ({n},), got {mask.dtype} {mask.shape}")
-        return mask
+        return check_mask(self.card.name, mask, n)
 
     def _checked_score(self, score, n: int) -> np.ndarray:
-        score = np.asarray(score, dtype=np.float32)
-        if score.shape != (n,):
-            raise TypeError(f"{self.card.name}: the score must have shape ({n},), got {score.shape}")
-        return score
+        return check_score(self.card.name, score, n)
 
     def _begin(self, scan: Scan) -> int:
         self.validate_params()

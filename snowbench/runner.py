@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from snowbench import metrics as M
-from snowbench.base import SnowFilter
+from snowbench.base import SnowFilter, check_outputs
 from snowbench.cache import use_cache
 from snowbench.errors import SnowbenchError
 from snowbench.executors import (
@@ -215,6 +215,7 @@ def _run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None) -> UnitResu
                 mask, ms = timed_call(call, scan, device=device)
                 score = filt.score_snow(scan) if want_score else None
             rec["latency_ms"] = ms
+            mask, score = check_outputs(filt.card.name, mask, score, len(scan))  # shape, dtype, finite scores
             rec["n_pred_snow"] = int(mask.sum())
             # The dataset's protocol says what is scored (every point, or range-image pixels).
             view = ds.scored_view(scan, mask, score)
