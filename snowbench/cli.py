@@ -471,7 +471,12 @@ def cmd_sweep(args) -> int:
             objective = parse_objective(args.objective, average=args.average, min_recall=args.min_recall)
         except ValueError as exc:
             raise CLIError(str(exc)) from None
-        if args.trials is not None:
+        from snowbench.search_optuna import optuna_search, search_kind
+
+        if search_kind(args.search, args.trials) == "optuna":  # trials asked in batches as the sweep goes
+            configs, search = [], optuna_search(ranges, axes, args.trials, sampler=args.sampler,
+                                                batch_size=args.batch_size, seed=args.seed or 0)
+        elif args.trials is not None:
             configs = random_configs(ranges, axes, args.trials, args.seed or 0)
             search = {"kind": "random", "trials": args.trials, "seed": args.seed or 0,
                       "ranges": {k: list(v) for k, v in ranges.items()}, "choices": {k: list(v) for k, v in axes.items()}}
@@ -513,6 +518,7 @@ def cmd_sweep(args) -> int:
               f"evaluate (see {res.path / 'frontier.csv'})", file=sys.stderr)
         return EXIT_SCAN_ERRORS
     c = res.spec["chosen"]
+    print(*(f"snowbench: warning: {w}\n" for w in res.spec.get("edge_warnings", [])), sep="", end="", file=sys.stderr)
     print(f"chosen: {res.spec['filter']} {c['params'] or '(defaults)'} ({c['filter_key']}), "
           f"objective {c['objective_on_tune']:.3f} on split {res.spec['tune_split']!r}")
     dkey = res.spec["filter_keys"][res.spec["default_index"]]
@@ -702,7 +708,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="grid axis (repeatable; STOP included when on the grid); with --trials: values to draw from")
     sp.add_argument("--range", action="append", metavar="FILTER.PARAM=LO:HI",
                     help="random search range (needs --trials; integers when LO and HI are integers)")
-    sp.add_argument("--trials", type=_int_at_least(1), help="random search: draw N configurations (seeded by --seed)")
+    sp.add_argument("--trials", type=_int_at_least(1), help="random search: draw N configurations (seeded by --seed); "
+                    "optuna: N trials in all")
+    sp.add_argument("--search", choices=["grid", "random", "optuna"], help="grid (default without --trials), random "
+                    "(default with --trials) or optuna: trials asked in batches from an Optuna study (pip install 'snowbench[optuna]')")
+    sp.add_argument("--sampler", default="tpe", choices=["tpe", "random", "qmc"], help="optuna's sampler (default tpe)")
+    sp.add_argument("--batch-size", type=_int_at_least(1), default=4, help="optuna: trials asked and run together (default 4)")
     sp.add_argument("--tune-split", help="named split to choose the configuration on (e.g. wads: train)")
     sp.add_argument("--eval-split", help="named split to report the choice on (e.g. wads: val); disjoint from the tuning split")
     sp.add_argument("--objective", default="f1", help=_objective_help())

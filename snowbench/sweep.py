@@ -9,7 +9,13 @@ sweep directory::
     eval/           run: the chosen configuration and the defaults on the evaluation split
     frontier.csv    one row per configuration: P, R, F1, IoU, objective on the tuning split
     frontier.txt    the printed frontier table and the choice
-    plots/          pr_frontier.png (defaults and choice marked), objective_vs_<param>.png
+    plots/          pr_frontier.png and objective_vs_<param>.png (defaults and choice marked)
+
+With ``search={"kind": "optuna", ...}`` (:mod:`snowbench.search_optuna`) the tuning phase is one
+run per batch of trials, ``tune/batch-NNN/``, and the study is kept in ``optuna.journal``.
+Once a configuration is chosen, ``sweep.json`` lists under ``edge_warnings`` every numeric
+parameter whose chosen value lies on the edge of the searched range or grid
+(:func:`snowbench.search_optuna.edge_warnings`).
 
 The two splits must be disjoint by scan id (checked before any work). Provenance is recorded
 as :class:`~snowbench.seen.SeenData` so that tables mark in-sample rows: every configuration
@@ -43,6 +49,7 @@ from snowbench import metrics as M
 from snowbench.params import parse_value
 from snowbench.results import RunLock, atomic_path, atomic_write_text, load_run, write_json
 from snowbench.runner import DatasetSpec, FilterSpec, RunError, run_benchmark
+from snowbench.search_optuna import edge_warnings
 from snowbench.seen import SeenData
 
 __all__ = ["Objective", "parse_objective", "parse_axes", "parse_ranges", "grid_configs", "random_configs",
@@ -294,8 +301,9 @@ def frontier_table(tune_dir: Path, spec: dict, objective: Objective):
     ``is_default``; sorted by objective (best first; ineligible last)."""
     import pandas as pd
 
-    run = load_run(tune_dir)
-    rec = run.records
+
+    dirs = [tune_dir] if isinstance(tune_dir, (str, os.PathLike)) else list(tune_dir)  # optuna: one run per batch
+    rec = pd.concat([load_run(d).records for d in dirs], ignore_index=True)
     params = spec["params"]
     rows = []
     for i, cfg in enumerate(spec["configs"]):
@@ -381,9 +389,14 @@ def _plots(path: Path, df, spec: dict, objective: Objective, chosen_index: int |
         numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
         x = vals.astype(float) if numeric else vals.astype(str)
         ax.scatter(x, df["objective"], s=18, c=np.where(df["eligible"], "C0", "0.7"))
+        d = df[df["is_default"]]
+        ax.scatter(d[param].astype(float) if numeric else d[param].astype(str), d["objective"], marker="s", s=60,
+                   facecolors="none", edgecolors="C1", lw=1.5, label="defaults")
         if chosen_index is not None:
             c = df[df["config"] == chosen_index]
-            ax.scatter(c[param].astype(float) if numeric else c[param].astype(str), c["objective"], marker="*", s=160, c="C3")
+            ax.scatter(c[param].astype(float) if numeric else c[param].astype(str), c["objective"], marker="*", s=160, c="C3",
+                       label="chosen")
+        ax.legend(fontsize=8, loc="best")
         ax.set_xlabel(f"{spec['filter']}.{param}")
         ax.set_ylabel(f"{objective.metric.upper()} ({objective.average}, tuning split)")
         ax.grid(alpha=0.3)
@@ -422,7 +435,7 @@ def run_sweep(filter_name: str | None = None, dataset: DatasetSpec | None = None
             raise RunError(f"{path} already holds a sweep; continue it with `snowbench sweep --resume {path}`")
         if path.exists() and (not path.is_dir() or any(x.name != ".lock" for x in path.iterdir())):
             raise RunError(f"output directory {path} exists and is not a sweep; choose another --out")
-        if not configs:
+        if not configs and (search or {}).get("kind") != "optuna":  # optuna asks its configurations as it goes
             raise RunError("the sweep has no configurations: give --grid and/or --range with --trials")
         objective = objective or Objective()
         if tune_split == eval_split:
@@ -438,14 +451,14 @@ def run_sweep(filter_name: str | None = None, dataset: DatasetSpec | None = None
         configs = [{k: float(v) if isinstance(defaults.get(k), float) and isinstance(v, int) and not isinstance(v, bool)
                     else v for k, v in c.items()} for c in configs]
         ordered, default_index = _configs_with_default(filter_name, configs)
-        params = sorted({k for c in ordered for k in c})
+        params = sorted({k for c in ordered for k in c} | set((search or {}).get("ranges", {})) | set((search or {}).get("choices", {})))
         spec = {
             "kind": "snowbench-sweep", "created_at": _now(), "filter": filter_name,
             "dataset": {"name": dataset.name, "params": base}, "tune_split": tune_split, "eval_split": eval_split,
             "tune_scan_ids": tune_ids, "eval_scan_ids": eval_ids, "n_tune_scans": len(tune_ids),
             "configs": ordered, "filter_keys": [_filter_key(FilterSpec.of(filter_name, **c)) for c in ordered],
             "default_index": default_index, "defaults": {k: defaults.get(k) for k in params}, "params": params,
-            "search": search or {}, "objective": {"metric": objective.metric, "average": objective.average,
+            "search": json.loads(json.dumps(search or {})), "objective": {"metric": objective.metric, "average": objective.average,
                                                   "min_recall": objective.min_recall},
             "max_scans": max_scans, "warmup": warmup, "seed": seed, "chosen": None, "status": "incomplete",
         }
@@ -463,23 +476,35 @@ def _continue(path: Path, spec: dict, objective: Objective, executor, progress, 
     tune_ds = DatasetSpec.of(spec["dataset"]["name"], **base, split=spec["tune_split"])
     eval_ds = DatasetSpec.of(spec["dataset"]["name"], **base, split=spec["eval_split"])
     fspecs = [FilterSpec.of(name, **c) for c in spec["configs"]]
+    optuna = spec["search"].get("kind") == "optuna"
     n = len(fspecs)
+    among = f"up to {int(spec['search']['trials']) + 1}" if optuna else str(n)  # fixed, for every batch run alike
     dname = spec["dataset"]["name"]
     selected = SeenData(dname, tuple(spec["tune_scan_ids"]), "labels", "selected",
-                        f"candidate of a {name} sweep: scored on these scans' labels to choose among {n} configurations")
+                        f"candidate of a {name} sweep: scored on these scans' labels to choose among {among} configurations")
     common = dict(executor=executor, max_scans=spec["max_scans"], warmup=spec["warmup"], seed=spec["seed"],
                   progress=progress, command=command)
-    tune_dir = _phase(path / "tune", fspecs, tune_ds, scores=False, keep_arrays=0,
-                      seen={fs: [selected] for fs in fspecs}, **common)
+    if optuna:  # batches asked from, run for and told to an Optuna study
+        from snowbench.search_optuna import tune_optuna
+
+        tune_dir = tune_optuna(path, spec, objective, frontier=frontier_table, save=lambda s: write_json(path / SWEEP_FILE, s),
+                               filter_key=lambda c: _filter_key(FilterSpec.of(name, **c)), run_phase=lambda d, fs: _phase(
+                                   d, fs, tune_ds, scores=False, keep_arrays=0, seen={f: [selected] for f in fs}, **common))
+        fspecs = [FilterSpec.of(name, **c) for c in spec["configs"]]
+        n = len(fspecs)
+    else:
+        tune_dir = [_phase(path / "tune", fspecs, tune_ds, scores=False, keep_arrays=0,
+                           seen={fs: [selected] for fs in fspecs}, **common)]
     df = frontier_table(tune_dir, spec, objective)
     best = df[df["eligible"]]
     chosen = None if best.empty else best.iloc[0].to_dict()
-    n_errors = int(json.loads((tune_dir / "manifest.json").read_text()).get("n_errors", 0) or 0)
+    n_errors = sum(int(json.loads((d / "manifest.json").read_text()).get("n_errors", 0) or 0) for d in tune_dir)
     eval_dir = None
     if chosen is not None:
         ci = int(chosen["config"])
         spec["chosen"] = {"config": ci, "params": spec["configs"][ci], "filter_key": spec["filter_keys"][ci],
                           "objective_on_tune": chosen["objective"]}
+        spec["edge_warnings"] = edge_warnings(spec)  # a choice on the edge of the searched space
         tuned = SeenData(dname, tuple(spec["tune_scan_ids"]), "labels", "tuned",
                          f"{name} parameters {spec['configs'][ci] or '(defaults)'} chosen by {objective.describe()} "
                          f"among {n} configurations of a sweep")

@@ -43,6 +43,7 @@ def _poison(src: Path, dst: Path, pick, value=float("nan")) -> str:
 
 
 @pytest.mark.torch
+@pytest.mark.slow
 @pytest.mark.parametrize("value", [float("nan"), float("inf")])
 def test_liornet_checkpoint_with_a_nan_batchnorm_stat_is_refused_at_preflight(tmp_path, capsys, value):
     pytest.importorskip("torch")
