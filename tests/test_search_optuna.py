@@ -210,3 +210,19 @@ def test_other_samplers_stay_inside_the_space(tmp_path, split_toy, sampler, caps
     assert spec["search"]["sampler"] == sampler and len(spec["search"]["batches"]) == 1
     vals = np.array([c["radius_multiplier"] for c in spec["configs"] if c])
     assert len(vals) and np.all((vals >= 1.5) & (vals <= 4.5))
+
+
+@pytest.mark.slow
+def test_optuna_sweep_runs_its_batches_on_dask(tmp_path, wads_root, capsys):
+    pytest.importorskip("distributed")
+    out = tmp_path / "d"
+    assert main(["sweep", "dror", "--dataset", "wads", "--data-root", str(wads_root), "--tune-split", "train",
+                 "--eval-split", "val", "--search", "optuna", "--trials", "3", "--batch-size", "2", "--max-scans", "1",
+                 "--range", "dror.radius_multiplier=2:4", "--executor", "dask", "--dask-workers", "2", "--out", str(out),
+                 "--quiet"]) == 0, capsys.readouterr().err
+    spec = json.loads((out / "sweep.json").read_text())
+    assert [len(b["trials"]) for b in spec["search"]["batches"]] == [2, 1] and all(b["told"] for b in spec["search"]["batches"])
+    rec = _tune_records(out)
+    assert sorted(rec["filter_key"]) == sorted(spec["filter_keys"]) and (rec["status"] == "ok").all()
+    assert json.loads((out / "tune" / "batch-000" / "manifest.json").read_text())["executor"]["kind"] == "dask"
+    assert set(_markers(out / "eval").values()) == {""}
