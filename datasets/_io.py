@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -33,17 +34,28 @@ def require_dir(path: Path, what: str) -> Path:
     return path
 
 
+def _file_size(path: Path, what: str) -> int:
+    """``path``'s size in bytes; DatasetError naming it when it is missing, a directory or
+    cannot be looked at (a symbolic-link loop, no permission)."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise DatasetError(f"{what} not found: {path}") from None
+    except OSError as exc:
+        raise DatasetError(f"{what} cannot be read: {path} ({exc.strerror or exc})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise DatasetError(f"{what} is a directory, not a file: {path}")
+    return st.st_size
+
+
 def check_bin(path, columns: int = 4) -> int:
     """The point count of a KITTI-style point file from its size alone (no read).
 
-    Errors (one DatasetError naming the file): missing, empty, size not a multiple of
-    ``4 * columns`` bytes (truncated).
+    Errors (one DatasetError naming the file): missing, a directory, not readable (e.g. a
+    symbolic-link loop), empty, size not a multiple of ``4 * columns`` bytes (truncated).
     """
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise DatasetError(f"point file not found: {path}") from None
+    size = _file_size(path, "point file")
     rec = 4 * columns
     if size == 0:
         raise DatasetError(f"point file is empty (0 bytes): {path}")
@@ -57,10 +69,7 @@ def check_bin(path, columns: int = 4) -> int:
 def check_label(path, n_points: int) -> None:
     """A SemanticKITTI label file must exist and hold one uint32 per point (size only)."""
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise DatasetError(f"label file not found: {path}") from None
+    size = _file_size(path, "label file")
     if size % 4:
         raise DatasetError(f"label file is truncated: {path} has {size} bytes, not a multiple of 4 (uint32)")
     if size // 4 != n_points:
