@@ -182,7 +182,9 @@ class DROR(SnowFilter):
         sr = dror_search_radius(xyz, self.radius_multiplier, self.resolved_azimuth_deg(scan),
                                 self.min_search_radius_m, self.radius_formula, self.range_for_radius)
         # float32(SR²) as PCL's radiusSearch passes `static_cast<float>(radius * radius)` to FLANN
-        sr2 = (sr.astype(np.float64) ** 2).astype(np.float32)  # (N,) float32
+        # (a search radius above ~1.8e19 m, from a coordinate near float32's limit, gives inf as the C++ cast does)
+        with np.errstate(over="ignore"):
+            sr2 = (sr.astype(np.float64) ** 2).astype(np.float32)  # (N,) float32
         k = int(self.min_neighbors) + (0 if self.count_self else 1)
         # Prune at the largest radius, a little wider so no neighbour with d² < SR² is missed.
         bound = float(np.sqrt(float(sr2.max()))) * (1.0 + 1e-5) + 1e-6
