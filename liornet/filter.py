@@ -200,8 +200,12 @@ class LIORNetFilter(SnowFilter):
         key = (self.weights_path(), self.backend, self.device)
         if getattr(self, "net_", None) is not None and getattr(self, "loaded_key_", None) == key:
             return
+        import torch
+
         from liornet.inference import inference_network
 
+        if self.device == "cuda" and not torch.cuda.is_available():  # torch's own refusal is an AssertionError
+            raise FilterParamError("liornet: device 'cuda' requested but CUDA is not available")
         net, ckpt = load_model(self.weights_path())
         self.net_ = net.to(self.device)
         self.infer_net_ = None if self.backend == "torch-reference" else inference_network(self.net_)

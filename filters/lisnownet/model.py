@@ -465,11 +465,11 @@ def load_lisnownet_checkpoint(path):
     """
     from pathlib import Path
 
-    from snowbench.nn.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+    from snowbench.nn.checkpoint import Checkpoint, CheckpointError, load_checkpoint, torch_load_quiet
 
     p = Path(path)
     try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
+        obj = torch_load_quiet(p)
     except Exception:  # noqa: BLE001 - load_checkpoint below reports missing/corrupt/truncated files
         return load_checkpoint(p)
     if not is_official_state_dict(obj):

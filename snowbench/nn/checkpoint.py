@@ -32,7 +32,8 @@ import torch
 from snowbench.errors import SnowbenchError
 from snowbench.results import atomic_path
 
-__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError", "check_finite", "save_checkpoint", "load_checkpoint", "load_state_into",
+__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "CheckpointError", "check_finite", "torch_load_quiet", "save_checkpoint",
+           "load_checkpoint", "load_state_into",
            "state_dict_digest", "rewrite_provenance"]
 
 CHECKPOINT_FORMAT = "snowbench-checkpoint/1"
@@ -126,7 +127,24 @@ def save_checkpoint(
 
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
+    if text and text[0].startswith("Weights only load failed"):  # torch's advice to load unsafely is left out
+        lines = [t.strip() for t in text[1:] if t.strip()]
+        i = next((j for j, t in enumerate(lines) if "WeightsUnpickler error:" in t), None)
+        why = (lines[i].split("WeightsUnpickler error:", 1)[1].strip() or (lines[i + 1] if i + 1 < len(lines) else "")) \
+            if i is not None else ""
+        return f"{type(exc).__name__}: weights_only loading refused it" + (f", {why}" if why else "")
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def torch_load_quiet(path, map_location: str | torch.device = "cpu"):
+    """``torch.load(path, weights_only=True)`` without torch's ``UserWarning``s (e.g. "Detected
+    pickle protocol 4" for a file written by ``pickle``), which would otherwise print two lines
+    before the one-line :class:`CheckpointError` that callers raise for a file they refuse."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.load(path, map_location=map_location, weights_only=True)
 
 
 def _arch_mismatch(found: dict, expected: dict) -> list[str]:
@@ -162,14 +180,16 @@ def load_checkpoint(path, expected_arch: dict | None = None, *, model: torch.nn.
     Raises
     ------
     CheckpointError
-        Missing file, unreadable/truncated/corrupt file, not a snowbench checkpoint, architecture
+        Missing file, a directory, unreadable/truncated/corrupt file, not a snowbench checkpoint, architecture
         mismatch, or weights that do not fit ``model``. The message names the file.
     """
     p = Path(path)
+    if p.is_dir():
+        raise CheckpointError(f"checkpoint {p}: is a directory, not a checkpoint file")
     if not p.is_file():
         raise CheckpointError(f"checkpoint {p}: file not found")
     try:
-        obj = torch.load(p, map_location=map_location, weights_only=True)
+        obj = torch_load_quiet(p, map_location)
     except Exception as exc:  # torch raises EOFError/RuntimeError/UnpicklingError for bad files
         raise CheckpointError(
             f"checkpoint {p}: cannot be read, the file is corrupt, truncated or not a safe torch checkpoint ({_first_line(exc)})"
@@ -259,7 +279,7 @@ def rewrite_provenance(path, provenance: dict) -> str:
     p = Path(path)
     before = load_checkpoint(p)
     digest = state_dict_digest(before.state_dict)
-    obj = torch.load(p, map_location="cpu", weights_only=True)
+    obj = torch_load_quiet(p)
     obj["provenance"] = _check_provenance(provenance, str(p))
     with atomic_path(p) as tmp:
         torch.save(obj, tmp)

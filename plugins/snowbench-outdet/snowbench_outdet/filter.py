@@ -179,9 +179,12 @@ def _load(path: Path, *, published: bool):
     import torch
 
     from snowbench.nn import Checkpoint, CheckpointError, load_checkpoint, load_state_into
+    from snowbench.nn.checkpoint import torch_load_quiet
 
     from .model import ARCH, OutDetNet
 
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path}: is a directory, not a checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path}: file not found (outdet weights are 'outdet.pt', "
                               "'penalized_outdet.pt' or a checkpoint path)")
@@ -192,7 +195,7 @@ def _load(path: Path, *, published: bool):
             raise CheckpointError(f"checkpoint {path}: sha256 {got[:12]}… is not the published {path.name} ({want[:12]}…)")
     net = OutDetNet()
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        obj = torch_load_quiet(path)
     except Exception as exc:  # noqa: BLE001 - torch raises several types for bad files
         first = (str(exc).strip().splitlines() or [""])[0]
         raise CheckpointError(f"checkpoint {path}: cannot be read, the file is corrupt, truncated or not a safe "
