@@ -8,6 +8,7 @@ SemanticKITTI layout, through the same checks as the other KITTI-style readers.
 
 from __future__ import annotations
 
+import errno
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -92,6 +93,18 @@ def _rates(snowfall_mmh) -> list[float]:
     return out
 
 
+def _write_array(arr: np.ndarray, path: Path) -> None:
+    """``arr``'s bytes to ``path`` atomically; a short write (numpy's "N requested and M
+    written", no errno) is reported as ``OSError(ENOSPC)`` "disk full" naming ``path``."""
+    try:
+        with atomic_path(path) as tmp:
+            arr.tofile(tmp)
+    except OSError as exc:
+        if exc.errno is None and "requested and" in str(exc):
+            raise OSError(errno.ENOSPC, f"disk full, {exc}", str(path)) from None
+        raise
+
+
 def write_semantickitti(out_dir, n_scans: int, snowfall_mmh=DEFAULT_SNOWFALL_MMH, sensor="wads64",
                         seed: int = 0, dual_returns: bool | None = None, config="wads-like",
                         first_sequence: int = 0) -> list[Path]:
@@ -118,10 +131,8 @@ def write_semantickitti(out_dir, n_scans: int, snowfall_mmh=DEFAULT_SNOWFALL_MMH
             pts, sem, _ = generate_points(scan_seed(seed, i), rate, prof, dual_returns, cfg)
             b = seq / "velodyne" / f"{i:06d}.bin"
             # Atomic: a full disk never leaves a half file whose size still passes the reader.
-            with atomic_path(b) as tmp:
-                pts.astype(np.float32).tofile(tmp)
-            with atomic_path(seq / "labels" / f"{i:06d}.label") as tmp:
-                sem.astype(np.uint32).tofile(tmp)
+            _write_array(pts.astype(np.float32), b)
+            _write_array(sem.astype(np.uint32), seq / "labels" / f"{i:06d}.label")
             written.append(b)
     manifest = {"generator": "snowbench.datasets.synthetic", "generator_version": GENERATOR_VERSION,
                 "n_scans": int(n_scans), "snowfall_mmh": rates,
