@@ -16,6 +16,7 @@ timings that you will publish use ``jobs=1`` (the default): parallel units share
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -170,9 +171,10 @@ def run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None = None) -> Un
 
     ``on_scan(scan_index)`` is called before each scan (supervising executors use it to know
     what a worker is doing). A filter that raises, or calls ``sys.exit``, fails its scan only;
-    Ctrl-C still stops the run.
+    Ctrl-C still stops the run. What the filter prints to ``sys.stdout`` goes to stderr, so
+    that stdout holds the tables alone.
     """
-    with use_cache(unit.cache):
+    with use_cache(unit.cache), contextlib.redirect_stdout(sys.stderr):
         return _run_unit(unit, on_scan)
 
 
@@ -428,6 +430,8 @@ def read_invocation(run_dir: str | os.PathLike) -> dict:
 
 def _read_manifest(run_dir: Path) -> dict:
     p = run_dir / "manifest.json"
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunError(f"{run_dir} is a file, not a run directory; --resume takes the directory of an earlier run")
     if not run_dir.is_dir():
         raise RunError(f"{run_dir} does not exist; --resume takes the directory of an earlier run")
     if not p.is_file():
