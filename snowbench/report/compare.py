@@ -1,7 +1,8 @@
 """``snowbench compare BASELINE RUN``: metric drift between two stored runs.
 
 Checks, per filter and dataset (exit status 1 when any check fails, 2 when a run cannot be
-read, 0 otherwise):
+read, 4 when the ``--json`` file cannot be written -- the table and the verdict are still
+printed --, 0 otherwise):
 
 - **Deterministic filters** (``card.deterministic`` in both manifests): per-scan counts
   (``n_points``, ``n_pred_snow``, ``tp``, ``fp``, ``fn``, ``tn``, ``ignored``) must be
@@ -327,10 +328,7 @@ def compare_main(argv=None) -> int:
     if table:
         print(table)
     fails = [c for c in checks if c.result == FAIL]
-    if args.json:
-        from snowbench.results import atomic_write_text
-
-        atomic_write_text(args.json, json.dumps([asdict(c) for c in checks], indent=2) + "\n")
+    unwritten = args.json and not _write_json(args.json, checks)
     notes = [c for c in checks if c.result == INFO and c.detail]
     if notes:
         print("\nnotes:")
@@ -340,9 +338,26 @@ def compare_main(argv=None) -> int:
         print(f"\ncompare: FAIL — {len(fails)} check(s) beyond tolerance or missing:")
         for c in fails:
             print(f"  {c.filter} / {c.dataset} / {c.check}: {c.detail or f'{c.baseline} -> {c.run}'}")
-        return 1
+        return EXIT_UNWRITTEN if unwritten else 1
     print(f"\ncompare: ok — {len(checks)} checks, no drift; {coverage_text(checks)}")
-    return 0
+    return EXIT_UNWRITTEN if unwritten else 0
+
+
+#: exit status of ``snowbench compare`` when the ``--json`` file could not be written (drift is 1)
+EXIT_UNWRITTEN = 4
+
+
+def _write_json(path, checks) -> bool:
+    """Write the checks to ``path``; False (after one line on stderr naming the file) when it
+    cannot be written."""
+    from snowbench.results import atomic_write_text
+
+    try:
+        atomic_write_text(path, json.dumps([asdict(c) for c in checks], indent=2) + "\n")
+    except OSError as exc:
+        print(f"snowbench compare: error: cannot write --json {path}: {exc.strerror or exc}", file=sys.stderr)
+        return False
+    return True
 
 
 def coverage_text(checks: list[Check]) -> str:
