@@ -79,11 +79,11 @@ def check_score(name: str, score, n: int) -> np.ndarray:
         raise TypeError(f"{name}: the score must have shape ({n},), got {score.shape}")
     with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf, refused below
         score = score.astype(np.float32, copy=False)
+    if np.isfinite(score).all():
+        return score
     bad = np.flatnonzero(~np.isfinite(score))
-    if bad.size:
-        raise FilterOutputError(f"{name}: the score holds {bad.size} non-finite value(s) (NaN or inf) of {n}, "
-                                f"first at point {int(bad[0])} ({score[bad[0]]})")
-    return score
+    raise FilterOutputError(f"{name}: the score holds {bad.size} non-finite value(s) (NaN or inf) of {n}, "
+                            f"first at point {int(bad[0])} ({score[bad[0]]})")
 
 
 def check_outputs(name: str, mask, score, n: int) -> tuple[np.ndarray, np.ndarray | None]:
