@@ -1,6 +1,7 @@
 """Adaptive search for ``snowbench sweep --search optuna``: Optuna's ask-and-tell interface, in batches.
 
-Optuna (Akiba et al., KDD 2019; https://github.com/optuna/optuna) proposes the configurations;
+Optuna (Akiba et al., KDD 2019; official code ``optuna/optuna``; TPE: Bergstra et al., NeurIPS
+2011; ``docs/sources.md#optuna``) proposes the configurations;
 snowbench runs them. Each batch of ``batch_size`` trials is asked from the study
 (``Study.ask`` with fixed distributions), stored in ``sweep.json``, run as one ordinary
 :func:`snowbench.runner.run_benchmark` run on the tuning split (so its units go to whichever
