@@ -390,18 +390,18 @@ def test_broken_pipe_is_quiet(tmp_path):
     assert "Traceback" not in r.stderr and "BrokenPipe" not in r.stderr, r.stderr
 
 
-@pytest.mark.parametrize("argv", [
-    ["report", "{run}", "--out", "{blocker}/rep"],
-    ["compare", "{run}", "{run}", "--json", "{blocker}/c.json"],
+@pytest.mark.parametrize("argv, codes", [
+    (["report", "{run}", "--out", "{blocker}/rep"], (1, 2)),
+    (["compare", "{run}", "{run}", "--json", "{blocker}/c.json"], (4,)),  # compare's own status: 1 is drift
 ])
-def test_other_commands_report_unwritable_outputs_in_one_line(tmp_path, capsys, argv):
+def test_other_commands_report_unwritable_outputs_in_one_line(tmp_path, capsys, argv, codes):
     out = tmp_path / "run"
     assert main(["run", "--filters", "none,all", "--dataset", "toy", "--out", str(out), "--quiet"]) == 0
     capsys.readouterr()
     blocker = tmp_path / "file"
     blocker.write_text("x")
     rc = main([a.format(run=out, blocker=blocker) for a in argv])
-    assert rc in (1, 2)
+    assert rc in codes
     assert "Not a directory" in one_line_error(capsys)
 
 
