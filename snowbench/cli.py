@@ -697,7 +697,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_run)
 
     sp = sub.add_parser("sweep", help="tune one filter's parameters on one split, evaluate the choice on another",
-                        description="Grid or random search over one filter's parameters on --tune-split; the best "
+                        description="Grid, random or Optuna (--search optuna) search of one filter's parameters on --tune-split; the best "
                                     "configuration by --objective is then run on --eval-split (disjoint scans).",
                         epilog="example:\n  snowbench sweep dror --dataset wads --data-root ../shared/data/wads-mini "
                                "--tune-split train --eval-split val \\\n      --grid dror.radius_multiplier=2:4:0.5 "
@@ -707,7 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--grid", action="append", metavar="FILTER.PARAM=START:STOP:STEP|A,B,C",
                     help="grid axis (repeatable; STOP included when on the grid); with --trials: values to draw from")
     sp.add_argument("--range", action="append", metavar="FILTER.PARAM=LO:HI",
-                    help="random search range (needs --trials; integers when LO and HI are integers)")
+                    help="random or optuna search range (needs --trials; integers when LO and HI are integers)")
     sp.add_argument("--trials", type=_int_at_least(1), help="random search: draw N configurations (seeded by --seed); "
                     "optuna: N trials in all")
     sp.add_argument("--search", choices=["grid", "random", "optuna"], help="grid (default without --trials), random "
@@ -725,7 +725,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--dataset-param", action="append", metavar="KEY=VALUE", help="dataset parameter, repeatable")
     sp.add_argument("--max-scans", type=_int_at_least(1), help="use only the first N scans of each split")
     sp.add_argument("--warmup", type=_int_at_least(0), help="untimed calls per work unit before timing (default 1)")
-    sp.add_argument("--seed", type=_int_at_least(0), help="seed of the random search (recorded)")
+    sp.add_argument("--seed", type=_int_at_least(0), help="seed of the random search or of optuna's sampler (recorded)")
     sp.add_argument("--out", help="directory of a new sweep (default: results/runs/sweep-FILTER-<time>)")
     sp.add_argument("--resume", metavar="SWEEP_DIR", help="continue an interrupted sweep as stored")
     sp.add_argument("--runs-dir", default="results/runs", help="where new sweep directories go")
