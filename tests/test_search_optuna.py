@@ -226,3 +226,30 @@ def test_optuna_sweep_runs_its_batches_on_dask(tmp_path, wads_root, capsys):
     assert sorted(rec["filter_key"]) == sorted(spec["filter_keys"]) and (rec["status"] == "ok").all()
     assert json.loads((out / "tune" / "batch-000" / "manifest.json").read_text())["executor"]["kind"] == "dask"
     assert set(_markers(out / "eval").values()) == {""}
+
+
+def test_objective_plots_mark_the_defaults_and_the_choice(tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.axes import Axes
+
+    from snowbench import sweep as S
+
+    calls = []
+    real = Axes.scatter
+
+    def spy(self, x, y, *a, **kw):
+        calls.append((None, kw.get("label"), list(np.asarray(x, float)), list(np.asarray(y, float))))
+        return real(self, x, y, *a, **kw)
+
+    monkeypatch.setattr(Axes, "scatter", spy)
+    df = pd.DataFrame({"config": [0, 1, 2], "radius_multiplier": [3.0, 2.5, 3.5], "objective": [0.5, 0.7, 0.6],
+                       "precision": [0.5, 0.6, 0.7], "recall": [0.9, 0.8, 0.7], "eligible": [True] * 3,
+                       "is_default": [True, False, False], "pareto": [True] * 3})
+    spec = {"filter": "dror", "dataset": {"name": "toy"}, "tune_split": "train", "n_tune_scans": 3,
+            "params": ["radius_multiplier"]}
+    S._plots(tmp_path, df, spec, Objective("f1"), chosen_index=1)
+    marks = {(label, x[0], y[0]) for _, label, x, y in calls if len(x) == 1}
+    assert ("defaults", 3.0, 0.5) in marks and ("chosen", 2.5, 0.7) in marks  # (radius_multiplier, objective)
+    assert (tmp_path / "plots" / "objective_vs_radius_multiplier.png").is_file()
