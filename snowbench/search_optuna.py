@@ -123,8 +123,9 @@ def _open_study(path: Path, search: dict):
     from optuna.storages.journal import JournalFileBackend
 
     storage = JournalStorage(JournalFileBackend(str(path / JOURNAL_FILE)))
-    return optuna.create_study(study_name=STUDY_NAME, storage=storage, sampler=make_sampler(search),
-                               direction="maximize", load_if_exists=True)
+    if STUDY_NAME in optuna.study.get_all_study_names(storage):  # reopening appends nothing to the journal
+        return optuna.load_study(study_name=STUDY_NAME, storage=storage, sampler=make_sampler(search))
+    return optuna.create_study(study_name=STUDY_NAME, storage=storage, sampler=make_sampler(search), direction="maximize")
 
 
 def _add_config(spec: dict, cfg: dict, filter_key) -> int:

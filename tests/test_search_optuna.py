@@ -253,3 +253,25 @@ def test_objective_plots_mark_the_defaults_and_the_choice(tmp_path, monkeypatch)
     marks = {(label, x[0], y[0]) for _, label, x, y in calls if len(x) == 1}
     assert ("defaults", 3.0, 0.5) in marks and ("chosen", 2.5, 0.7) in marks  # (radius_multiplier, objective)
     assert (tmp_path / "plots" / "objective_vs_radius_multiplier.png").is_file()
+
+
+@pytest.mark.slow
+def test_a_batch_run_but_not_marked_told_is_not_told_twice(tmp_path, split_toy, capsys):
+    """The process stopped after telling the study but before sweep.json said so: the resume
+    reruns nothing, tells nothing twice and ends with the same choice."""
+    out = tmp_path / "s"
+    argv = _argv(out)
+    argv[argv.index("--trials") + 1] = "3"
+    assert main(argv) == 0, capsys.readouterr().err
+    p = out / "sweep.json"
+    before = json.loads(p.read_text())
+    spec = dict(json.loads(p.read_text()), status="incomplete", chosen=None)
+    spec["search"]["batches"][-1]["told"] = False
+    p.write_text(json.dumps(spec))
+    parts = sorted((out / "tune" / "batch-000" / "parts").glob("*"))
+    journal = (out / "optuna.journal").read_bytes()
+    assert main(["sweep", "--resume", str(out), "--executor", "serial", "--quiet"]) == 0, capsys.readouterr().err
+    after = json.loads(p.read_text())
+    assert after["chosen"] == before["chosen"] and after["search"]["batches"] == before["search"]["batches"]
+    assert sorted((out / "tune" / "batch-000" / "parts").glob("*")) == parts
+    assert (out / "optuna.journal").read_bytes() == journal  # nothing asked or told
