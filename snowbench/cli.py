@@ -471,7 +471,12 @@ def cmd_sweep(args) -> int:
             objective = parse_objective(args.objective, average=args.average, min_recall=args.min_recall)
         except ValueError as exc:
             raise CLIError(str(exc)) from None
-        if args.trials is not None:
+        from snowbench.search_optuna import optuna_search, search_kind
+
+        if search_kind(args.search, args.trials) == "optuna":  # trials asked in batches as the sweep goes
+            configs, search = [], optuna_search(ranges, axes, args.trials, sampler=args.sampler,
+                                                batch_size=args.batch_size, seed=args.seed or 0)
+        elif args.trials is not None:
             configs = random_configs(ranges, axes, args.trials, args.seed or 0)
             search = {"kind": "random", "trials": args.trials, "seed": args.seed or 0,
                       "ranges": {k: list(v) for k, v in ranges.items()}, "choices": {k: list(v) for k, v in axes.items()}}
@@ -513,6 +518,7 @@ def cmd_sweep(args) -> int:
               f"evaluate (see {res.path / 'frontier.csv'})", file=sys.stderr)
         return EXIT_SCAN_ERRORS
     c = res.spec["chosen"]
+    print(*(f"snowbench: warning: {w}\n" for w in res.spec.get("edge_warnings", [])), sep="", end="", file=sys.stderr)
     print(f"chosen: {res.spec['filter']} {c['params'] or '(defaults)'} ({c['filter_key']}), "
           f"objective {c['objective_on_tune']:.3f} on split {res.spec['tune_split']!r}")
     dkey = res.spec["filter_keys"][res.spec["default_index"]]
@@ -691,7 +697,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_run)
 
     sp = sub.add_parser("sweep", help="tune one filter's parameters on one split, evaluate the choice on another",
-                        description="Grid or random search over one filter's parameters on --tune-split; the best "
+                        description="Grid, random or Optuna (--search optuna) search of one filter's parameters on --tune-split; the best "
                                     "configuration by --objective is then run on --eval-split (disjoint scans).",
                         epilog="example:\n  snowbench sweep dror --dataset wads --data-root ../shared/data/wads-mini "
                                "--tune-split train --eval-split val \\\n      --grid dror.radius_multiplier=2:4:0.5 "
@@ -701,8 +707,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--grid", action="append", metavar="FILTER.PARAM=START:STOP:STEP|A,B,C",
                     help="grid axis (repeatable; STOP included when on the grid); with --trials: values to draw from")
     sp.add_argument("--range", action="append", metavar="FILTER.PARAM=LO:HI",
-                    help="random search range (needs --trials; integers when LO and HI are integers)")
-    sp.add_argument("--trials", type=_int_at_least(1), help="random search: draw N configurations (seeded by --seed)")
+                    help="random or optuna search range (needs --trials; integers when LO and HI are integers)")
+    sp.add_argument("--trials", type=_int_at_least(1), help="random search: draw N configurations (seeded by --seed); "
+                    "optuna: N trials in all")
+    sp.add_argument("--search", choices=["grid", "random", "optuna"], help="grid (default without --trials), random "
+                    "(default with --trials) or optuna: trials asked in batches from an Optuna study (pip install 'snowbench[optuna]')")
+    sp.add_argument("--sampler", default="tpe", choices=["tpe", "random", "qmc"], help="optuna's sampler (default tpe)")
+    sp.add_argument("--batch-size", type=_int_at_least(1), default=4, help="optuna: trials asked and run together (default 4)")
     sp.add_argument("--tune-split", help="named split to choose the configuration on (e.g. wads: train)")
     sp.add_argument("--eval-split", help="named split to report the choice on (e.g. wads: val); disjoint from the tuning split")
     sp.add_argument("--objective", default="f1", help=_objective_help())
@@ -714,7 +725,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--dataset-param", action="append", metavar="KEY=VALUE", help="dataset parameter, repeatable")
     sp.add_argument("--max-scans", type=_int_at_least(1), help="use only the first N scans of each split")
     sp.add_argument("--warmup", type=_int_at_least(0), help="untimed calls per work unit before timing (default 1)")
-    sp.add_argument("--seed", type=_int_at_least(0), help="seed of the random search (recorded)")
+    sp.add_argument("--seed", type=_int_at_least(0), help="seed of the random search or of optuna's sampler (recorded)")
     sp.add_argument("--out", help="directory of a new sweep (default: results/runs/sweep-FILTER-<time>)")
     sp.add_argument("--resume", metavar="SWEEP_DIR", help="continue an interrupted sweep as stored")
     sp.add_argument("--runs-dir", default="results/runs", help="where new sweep directories go")
