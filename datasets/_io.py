@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from snowbench.dataset import DatasetError
+from snowbench.errors import InputError
 
 __all__ = [
     "read_bin",
@@ -119,12 +120,12 @@ def dedup_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """
     points = np.asarray(points)
     if points.ndim != 2:
-        raise ValueError(f"dedup_points: points must have shape (N, C), got {points.shape}")
+        raise InputError(f"dedup_points: points must have shape (N, C), got {points.shape}")
     n = points.shape[0]
     if n == 0:
         return points.copy(), np.zeros(0, np.int64), np.zeros(0, np.int64)
     if points.dtype.kind == "f" and np.isnan(points).any():
-        raise ValueError("dedup_points: points hold NaN (np.unique's order is undefined for NaN rows)")
+        raise InputError("dedup_points: points hold NaN (np.unique's order is undefined for NaN rows)")
     if points.dtype == np.float32 and points.shape[1] <= 4 and n < (1 << 20):
         order = _dedup_rank_keys(points)
     else:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from snowbench.errors import ConfigError
 from snowbench.sensors import PROFILES, WADS64, SensorProfile
 
 from .synth_scene import SEMANTIC, cast_rays, make_street_scene
@@ -94,7 +95,7 @@ def _config(config) -> SynthConfig:
     try:
         return CONFIGS[config]
     except KeyError:
-        raise ValueError(f"unknown synthetic config {config!r}; known: {', '.join(sorted(CONFIGS))}") from None
+        raise ConfigError(f"unknown synthetic config {config!r}; known: {', '.join(sorted(CONFIGS))}") from None
 
 
 def _profile(profile) -> SensorProfile:
@@ -103,7 +104,7 @@ def _profile(profile) -> SensorProfile:
     try:
         return PROFILES[str(profile)]
     except KeyError:
-        raise ValueError(f"unknown sensor {profile!r}; use one of {', '.join(sorted(PROFILES))}") from None
+        raise ConfigError(f"unknown sensor {profile!r}; use one of {', '.join(sorted(PROFILES))}") from None
 
 
 def scan_seed(base_seed: int, index: int) -> int:
@@ -127,10 +128,10 @@ def generate_points(seed: int, snowfall_mmh: float = DEFAULT_SNOWFALL_MMH, profi
     except (TypeError, ValueError):
         rate = float("nan")
     if not np.isfinite(rate) or rate < 0 or 0 < rate < MIN_SNOWFALL_MMH:
-        raise ValueError(f"snowfall_mmh must be 0 (no snow) or a number >= {MIN_SNOWFALL_MMH:g} mm/h, got {snowfall_mmh!r}")
+        raise ConfigError(f"snowfall_mmh must be 0 (no snow) or a number >= {MIN_SNOWFALL_MMH:g} mm/h, got {snowfall_mmh!r}")
     snowfall_mmh = rate
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     dual = prof.dual_return if dual_returns is None else bool(dual_returns)
     ss_scene, ss_cast, ss_snow, ss_noise = np.random.SeedSequence(int(seed)).spawn(4)
     rng_scene = np.random.default_rng(ss_scene)

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from snowbench.errors import ConfigError
+
 __all__ = ["PSD", "snow_psd", "BeamModel", "SnowSampler", "MIN_SNOWFALL_MMH"]
 
 RHO_WATER_G_CM3 = 1.0
@@ -61,16 +63,16 @@ def snow_psd(snowfall_mmh: float, model: str = "gunn-marshall", flake_density_g_
     """
     s = float(snowfall_mmh)
     if not np.isfinite(s) or s < MIN_SNOWFALL_MMH:
-        raise ValueError(f"snowfall_mmh must be a number of mm/h >= {MIN_SNOWFALL_MMH:g} (0 = no snow: "
+        raise ConfigError(f"snowfall_mmh must be a number of mm/h >= {MIN_SNOWFALL_MMH:g} (0 = no snow: "
                          f"skip the size distribution), got {snowfall_mmh!r}")
     if model == "gunn-marshall":
         n0, lam_cm = 3.8e3 * s ** -0.87, 25.5 * s ** -0.48
     elif model == "sekhon-srivastava":
         n0, lam_cm = 2.5e3 * s ** -0.94, 22.9 * s ** -0.45
     else:
-        raise ValueError(f"unknown particle size distribution {model!r}; use 'gunn-marshall' or 'sekhon-srivastava'")
+        raise ConfigError(f"unknown particle size distribution {model!r}; use 'gunn-marshall' or 'sekhon-srivastava'")
     if not 0 < flake_density_g_cm3 <= RHO_WATER_G_CM3:
-        raise ValueError(f"flake_density_g_cm3 must be in (0, 1], got {flake_density_g_cm3!r}")
+        raise ConfigError(f"flake_density_g_cm3 must be in (0, 1], got {flake_density_g_cm3!r}")
     f = (RHO_WATER_G_CM3 / flake_density_g_cm3) ** (1.0 / 3.0)
     return PSD(n0_m3_mm=n0 / f, lam_per_mm=lam_cm / 10.0 / f)
 

@@ -52,6 +52,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from snowbench.errors import ConfigError, InputError
+
 # numba tries TBB first; the TBB found beside Open3D is too old and numba warns on every first
 # parallel call before falling back to OpenMP. Try OpenMP first (what it ends up using anyway;
 # pykdtree uses the same libgomp). Only the order of a not-yet-launched layer search changes.
@@ -431,15 +433,15 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     n = len(pts)
     k = int(k)
     if k < 1:
-        raise ValueError(f"grid kNN: k must be >= 1, got {k}")
+        raise ConfigError(f"grid kNN: k must be >= 1, got {k}")
     if n == 0:
         empty = np.zeros((0, k), dtype=np.float32)
         return (empty, np.zeros((0, k), dtype=np.int64)) if return_index else empty
     if not (cell_m > 0 and math.isfinite(cell_m)):
-        raise ValueError(f"grid kNN: cell_m must be a finite number > 0, got {cell_m!r}")
+        raise ConfigError(f"grid kNN: cell_m must be a finite number > 0, got {cell_m!r}")
     lo3, hi3, finite = _bbox(pts)  # (3,), (3,) float64
     if not finite:
-        raise ValueError("grid kNN: points must be finite (NaN or inf found)")
+        raise InputError("grid kNN: points must be finite (NaN or inf found)")
     ax_a, ax_b, ax_c, a0, b0, hs, nas, nbs = _levels(lo3, hi3, cell_m)
     n_levels = len(hs)
     col_off = np.concatenate([[0], np.cumsum(nas * nbs)]).astype(np.int64)  # (L+1,)

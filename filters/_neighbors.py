@@ -44,6 +44,8 @@ import os
 
 import numpy as np
 
+from snowbench.errors import ConfigError, InputError
+
 #: Environment variable that forces the kNN backend of :func:`knn_self` ("pykdtree" or "numba").
 BACKEND_ENV = "SNOWBENCH_KNN"
 
@@ -69,7 +71,7 @@ def as_points(xyz) -> np.ndarray:
     """The cloud as a C-contiguous ``(N, 3) float32`` array (no copy when it already is one)."""
     pts = np.ascontiguousarray(np.asarray(xyz)[:, :3], dtype=np.float32)  # (N, 3) float32
     if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"neighbour search: points must have shape (N, 3), got {pts.shape}")
+        raise InputError(f"neighbour search: points must have shape (N, 3), got {pts.shape}")
     return pts
 
 
@@ -84,7 +86,7 @@ def build_tree(xyz, leafsize: int = 16):
 
     pts = as_points(xyz)
     if len(pts) == 0:
-        raise ValueError("neighbour search: cannot build a kd-tree over an empty cloud")
+        raise InputError("neighbour search: cannot build a kd-tree over an empty cloud")
     return KDTree(pts, leafsize=int(leafsize))
 
 
@@ -118,7 +120,7 @@ def knn(tree_or_xyz, k: int, distance_upper_bound: float | None = None, *,
     """
     k = int(k)
     if k < 1:
-        raise ValueError(f"neighbour search: k must be >= 1, got {k}")
+        raise ConfigError(f"neighbour search: k must be >= 1, got {k}")
     tree = tree_or_xyz if hasattr(tree_or_xyz, "query") else build_tree(tree_or_xyz)
     n_data = int(tree.n)
     data = np.asarray(tree.data_pts).reshape(n_data, -1)  # (N, 3); pykdtree stores it flat
@@ -151,14 +153,14 @@ def knn_backend() -> str:
     """
     want = os.environ.get(BACKEND_ENV, "").strip().lower()
     if want not in ("", "numba", "pykdtree"):
-        raise ValueError(f"neighbour search: {BACKEND_ENV} must be 'numba' or 'pykdtree', got {want!r}")
+        raise ConfigError(f"neighbour search: {BACKEND_ENV} must be 'numba' or 'pykdtree', got {want!r}")
     if want == "pykdtree":
         return "pykdtree"
     try:
         import numba  # noqa: F401  (only probed here; imported lazily so `import snowbench` stays light)
     except ImportError:
         if want == "numba":
-            raise ValueError(f"neighbour search: {BACKEND_ENV}=numba but numba is not installed") from None
+            raise ConfigError(f"neighbour search: {BACKEND_ENV}=numba but numba is not installed") from None
         return "pykdtree"
     return "numba"
 
@@ -221,12 +223,12 @@ def knn_self(xyz, k: int, distance_upper_bound: float | None = None, *, sqr_dist
     """
     k = int(k)
     if k < 1:
-        raise ValueError(f"neighbour search: k must be >= 1, got {k}")
+        raise ConfigError(f"neighbour search: k must be >= 1, got {k}")
     pts = as_points(xyz)  # (N, 3) float32
     if backend is None:
         backend = knn_backend()
     if backend not in ("numba", "pykdtree"):
-        raise ValueError(f"neighbour search: backend must be 'numba' or 'pykdtree', got {backend!r}")
+        raise ConfigError(f"neighbour search: backend must be 'numba' or 'pykdtree', got {backend!r}")
     if len(pts) == 0:
         empty = np.zeros((0, k), dtype=np.float32)
         return (empty, np.zeros((0, k), dtype=np.int64)) if return_index else empty
@@ -279,7 +281,7 @@ def count_within(xyz, radius, tree=None) -> np.ndarray:
         return np.zeros(0, dtype=np.int64)
     r = np.asarray(radius, dtype=np.float64)
     if r.ndim not in (0, 1) or (r.ndim == 1 and r.shape != (len(pts),)):
-        raise ValueError(f"count_within: radius must be a scalar or shape ({len(pts)},), got {r.shape}")
+        raise ConfigError(f"count_within: radius must be a scalar or shape ({len(pts)},), got {r.shape}")
     if tree is None:
         tree = cKDTree(pts)
     return np.asarray(tree.query_ball_point(pts, r=r, return_length=True, workers=-1), dtype=np.int64)

@@ -34,6 +34,7 @@ import math
 import numpy as np
 
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
+from snowbench.errors import MissingDependencyError
 
 from ._neighbors import check_neighbor_count
 
@@ -45,7 +46,7 @@ def import_open3d():
     try:
         import open3d as o3d  # heavy (~1 s) and optional: import only when needed
     except (ImportError, OSError) as e:  # OSError: libusb-1.0 missing from the system
-        raise ImportError(
+        raise MissingDependencyError(
             "the ror/sor filters need Open3D: `pip install open3d-cpu` (or `pip install snowbench[open3d]`); "
             f"on Debian/Ubuntu it also needs `apt-get install libusb-1.0-0` (import failed: {e})"
         ) from e

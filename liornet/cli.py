@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.errors import ConfigError
+
 __all__ = ["pseudolabels_main", "study_main", "load_scan_arg", "CONFIG_STUDY", "ABLATION_STUDY"]
 
 # Table model_compare: (ID, UW, PP, DS)
@@ -68,7 +70,7 @@ def load_scan_arg(spec: str, *, profile: str = "wads64", intensity_scale: str | 
                           source_id=str(path), label=label)
     name, sep, idx = spec.rpartition(":")
     if not sep or not idx.lstrip("-").isdigit():
-        raise ValueError(f"SCAN {spec!r}: expected a .bin file or DATASET:INDEX (e.g. synthetic-default:0)")
+        raise ConfigError(f"SCAN {spec!r}: expected a .bin file or DATASET:INDEX (e.g. synthetic-default:0)")
     ds = snowbench.create_dataset(name, **(dataset_params or {}))
     return ds[int(idx)]
 
@@ -187,7 +189,7 @@ def _split_datasets(args):
     ds = snowbench.create_dataset(args.dataset, **base)
     n = len(ds)
     if args.scans + args.eval_scans > n:
-        raise ValueError(f"dataset {args.dataset!r} has {n} scans, fewer than --scans {args.scans} + --eval-scans {args.eval_scans}")
+        raise ConfigError(f"dataset {args.dataset!r} has {n} scans, fewer than --scans {args.scans} + --eval-scans {args.eval_scans}")
     return ([ds.load(i) for i in range(args.scans)],
             [ds.load(i) for i in range(args.scans, args.scans + args.eval_scans)])
 

@@ -41,6 +41,7 @@ import numpy as np
 
 from liornet.model import BACKENDS, load_model  # re-exported (public names)
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
+from snowbench.errors import ConfigError
 from snowbench.provenance import cpu_isa, native_bf16
 from snowbench.seen import WADS_MINI_VAL, SeenData, defaults_in_use, wads_frames
 
@@ -71,7 +72,7 @@ def predict_points(net, scan, *, width=None, reflectivity: str = "auto", device:
     reference path, :func:`liornet.inference.predict_points_reference`; see the module
     docstring on collisions). The filter itself runs the faster :mod:`liornet.inference` path."""
     if collision not in COLLISION_MODES:
-        raise ValueError(f"collision must be one of {COLLISION_MODES}, got {collision!r}")
+        raise ConfigError(f"collision must be one of {COLLISION_MODES}, got {collision!r}")
     from liornet.inference import predict_points_reference
 
     return predict_points_reference(net, scan, width=width, reflectivity=reflectivity, device=device,

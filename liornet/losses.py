@@ -36,6 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from snowbench.errors import ConfigError
+
 __all__ = [
     "TERMS",
     "intensity_loss",
@@ -100,7 +102,7 @@ class LIORNetLoss(nn.Module):
                  gamma=1.0, t_int=1.0 / 255.0, t_range=1.0, t_ground=0.05) -> None:
         super().__init__()
         if len(lambdas) != 5 or len(fixed_weights) != 5:
-            raise ValueError("LIORNetLoss: lambdas and fixed_weights need 5 entries (one per term)")
+            raise ConfigError("LIORNetLoss: lambdas and fixed_weights need 5 entries (one per term)")
         self.register_buffer("lambdas", torch.tensor([float(v) for v in lambdas]))
         self.register_buffer("fixed_weights", torch.tensor([float(v) for v in fixed_weights]))
         self.log_sigma = nn.Parameter(torch.zeros(5))

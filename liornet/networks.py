@@ -34,6 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from snowbench.errors import ConfigError
+
 __all__ = ["ResidualBlock", "UNet", "UNetPP", "build_network", "BACKBONES"]
 
 BACKBONES = ("unet", "unetpp")
@@ -135,4 +137,4 @@ def build_network(backbone: str = "unetpp", in_channels: int = 4, base_channels:
         return UNet(in_channels, base_channels, deep_supervision)
     if backbone == "unetpp":
         return UNetPP(in_channels, base_channels, deep_supervision)
-    raise ValueError(f"unknown LIORNet backbone {backbone!r}; use one of {BACKBONES}")
+    raise ConfigError(f"unknown LIORNet backbone {backbone!r}; use one of {BACKBONES}")

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from snowbench.errors import InputError
+
 __all__ = ["postprocess"]
 
 
@@ -28,5 +30,5 @@ def postprocess(is_snow: np.ndarray, r: np.ndarray, z: np.ndarray, *, range_limi
     r = np.asarray(r)
     z = np.asarray(z)
     if not (is_snow.shape == r.shape == z.shape):
-        raise ValueError(f"postprocess(): shapes differ: mask {is_snow.shape}, range {r.shape}, z {z.shape}")
+        raise InputError(f"postprocess(): shapes differ: mask {is_snow.shape}, range {r.shape}, z {z.shape}")
     return is_snow & (r <= range_limit_m) & (z > ground_z_m + ground_margin_m)

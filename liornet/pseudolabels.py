@@ -50,6 +50,8 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from snowbench.errors import ConfigError, InputError
+
 __all__ = [
     "PseudoLabelConfig",
     "PseudoLabels",
@@ -107,14 +109,14 @@ class PseudoLabelConfig:
 
     def __post_init__(self) -> None:
         if self.reflectivity not in REFLECTIVITY_MODES:
-            raise ValueError(f"pseudo-label reflectivity must be one of {REFLECTIVITY_MODES}, got {self.reflectivity!r}")
+            raise ConfigError(f"pseudo-label reflectivity must be one of {REFLECTIVITY_MODES}, got {self.reflectivity!r}")
         if not 1 <= int(self.stages) <= 4:
-            raise ValueError(f"pseudo-label stages must be 1..4, got {self.stages!r}")
+            raise ConfigError(f"pseudo-label stages must be 1..4, got {self.stages!r}")
         for name in ("range_limit_m", "intensity_k_unit_m2", "density_radius_min_m", "edge_log_jump"):
             if not float(getattr(self, name)) > 0:
-                raise ValueError(f"pseudo-label {name} must be > 0, got {getattr(self, name)!r}")
+                raise ConfigError(f"pseudo-label {name} must be > 0, got {getattr(self, name)!r}")
         if int(self.density_n_thr) < 1 or int(self.sparsity_k) < 1:
-            raise ValueError("pseudo-label density_n_thr and sparsity_k must be >= 1")
+            raise ConfigError("pseudo-label density_n_thr and sparsity_k must be >= 1")
         object.__setattr__(self, "edge_window", tuple(int(v) for v in self.edge_window))
 
     def to_dict(self) -> dict:
@@ -127,7 +129,7 @@ class PseudoLabelConfig:
         known = {f for f in cls.__dataclass_fields__}
         bad = sorted(set(d) - known)
         if bad:
-            raise ValueError(f"unknown pseudo-label parameter(s) {bad}; known: {sorted(known)}")
+            raise ConfigError(f"unknown pseudo-label parameter(s) {bad}; known: {sorted(known)}")
         return cls(**d)
 
     def with_(self, **changes) -> PseudoLabelConfig:
@@ -160,7 +162,7 @@ def ground_z_of(config: PseudoLabelConfig, profile) -> float:
     if config.ground_z_m is not None:
         return float(config.ground_z_m)
     if profile is None:
-        raise ValueError("pseudo-labels need a sensor profile (mounting height) or an explicit ground_z_m")
+        raise ConfigError("pseudo-labels need a sensor profile (mounting height) or an explicit ground_z_m")
     return -float(profile.mounting_height_m)
 
 
@@ -182,16 +184,16 @@ def reflectivity_standin(scan, mode: str = "auto") -> np.ndarray:
             mode = REFLECTIVITY_STANDIN.get(name, "intensity_r2")
     if mode == "scan":
         if scan.reflectivity is None:
-            raise ValueError(f"scan {scan.source_id!r} has no reflectivity; use reflectivity='intensity_r2' or 'zero'")
+            raise InputError(f"scan {scan.source_id!r} has no reflectivity; use reflectivity='intensity_r2' or 'zero'")
         return np.asarray(scan.reflectivity, dtype=np.float32)
     if mode == "zero":
         return np.zeros(len(scan), dtype=np.float32)
     if mode == "intensity_r2":
         if scan.intensity is None:
-            raise ValueError(f"scan {scan.source_id!r} has no intensity; the intensity*r^2 reflectivity stand-in needs it")
+            raise InputError(f"scan {scan.source_id!r} has no intensity; the intensity*r^2 reflectivity stand-in needs it")
         r = scan.range.astype(np.float64)
         return (scan.intensity_as("unit").astype(np.float64) * r * r).astype(np.float32)
-    raise ValueError(f"unknown reflectivity mode {mode!r}; use one of {REFLECTIVITY_MODES}")
+    raise ConfigError(f"unknown reflectivity mode {mode!r}; use one of {REFLECTIVITY_MODES}")
 
 
 # ---- the conditions -----------------------------------------------------------------------
@@ -346,7 +348,7 @@ def cascade(scan, config: PseudoLabelConfig | None = None, projection=None) -> P
 
     cfg = config or PseudoLabelConfig()
     if scan.intensity is None:
-        raise ValueError(f"scan {scan.source_id!r} has no intensity; LIORNet pseudo-labels need it")
+        raise InputError(f"scan {scan.source_id!r} has no intensity; LIORNet pseudo-labels need it")
     xyz = np.asarray(scan.xyz)  # (N, 3) float32
     r = scan.range  # (N,) float32
     inten = scan.intensity_as("unit")  # (N,) float32

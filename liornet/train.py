@@ -44,6 +44,7 @@ from liornet.model import (  # re-exported (public names)
     load_model,
     make_arch,
 )
+from snowbench.errors import ConfigError
 from snowbench.resume import add_resume_option, continue_into, resume_path, resume_source
 
 __all__ = ["TrainConfig", "train", "export_weights", "train_main", "build_parser", "ARCH_VERSION", "make_arch", "LIORNetModule",
@@ -78,14 +79,14 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.backbone not in ("unet", "unetpp"):
-            raise ValueError(f"backbone must be 'unet' or 'unetpp', got {self.backbone!r}")
+            raise ConfigError(f"backbone must be 'unet' or 'unetpp', got {self.backbone!r}")
         if self.uw not in UW_MODES:
-            raise ValueError(f"uw must be one of {UW_MODES}, got {self.uw!r}")
+            raise ConfigError(f"uw must be one of {UW_MODES}, got {self.uw!r}")
         if int(self.epochs) < 1 or int(self.batch_size) < 1 or int(self.crop_width) < 8:
-            raise ValueError("epochs and batch_size must be >= 1 and crop_width >= 8")
+            raise ConfigError("epochs and batch_size must be >= 1 and crop_width >= 8")
         self.lambdas = tuple(float(v) for v in self.lambdas)
         if len(self.lambdas) != 5:
-            raise ValueError(f"lambdas needs 5 values (intensity, reflectivity, edge, sparsity, threshold), got {self.lambdas}")
+            raise ConfigError(f"lambdas needs 5 values (intensity, reflectivity, edge, sparsity, threshold), got {self.lambdas}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -137,7 +138,7 @@ def prepare_training_samples(scans, pseudo_cfg, quiet=True, second_pass: bool = 
             tensors.append(_to_tensor_sample(s["second"]))
             totals["second_pass_images"] = totals.get("second_pass_images", 0) + 1
     if not tensors:
-        raise ValueError("LIORNet training: no scans to train on")
+        raise ConfigError("LIORNet training: no scans to train on")
     totals["images"] = len(tensors)
     totals["scans"] = len(tensors) - totals.get("second_pass_images", 0)
     return tensors, totals
@@ -334,10 +335,10 @@ def config_from_args(args) -> tuple[TrainConfig, dict]:
 
         path = Path(args.config)
         if not path.is_file():
-            raise ValueError(f"--config {path}: file not found")
+            raise ConfigError(f"--config {path}: file not found")
         loaded = yaml.safe_load(path.read_text()) or {}
         if not isinstance(loaded, dict):
-            raise ValueError(f"--config {path}: expected a mapping of options")
+            raise ConfigError(f"--config {path}: expected a mapping of options")
         data.update({k.replace("-", "_"): v for k, v in loaded.items()})
     for key in ("backbone", "base_channels", "uw", "deep_supervision", "epochs", "crop_width",
                 "batch_size", "crops_per_scan", "lr", "seed", "threads", "second_pass_training"):
@@ -357,11 +358,11 @@ def config_from_args(args) -> tuple[TrainConfig, dict]:
     known = set(TrainConfig.__dataclass_fields__)
     inference = sorted(set(data) & {"pp", "pp_range_m", "postprocess"})
     if inference:
-        raise ValueError(f"{inference} set post-processing, an inference option: give it to the filter "
+        raise ConfigError(f"{inference} set post-processing, an inference option: give it to the filter "
                          "(--set liornet.postprocess=true --set liornet.pp_range_m=71.235), not to training")
     bad = sorted(set(data) - known)
     if bad:
-        raise ValueError(f"unknown LIORNet training option(s) {bad}; known: {sorted(known)}")
+        raise ConfigError(f"unknown LIORNet training option(s) {bad}; known: {sorted(known)}")
     return TrainConfig(**data, pseudo=pseudo), ds
 
 
@@ -371,7 +372,7 @@ def load_scans(ds: dict) -> list:
     from snowbench.nn.training import strip_labels
 
     if not ds["name"]:
-        raise ValueError("snowbench train liornet: --dataset is required (e.g. --dataset synthetic-default)")
+        raise ConfigError("snowbench train liornet: --dataset is required (e.g. --dataset synthetic-default)")
     dataset = snowbench.create_dataset(ds["name"], **ds["params"])
     n = len(dataset) if ds["scans"] is None else min(int(ds["scans"]), len(dataset))
     return [strip_labels(dataset.load(i)) for i in range(n)], dataset

@@ -17,6 +17,7 @@ returned mask has the right dtype and shape.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import inspect
 import json
@@ -120,8 +121,34 @@ def params_hash(name: str, params: dict, version: str = "1") -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
+def _param_errors(validate):
+    """``validate`` (a subclass's ``validate_params``) with a plain ``ValueError`` said as a
+    :class:`FilterParamError` naming the filter: a third-party plugin that rejects a value its
+    own way still gets a one-line "bad parameter" error, not an internal error."""
+
+    @functools.wraps(validate)
+    def validate_params(self) -> None:
+        try:
+            validate(self)
+        except SnowbenchError:
+            raise
+        except ValueError as exc:
+            name = self.card.name
+            msg = str(exc) or type(exc).__name__
+            raise FilterParamError(msg if msg.startswith(name) else f"{name}: {msg}") from exc
+
+    validate_params._param_errors = True
+    return validate_params
+
+
 class SnowFilter:
     """Base class of every snow filter (see the module docstring)."""
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("validate_params")
+        if own is not None and not getattr(own, "_param_errors", False):
+            cls.validate_params = _param_errors(own)
 
     card: ClassVar[FilterCard] = FilterCard(name="base", title="base")
 

@@ -46,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.errors import ConfigError
+
 __all__ = ["cache_root", "cache_enabled", "use_cache", "cache_max_bytes", "cached_scan", "scan_key", "source_fingerprint",
            "clear_cache", "CACHE_FORMAT"]
 
@@ -102,7 +104,7 @@ def cache_max_bytes() -> int:
             return int(float(text[:-1]) * mult[text[-1]])
         return int(float(text))
     except ValueError:
-        raise ValueError(f"SNOWBENCH_CACHE_SIZE={text!r} is not a size; use bytes or a K/M/G suffix, e.g. 4G") from None
+        raise ConfigError(f"SNOWBENCH_CACHE_SIZE={text!r} is not a size; use bytes or a K/M/G suffix, e.g. 4G") from None
 
 
 @functools.cache

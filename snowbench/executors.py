@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from typing import Any
 
-from snowbench.errors import SnowbenchError
+from snowbench.errors import ConfigError, MissingDependencyError, SnowbenchError
 
 __all__ = ["UnitResult", "Executor", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "WORKERS_ENV",
            "EXECUTORS", "ExecutorKind", "ExecutorConfigError", "register_executor", "unregister_executor",
@@ -220,9 +220,9 @@ class ProcessExecutor(Executor):
 
     def __init__(self, jobs: int = 1, timeout_s: float | None = DEFAULT_TIMEOUT_S) -> None:
         if int(jobs) < 1:
-            raise ValueError(f"jobs must be >= 1, got {jobs}")
+            raise ConfigError(f"jobs must be >= 1, got {jobs}")
         if timeout_s is not None and not float(timeout_s) > 0:
-            raise ValueError(f"timeout_s must be > 0 seconds (or None), got {timeout_s}")
+            raise ConfigError(f"timeout_s must be > 0 seconds (or None), got {timeout_s}")
         self.jobs = int(jobs)
         self.timeout_s = None if timeout_s is None else float(timeout_s)
         self._ready: list[_Worker] = []  # started by start(), not yet used
@@ -552,13 +552,13 @@ class DaskExecutor(Executor):
                  connect_timeout_s: float = 60.0, stall_timeout_s: float | None | str = "auto",
                  no_worker_grace_s: float = 60.0) -> None:
         if scheduler is None and int(n_workers) < 1:
-            raise ValueError(f"n_workers must be >= 1, got {n_workers}")
+            raise ConfigError(f"n_workers must be >= 1, got {n_workers}")
         if timeout_s is not None and not float(timeout_s) > 0:
-            raise ValueError(f"timeout_s must be > 0 seconds (or None), got {timeout_s}")
+            raise ConfigError(f"timeout_s must be > 0 seconds (or None), got {timeout_s}")
         if isinstance(retries, bool) or int(retries) != retries or int(retries) < 0:
-            raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+            raise ConfigError(f"retries must be an integer >= 0, got {retries!r}")
         if scheduler is not None and not re.match(r"^[a-z][a-z0-9+]*://", str(scheduler)):
-            raise ValueError(f"Dask scheduler address {scheduler!r} must look like tcp://HOST:PORT")
+            raise ConfigError(f"Dask scheduler address {scheduler!r} must look like tcp://HOST:PORT")
         self.scheduler = None if scheduler is None else str(scheduler)
         self.n_workers = int(n_workers)
         self.jobs = self.n_workers if scheduler is None else 0
@@ -568,9 +568,9 @@ class DaskExecutor(Executor):
         if stall_timeout_s == "auto":
             stall_timeout_s = None if self.timeout_s is None else 2 * self.timeout_s + 60.0
         if stall_timeout_s is not None and not float(stall_timeout_s) > 0:
-            raise ValueError(f"stall_timeout_s must be > 0 seconds (or None), got {stall_timeout_s}")
+            raise ConfigError(f"stall_timeout_s must be > 0 seconds (or None), got {stall_timeout_s}")
         if not float(no_worker_grace_s) > 0:
-            raise ValueError(f"no_worker_grace_s must be > 0 seconds, got {no_worker_grace_s}")
+            raise ConfigError(f"no_worker_grace_s must be > 0 seconds, got {no_worker_grace_s}")
         self.stall_timeout_s = None if stall_timeout_s is None else float(stall_timeout_s)
         self.no_worker_grace_s = float(no_worker_grace_s)
         self._last_progress = time.monotonic()
@@ -598,7 +598,7 @@ class DaskExecutor(Executor):
             import dask
             from distributed import Client, LocalCluster
         except ImportError:
-            raise ImportError("the Dask executor needs the extra: pip install 'snowbench[dask]'") from None
+            raise MissingDependencyError("the Dask executor needs the extra: pip install 'snowbench[dask]'") from None
         import logging
 
         if not logging.getLogger().isEnabledFor(logging.INFO):
@@ -663,7 +663,7 @@ class DaskExecutor(Executor):
             for spec in specs:
                 for k, v in spec.params:
                     if _PATH_PARAM.search(k) and isinstance(v, str) and v and not os.path.isabs(v):
-                        raise ValueError(
+                        raise ConfigError(
                             f"{what} {spec.name!r}: {k}={v!r} is a relative path, which a worker of the Dask scheduler "
                             f"{self.scheduler} resolves against its own working directory; give an absolute path on a "
                             f"filesystem every worker mounts at the same place (here: {os.path.abspath(v)})")
@@ -926,9 +926,9 @@ def register_executor(name: str, factory: Callable[..., Executor], help: str, op
     --executor NAME`` offers it (parsers built after this call). See :class:`ExecutorKind` for
     ``factory``, ``help`` and ``options``; ValueError when ``name`` is taken."""
     if name in EXECUTORS:
-        raise ValueError(f"executor {name!r} is already registered")
+        raise ConfigError(f"executor {name!r} is already registered")
     if not re.fullmatch(r"[a-z][a-z0-9_-]*", name):
-        raise ValueError(f"executor name {name!r}: use lower-case letters, digits, '-' and '_'")
+        raise ConfigError(f"executor name {name!r}: use lower-case letters, digits, '-' and '_'")
     entry = ExecutorKind(name, factory, str(help), tuple(options))
     EXECUTORS[name] = entry
     return entry

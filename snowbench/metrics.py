@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from snowbench.errors import SnowbenchError
+from snowbench.errors import InputError, SnowbenchError
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW
 
 __all__ = [
@@ -94,7 +94,7 @@ def confusion_counts(is_snow: np.ndarray, label: np.ndarray) -> Counts:
     pred = np.asarray(is_snow, dtype=bool)
     lab = np.asarray(label)
     if pred.shape != lab.shape:
-        raise ValueError(f"mask shape {pred.shape} does not match label shape {lab.shape}")
+        raise InputError(f"mask shape {pred.shape} does not match label shape {lab.shape}")
     pos = lab == SNOW
     neg = lab == NOT_SNOW
     tp = int(np.count_nonzero(pred & pos))

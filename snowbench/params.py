@@ -13,6 +13,8 @@ import re
 from collections.abc import Sequence
 from typing import Any
 
+from snowbench.errors import ConfigError
+
 __all__ = ["parse_value", "parse_key_values", "parse_overrides"]
 
 _INT = re.compile(r"[+-]?(0|[1-9][0-9]*)")
@@ -58,9 +60,9 @@ def parse_key_values(items: Sequence[str] | None, *, option: str = "--dataset-pa
         key, sep, value = item.partition("=")
         key = key.strip()
         if not sep or not key or not value.strip():
-            raise ValueError(f"malformed parameter {item!r} ({option}): expected KEY=VALUE")
+            raise ConfigError(f"malformed parameter {item!r} ({option}): expected KEY=VALUE")
         if key in out:
-            raise ValueError(f"{option} {item!r}: {key!r} given twice")
+            raise ConfigError(f"{option} {item!r}: {key!r} given twice")
         out[key] = parse_value(value)
     return out
 
@@ -72,8 +74,8 @@ def parse_overrides(items: Sequence[str] | None, *, option: str = "--set") -> di
         key, eq, value = item.partition("=")
         name, dot, param = key.strip().partition(".")
         if not eq or not dot or not name or not param or not value.strip():
-            raise ValueError(f"malformed parameter {item!r} ({option}): expected FILTER.PARAM=VALUE, e.g. dror.radius_multiplier=2.5")
+            raise ConfigError(f"malformed parameter {item!r} ({option}): expected FILTER.PARAM=VALUE, e.g. dror.radius_multiplier=2.5")
         if param in out.get(name, {}):
-            raise ValueError(f"{option} {item!r}: {name}.{param} given twice")
+            raise ConfigError(f"{option} {item!r}: {name}.{param} given twice")
         out.setdefault(name, {})[param] = parse_value(value)
     return out

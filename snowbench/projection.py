@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from snowbench.errors import ConfigError, InputError
+
 __all__ = ["RangeProjection", "project_points", "project_scan", "project_subset", "azimuth_column"]
 
 
@@ -98,7 +100,7 @@ class RangeProjection:
         """
         v = np.asarray(values)
         if v.ndim not in (1, 2) or v.shape[0] != self.n_points:
-            raise ValueError(
+            raise InputError(
                 f"image(): values must have shape ({self.n_points},) or ({self.n_points}, C), got {v.shape}"
             )
         valid = self.valid()
@@ -123,7 +125,7 @@ class RangeProjection:
             return p[self.row, self.col]
         if p.ndim == 3 and p.shape[1:] == self.shape:
             return p[:, self.row, self.col].T
-        raise ValueError(
+        raise InputError(
             f"back_project(): pixel_values must have shape {self.shape} or (C, {self.height}, {self.width}), got {p.shape}"
         )
 
@@ -145,7 +147,7 @@ def project_subset(projection: RangeProjection, xyz, index) -> RangeProjection:
     idx = np.asarray(index, dtype=np.int64)
     xyz = np.asarray(xyz)
     if xyz.shape != (projection.n_points, 3):
-        raise ValueError(f"project_subset(): xyz must have shape ({projection.n_points}, 3), got {xyz.shape}")
+        raise InputError(f"project_subset(): xyz must have shape ({projection.n_points}, 3), got {xyz.shape}")
     return _build(projection.row[idx], projection.col[idx], _range_f64(xyz[idx]), projection.height, projection.width)
 
 
@@ -187,32 +189,32 @@ def project_points(xyz, elevation_deg, width, ring=None) -> RangeProjection:
 
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise ValueError(f"project_points(): xyz must have shape (N, 3), got {xyz.shape}")
+        raise InputError(f"project_points(): xyz must have shape (N, 3), got {xyz.shape}")
     if xyz.dtype.kind not in "fiu":
-        raise ValueError(f"project_points(): xyz must be numeric, got dtype {xyz.dtype}")
+        raise InputError(f"project_points(): xyz must be numeric, got dtype {xyz.dtype}")
     if not np.all(np.isfinite(xyz)):
-        raise ValueError("project_points(): xyz holds NaN or inf; drop those points first")
+        raise InputError("project_points(): xyz holds NaN or inf; drop those points first")
     table = np.asarray(elevation_deg, dtype=np.float64)  # (H,)
     if table.ndim != 1 or table.size == 0:
-        raise ValueError(f"project_points(): elevation_deg must be a non-empty 1-D table, got shape {table.shape}")
+        raise ConfigError(f"project_points(): elevation_deg must be a non-empty 1-D table, got shape {table.shape}")
     if int(width) != width or width < 1:
-        raise ValueError(f"project_points(): width must be a positive integer, got {width!r}")
+        raise ConfigError(f"project_points(): width must be a positive integer, got {width!r}")
     width = int(width)
     height = int(table.size)
     if ring is None:
         if np.any(np.diff(table) <= 0):
-            raise ValueError("project_points(): elevation_deg must be strictly ascending")
+            raise ConfigError("project_points(): elevation_deg must be strictly ascending")
         ring_arr = ring_from_elevation(xyz, table)[0].astype(np.int64)
     else:
         ring_arr = np.asarray(ring)
         if ring_arr.shape != (xyz.shape[0],) or ring_arr.dtype.kind not in "iu":
-            raise ValueError(
+            raise InputError(
                 f"project_points(): ring must be an integer array of shape ({xyz.shape[0]},), "
                 f"got {ring_arr.dtype} {ring_arr.shape}"
             )
         ring_arr = ring_arr.astype(np.int64)
         if ring_arr.size and (ring_arr.min() < 0 or ring_arr.max() >= height):
-            raise ValueError(
+            raise InputError(
                 f"project_points(): ring values must lie in [0, {height}) for a {height}-ring table, "
                 f"got {ring_arr.min()}..{ring_arr.max()}"
             )
@@ -229,9 +231,9 @@ def project_scan(scan, width=None) -> RangeProjection:
     """
     prof = scan.profile
     if prof is None:
-        raise ValueError(f"project_scan(): scan {scan.source_id!r} has no sensor profile; pass one or use project_points()")
+        raise InputError(f"project_scan(): scan {scan.source_id!r} has no sensor profile; pass one or use project_points()")
     w = prof.range_image_width if width is None else width
     try:
         return project_points(scan.xyz, prof.elevation_table(), w, ring=scan.ring)
     except ValueError as exc:
-        raise ValueError(f"scan {scan.source_id!r}: {exc}") from None
+        raise InputError(f"scan {scan.source_id!r}: {exc}") from None

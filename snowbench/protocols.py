@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from snowbench.errors import ConfigError, InputError
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW
 
 __all__ = [
@@ -71,7 +72,7 @@ _OFFICIAL_RELABEL_I = np.float32(1.0 / 255.0)  # tools/datasets/base.py: intensi
 def check_eval_protocol(name: str, owner: str) -> None:
     """Raise ValueError naming ``owner`` when ``name`` is not a known protocol."""
     if name not in EVAL_PROTOCOLS:
-        raise ValueError(f"{owner}: unknown eval_protocol {name!r}; known: {', '.join(EVAL_PROTOCOLS)}")
+        raise ConfigError(f"{owner}: unknown eval_protocol {name!r}; known: {', '.join(EVAL_PROTOCOLS)}")
 
 
 @dataclass(frozen=True)
@@ -161,16 +162,16 @@ def scored_view(protocol: str, scan, mask: np.ndarray, score: np.ndarray | None 
     if protocol == "lisnownet_official":
         raw_label = scan.meta.get("raw_label")
         if raw_label is None or scan.intensity is None or scan.profile is None:
-            raise ValueError(f"{scan.source_id}: eval_protocol 'lisnownet_official' needs the raw 32-bit labels "
+            raise InputError(f"{scan.source_id}: eval_protocol 'lisnownet_official' needs the raw 32-bit labels "
                              f"(scan.meta['raw_label']), raw intensities and a sensor profile")
         if len(raw_label) != len(scan):
-            raise ValueError(f"{scan.source_id}: scan.meta['raw_label'] has {len(raw_label)} entries for {len(scan)} points "
+            raise InputError(f"{scan.source_id}: scan.meta['raw_label'] has {len(raw_label)} entries for {len(scan)} points "
                              f"(a subset of a scan keeps stale meta; score the scan as read)")
         win = official_pixel_winners(scan.xyz, scan.profile.elevation_table(), scan.profile.range_image_width)
         pix = win[win >= 0]  # (M,) winner point of every scored pixel, row-major as image2points
         label = official_pixel_labels(np.asarray(raw_label)[pix], scan.intensity_as("raw255")[pix])
         return ScoredView(mask[pix], label, scan.range[pix], None if score is None else score[pix], "pixels")
-    raise ValueError(f"unknown eval_protocol {protocol!r}; known: {', '.join(EVAL_PROTOCOLS)}")
+    raise ConfigError(f"unknown eval_protocol {protocol!r}; known: {', '.join(EVAL_PROTOCOLS)}")
 
 
 def official_per_frame(counts) -> dict[str, dict]:

@@ -41,6 +41,9 @@ __all__ = [
     "RegistryEntry",
     "DuplicateNameError",
     "UnknownNameError",
+    "UnknownParameterError",
+    "UnavailableError",
+    "ParameterValueError",
     "filters",
     "datasets",
     "commands",
@@ -66,6 +69,15 @@ class UnknownParameterError(SnowbenchError, TypeError):
     """A parameter the filter or dataset does not take."""
 
 
+class UnavailableError(SnowbenchError, ImportError):
+    """A registered entry that cannot be loaded (a missing library, a broken plugin)."""
+
+
+class ParameterValueError(SnowbenchError, ValueError):
+    """A constructor rejected a parameter value with a plain ``ValueError`` (a plugin that does
+    not use the harness's error types); the message names the entry and keeps the plugin's."""
+
+
 @dataclass
 class RegistryEntry:
     name: str
@@ -79,6 +91,12 @@ class RegistryEntry:
     @property
     def available(self) -> bool:
         return self.error is None and self.conflict is None
+
+
+def _named(prefix: str, name: str, exc: BaseException) -> str:
+    """``exc``'s message, after ``prefix`` unless the message already starts with ``name``."""
+    msg = str(exc) or type(exc).__name__
+    return msg if msg.startswith(name) else f"{prefix}: {msg}"
 
 
 def _origin_of(obj: Any) -> str:
@@ -202,11 +220,11 @@ class Registry:
         if entry.conflict is not None:
             raise DuplicateNameError(entry.conflict)
         if entry.error is not None and not entry.loaded:
-            raise ImportError(f"{self.kind} {name!r} is unavailable: {entry.error} (from {entry.origin})")
+            raise UnavailableError(f"{self.kind} {name!r} is unavailable: {entry.error} (from {entry.origin})")
         try:
             return self._resolve(entry)
         except Exception as exc:
-            raise ImportError(f"{self.kind} {name!r} is unavailable: {entry.error} (from {entry.origin})") from exc
+            raise UnavailableError(f"{self.kind} {name!r} is unavailable: {entry.error} (from {entry.origin})") from exc
 
     def create(self, name: str, **params: Any) -> Any:
         """Instantiate ``name`` with ``params``; ``None`` values are dropped (default kept)."""
@@ -222,7 +240,12 @@ class Registry:
             raise UnknownParameterError(
                 f"{self.kind} {name!r} has no parameter(s) {', '.join(map(repr, unknown))}; valid: {', '.join(valid) or '(none)'}"
             )
-        return cls(**params)
+        try:
+            return cls(**params)
+        except SnowbenchError:
+            raise
+        except ValueError as exc:  # a plugin's own validation: bad input, said as such (not a bug)
+            raise ParameterValueError(_named(f"{self.kind} {name!r}", name, exc)) from exc
 
     def list(self, pattern: str = "*", *, load: bool = True) -> list[RegistryEntry]:
         """Entries whose names match ``pattern`` (fnmatch); with ``load``, try importing each

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from snowbench import metrics as M
-from snowbench.errors import SnowbenchError
+from snowbench.errors import InputError, SnowbenchError
 
 __all__ = [
     "RANGE_BINS",
@@ -367,5 +367,5 @@ def load_run(path_or_id: str | os.PathLike, runs_dir: str | os.PathLike = DEFAUL
     try:
         manifest = json.loads((p / "manifest.json").read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"run {p}: manifest.json is not valid JSON ({exc})") from None
+        raise InputError(f"run {p}: manifest.json is not valid JSON ({exc})") from None
     return RunResult(path=p, manifest=manifest)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from snowbench.errors import ConfigError
+
 __all__ = ["RESUME_HELP", "add_resume_option", "resume_source", "resume_path", "continue_into"]
 
 RESUME_HELP = ("continue training from checkpoint CKPT (one written by --out); without CKPT: from --out if that "
@@ -44,7 +46,7 @@ def resume_path(resume, out) -> Path | None:
         return None
     if resume is True:
         if out is None:
-            raise ValueError("resume=True continues from out, so it needs out (a checkpoint path)")
+            raise ConfigError("resume=True continues from out, so it needs out (a checkpoint path)")
         return resume_source("", out)
     return resume_source(str(resume), out)
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from snowbench.errors import SnowbenchError
+from snowbench.errors import ConfigError, InputError, SnowbenchError
 from snowbench.sensors import INTENSITY_SCALES, SensorProfile
 
 __all__ = ["Scan", "SNOW", "NOT_SNOW", "IGNORED", "ScanError"]
@@ -153,7 +153,7 @@ class Scan:
             return (self.intensity / np.float32(255.0)).astype(np.float32)
         if scale == "raw255":
             return (self.intensity * np.float32(255.0)).astype(np.float32)
-        raise ValueError(f"unknown intensity scale {scale!r}; use one of {INTENSITY_SCALES}")
+        raise ConfigError(f"unknown intensity scale {scale!r}; use one of {INTENSITY_SCALES}")
 
     def subset(self, index: np.ndarray) -> Scan:
         """A new Scan with the points selected by a boolean mask or an index array, in that order."""
@@ -180,5 +180,5 @@ class Scan:
         """The points a filter keeps (``~is_snow``), in input order."""
         mask = np.asarray(is_snow, dtype=bool)
         if mask.shape != (len(self),):
-            raise ValueError(f"mask shape {mask.shape} does not match scan {self.source_id!r} with {len(self)} points")
+            raise InputError(f"mask shape {mask.shape} does not match scan {self.source_id!r} with {len(self)} points")
         return self.subset(~mask)

@@ -28,6 +28,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
+from snowbench.errors import ConfigError
+
 __all__ = [
     "SeenData", "Overlap", "READS", "ROLES", "MARK_TRAINED", "MARK_CALIBRATED", "MARKER_LEGEND",
     "marker_of", "overlap_with", "expand_transitive", "in_sample", "filter_seen_data",
@@ -104,17 +106,17 @@ class SeenData:
 
     def __post_init__(self) -> None:
         if not isinstance(self.dataset, str) or not self.dataset:
-            raise ValueError(f"SeenData: dataset must be a non-empty registry name, got {self.dataset!r}")
+            raise ConfigError(f"SeenData: dataset must be a non-empty registry name, got {self.dataset!r}")
         if isinstance(self.scan_ids, str):
-            raise ValueError(f"SeenData({self.dataset}): scan_ids must be a sequence of scan ids, not one string")
+            raise ConfigError(f"SeenData({self.dataset}): scan_ids must be a sequence of scan ids, not one string")
         object.__setattr__(self, "scan_ids", tuple(str(s) for s in self.scan_ids))
         if isinstance(self.sequences, str):
-            raise ValueError(f"SeenData({self.dataset}): sequences must be a sequence of sequence names, not one string")
+            raise ConfigError(f"SeenData({self.dataset}): sequences must be a sequence of sequence names, not one string")
         object.__setattr__(self, "sequences", tuple(str(s) for s in self.sequences))
         if self.read not in READS:
-            raise ValueError(f"SeenData({self.dataset}): read must be one of {', '.join(READS)}, got {self.read!r}")
+            raise ConfigError(f"SeenData({self.dataset}): read must be one of {', '.join(READS)}, got {self.read!r}")
         if self.role not in ROLES:
-            raise ValueError(f"SeenData({self.dataset}): role must be one of {', '.join(ROLES)}, got {self.role!r}")
+            raise ConfigError(f"SeenData({self.dataset}): role must be one of {', '.join(ROLES)}, got {self.role!r}")
         if self.fingerprint is not None:
             object.__setattr__(self, "fingerprint", str(self.fingerprint))
 
@@ -129,13 +131,13 @@ class SeenData:
     @classmethod
     def from_dict(cls, d: dict) -> SeenData:
         if not isinstance(d, dict):
-            raise ValueError(f"SeenData.from_dict: expected a dict, got {type(d).__name__}")
+            raise ConfigError(f"SeenData.from_dict: expected a dict, got {type(d).__name__}")
         unknown = set(d) - {"dataset", "scan_ids", "read", "role", "what", "fingerprint", "sequences"}
         if unknown:
-            raise ValueError(f"SeenData.from_dict: unknown field(s) {', '.join(sorted(unknown))}")
+            raise ConfigError(f"SeenData.from_dict: unknown field(s) {', '.join(sorted(unknown))}")
         missing = [k for k in ("dataset", "scan_ids", "read", "role") if k not in d]
         if missing:
-            raise ValueError(f"SeenData.from_dict: missing field(s) {', '.join(missing)}")
+            raise ConfigError(f"SeenData.from_dict: missing field(s) {', '.join(missing)}")
         return cls(d["dataset"], tuple(d["scan_ids"]), d["read"], d["role"], d.get("what", "") or "",
                    d.get("fingerprint"), tuple(d.get("sequences", ()) or ()))
 
@@ -308,7 +310,7 @@ def require_source_provenance(scans, provenance, *, writes: bool) -> None:
     ``36/042223``), so such a checkpoint could not record what it was trained on and its rows
     would miss their in-sample marker. Every trainer's ``train()`` calls this."""
     if writes and provenance is None and scans is not None and not is_dataset(scans) and len(scans):
-        raise ValueError("a list of Scans does not say which dataset scans they are, so the checkpoint could not "
+        raise ConfigError("a list of Scans does not say which dataset scans they are, so the checkpoint could not "
                          "record what it was trained on: pass the dataset itself, or provenance= "
                          "(snowbench.seen.provenance_of(dataset, scan_ids))")
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from snowbench.errors import SnowbenchError
+from snowbench.errors import ConfigError, InputError, SnowbenchError
 
 __all__ = [
     "SensorProfile",
@@ -90,16 +90,16 @@ class SensorProfile:
     def __post_init__(self) -> None:
         elev = np.asarray(self.elevation_deg, dtype=np.float64)
         if elev.ndim != 1 or elev.size == 0:
-            raise ValueError(f"sensor profile {self.name!r}: elevation_deg must be a non-empty 1-D table")
+            raise ConfigError(f"sensor profile {self.name!r}: elevation_deg must be a non-empty 1-D table")
         if np.any(np.diff(elev) <= 0):
-            raise ValueError(f"sensor profile {self.name!r}: elevation_deg must be strictly ascending")
+            raise ConfigError(f"sensor profile {self.name!r}: elevation_deg must be strictly ascending")
         if self.intensity_scale not in INTENSITY_SCALES:
-            raise ValueError(
+            raise ConfigError(
                 f"sensor profile {self.name!r}: intensity_scale must be one of {INTENSITY_SCALES}, "
                 f"got {self.intensity_scale!r}"
             )
         if not self.azimuth_resolution_deg > 0:
-            raise ValueError(f"sensor profile {self.name!r}: azimuth_resolution_deg must be > 0")
+            raise ConfigError(f"sensor profile {self.name!r}: azimuth_resolution_deg must be > 0")
         object.__setattr__(self, "elevation_deg", tuple(float(e) for e in elev))
         object.__setattr__(self, "_elev_sorted", elev)
 
@@ -242,14 +242,14 @@ def _stack_xyz(xyz) -> np.ndarray:
     if isinstance(xyz, (list, tuple)):
         parts = [np.asarray(a)[:, :3] for a in xyz]
         if not parts:
-            raise ValueError("no scans given")
+            raise InputError("no scans given")
         xyz = np.concatenate(parts, axis=0)
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] < 3:
-        raise ValueError(f"points must have shape (N, 3), got {xyz.shape}")
+        raise InputError(f"points must have shape (N, 3), got {xyz.shape}")
     xyz = xyz[:, :3]
     if not np.all(np.isfinite(xyz)):
-        raise ValueError("points hold NaN or inf; drop them first")
+        raise InputError("points hold NaN or inf; drop them first")
     return xyz  # (N, 3) float64
 
 
@@ -274,12 +274,12 @@ def estimate_ring_table(xyz, n_rings: int | None = None, gap_deg: float = 0.05,
     """
     el = np.sort(_elevation_deg(_stack_xyz(xyz)))  # (M,) ascending
     if el.size == 0:
-        raise ValueError("estimate_ring_table(): no points with non-zero range")
+        raise InputError("estimate_ring_table(): no points with non-zero range")
     cuts = np.flatnonzero(np.diff(el) > gap_deg) + 1
     clusters = [c for c in np.split(el, cuts) if c.size >= max(1, min_ring_fraction * el.size)]
     if n_rings is not None:
         if len(clusters) < n_rings:
-            raise ValueError(
+            raise InputError(
                 f"estimate_ring_table(): found only {len(clusters)} elevation clusters, fewer than "
                 f"n_rings={n_rings}; lower gap_deg (now {gap_deg}) or min_ring_fraction"
             )
@@ -305,7 +305,7 @@ def estimate_azimuth_step(xyz, elevation_deg, min_step_deg: float = 1e-3) -> flo
     same_ring = ring[order][1:] == ring[order][:-1]
     gaps = d[same_ring & (d > min_step_deg)]
     if gaps.size == 0:
-        raise ValueError("estimate_azimuth_step(): no two distinct azimuths on any ring")
+        raise InputError("estimate_azimuth_step(): no two distinct azimuths on any ring")
     return float(np.median(gaps))
 
 
@@ -331,7 +331,7 @@ def estimate_mounting_height(xyz, min_range_m: float = 3.0, max_range_m: float =
     first[1:] = k[1:] != k[:-1]
     low = pts[order][first]  # (C, 3) lowest point per cell
     if low.shape[0] < 10:
-        raise ValueError(
+        raise InputError(
             f"estimate_mounting_height(): only {low.shape[0]} ground cells between {min_range_m} and "
             f"{max_range_m} m; pass the mounting height explicitly"
         )
@@ -343,7 +343,7 @@ def estimate_mounting_height(xyz, min_range_m: float = 3.0, max_range_m: float =
     normal[ok] /= norm[ok, None]
     ok &= np.abs(normal[:, 2]) > np.cos(np.radians(25.0))
     if not ok.any():
-        raise ValueError("estimate_mounting_height(): no near-horizontal ground plane found; pass it explicitly")
+        raise InputError("estimate_mounting_height(): no near-horizontal ground plane found; pass it explicitly")
     normal, tri = normal[ok], tri[ok]
     offset = -np.einsum("ij,ij->i", normal, tri[:, 0])  # (T,)
     n_in = (np.abs(low @ normal.T + offset) < inlier_m).sum(axis=0)  # (T,)

@@ -26,6 +26,7 @@ from contextlib import contextmanager
 __all__ = ["WORKERS_ENV", "usable_cores", "concurrent_workers", "default_threads", "resolve_threads",
            "policy_info", "torch_threads"]
 
+from snowbench.errors import ConfigError
 from snowbench.executors import (
     WORKERS_ENV,  # "SNOWBENCH_WORKERS": processes running filters at once
 )
@@ -53,7 +54,7 @@ def concurrent_workers() -> int:
     except ValueError:
         n = 0
     if n < 1:
-        raise ValueError(f"{WORKERS_ENV}={raw!r} is not a positive integer; unset it or give the number of "
+        raise ConfigError(f"{WORKERS_ENV}={raw!r} is not a positive integer; unset it or give the number of "
                          f"processes that run filters at once")
     return n
 

@@ -37,6 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from snowbench.errors import ConfigError, InputError
+
 __all__ = [
     "haar_dwt",
     "haar_idwt",
@@ -83,7 +85,7 @@ def haar_dwt(x: torch.Tensor) -> torch.Tensor:
     """
     b, c, h, w = x.shape
     if h % 2 or w % 2:
-        raise ValueError(f"haar_dwt(): height and width must be even, got {h}x{w}")
+        raise InputError(f"haar_dwt(): height and width must be even, got {h}x{w}")
     blocks = F.pixel_unshuffle(x, 2).reshape(b, c, 4, h // 2, w // 2)  # (B, C, 4, H/2, W/2), k = 2*i + j
     y = torch.einsum("sk,bckhw->bschw", _HAAR.to(x.dtype).to(x.device), blocks)  # (B, 4, C, H/2, W/2)
     return y.reshape(b, 4 * c, h // 2, w // 2)
@@ -93,7 +95,7 @@ def haar_idwt(y: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`haar_dwt`: (B, 4C, H, W) -> (B, C, 2H, 2W)."""
     b, c4, h, w = y.shape
     if c4 % 4:
-        raise ValueError(f"haar_idwt(): channel count must be a multiple of 4, got {c4}")
+        raise InputError(f"haar_idwt(): channel count must be a multiple of 4, got {c4}")
     c = c4 // 4
     bands = y.reshape(b, 4, c, h, w)
     blocks = torch.einsum("sk,bschw->bckhw", _HAAR.to(y.dtype).to(y.device), bands)  # (B, C, 4, H, W)
@@ -226,9 +228,9 @@ class LiSnowNetModel(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, c, h, w = x.shape
         if c != self.in_channels:
-            raise ValueError(f"LiSnowNet: expected {self.in_channels} input channels, got {c}")
+            raise InputError(f"LiSnowNet: expected {self.in_channels} input channels, got {c}")
         if h % 16 or w % 16:
-            raise ValueError(f"LiSnowNet: image height and width must be multiples of 16, got {h}x{w}")
+            raise InputError(f"LiSnowNet: image height and width must be multiples of 16, got {h}x{w}")
         valid = (x >= 0).any(1, keepdim=True)  # (B, 1, H, W) bool
         xf = prefill_empty(x, valid)
         f = [self.enc[0](torch.cat([xf, valid.to(x.dtype)], 1))]
@@ -244,7 +246,7 @@ class LiSnowNetModel(nn.Module):
 def build_model(arch: dict) -> LiSnowNetModel:
     """A model from an architecture record (:func:`model_arch`)."""
     if arch.get("model") != "lisnownet" or int(arch.get("levels", 4)) != 4:
-        raise ValueError(f"not a LiSnowNet architecture record: {arch!r}")
+        raise InputError(f"not a LiSnowNet architecture record: {arch!r}")
     return LiSnowNetModel(c0=int(arch["c0"]), in_channels=int(arch["in_channels"]), dropout=float(arch.get("dropout", 0.5)))
 
 
@@ -252,7 +254,7 @@ def build_model(arch: dict) -> LiSnowNetModel:
 def loss_weight_w1(alpha: float) -> float:
     """w1 = (2^alpha - 1) / 2^alpha, the weight of the sparsity terms (alpha 5.5 WADS, 5.0 CADC)."""
     if not alpha > 1.0:
-        raise ValueError(f"LiSnowNet loss: alpha must be > 1 (train.py asserts it), got {alpha!r}")
+        raise ConfigError(f"LiSnowNet loss: alpha must be > 1 (train.py asserts it), got {alpha!r}")
     return (2.0**alpha - 1.0) / 2.0**alpha
 
 
@@ -270,7 +272,7 @@ def flip_cat(y: torch.Tensor) -> torch.Tensor:
     """
     b, c, h, w = y.shape
     if w % 2:
-        raise ValueError(f"flip_cat(): width must be even, got {w}")
+        raise InputError(f"flip_cat(): width must be even, got {w}")
     pairs = y.reshape(b, c, h, w // 2, 2)
     even_col, odd_col = pairs[..., 0], pairs[..., 1]  # (B, C, H, W/2)
     odd_row = (torch.arange(h, device=y.device) % 2 == 1).reshape(1, 1, h, 1)
@@ -289,9 +291,9 @@ def haar_sparsity(y: torch.Tensor, levels: int | None = None) -> torch.Tensor:
     if levels is None:
         levels = int(math.floor(math.log2(h))) - 2
     if levels < 1:
-        raise ValueError(f"haar_sparsity(): image height {h} is too small for a wavelet level")
+        raise InputError(f"haar_sparsity(): image height {h} is too small for a wavelet level")
     if h % 2**levels or w % 2**levels:
-        raise ValueError(f"haar_sparsity(): {h}x{w} image is not divisible by 2^{levels} "
+        raise InputError(f"haar_sparsity(): {h}x{w} image is not divisible by 2^{levels} "
                          f"(pick a crop width that is a multiple of {2 ** (levels + 1)})")
     loss = y.new_zeros(())
     low = y
@@ -325,7 +327,7 @@ def lisnownet_loss(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor, *, alp
     float values of ``dwt``, ``fft`` and ``res``.
     """
     if not 0.0 <= beta <= 1.0:
-        raise ValueError(f"LiSnowNet loss: beta must be in [0, 1], got {beta!r}")
+        raise ConfigError(f"LiSnowNet loss: beta must be in [0, 1], got {beta!r}")
     w1 = loss_weight_w1(alpha)
     z = flip_cat(row_centre(y))
     l_dwt = haar_sparsity(z)
@@ -343,7 +345,7 @@ def pad_circular_reflect_once(x: torch.Tensor, pad: int) -> torch.Tensor:
     if pad == 0:
         return x
     if not 0 < pad < h:
-        raise ValueError(f"pad_circular_reflect_once(): reflect padding {pad} needs more than {pad} rows, got {h}")
+        raise InputError(f"pad_circular_reflect_once(): reflect padding {pad} needs more than {pad} rows, got {h}")
     cl = x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
     out = torch.empty((b, c, h + 2 * pad, w + 2 * pad), dtype=x.dtype, device=x.device,
                       memory_format=torch.channels_last if cl else torch.contiguous_format)

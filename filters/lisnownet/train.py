@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snowbench.errors import ConfigError, InputError
 from snowbench.resume import add_resume_option, continue_into, resume_path, resume_source
 
 __all__ = ["TrainConfig", "train", "build_parser", "config_from_args", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
@@ -252,33 +253,33 @@ class TrainConfig:
         def number(name: str, kind=int):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or (kind is int and value != int(value)):
-                raise ValueError(f"{name} must be {'an integer' if kind is int else 'a number'}, got {value!r}")
+                raise ConfigError(f"{name} must be {'an integer' if kind is int else 'a number'}, got {value!r}")
             return kind(value)
 
         for name, low in (("epochs", 1), ("batch_size", 1), ("crops_per_scan", 1), ("shuffle_buffer", 1),
                           ("synthetic_scans", 0), ("c0", 1), ("seed", 0), ("crop_width", 0)):
             if number(name) < low:
-                raise ValueError(f"{name} must be >= {low}, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= {low}, got {getattr(self, name)}")
         if self.threads is not None and number("threads") < 1:
-            raise ValueError(f"threads must be >= 1 (or None: torch's choice), got {self.threads}")
+            raise ConfigError(f"threads must be >= 1 (or None: torch's choice), got {self.threads}")
         if not number("lr", float) > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= number("beta", float) <= 1.0:
-            raise ValueError(f"beta must be in [0, 1] (weight of L_DWT against L_FFT), got {self.beta}")
+            raise ConfigError(f"beta must be in [0, 1] (weight of L_DWT against L_FFT), got {self.beta}")
         if self.alpha is not None and not number("alpha", float) > 0:
-            raise ValueError(f"alpha must be > 0 (or None: per sensor), got {self.alpha}")
+            raise ConfigError(f"alpha must be > 0 (or None: per sensor), got {self.alpha}")
         if not (str(self.device) == "cpu" or str(self.device).startswith("cuda")):
-            raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+            raise ConfigError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
         if int(self.crop_width) % 64:
-            raise ValueError(f"crop_width must be 0 or a multiple of 64 (wavelet levels of the loss), got {self.crop_width}")
+            raise ConfigError(f"crop_width must be 0 or a multiple of 64 (wavelet levels of the loss), got {self.crop_width}")
         if not 0.0 < number("min_keep", float) <= 1.0:
-            raise ValueError(f"min_keep must be in (0, 1], got {self.min_keep}")
+            raise ConfigError(f"min_keep must be in (0, 1], got {self.min_keep}")
         if isinstance(self.synthetic_sensors, str):
             self.synthetic_sensors = tuple(x.strip() for x in self.synthetic_sensors.split(",") if x.strip())
         self.synthetic_sensors = tuple(self.synthetic_sensors)
         unknown = [x for x in self.synthetic_sensors if x not in PROFILES]
         if unknown or not self.synthetic_sensors:
-            raise ValueError(f"synthetic_sensors: unknown sensor {unknown[0] if unknown else '(none)'!r}; "
+            raise ConfigError(f"synthetic_sensors: unknown sensor {unknown[0] if unknown else '(none)'!r}; "
                              f"known: {', '.join(PROFILES)}")
 
     def to_dict(self) -> dict:
@@ -381,7 +382,7 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
     t_start = time.perf_counter()
     resume_from = resume_path(resume, out)  # a missing checkpoint is named before any work
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {cfg.device!r}: CUDA is not available here (torch {torch.__version__}); use device='cpu'")
+        raise ConfigError(f"device {cfg.device!r}: CUDA is not available here (torch {torch.__version__}); use device='cpu'")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     load, n, real_ids, fingerprint = _scan_source(scans)
@@ -389,37 +390,37 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
     require_source_provenance(scans, provenance, writes=out is not None or export is not None)
     if val_scans is not None:
         if not is_dataset(val_scans):
-            raise ValueError("val_scans must be a dataset (len, load(i), scan_ids()): its scan ids are recorded as the "
+            raise ConfigError("val_scans must be a dataset (len, load(i), scan_ids()): its scan ids are recorded as the "
                              "scans that validated or selected the weights")
         val_name = val_name or getattr(getattr(val_scans, "card", None), "name", None)
     if n == 0 and cfg.synthetic_scans == 0:
-        raise ValueError("no training scans: give a dataset and/or synthetic scans")
+        raise ConfigError("no training scans: give a dataset and/or synthetic scans")
     sensors = tuple(cfg.synthetic_sensors)
     val_taus = tuple(float(t) for t in val_taus)
     if export_best:
         keys = ("val", *(f"val_tau{t:g}" for t in val_taus), *(("val_sel",) if select_min_precision is not None else ()))
         known = [f"{key}_{m}" for key in keys for m in ("precision", "recall", "f1", "iou")]
         if not (export and val_scans is not None):
-            raise ValueError("export_best needs export and validation scans")
+            raise ConfigError("export_best needs export and validation scans")
         if export_best not in known:
-            raise ValueError(f"export_best {export_best!r}: not a validation figure; known: {', '.join(known)}")
+            raise ConfigError(f"export_best {export_best!r}: not a validation figure; known: {', '.join(known)}")
 
     profiles = []
     if n:
         try:
             first = strip_labels(load(0))
         except (OSError, ValueError) as exc:
-            raise ValueError(f"training scans{f' of {name!r}' if name else ''}: {exc}") from exc
+            raise InputError(f"training scans{f' of {name!r}' if name else ''}: {exc}") from exc
         if first.intensity is None or first.profile is None:
-            raise ValueError(f"LiSnowNet needs intensity and a sensor profile; scan {first.source_id!r} lacks one")
+            raise InputError(f"LiSnowNet needs intensity and a sensor profile; scan {first.source_id!r} lacks one")
         profiles.append(first.profile)
     profiles += [get_profile(x) for x in sensors] if cfg.synthetic_scans else []
     for prof in profiles:
         if prof.n_rings % 16:
-            raise ValueError(f"sensor {prof.name!r} has {prof.n_rings} rings; the network needs a multiple of 16")
+            raise InputError(f"sensor {prof.name!r} has {prof.n_rings} rings; the network needs a multiple of 16")
         crop = cfg.crop_width or prof.range_image_width
         if crop > prof.range_image_width or prof.range_image_width % 64:
-            raise ValueError(f"crop_width {crop} does not fit the {prof.range_image_width}-column range image of {prof.name!r}")
+            raise InputError(f"crop_width {crop} does not fit the {prof.range_image_width}-column range image of {prof.name!r}")
 
     val_list, val_info = [], None
     if val_scans is not None:
@@ -428,9 +429,9 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
             vload, vn, vids, vfp = _scan_source(val_scans)
             val_list = [vload(i) for i in range(vn)]
         except (OSError, ValueError) as exc:
-            raise ValueError(f"{what}: {exc}") from exc
+            raise InputError(f"{what}: {exc}") from exc
         if not val_list or any(s.label is None for s in val_list):
-            raise ValueError(f"{what}: needs labelled scans, and some (or all) have no labels")
+            raise InputError(f"{what}: needs labelled scans, and some (or all) have no labels")
         val_info = {"dataset": val_name, "split": val_split, "params": {k: str(v) for k, v in (val_params or {}).items()},
                     "scan_ids": vids, "fingerprint": vfp,
                     "protocol": "points (every point, label 110 = snow)",
@@ -484,7 +485,7 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
                                               expected_arch=arch)
         for key in RESUME_KEYS:
             if key in old and old[key] != extra[key]:
-                raise ValueError(f"resume {resume_from}: it was trained with {key}={old[key]!r}, now {extra[key]!r}; "
+                raise ConfigError(f"resume {resume_from}: it was trained with {key}={old[key]!r}, now {extra[key]!r}; "
                                  "resume with the same settings")
         continue_into(resume_from, out)
         if start >= cfg.epochs and not quiet:

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from snowbench.errors import ConfigError, InputError
 from snowbench.projection import RangeProjection, project_scan
 from snowbench.scan import Scan, ScanError
 
@@ -70,18 +71,18 @@ def point_channels(scan: Scan, channels: Sequence[str | Callable[[Scan], Any]]) 
     Unknown names raise ``ValueError`` listing the known ones.
     """
     if len(channels) == 0:
-        raise ValueError("point_channels(): at least one channel is required")
+        raise ConfigError("point_channels(): at least one channel is required")
     cols = []
     for ch in channels:
         if callable(ch):
             fn, name = ch, getattr(ch, "__name__", repr(ch))
         else:
             if ch not in CHANNELS:
-                raise ValueError(f"unknown range-image channel {ch!r}; known: {', '.join(CHANNELS)}")
+                raise ConfigError(f"unknown range-image channel {ch!r}; known: {', '.join(CHANNELS)}")
             fn, name = CHANNELS[ch], ch
         v = np.asarray(fn(scan), dtype=np.float32)
         if v.shape != (len(scan),):
-            raise ValueError(f"range-image channel {name!r} returned shape {v.shape}, expected ({len(scan)},)")
+            raise InputError(f"range-image channel {name!r} returned shape {v.shape}, expected ({len(scan)},)")
         cols.append(v)
     return np.stack(cols, axis=1)  # (N, C) float32
 
@@ -97,7 +98,7 @@ def scan_to_range_image(scan: Scan, channels: Sequence[str | Callable[[Scan], An
     """
     proj = projection if projection is not None else project_scan(scan, width=width)
     if proj.n_points != len(scan):
-        raise ValueError(f"scan {scan.source_id!r}: projection has {proj.n_points} points, the scan {len(scan)}")
+        raise InputError(f"scan {scan.source_id!r}: projection has {proj.n_points} points, the scan {len(scan)}")
     feats = point_channels(scan, channels)  # (N, C) float32
     return proj.image(feats, fill=np.float32(fill)), proj  # (C, H, W) float32
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from snowbench.errors import ConfigError, InputError
 from snowbench.nn.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from snowbench.params import parse_key_values  # the one KEY=VALUE parser, re-exported for trainers
 from snowbench.progress import progress
@@ -110,9 +111,9 @@ def make_exponential_decay(optimizer: torch.optim.Optimizer, epochs: int,
     uses 0.1^(1/epochs) with ``--lr_decay -1``).
     """
     if int(epochs) < 1:
-        raise ValueError(f"make_exponential_decay(): epochs must be >= 1, got {epochs!r}")
+        raise ConfigError(f"make_exponential_decay(): epochs must be >= 1, got {epochs!r}")
     if not 0.0 < final_factor <= 1.0:
-        raise ValueError(f"make_exponential_decay(): final_factor must be in (0, 1], got {final_factor!r}")
+        raise ConfigError(f"make_exponential_decay(): final_factor must be in (0, 1], got {final_factor!r}")
     return torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=final_factor ** (1.0 / int(epochs)))
 
 
@@ -190,7 +191,7 @@ def run_epochs(
     """
     history = list(history or [])
     if checkpoint_path is not None and arch is None:
-        raise ValueError("run_epochs(): arch is required when checkpoint_path is given")
+        raise ConfigError("run_epochs(): arch is required when checkpoint_path is given")
     for epoch in range(int(start_epoch), int(epochs)):
         t0 = time.perf_counter()
         rng = np.random.default_rng([int(seed), epoch])
@@ -259,7 +260,7 @@ def random_crop_width(image: torch.Tensor, width: int, rng: np.random.Generator,
     w_full = image.shape[-1]
     width = int(width)
     if width < 1:
-        raise ValueError(f"random_crop_width(): width must be >= 1, got {width}")
+        raise ConfigError(f"random_crop_width(): width must be >= 1, got {width}")
     if width >= w_full:
         return image
     if circular:
@@ -277,10 +278,10 @@ def collate_range_images(images: Sequence[torch.Tensor], *, fill: float = -1.0) 
     padding reads as missing returns. All images must share C and H.
     """
     if len(images) == 0:
-        raise ValueError("collate_range_images(): no images")
+        raise InputError("collate_range_images(): no images")
     shapes = {tuple(im.shape[:-1]) for im in images}
     if any(im.ndim != 3 for im in images) or len(shapes) != 1:
-        raise ValueError(f"collate_range_images(): images must be (C, H, W) with equal C and H, got {[tuple(i.shape) for i in images]}")
+        raise InputError(f"collate_range_images(): images must be (C, H, W) with equal C and H, got {[tuple(i.shape) for i in images]}")
     w = max(int(im.shape[-1]) for im in images)
     out = images[0].new_full((len(images), *images[0].shape[:-1], w), fill)  # (B, C, H, W)
     for i, im in enumerate(images):
@@ -295,7 +296,7 @@ def random_point_drop(scan: Scan, rng: np.random.Generator, min_keep: float = 0.
     Order of the kept points is preserved.
     """
     if not 0.0 < min_keep <= 1.0:
-        raise ValueError(f"random_point_drop(): min_keep must be in (0, 1], got {min_keep!r}")
+        raise ConfigError(f"random_point_drop(): min_keep must be in (0, 1], got {min_keep!r}")
     keep_rate = min_keep + (1.0 - min_keep) * rng.random()
     keep = rng.random(len(scan)) < keep_rate  # (N,) bool
     return scan.subset(keep)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from snowbench.errors import ConfigError, InputError
 from snowbench.metrics import metric_from_counts  # re-exported: the vectorised formulas
 
 __all__ = [
@@ -44,7 +45,7 @@ def bootstrap_indices(n_scans: int, n_resamples: int = DEFAULT_RESAMPLES, seed: 
     Depends only on its arguments, so filters on the same scans share resamples.
     """
     if n_scans < 1:
-        raise ValueError("bootstrap needs at least one scan")
+        raise InputError("bootstrap needs at least one scan")
     rng = np.random.default_rng([int(seed), int(n_scans), int(n_resamples)])
     return rng.integers(0, n_scans, size=(int(n_resamples), int(n_scans)))
 
@@ -92,9 +93,9 @@ def _counts(c) -> tuple[np.ndarray, ...]:
     except (KeyError, IndexError):
         tn = None
     if not (tp.shape == fp.shape == fn.shape) or tp.ndim != 1:
-        raise ValueError("tp, fp, fn must be 1-D arrays of equal length (one entry per scan)")
+        raise InputError("tp, fp, fn must be 1-D arrays of equal length (one entry per scan)")
     if np.isnan(tp).any() or np.isnan(fp).any() or np.isnan(fn).any():
-        raise ValueError("counts contain NaN (unlabelled or failed scans); drop them before bootstrapping")
+        raise InputError("counts contain NaN (unlabelled or failed scans); drop them before bootstrapping")
     return tp, fp, fn, tn
 
 
@@ -116,7 +117,7 @@ def bootstrap_metric(
     ``counts``: mapping/DataFrame with per-scan ``tp``, ``fp``, ``fn`` (and ``tn`` for fpr).
     """
     if not 0 < level < 1:
-        raise ValueError(f"confidence level must be in (0, 1), got {level}")
+        raise ConfigError(f"confidence level must be in (0, 1), got {level}")
     n = len(np.asarray(counts["tp"]))
     if idx is None:
         idx = bootstrap_indices(n, n_resamples, seed)
@@ -135,7 +136,7 @@ def paired_difference(
     scans in the same order (row i of A and of B is the same scan)."""
     na, nb = len(np.asarray(counts_a["tp"])), len(np.asarray(counts_b["tp"]))
     if na != nb:
-        raise ValueError(f"paired bootstrap needs the same scans for both filters ({na} vs {nb} scans)")
+        raise InputError(f"paired bootstrap needs the same scans for both filters ({na} vs {nb} scans)")
     idx = bootstrap_indices(na, n_resamples, seed)
     pa, va = _resampled(name, counts_a, idx)
     pb, vb = _resampled(name, counts_b, idx)

@@ -30,6 +30,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from snowbench.errors import ConfigError, InputError
+
 __all__ = ["TrainConfig", "train", "train_main", "class_weights", "lovasz_softmax_flat", "OFFICIAL_SNOW_POINTS",
            "OFFICIAL_ALL_POINTS"]
 
@@ -61,12 +63,12 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if int(self.epochs) < 1:
-            raise ValueError(f"epochs must be >= 1, got {self.epochs!r}")
+            raise ConfigError(f"epochs must be >= 1, got {self.epochs!r}")
         if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr!r}")
+            raise ConfigError(f"lr must be > 0, got {self.lr!r}")
         for name in ("rotate_p", "jitter_p"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+                raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
         self.milestones = tuple(int(m) for m in self.milestones)
 
     def to_dict(self) -> dict:
@@ -104,7 +106,7 @@ def _sample(scan):
     from .filter import features
 
     if scan.label is None:
-        raise ValueError(f"outdet training needs labels, but scan {scan.source_id!r} has none")
+        raise InputError(f"outdet training needs labels, but scan {scan.source_id!r} has none")
     x, dist, ind = features(scan.xyz, scan.intensity_as("raw255"))
     return {"xyz": np.asarray(scan.xyz, np.float32), "i": scan.intensity_as("raw255").astype(np.float32),
             "dist": dist, "ind": ind, "label": np.asarray(scan.label).astype(np.int64), "id": scan.source_id}
@@ -168,7 +170,7 @@ def train(scans, cfg: TrainConfig | None = None, *, out=None, resume=False, val_
     t0 = time.perf_counter()
     require_source_provenance(scans, provenance, writes=out is not None or export is not None)
     if val_scans is not None and not is_dataset(val_scans) and val_provenance is None and (out or export):
-        raise ValueError("validation Scans need val_provenance= (they select the exported epoch)")
+        raise ConfigError("validation Scans need val_provenance= (they select the exported epoch)")
     resume_from = resume_path(resume, out)
     what = "snowbench train outdet (supervised: per-point labels read)"
     prov = provenance if provenance is not None else (provenance_of(scans, read="labels", role="trained", what=what)
@@ -186,7 +188,7 @@ def train(scans, cfg: TrainConfig | None = None, *, out=None, resume=False, val_
     with torch_threads(resolve_threads(cfg.threads)):
         samples = [_sample(s) for s in _scans_of(scans)]
         if not samples:
-            raise ValueError("outdet training: no training scans")
+            raise InputError("outdet training: no training scans")
         vsamples = [_sample(s) for s in _scans_of(val_scans)]
         model = OutDetNet()
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
