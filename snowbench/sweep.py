@@ -40,13 +40,15 @@ from typing import Any
 import numpy as np
 
 from snowbench import metrics as M
+from snowbench.errors import ConfigError
 from snowbench.params import parse_value
 from snowbench.results import RunLock, atomic_path, atomic_write_text, load_run, write_json
 from snowbench.runner import DatasetSpec, FilterSpec, RunError, run_benchmark
 from snowbench.seen import SeenData
 
 __all__ = ["Objective", "parse_objective", "parse_axes", "parse_ranges", "grid_configs", "random_configs",
-           "check_disjoint", "run_sweep", "frontier_table", "format_frontier", "SweepResult", "SWEEP_FILE"]
+           "check_disjoint", "run_sweep", "search_space", "SearchSpaceError", "frontier_table", "format_frontier",
+           "SweepResult", "SWEEP_FILE"]
 
 SWEEP_FILE = "sweep.json"
 
@@ -107,11 +109,11 @@ def parse_objective(text: str, *, average: str = "pooled", min_recall: float | N
     except KeyError:
         m = None
     if m is None or "objective" not in m.shown_in:
-        raise ValueError(f"unknown objective {text!r}; choose {objective_choices()}")
+        raise ConfigError(f"unknown objective {text!r}; choose {objective_choices()}")
     if average not in ("pooled", "per-frame"):
-        raise ValueError(f"average must be pooled or per-frame, got {average!r}")
+        raise ConfigError(f"average must be pooled or per-frame, got {average!r}")
     if min_recall is not None and not 0.0 <= float(min_recall) <= 1.0:
-        raise ValueError(f"--min-recall must be between 0 and 1, got {min_recall}")
+        raise ConfigError(f"--min-recall must be between 0 and 1, got {min_recall}")
     return Objective(m.name, average, None if min_recall is None else float(min_recall))
 
 
@@ -120,12 +122,12 @@ def _split_item(item: str, filter_name: str, option: str, param_names) -> tuple[
     key, eq, value = item.partition("=")
     name, dot, param = key.strip().partition(".")
     if not eq or not dot or not value.strip():
-        raise ValueError(f"malformed {option} {item!r}: expected {filter_name}.PARAM=VALUES, "
+        raise ConfigError(f"malformed {option} {item!r}: expected {filter_name}.PARAM=VALUES, "
                          f"e.g. {filter_name}.{next(iter(param_names), 'param')}=2:4:0.5")
     if name != filter_name:
-        raise ValueError(f"{option} {item!r} names filter {name!r}, but the sweep tunes {filter_name!r}")
+        raise ConfigError(f"{option} {item!r} names filter {name!r}, but the sweep tunes {filter_name!r}")
     if param not in param_names:
-        raise ValueError(f"{option} {item!r}: {filter_name} has no parameter {param!r}; it has: {', '.join(param_names)}")
+        raise ConfigError(f"{option} {item!r}: {filter_name} has no parameter {param!r}; it has: {', '.join(param_names)}")
     return param, value.strip()
 
 
@@ -133,7 +135,7 @@ def _decimal(text: str, item: str) -> Decimal:
     try:
         return Decimal(text.strip())
     except InvalidOperation:
-        raise ValueError(f"{item!r}: {text!r} is not a number") from None
+        raise ConfigError(f"{item!r}: {text!r} is not a number") from None
 
 
 def _num(d: Decimal, integral: bool):
@@ -150,25 +152,25 @@ def parse_axes(items, filter_name: str, param_names, option: str = "--grid") -> 
     for item in items or ():
         param, value = _split_item(item, filter_name, option, param_names)
         if param in out:
-            raise ValueError(f"{option}: {filter_name}.{param} given twice")
+            raise ConfigError(f"{option}: {filter_name}.{param} given twice")
         if ":" in value:
             parts = value.split(":")
             if len(parts) != 3:
-                raise ValueError(f"{option} {item!r}: a range is START:STOP:STEP")
+                raise ConfigError(f"{option} {item!r}: a range is START:STOP:STEP")
             lo, hi, step = (_decimal(p, item) for p in parts)
             if step <= 0 or hi < lo:
-                raise ValueError(f"{option} {item!r}: need START <= STOP and STEP > 0")
+                raise ConfigError(f"{option} {item!r}: need START <= STOP and STEP > 0")
             n = int((hi - lo) / step) + 1
             if n > 10000:
-                raise ValueError(f"{option} {item!r}: {n} values; use a coarser STEP")
+                raise ConfigError(f"{option} {item!r}: {n} values; use a coarser STEP")
             integral = all(p.strip().lstrip("+-").isdigit() for p in parts)
             vals = tuple(_num(lo + i * step, integral) for i in range(n))
         else:
             vals = tuple(parse_value(v) for v in value.split(",") if v.strip())
             if not vals:
-                raise ValueError(f"{option} {item!r}: no values")
+                raise ConfigError(f"{option} {item!r}: no values")
         if len(set(map(repr, vals))) != len(vals):
-            raise ValueError(f"{option} {item!r}: a value is repeated")
+            raise ConfigError(f"{option} {item!r}: a value is repeated")
         out[param] = vals
     return out
 
@@ -183,16 +185,49 @@ def parse_ranges(items, filter_name: str, param_names, defaults: dict | None = N
         param, value = _split_item(item, filter_name, "--range", param_names)
         parts = value.split(":")
         if len(parts) != 2:
-            raise ValueError(f"--range {item!r}: expected LO:HI")
+            raise ConfigError(f"--range {item!r}: expected LO:HI")
         lo, hi = (_decimal(p, item) for p in parts)
         if hi <= lo:
-            raise ValueError(f"--range {item!r}: need LO < HI")
+            raise ConfigError(f"--range {item!r}: need LO < HI")
         integral = all(p.strip().lstrip("+-").isdigit() for p in parts) and \
             not isinstance((defaults or {}).get(param), float)
         if param in out:
-            raise ValueError(f"--range: {filter_name}.{param} given twice")
+            raise ConfigError(f"--range: {filter_name}.{param} given twice")
         out[param] = (_num(lo, integral), _num(hi, integral))
     return out
+
+
+class SearchSpaceError(ConfigError):
+    """A search space :func:`search_space` cannot search; ``code`` says why: ``"ranges_need_trials"``
+    (random-search ranges without a number of trials) or ``"empty"`` (no axes, no ranges)."""
+
+    def __init__(self, message: str, code: str = "") -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def search_space(filter_name: str, *, grid=None, ranges=None, trials: int | None = None,
+                 seed: int = 0) -> tuple[list[dict], dict]:
+    """The configurations of a sweep of registered filter ``filter_name`` and the ``search``
+    record stored in ``sweep.json``: every combination of the ``grid`` axes (:func:`parse_axes`),
+    or, with ``trials``, that many random draws (:func:`random_configs`, seeded by ``seed``)
+    from the ``ranges`` (:func:`parse_ranges`) and the ``grid`` values."""
+    from snowbench.registry import filters as reg
+
+    names = reg.get(filter_name)._param_names()
+    axes = parse_axes(grid, filter_name, names)
+    rng = parse_ranges(ranges, filter_name, names, defaults=reg.create(filter_name).get_params())
+    if trials is not None:
+        configs = random_configs(rng, axes, trials, seed)
+        return configs, {"kind": "random", "trials": trials, "seed": seed,
+                         "ranges": {k: list(v) for k, v in rng.items()}, "choices": {k: list(v) for k, v in axes.items()}}
+    if rng:
+        raise SearchSpaceError("random-search ranges need a number of trials; a grid takes START:STOP:STEP axes",
+                               "ranges_need_trials")
+    if not axes:
+        raise SearchSpaceError(f"the search space of {filter_name!r} is empty: give grid axes, or ranges and a number "
+                               "of trials", "empty")
+    return grid_configs(axes), {"kind": "grid", "axes": {k: list(v) for k, v in axes.items()}}
 
 
 def grid_configs(axes: dict[str, tuple]) -> list[dict]:
@@ -206,7 +241,7 @@ def random_configs(ranges: dict[str, tuple], axes: dict[str, tuple], trials: int
     uniformly (see :func:`parse_ranges`), each grid axis uniformly among its values. Floats are
     rounded to 6 significant digits so that the stored parameters read back exactly."""
     if trials < 1:
-        raise ValueError(f"--trials must be >= 1, got {trials}")
+        raise ConfigError(f"--trials must be >= 1, got {trials}")
     rng = np.random.default_rng(seed)
     out: list[dict] = []
     for _ in range(int(trials)):

@@ -186,8 +186,10 @@ def test_core_cli_names_no_learned_method():
     """The core's commands, trainers and studies of the learned methods come from entry points."""
     import ast
 
-    src = (Path(snowbench.__file__).parent / "cli.py").read_text()
-    strings = [n.value.lower() for n in ast.walk(ast.parse(src)) if isinstance(n, ast.Constant) and isinstance(n.value, str)]
+    srcs = [p.read_text() for p in sorted((Path(snowbench.__file__).parent / "cli").glob("*.py"))]
+    assert len(srcs) > 1
+    strings = [n.value.lower() for src in srcs for n in ast.walk(ast.parse(src))
+               if isinstance(n, ast.Constant) and isinstance(n.value, str)]
     for method in ("liornet", "lisnownet", "pseudolabels"):
         assert not [s for s in strings if method in s], method
     from snowbench.registry import commands, studies, trainers

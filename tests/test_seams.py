@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from snowbench import cli
+from snowbench.errors import ConfigError
 from snowbench.progress import RunProgress, ScanProgress, tracker_for
 from snowbench.runner import DatasetSpec, FilterSpec, RunError, run_benchmark
 from snowbench.sensors import get_profile
@@ -68,7 +69,9 @@ def _raise(exc):
 
 @pytest.mark.parametrize("exc, code, line", [
     (RunError("run x is in use"), 2, "snowbench: error: run x is in use"),
-    (ValueError("bad value of p"), 2, "snowbench: error: bad value of p"),
+    (ConfigError("bad value of p"), 2, "snowbench: error: bad value of p"),
+    (ValueError("bad value of p"), 70, "snowbench: internal error: ValueError: bad value of p"),
+    (ImportError("no module x"), 70, "snowbench: internal error: ImportError: no module x"),
     (FileNotFoundError(2, "No such file", "/nope"), 2, "snowbench: error: [Errno 2] No such file: '/nope'"),
     (TypeError("unsupported operand"), 70, "snowbench: internal error: TypeError: unsupported operand"),
     (KeyError("spec"), 70, "snowbench: internal error: KeyError: 'spec'"),
