@@ -105,18 +105,7 @@ def _registry_entry(name: str):
 def describe(name: str) -> str:
     """The text ``snowbench describe NAME`` prints."""
     kind, cls = _registry_entry(name)
-    sig = inspect.signature(cls.__init__)
-    docs = parse_parameters(cls.__doc__)
-    rows = []
-    for p in sig.parameters.values():
-        if p.name == "self" or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
-            continue
-        d = docs.get(p.name)
-        default = "(required)" if p.default is inspect.Parameter.empty else repr(p.default)
-        if d is None:
-            rows.append([p.name, default, "", "", "(undocumented)"])
-        else:
-            rows.append([p.name, default, d["type"], _unit(p.name, d["text"]), _first_sentence(d["text"])])
+    rows = _parameter_rows(cls)
     card = getattr(cls, "card", None)
     head = f"{kind} {name}: {getattr(card, 'title', '') or cls.__name__}  ({cls.__module__}.{cls.__name__})"
     out = [head, ""]
@@ -127,34 +116,60 @@ def describe(name: str) -> str:
         out.append("parameters: none")
     if card is not None:
         out += ["", "card:"]
-        fields = [("citation", card.citation), ("official code", getattr(card, "code", "")),
-                  ("license", getattr(card, "license", ""))]
+        out += [f"  {k:<15} {v}" for k, v in _card_fields(kind, card) if v not in ("", None)]
         if kind == "filter":
-            fields += [("family", card.family), ("inputs", ", ".join(("xyz", *card.inputs))),
-                       ("deterministic", "yes" if card.deterministic else "no"),
-                       ("devices", ", ".join(card.devices)),
-                       ("needs training", "yes (shipped or given weights)" if card.requires_training else "no"),
-                       ("training data", ", ".join(card.training_datasets) or "none")]
-        else:
-            fields += [("sensor", getattr(card, "sensor", "")),
-                       ("labels", "yes" if getattr(card, "has_labels", False) else "no")]
-        fields.append(("notes", getattr(card, "notes", "")))
-        out += [f"  {k:<15} {v}" for k, v in fields if v not in ("", None)]
-        seen = list(getattr(card, "seen_data", ()) or ())
-        if kind == "filter":
-            if seen:
-                out.append("  seen data       (scans that chose a default; runs mark rows evaluated on them)")
-                for s in seen:
-                    ids = s.scan_ids if len(s.scan_ids) <= 4 else (*s.scan_ids[:2], "…", s.scan_ids[-1])
-                    where = ", ".join(ids)
-                    if s.sequences:
-                        where = ", ".join(x for x in (where, "sequences " + ", ".join(s.sequences)) if x)
-                    what = f" — {s.what}" if s.what else ""
-                    out.append(f"    {s.role} on {s.read} of {s.dataset} {where}{what}")
-            else:
-                out.append("  seen data       none declared by the card" + (
-                    " (a checkpoint adds its own record when loaded)" if card.requires_training else ""))
+            out += _seen_lines(card)
     return "\n".join(out)
+
+
+def _parameter_rows(cls) -> list[list[str]]:
+    """One row per constructor parameter: name, default, type, unit, first sentence of its doc."""
+    docs = parse_parameters(cls.__doc__)
+    rows = []
+    for p in inspect.signature(cls.__init__).parameters.values():
+        if p.name == "self" or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue
+        d = docs.get(p.name)
+        default = "(required)" if p.default is inspect.Parameter.empty else repr(p.default)
+        if d is None:
+            rows.append([p.name, default, "", "", "(undocumented)"])
+        else:
+            rows.append([p.name, default, d["type"], _unit(p.name, d["text"]), _first_sentence(d["text"])])
+    return rows
+
+
+def _card_fields(kind: str, card) -> list[tuple[str, str]]:
+    """(label, value) of the card lines a filter's or dataset's card shows."""
+    fields = [("citation", card.citation), ("official code", getattr(card, "code", "")),
+              ("license", getattr(card, "license", ""))]
+    if kind == "filter":
+        fields += [("family", card.family), ("inputs", ", ".join(("xyz", *card.inputs))),
+                   ("deterministic", "yes" if card.deterministic else "no"),
+                   ("devices", ", ".join(card.devices)),
+                   ("needs training", "yes (shipped or given weights)" if card.requires_training else "no"),
+                   ("training data", ", ".join(card.training_datasets) or "none")]
+    else:
+        fields += [("sensor", getattr(card, "sensor", "")),
+                   ("labels", "yes" if getattr(card, "has_labels", False) else "no")]
+    fields.append(("notes", getattr(card, "notes", "")))
+    return fields
+
+
+def _seen_lines(card) -> list[str]:
+    """The "seen data" lines of a filter's card: which scans chose a default."""
+    seen = list(getattr(card, "seen_data", ()) or ())
+    if not seen:
+        return ["  seen data       none declared by the card" + (
+            " (a checkpoint adds its own record when loaded)" if card.requires_training else "")]
+    out = ["  seen data       (scans that chose a default; runs mark rows evaluated on them)"]
+    for s in seen:
+        ids = s.scan_ids if len(s.scan_ids) <= 4 else (*s.scan_ids[:2], "…", s.scan_ids[-1])
+        where = ", ".join(ids)
+        if s.sequences:
+            where = ", ".join(x for x in (where, "sequences " + ", ".join(s.sequences)) if x)
+        what = f" — {s.what}" if s.what else ""
+        out.append(f"    {s.role} on {s.read} of {s.dataset} {where}{what}")
+    return out
 
 
 def describe_main(args) -> int:

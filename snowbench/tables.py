@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from snowbench.errors import ConfigError
 from snowbench.metrics import METRICS, default_metrics, f_of_means, metric, metrics_in
 from snowbench.report.render import Col, Table
 from snowbench.seen import MARKER_LEGEND
@@ -80,31 +81,35 @@ def parse_columns(text: str | None = None, beta: float | None = None) -> list[st
     unknown one."""
     names = list(default_columns()) if text is None else [t.strip().lower() for t in str(text).split(",") if t.strip()]
     if not names:
-        raise ValueError("--metrics is empty; give e.g. --metrics p,r,f1,iou,ms")
+        raise ConfigError("--metrics is empty; give e.g. --metrics p,r,f1,iou,ms")
     out: list[str] = []
     for n in names:
-        n = _RUN_ALIASES.get(n, n)
-        if n in RUN_COLUMNS:
-            c = n
-        elif n.startswith("mean_f") or n.startswith("mf"):
-            try:
-                c = "mean_" + metric(n.split("f", 1)[1].join(("f", ""))).name
-            except KeyError:
-                raise ValueError(f"unknown column {n!r} in --metrics") from None
-        else:
-            try:
-                c = metric(n).name
-            except KeyError:
-                raise ValueError(f"unknown metric {n!r} in --metrics; choose from {', '.join(known_columns())}") from None
+        c = _column_name(n)
         if c not in out:
             out.append(c)
     if beta is not None:
         if not beta >= 0:
-            raise ValueError(f"--beta must be >= 0, got {beta}")
+            raise ConfigError(f"--beta must be >= 0, got {beta}")
         fb = metric(f"f{beta:g}").name
         if fb not in out:
             out.append(fb)
     return out
+
+
+def _column_name(n: str) -> str:
+    """The canonical name of one --metrics column (alias, metric, ``mean_f<beta>``, run column)."""
+    n = _RUN_ALIASES.get(n, n)
+    if n in RUN_COLUMNS:
+        return n
+    if n.startswith("mean_f") or n.startswith("mf"):
+        try:
+            return "mean_" + metric(n.split("f", 1)[1].join(("f", ""))).name
+        except KeyError:
+            raise ConfigError(f"unknown column {n!r} in --metrics") from None
+    try:
+        return metric(n).name
+    except KeyError:
+        raise ConfigError(f"unknown metric {n!r} in --metrics; choose from {', '.join(known_columns())}") from None
 
 
 def known_columns() -> list[str]:
@@ -240,7 +245,7 @@ def select_rows(summary, names: str | None, labels: dict[str, str] | None = None
                if n in (fk, f, labels.get(fk))]
         if not hit:
             have = ", ".join(dict.fromkeys(summary["filter"])) or "(none)"
-            raise ValueError(f"--filters {n!r}: no row of this run is that filter; it has: {have}")
+            raise ConfigError(f"--filters {n!r}: no row of this run is that filter; it has: {have}")
         keep += [i for i in hit if i not in keep]
     return summary.iloc[sorted(keep)]
 
@@ -385,7 +390,7 @@ def format_summary(summary, titles: dict[str, str] | None = None, filters: dict 
     every ``summary.csv`` field, plus ``label`` and ``dataset_title``.
     """
     if fmt not in FORMATS:
-        raise ValueError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
+        raise ConfigError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     if summary is None or len(summary) == 0:
         return "[]" if fmt == "json" else "(no results)"
     columns = list(columns) if columns is not None else list(default_columns())
@@ -402,20 +407,25 @@ def format_summary(summary, titles: dict[str, str] | None = None, filters: dict 
         n = int(g["n_scans"].max())
         views = ("per-frame", "pooled") if labelled else ("per-frame",)
         for view in views:
+            if fmt == "csv":  # one table of numbers over every dataset and view, canonical column names
+                csv_rows += _csv_rows(g, view, columns, labels, sort, name, dkey)
+                continue
             t = view_tables(g, view, columns, labels, sort)
             t.caption = _view_title(name, n, view, labelled)
             notes = (in_sample_footnotes(g, labels) + mixed_machines_note(g)) if view == views[-1] else []
-            if fmt == "table":
-                blocks.append("\n".join([t.caption, t.text(), *notes]))
-            elif fmt == "md":
-                blocks.append("\n".join([f"**{t.caption}**", "", t.markdown(), *([""] + [f"> {x}" for x in notes] if notes else [])]))
-            elif fmt == "latex":
-                blocks.append(t.latex().rstrip("\n") + ("".join(f"\n% {x}" for x in notes)))
-            else:  # csv: one table of numbers over every dataset and view, canonical column names
-                csv_rows += _csv_rows(g, view, columns, labels, sort, name, dkey)
+            blocks.append(_render_view(t, notes, fmt))
     if fmt == "csv":
         return _csv(csv_rows)
     return "\n\n".join(blocks)
+
+
+def _render_view(t: Table, notes: list[str], fmt: str) -> str:
+    """One captioned view table with its notes, as ``fmt`` (table, md or latex) shows it."""
+    if fmt == "md":
+        return "\n".join([f"**{t.caption}**", "", t.markdown(), *([""] + [f"> {x}" for x in notes] if notes else [])])
+    if fmt == "latex":
+        return t.latex().rstrip("\n") + ("".join(f"\n% {x}" for x in notes))
+    return "\n".join([t.caption, t.text(), *notes])
 
 
 def _csv_rows(g, view, columns, labels, sort, name, dkey) -> list[dict]:

@@ -305,8 +305,6 @@ def _pr_curves(comp: Comparison, dkey: str, summ) -> dict:
 def _dataset_section(doc, comp, dkey, titles, steps, figures, tables, fig_dir, tab_dir, fb, beta, level,
                      n_resamples, seed, bev_scan) -> None:
     """The report's section of one dataset: tables (written to ``tab_dir``), figures."""
-    import pandas as pd
-
     slug = _slug(dkey)
     title = titles.get(dkey, dkey)
     steps.now("summary and bootstrap intervals")
@@ -316,87 +314,136 @@ def _dataset_section(doc, comp, dkey, titles, steps, figures, tables, fig_dir, t
     labelled = comp.labelled(dkey)
     comparable = comp.timings_comparable(dkey)
     if fb not in metrics_in("report"):  # the summary has CIs of those already
-        vals, lo, hi = [], [], []
-        for m in summ["method"]:
-            c = comp.counts(dkey, m)
-            if labelled and len(c) and not c["tp"].isna().any():
-                ci = bootstrap_metric(fb, c, level=level, n_resamples=n_resamples, seed=seed)
-                vals.append(ci.value), lo.append(ci.lo), hi.append(ci.hi)
-            else:
-                vals.append(math.nan), lo.append(math.nan), hi.append(math.nan)
-        summ[f"{fb}_pooled"], summ[f"{fb}_ci_lo"], summ[f"{fb}_ci_hi"] = vals, lo, hi
-    meta = comp.datasets.get(dkey, {})
+        _add_fbeta_intervals(summ, comp, dkey, fb, labelled, level, n_resamples, seed)
     n_scans = int(summ["n_scans"].max())
+    _section_head(doc, comp, dkey, title, n_scans, labelled, comparable)
+    summ.to_csv(tab_dir / f"{slug}_summary.csv", index=False)
+    pf = _per_frame_table(summ, labelled, comparable, title, n_scans)
+    _in_sample_notes(pf, summ)
+    pf.notes += _failure_notes(comp, dkey)
+    doc.h(3, "Per-frame (seed-paper format)")
+    doc.table(pf)
+    tables += _write_table(pf, tab_dir, slug, "per_frame")
+    if labelled:
+        _pooled_and_paired(doc, comp, dkey, summ, title, tab_dir, slug, tables, steps, fb, beta, level, n_resamples, seed)
+        doc.h(3, "Figures")
+        steps.now("figures")
+        figures += _pooled_figures(doc, summ, title, fig_dir, slug, fb, beta, level, comparable)
+    else:
+        doc.h(3, "Figures")
+    methods, labels = list(summ["method"]), list(summ["label"])
+    figures += _range_bin_figure(doc, comp, dkey, methods, labelled, title, fig_dir, slug)
+    figures += _per_scan_figure(doc, comp, dkey, methods, labels, labelled, title, fig_dir, slug)
+    steps.now("bird's-eye view")
+    bev = _bev(comp, dkey, methods, bev_scan, fig_dir, slug)
+    if bev:
+        doc.img(bev[0], f"{title}: bird's-eye view of scan index {bev[1]} before and after each filter"
+                + (" (TP red, FP orange, FN blue, kept grey)" if labelled else " (removed red)"))
+        figures.append(bev[0])
+    if labelled:
+        figures += _pr_curve_figure(doc, comp, dkey, summ, title, fig_dir, slug)
+
+
+def _add_fbeta_intervals(summ, comp, dkey, fb, labelled, level, n_resamples, seed) -> None:
+    """Columns ``{fb}_pooled``, ``{fb}_ci_lo``, ``{fb}_ci_hi`` of an F-beta the summary lacks."""
+    vals, lo, hi = [], [], []
+    for m in summ["method"]:
+        c = comp.counts(dkey, m)
+        if labelled and len(c) and not c["tp"].isna().any():
+            ci = bootstrap_metric(fb, c, level=level, n_resamples=n_resamples, seed=seed)
+            vals.append(ci.value), lo.append(ci.lo), hi.append(ci.hi)
+        else:
+            vals.append(math.nan), lo.append(math.nan), hi.append(math.nan)
+    summ[f"{fb}_pooled"], summ[f"{fb}_ci_lo"], summ[f"{fb}_ci_hi"] = vals, lo, hi
+
+
+def _section_head(doc, comp, dkey, title, n_scans, labelled, comparable) -> None:
+    """The dataset's heading and its key, scans, labels, protocol and machines."""
+    proto = comp.datasets.get(dkey, {}).get("protocol") or {}
     doc.h(2, f"Dataset {title}")
-    proto = meta.get("protocol") or {}
     doc.p(f"Key `{dkey}` (in the CSV files); {n_scans} scans; labels: {'yes' if labelled else '**no** (label metrics unavailable)'}; "
           f"protocol: {_protocol_text(proto)}; "
           f"machines: {', '.join(sorted(comp.machines(dkey)))}"
           + ("" if comparable else " — **timings are not comparable across these machines**") + ".")
-    summ.to_csv(tab_dir / f"{slug}_summary.csv", index=False)
-    pf = _per_frame_table(summ, labelled, comparable, titles.get(dkey, dkey), n_scans)
-    _in_sample_notes(pf, summ)
-    dr = comp.dataset_records(dkey)
-    for m, g in dr.groupby("method", sort=False):
+
+
+def _failure_notes(comp, dkey) -> list[str]:
+    """One note per method with failed scans: on how many, and the first error."""
+    notes = []
+    for m, g in comp.dataset_records(dkey).groupby("method", sort=False):
         bad = g[g["status"] != "ok"]
         if not len(bad):
             continue
         err = str(bad["error"].iloc[0])
         what = ("failed on every scan (not in the tables)" if len(bad) == len(g)
                 else f"failed on {len(bad)} of {len(g)} scans (scored on the rest)")
-        pf.notes.append(f"**{comp.methods[m].label}** {what}: {err}")
-    doc.h(3, "Per-frame (seed-paper format)")
-    doc.table(pf)
-    for t, name in ((pf, "per_frame"),):
-        atomic_write_text(tab_dir / f"{slug}_{name}.csv", t.csv())
-        atomic_write_text(tab_dir / f"{slug}_{name}.tex", t.latex(label=f"tab:{slug}_{name}"))
-        tables += [tab_dir / f"{slug}_{name}.csv", tab_dir / f"{slug}_{name}.tex"]
-    methods = list(summ["method"])
+        notes.append(f"**{comp.methods[m].label}** {what}: {err}")
+    return notes
+
+
+def _write_table(t, tab_dir, slug, name) -> list[Path]:
+    """Write table ``t`` as ``{slug}_{name}.csv`` and ``.tex``; their paths."""
+    paths = [tab_dir / f"{slug}_{name}.csv", tab_dir / f"{slug}_{name}.tex"]
+    atomic_write_text(paths[0], t.csv())
+    atomic_write_text(paths[1], t.latex(label=f"tab:{slug}_{name}"))
+    return paths
+
+
+def _pooled_and_paired(doc, comp, dkey, summ, title, tab_dir, slug, tables, steps, fb, beta, level,
+                       n_resamples, seed) -> None:
+    """The pooled table with bootstrap CIs and the paired comparison against the best."""
+    import pandas as pd
+
+    pt = _pooled_table(summ, level, beta, title)
+    doc.h(3, "Pooled with bootstrap confidence intervals")
+    doc.table(pt)
+    tables += _write_table(pt, tab_dir, slug, "pooled")
+    steps.now("paired bootstrap")
+    rows = _paired(comp, dkey, summ, beta, level, n_resamples, seed)
+    if not rows:
+        return
+    pd.DataFrame(rows).to_csv(tab_dir / f"{slug}_paired.csv", index=False)
+    tables.append(tab_dir / f"{slug}_paired.csv")
+    fvals = summ[f"{fb}_pooled"].astype(float)
+    if fvals.notna().any():
+        best = summ.loc[fvals.idxmax(), "label"]
+        doc.h(3, f"Is A better than the best? (paired bootstrap, F{beta:g})")
+        doc.table(_paired_table(rows, best, beta, level, title))
+
+
+def _pooled_figures(doc, summ, title, fig_dir, slug, fb, beta, level, comparable) -> list[Path]:
+    """Pooled precision vs recall with CIs, and pooled F-beta vs throughput."""
     labels = list(summ["label"])
-    if labelled:
-        pt = _pooled_table(summ, level, beta, titles.get(dkey, dkey))
-        doc.h(3, "Pooled with bootstrap confidence intervals")
-        doc.table(pt)
-        atomic_write_text(tab_dir / f"{slug}_pooled.csv", pt.csv())
-        atomic_write_text(tab_dir / f"{slug}_pooled.tex", pt.latex(label=f"tab:{slug}_pooled"))
-        tables += [tab_dir / f"{slug}_pooled.csv", tab_dir / f"{slug}_pooled.tex"]
-        steps.now("paired bootstrap")
-        rows = _paired(comp, dkey, summ, beta, level, n_resamples, seed)
-        if rows:
-            pd.DataFrame(rows).to_csv(tab_dir / f"{slug}_paired.csv", index=False)
-            tables.append(tab_dir / f"{slug}_paired.csv")
-            fvals = summ[f"{fb}_pooled"].astype(float)
-            if fvals.notna().any():
-                best = summ.loc[fvals.idxmax(), "label"]
-                doc.h(3, f"Is A better than the best? (paired bootstrap, F{beta:g})")
-                doc.table(_paired_table(rows, best, beta, level, titles.get(dkey, dkey)))
-        # Figures
-        doc.h(3, "Figures")
-        steps.now("figures")
-        p_ci = list(zip(summ["precision_ci_lo"], summ["precision_ci_hi"], strict=True))
-        r_ci = list(zip(summ["recall_ci_lo"], summ["recall_ci_hi"], strict=True))
-        f = plots.pr_scatter(labels, summ["precision_pooled"].to_numpy(float), summ["recall_pooled"].to_numpy(float),
-                             fig_dir / f"{slug}_pr_scatter.png", p_ci=p_ci, r_ci=r_ci,
-                             title=f"{title}: pooled precision vs recall, {100 * level:g}% bootstrap CIs")
-        doc.img(f, f"{title}: pooled precision–recall per filter with bootstrap CIs and F1/F3/F5 iso-curves")
-        figures.append(f)
-        f = plots.fbeta_vs_hz(labels, summ[f"{fb}_pooled"].to_numpy(float), summ["hz"].to_numpy(float), beta,
-                              fig_dir / f"{slug}_f{beta:g}_vs_hz.png", comparable=comparable,
-                              title=f"{title}: pooled F{beta:g} vs throughput")
-        doc.img(f, f"{title}: pooled F{beta:g} vs Hz with the Pareto front"
-                + ("" if comparable else " (timings NOT comparable: different machines)"))
-        figures.append(f)
-    else:
-        doc.h(3, "Figures")
+    p_ci = list(zip(summ["precision_ci_lo"], summ["precision_ci_hi"], strict=True))
+    r_ci = list(zip(summ["recall_ci_lo"], summ["recall_ci_hi"], strict=True))
+    f1 = plots.pr_scatter(labels, summ["precision_pooled"].to_numpy(float), summ["recall_pooled"].to_numpy(float),
+                          fig_dir / f"{slug}_pr_scatter.png", p_ci=p_ci, r_ci=r_ci,
+                          title=f"{title}: pooled precision vs recall, {100 * level:g}% bootstrap CIs")
+    doc.img(f1, f"{title}: pooled precision–recall per filter with bootstrap CIs and F1/F3/F5 iso-curves")
+    f2 = plots.fbeta_vs_hz(labels, summ[f"{fb}_pooled"].to_numpy(float), summ["hz"].to_numpy(float), beta,
+                           fig_dir / f"{slug}_f{beta:g}_vs_hz.png", comparable=comparable,
+                           title=f"{title}: pooled F{beta:g} vs throughput")
+    doc.img(f2, f"{title}: pooled F{beta:g} vs Hz with the Pareto front"
+            + ("" if comparable else " (timings NOT comparable: different machines)"))
+    return [f1, f2]
+
+
+def _range_bin_figure(doc, comp, dkey, methods, labelled, title, fig_dir, slug) -> list[Path]:
+    """Recall and precision (unlabelled: removed fraction) by 3-D range bin, when stored."""
     rb = _range_bins(comp, dkey, methods, labelled)
-    if rb:
-        bins = next(iter(rb.values()))["bins"]
-        table = {lab: {k: v for k, v in e.items() if k != "bins"} for lab, e in rb.items()}
-        f = plots.range_bin_plot(list(rb), table, bins, fig_dir / f"{slug}_range_bins.png", labelled=labelled,
-                                 title=f"{title}: " + ("recall and precision pooled within 3-D range bins"
-                                                      if labelled else "removed fraction by 3-D range bin (no labels)"))
-        doc.img(f, f"{title}: " + ("recall and precision by range bin" if labelled else "removed fraction by range bin"))
-        figures.append(f)
+    if not rb:
+        return []
+    bins = next(iter(rb.values()))["bins"]
+    table = {lab: {k: v for k, v in e.items() if k != "bins"} for lab, e in rb.items()}
+    f = plots.range_bin_plot(list(rb), table, bins, fig_dir / f"{slug}_range_bins.png", labelled=labelled,
+                             title=f"{title}: " + ("recall and precision pooled within 3-D range bins"
+                                                  if labelled else "removed fraction by 3-D range bin (no labels)"))
+    doc.img(f, f"{title}: " + ("recall and precision by range bin" if labelled else "removed fraction by range bin"))
+    return [f]
+
+
+def _per_scan_figure(doc, comp, dkey, methods, labels, labelled, title, fig_dir, slug) -> list[Path]:
+    """Per-scan distributions of the headline metrics (unlabelled: removed fraction only)."""
     per_scan = {}
     for m, lab in zip(methods, labels, strict=True):
         c = comp.counts(dkey, m)
@@ -407,22 +454,20 @@ def _dataset_section(doc, comp, dkey, titles, steps, figures, tables, fig_dir, t
     f = plots.per_scan_plot(labels, per_scan, fig_dir / f"{slug}_per_scan.png",
                             title=f"{title}: per-scan (per-frame) distributions; triangle = mean")
     doc.img(f, f"{title}: per-scan metric distributions")
-    figures.append(f)
-    steps.now("bird's-eye view")
-    bev = _bev(comp, dkey, methods, bev_scan, fig_dir, slug)
-    if bev:
-        doc.img(bev[0], f"{title}: bird's-eye view of scan index {bev[1]} before and after each filter"
-                + (" (TP red, FP orange, FN blue, kept grey)" if labelled else " (removed red)"))
-        figures.append(bev[0])
-    if labelled:
-        curves = _pr_curves(comp, dkey, summ)
-        if curves:
-            f = plots.pr_curve_plot(curves, fig_dir / f"{slug}_pr_curves.png",
-                                    title=f"{title}: PR curves from stored scores (dot = operating point)")
-            doc.img(f, f"{title}: precision–recall curves of filters that give scores (dot = the filter's own "
-                    "mask; a dot off its curve means the mask is not a plain threshold of the score, "
-                    "e.g. extra range/height/intensity conditions)")
-            figures.append(f)
+    return [f]
+
+
+def _pr_curve_figure(doc, comp, dkey, summ, title, fig_dir, slug) -> list[Path]:
+    """PR curves of the filters that stored score samples."""
+    curves = _pr_curves(comp, dkey, summ)
+    if not curves:
+        return []
+    f = plots.pr_curve_plot(curves, fig_dir / f"{slug}_pr_curves.png",
+                            title=f"{title}: PR curves from stored scores (dot = operating point)")
+    doc.img(f, f"{title}: precision–recall curves of filters that give scores (dot = the filter's own "
+            "mask; a dot off its curve means the mask is not a plain threshold of the score, "
+            "e.g. extra range/height/intensity conditions)")
+    return [f]
 
 
 def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, n_resamples: int = DEFAULT_RESAMPLES,

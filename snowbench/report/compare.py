@@ -190,10 +190,23 @@ def compare_runs(baseline, run, tolerances: dict | None = None, max_time_ratio: 
 
 def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_time_ratio,
                    require_all: bool = False) -> list[Check]:
-    out = []
     bok = bg[bg["status"] == "ok"].set_index("scan_index")
-    rall = rg.set_index("scan_index")
     rok = rg[rg["status"] == "ok"].set_index("scan_index")
+    out, common = _coverage_checks(name, dk, bg, rg, bok, rok, require_all)
+    # Pooled over the scans both runs have, so that a longer run is not judged by its extra scans.
+    pb, pr = _pooled(bok.loc[common]), _pooled(rok.loc[common])
+    if det:
+        out.append(_count_check(name, dk, bok, rok, common, len(rg)))
+    out += _metric_checks(name, dk, pb, pr, det, tol)
+    out.append(_time_check(name, dk, pb, pr, same_machine, bmach, rmach, max_time_ratio))
+    return out
+
+
+def _coverage_checks(name, dk, bg, rg, bok, rok, require_all: bool) -> tuple[list[Check], list]:
+    """Which scans the two runs share: missing, failed, recovered and extra scans, scan ids
+    that differ; and the scan indices both have as ok (the ones compared)."""
+    out = []
+    rall = rg.set_index("scan_index")
     missing = sorted(set(bg["scan_index"]) - set(rg["scan_index"]))
     failed = sorted(set(bok.index) & set(rall.index) - set(rok.index))
     if missing:
@@ -216,32 +229,44 @@ def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_t
                          detail=f"{len(extra)} run scan(s) not in the baseline (indices {extra[:5]}) are not "
                                 f"compared; every row of this filter and dataset uses the {len(common)} scan(s) "
                                 "both runs have"))
-    if "scan_id" in bok and "scan_id" in rok and common:
-        ids_b = bok.loc[common, "scan_id"].astype(str)
-        ids_r = rok.loc[common, "scan_id"].astype(str)
-        bad = ids_b[ids_b != ids_r]
-        if len(bad):
-            out.append(Check(name, dk, "scan ids", result=FAIL,
-                             detail=f"{len(bad)} scan index(es) hold different scans (first {bad.index[0]}: "
-                                    f"{bad.iloc[0]} vs {ids_r.loc[bad.index[0]]})"))
-    # Pooled over the scans both runs have, so that a longer run is not judged by its extra scans.
-    pb, pr = _pooled(bok.loc[common]), _pooled(rok.loc[common])
-    if det:
-        cols = [c for c in COUNT_COLUMNS if c in bok and c in rok]
-        a = bok.loc[common, cols].astype(float).to_numpy()
-        c = rok.loc[common, cols].astype(float).to_numpy()
-        diff = ~((a == c) | (np.isnan(a) & np.isnan(c)))  # (S, K) True where a count moved
-        bad_rows = np.flatnonzero(diff.any(1))
-        if bad_rows.size:
-            i = bad_rows[0]
-            first = ", ".join(f"{cols[j]} {a[i, j]:.0f}->{c[i, j]:.0f}" for j in np.flatnonzero(diff[i]))
-            out.append(Check(name, dk, "per-scan counts", f"{len(common)} scans", f"{bad_rows.size} differ",
-                             tolerance="exact", result=FAIL,
-                             detail=f"deterministic filter: scan {common[i]}: {first}"))
-        else:
-            out.append(Check(name, dk, "per-scan counts", f"{len(common)} scans",
-                             "identical" + (f" ({len(common)} of {len(rg)})" if len(rg) != len(common) else ""),
-                             tolerance="exact"))
+    out += _scan_id_checks(name, dk, bok, rok, common)
+    return out, common
+
+
+def _scan_id_checks(name, dk, bok, rok, common) -> list[Check]:
+    """A failed check when a shared scan index holds different scans in the two runs."""
+    if not ("scan_id" in bok and "scan_id" in rok and common):
+        return []
+    ids_b = bok.loc[common, "scan_id"].astype(str)
+    ids_r = rok.loc[common, "scan_id"].astype(str)
+    bad = ids_b[ids_b != ids_r]
+    if not len(bad):
+        return []
+    return [Check(name, dk, "scan ids", result=FAIL,
+                  detail=f"{len(bad)} scan index(es) hold different scans (first {bad.index[0]}: "
+                         f"{bad.iloc[0]} vs {ids_r.loc[bad.index[0]]})")]
+
+
+def _count_check(name, dk, bok, rok, common, n_run: int) -> Check:
+    """Exact per-scan counts of a deterministic filter over the shared scans."""
+    cols = [c for c in COUNT_COLUMNS if c in bok and c in rok]
+    a = bok.loc[common, cols].astype(float).to_numpy()
+    c = rok.loc[common, cols].astype(float).to_numpy()
+    diff = ~((a == c) | (np.isnan(a) & np.isnan(c)))  # (S, K) True where a count moved
+    bad_rows = np.flatnonzero(diff.any(1))
+    if bad_rows.size:
+        i = bad_rows[0]
+        first = ", ".join(f"{cols[j]} {a[i, j]:.0f}->{c[i, j]:.0f}" for j in np.flatnonzero(diff[i]))
+        return Check(name, dk, "per-scan counts", f"{len(common)} scans", f"{bad_rows.size} differ",
+                     tolerance="exact", result=FAIL, detail=f"deterministic filter: scan {common[i]}: {first}")
+    return Check(name, dk, "per-scan counts", f"{len(common)} scans",
+                 "identical" + (f" ({len(common)} of {n_run})" if n_run != len(common) else ""), tolerance="exact")
+
+
+def _metric_checks(name, dk, pb, pr, det, tol) -> list[Check]:
+    """One row per label metric and the removed fraction: pooled values of both runs; a pass or
+    fail within ``tol`` (decided by the exact counts instead for a deterministic filter)."""
+    out = []
     for m in (*label_metrics(), "removed_fraction"):
         vb, vr = pb[m], pr[m]
         if math.isnan(vb) and math.isnan(vr):
@@ -255,19 +280,23 @@ def _compare_group(name, dk, bg, rg, det, tol, same_machine, bmach, rmach, max_t
             t = f"±{tol[m]:g}"
             res = PASS if (not math.isnan(d) and abs(d) <= tol[m] + 1e-12) else FAIL
         out.append(Check(name, dk, m, _f(vb), _f(vr), _f(d) if not math.isnan(d) else "n/a", t, res))
-    if same_machine:
-        ratio = pr["ms_median"] / pb["ms_median"] if pb["ms_median"] > 0 else math.nan
-        res = INFO
-        t = ""
-        if max_time_ratio is not None:
-            t = f"≤ {max_time_ratio:g}×"
-            res = PASS if np.isfinite(ratio) and ratio <= max_time_ratio else FAIL
-        out.append(Check(name, dk, "ms_median", _f(pb["ms_median"], 2), _f(pr["ms_median"], 2),
-                         f"×{ratio:.2f}" if np.isfinite(ratio) else "n/a", t, res))
-    else:
-        out.append(Check(name, dk, "ms_median", _f(pb["ms_median"], 2), _f(pr["ms_median"], 2), "",
-                         "not comparable", INFO, f"different machines: {bmach} vs {rmach}"))
     return out
+
+
+def _time_check(name, dk, pb, pr, same_machine, bmach, rmach, max_time_ratio) -> Check:
+    """Median ms of both runs: their ratio on one machine (a check with ``max_time_ratio``),
+    not comparable across machines."""
+    if not same_machine:
+        return Check(name, dk, "ms_median", _f(pb["ms_median"], 2), _f(pr["ms_median"], 2), "",
+                     "not comparable", INFO, f"different machines: {bmach} vs {rmach}")
+    ratio = pr["ms_median"] / pb["ms_median"] if pb["ms_median"] > 0 else math.nan
+    res = INFO
+    t = ""
+    if max_time_ratio is not None:
+        t = f"≤ {max_time_ratio:g}×"
+        res = PASS if np.isfinite(ratio) and ratio <= max_time_ratio else FAIL
+    return Check(name, dk, "ms_median", _f(pb["ms_median"], 2), _f(pr["ms_median"], 2),
+                 f"×{ratio:.2f}" if np.isfinite(ratio) else "n/a", t, res)
 
 
 def format_checks(checks: list[Check], show_all: bool = True) -> str:

@@ -171,16 +171,7 @@ def load_comparison(run_refs, runs_dir=None) -> Comparison:
     """Open runs (directories or run ids) and merge their records."""
     import pandas as pd
 
-    from snowbench import results as R
-
-    runs = []
-    for ref in run_refs:
-        try:
-            runs.append(R.load_run(ref) if runs_dir is None else R.load_run(ref, runs_dir))
-        except (FileNotFoundError, ValueError) as exc:
-            raise ReportError(str(exc)) from None
-    if not runs:
-        raise ReportError("no runs given")
+    runs = _open_runs(run_refs, runs_dir)
     entries, dsets, frames, warnings, datasets = [], [], [], [], {}
     for run in runs:
         man = run.manifest
@@ -198,11 +189,7 @@ def load_comparison(run_refs, runs_dir=None) -> Comparison:
         rec = rec.copy()
         rec["method"] = rid + "/" + rec["filter_key"].astype(str)
         frames.append(rec)
-        for dk, dm in (man.get("datasets", {}) or {}).items():
-            prev = datasets.get(dk)
-            if prev is not None and prev.get("fingerprint") != dm.get("fingerprint"):
-                warnings.append(f"dataset {dk}: runs read different data (fingerprints differ); compare with care")
-            datasets.setdefault(dk, dm)
+        _merge_datasets(datasets, man, warnings)
     labels = _label_methods(entries, dsets, {id(r): i + 1 for i, r in enumerate(runs)})
     methods = {}
     for (run, fk, meta), lab in zip(entries, labels, strict=True):
@@ -210,3 +197,28 @@ def load_comparison(run_refs, runs_dir=None) -> Comparison:
         methods[f"{rid}/{fk}"] = Method(f"{rid}/{fk}", lab, run, fk, meta.get("name", fk), meta)
     records = pd.concat(frames, ignore_index=True)
     return Comparison(runs, methods, records, datasets, warnings)
+
+
+def _open_runs(run_refs, runs_dir=None) -> list:
+    """The stored runs of ``run_refs``; a missing or unreadable one is a ReportError."""
+    from snowbench import results as R
+
+    runs = []
+    for ref in run_refs:
+        try:
+            runs.append(R.load_run(ref) if runs_dir is None else R.load_run(ref, runs_dir))
+        except (FileNotFoundError, ValueError) as exc:
+            raise ReportError(str(exc)) from None
+    if not runs:
+        raise ReportError("no runs given")
+    return runs
+
+
+def _merge_datasets(datasets: dict, manifest: dict, warnings: list[str]) -> None:
+    """Add a run's manifest datasets to ``datasets`` (first seen wins), warning when two runs
+    read different data under one key."""
+    for dk, dm in (manifest.get("datasets", {}) or {}).items():
+        prev = datasets.get(dk)
+        if prev is not None and prev.get("fingerprint") != dm.get("fingerprint"):
+            warnings.append(f"dataset {dk}: runs read different data (fingerprints differ); compare with care")
+        datasets.setdefault(dk, dm)

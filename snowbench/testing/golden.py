@@ -41,6 +41,8 @@ import platform
 import sys
 from pathlib import Path
 
+from snowbench.errors import ConfigError
+
 __all__ = ["GoldenMismatch", "golden_path", "compute_case", "compare_case", "check_golden"]
 
 SCHEMA = 1
@@ -170,28 +172,41 @@ def compare_case(golden: dict, case: dict, tolerance: dict | None = None) -> lis
                         + (f" (missing {sorted(set(g_ids) - set(c_ids))[:3]})" if set(g_ids) - set(c_ids) else ""))
         return problems
     if golden.get("deterministic", True) and case["deterministic"]:
-        kt = float(golden.get("kernel_tolerance") or 0.0)
-        other_kernels = "kernels" in golden and golden["kernels"] != case.get("kernels") and kt > 0
-        for g, c in zip(golden["scans"], case["scans"], strict=True):
-            if other_kernels:
-                why = _kernel_moves(g, c, kt)
-                if why:
-                    problems.append(f"scan {c['scan_id']} (kernels {case.get('kernels')!r}, golden written under "
-                                    f"{golden['kernels']!r}): {why}")
-                continue
-            moved = [f"{k} {g.get(k)}->{c.get(k)}" for k in COUNTS if g.get(k) != c.get(k)]
-            if moved:
-                problems.append(f"scan {c['scan_id']}: " + ", ".join(moved))
-    else:
-        tol = dict(DEFAULT_TOLERANCE)
-        tol.update(golden.get("tolerance") or {})
-        tol.update(tolerance or {})
-        for m in POOLED:
-            a, b = golden["pooled"].get(m), case["pooled"].get(m)
-            if a is None and b is None:
-                continue
-            if a is None or b is None or abs(a - b) > tol[m] + 1e-12:
-                problems.append(f"pooled {m} {a} -> {b} (tolerance ±{tol[m]:g})")
+        return problems + _count_problems(golden, case)
+    return problems + _pooled_problems(golden, case, tolerance)
+
+
+def _count_problems(golden: dict, case: dict) -> list[str]:
+    """Per-scan count differences of a deterministic case (within the kernel tolerance when the
+    golden was written under other floating-point kernels)."""
+    problems = []
+    kt = float(golden.get("kernel_tolerance") or 0.0)
+    other_kernels = "kernels" in golden and golden["kernels"] != case.get("kernels") and kt > 0
+    for g, c in zip(golden["scans"], case["scans"], strict=True):
+        if other_kernels:
+            why = _kernel_moves(g, c, kt)
+            if why:
+                problems.append(f"scan {c['scan_id']} (kernels {case.get('kernels')!r}, golden written under "
+                                f"{golden['kernels']!r}): {why}")
+            continue
+        moved = [f"{k} {g.get(k)}->{c.get(k)}" for k in COUNTS if g.get(k) != c.get(k)]
+        if moved:
+            problems.append(f"scan {c['scan_id']}: " + ", ".join(moved))
+    return problems
+
+
+def _pooled_problems(golden: dict, case: dict, tolerance: dict | None) -> list[str]:
+    """Pooled metrics of a non-deterministic case outside their tolerance."""
+    tol = dict(DEFAULT_TOLERANCE)
+    tol.update(golden.get("tolerance") or {})
+    tol.update(tolerance or {})
+    problems = []
+    for m in POOLED:
+        a, b = golden["pooled"].get(m), case["pooled"].get(m)
+        if a is None and b is None:
+            continue
+        if a is None or b is None or abs(a - b) > tol[m] + 1e-12:
+            problems.append(f"pooled {m} {a} -> {b} (tolerance ±{tol[m]:g})")
     return problems
 
 
@@ -208,7 +223,7 @@ def check_golden(filt, dataset, directory, *, regen: bool = False, command: str 
     golden case is missing.
     """
     if not 0.0 <= float(kernel_tolerance) < 1.0:
-        raise ValueError(f"kernel_tolerance is a fraction of a scan's points in [0, 1), got {kernel_tolerance!r}")
+        raise ConfigError(f"kernel_tolerance is a fraction of a scan's points in [0, 1), got {kernel_tolerance!r}")
     path = golden_path(directory, filt)
     case = compute_case(filt, dataset, max_scans)
     if kernel_tolerance:
