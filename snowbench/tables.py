@@ -73,30 +73,30 @@ def default_columns() -> tuple[str, ...]:
     return (*metrics_in("table"), *_DEFAULT_TAIL)
 
 
-def parse_columns(text: str | None = None, beta: float | None = None) -> list[str]:
+def parse_columns(text: str | None = None, beta: float | None = None, *, option: str = "columns") -> list[str]:
     """``"p,r,f1,iou,ms"`` -> canonical column names (``precision``, ``recall``, ``f1``, ...):
     any metric of :data:`snowbench.metrics.METRICS` or its alias, ``f<beta>``, ``mean_f<beta>``
     (mean of per-frame F, per-frame view only), ``ms``, ``hz``, ``removed``. ``None`` gives
-    :func:`default_columns`; ``beta`` appends ``f<beta>`` when missing. ValueError names an
-    unknown one."""
+    :func:`default_columns`; ``beta`` appends ``f<beta>`` when missing. A ConfigError (a
+    ValueError) names an unknown one as given in ``option`` (the CLI: ``--metrics``, ``--sort``)."""
     names = list(default_columns()) if text is None else [t.strip().lower() for t in str(text).split(",") if t.strip()]
     if not names:
-        raise ConfigError("--metrics is empty; give e.g. --metrics p,r,f1,iou,ms")
+        raise ConfigError(f"{option} is empty; give e.g. {option + ' ' if option.startswith('-') else ''}p,r,f1,iou,ms")
     out: list[str] = []
     for n in names:
-        c = _column_name(n)
+        c = _column_name(n, option)
         if c not in out:
             out.append(c)
     if beta is not None:
         if not beta >= 0:
-            raise ConfigError(f"--beta must be >= 0, got {beta}")
+            raise ConfigError(f"beta must be >= 0, got {beta}")
         fb = metric(f"f{beta:g}").name
         if fb not in out:
             out.append(fb)
     return out
 
 
-def _column_name(n: str) -> str:
+def _column_name(n: str, option: str) -> str:
     """The canonical name of one --metrics column (alias, metric, ``mean_f<beta>``, run column)."""
     n = _RUN_ALIASES.get(n, n)
     if n in RUN_COLUMNS:
@@ -105,11 +105,11 @@ def _column_name(n: str) -> str:
         try:
             return "mean_" + metric(n.split("f", 1)[1].join(("f", ""))).name
         except KeyError:
-            raise ConfigError(f"unknown column {n!r} in --metrics") from None
+            raise ConfigError(f"unknown column {n!r} in {option}") from None
     try:
         return metric(n).name
     except KeyError:
-        raise ConfigError(f"unknown metric {n!r} in --metrics; choose from {', '.join(known_columns())}") from None
+        raise ConfigError(f"unknown metric {n!r} in {option}; choose from {', '.join(known_columns())}") from None
 
 
 def known_columns() -> list[str]:
@@ -232,9 +232,10 @@ def row_labels(summary, filters_meta: dict | None = None) -> dict[str, str]:
     return labels
 
 
-def select_rows(summary, names: str | None, labels: dict[str, str] | None = None):
+def select_rows(summary, names: str | None, labels: dict[str, str] | None = None, *, option: str = "select"):
     """Rows of ``summary`` whose filter name, filter key or label is in comma-separated
-    ``names`` (all rows for None); ValueError naming a name that matches no row."""
+    ``names`` (all rows for None); a ConfigError (a ValueError) naming, after ``option``, a
+    name that matches no row."""
     if not names:
         return summary
     want = [n.strip() for n in str(names).split(",") if n.strip()]
@@ -245,7 +246,7 @@ def select_rows(summary, names: str | None, labels: dict[str, str] | None = None
                if n in (fk, f, labels.get(fk))]
         if not hit:
             have = ", ".join(dict.fromkeys(summary["filter"])) or "(none)"
-            raise ConfigError(f"--filters {n!r}: no row of this run is that filter; it has: {have}")
+            raise ConfigError(f"{option} {n!r}: no row of this run is that filter; it has: {have}")
         keep += [i for i in hit if i not in keep]
     return summary.iloc[sorted(keep)]
 
@@ -253,7 +254,7 @@ def select_rows(summary, names: str | None, labels: dict[str, str] | None = None
 def _sort_rows(g, sort: str | None, view: str):
     if not sort:
         return g
-    c = parse_columns(sort)[0]
+    c = parse_columns(sort, option="sort")[0]
     col, cell = column_spec(c, "per-frame" if c.startswith("mean_") else view)
     vals = [cell(r)[1] for _, r in g.iterrows()]
     desc = col.best != "min"
@@ -397,7 +398,7 @@ def format_summary(summary, titles: dict[str, str] | None = None, filters: dict 
     labels = row_labels(summary, filters)
     summary = select_rows(summary, select, labels)
     if sort:
-        parse_columns(sort)  # an unknown column is named before anything is printed
+        parse_columns(sort, option="sort")  # an unknown column is named before anything is printed
     if fmt == "json":
         return _json(summary, titles, labels, sort)
     blocks, csv_rows = [], []

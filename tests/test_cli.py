@@ -74,3 +74,22 @@ def test_help_everywhere(argv):
 def test_console_script_exit_code(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "snowbench.cli", "run", "--filters", "nope"], capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 2 and proc.stderr.strip().startswith("snowbench: error: unknown filter 'nope'")
+
+
+def test_run_and_sweep_share_one_definition_of_their_common_options():
+    """Every option of snowbench.cli.options.SHARED_OPTIONS parses alike in run and sweep."""
+    from snowbench.cli import build_parser
+    from snowbench.cli.options import SHARED_OPTIONS
+
+    values = {"--dataset": "toy", "--data-root": "/d", "--dataset-param": "n_scans=2", "--max-scans": "3",
+              "--warmup": "0", "--seed": "7", "--out": "/o", "--resume": "/r", "--runs-dir": "/x"}
+    assert set(values) | {"--allow-errors", "--quiet"} == set(SHARED_OPTIONS)
+    argv = [x for flag, v in values.items() for x in (flag, v)] + ["--allow-errors", "--quiet"]
+    parser = build_parser()
+    run, sweep = parser.parse_args(["run", *argv]), parser.parse_args(["sweep", *argv])
+    for flag in SHARED_OPTIONS:
+        dest = flag[2:].replace("-", "_")
+        assert getattr(run, dest) == getattr(sweep, dest), flag
+    assert (run.max_scans, run.seed, run.data_root, run.quiet) == (3, 7, ["/d"], True)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["sweep", "--max-scans", "0"])

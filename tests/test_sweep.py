@@ -22,6 +22,7 @@ from snowbench.sweep import (
     parse_ranges,
     random_configs,
     run_sweep,
+    search_space,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,6 +53,21 @@ def test_random_configs_are_seeded_and_inside_their_ranges():
     assert all(2 <= c["radius_multiplier"] < 4 and isinstance(c["min_neighbors"], int) and 2 <= c["min_neighbors"] <= 5
                for c in a)
     assert {c["min_neighbors"] for c in a} == {2, 3, 4, 5}
+
+
+def test_search_space_builds_the_grid_or_the_draws_and_refuses_in_its_own_terms():
+    configs, search = search_space("dror", grid=["dror.min_neighbors=2,3", "dror.radius_multiplier=2:3:1"])
+    assert configs == [{"min_neighbors": n, "radius_multiplier": r} for n in (2, 3) for r in (2.0, 3.0)]
+    assert search == {"kind": "grid", "axes": {"min_neighbors": [2, 3], "radius_multiplier": [2.0, 3.0]}}
+    configs, search = search_space("dror", ranges=["dror.radius_multiplier=2:4"], trials=5, seed=3)
+    assert len(configs) == 5 and all(2.0 <= c["radius_multiplier"] < 4.0 for c in configs)
+    assert configs == search_space("dror", ranges=["dror.radius_multiplier=2:4"], trials=5, seed=3)[0]
+    assert search["kind"] == "random" and search["ranges"] == {"radius_multiplier": [2.0, 4.0]}
+    for kw, code in (({"ranges": ["dror.radius_multiplier=2:4"]}, "ranges_need_trials"), ({}, "empty")):
+        with pytest.raises(ValueError) as info:
+            search_space("dror", **kw)
+        assert info.value.code == code and "--" not in str(info.value)
+    assert main(["sweep", "dror", "--tune-split", "a", "--eval-split", "b", "--range", "dror.radius_multiplier=2:4"]) == 2
 
 
 def test_objectives_match_scikit_learn():

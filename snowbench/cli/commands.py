@@ -107,27 +107,27 @@ def _table_options(args):
     """Columns of --metrics/--beta, checked before any work (a one-line error otherwise)."""
     from snowbench.tables import parse_columns
 
-    try:
-        cols = parse_columns(getattr(args, "metrics", None), getattr(args, "beta", None))
-        if getattr(args, "sort", None):
-            parse_columns(args.sort)
-    except ValueError as exc:
-        raise CLIError(str(exc).replace("--metrics", "--sort") if getattr(args, "sort", None) and str(args.sort) in str(exc)
-                       else str(exc)) from None
+    beta = getattr(args, "beta", None)
+    if beta is not None and not beta >= 0:
+        raise CLIError(f"--beta must be >= 0, got {beta}")
+    cols = parse_columns(getattr(args, "metrics", None), beta, option="--metrics")
+    if getattr(args, "sort", None):
+        parse_columns(args.sort, option="--sort")
     return cols
 
 
 def _summary_text(run, args) -> str:
     """The run's tables in --format, with --metrics/--beta columns, --sort and (show) --filters."""
-    from snowbench.tables import dataset_titles, format_summary, summary_metrics
+    from snowbench.tables import dataset_titles, format_summary, row_labels, select_rows, summary_metrics
 
     cols = _table_options(args)
-    try:
-        return format_summary(run.summary(metrics=summary_metrics(cols)), dataset_titles(run.manifest.get("datasets")),
-                              run.manifest.get("filters"), fmt=getattr(args, "format", None) or "table", columns=cols,
-                              sort=getattr(args, "sort", None), select=getattr(args, "rows", None))
-    except ValueError as exc:
-        raise CLIError(str(exc)) from None
+    summary = run.summary(metrics=summary_metrics(cols))
+    rows = getattr(args, "rows", None)
+    if rows and summary is not None and len(summary):  # a --filters name that matches no row, in flags
+        select_rows(summary, rows, row_labels(summary, run.manifest.get("filters")), option="--filters")
+    return format_summary(summary, dataset_titles(run.manifest.get("datasets")), run.manifest.get("filters"),
+                          fmt=getattr(args, "format", None) or "table", columns=cols, sort=getattr(args, "sort", None),
+                          select=rows)
 
 
 def cmd_show(args) -> int:

@@ -22,9 +22,10 @@ def _guard(fn, verbose: bool = False) -> int:
     """Run a command; an expected failure becomes one line on stderr and an exit status: the
     harness's own errors (:class:`snowbench.errors.SnowbenchError` and its subclasses: bad
     input, a missing optional library, a state the harness refuses) exit 2, the environment
-    (OSError, MemoryError) 1 (a missing file 2). Anything else -- a builtin ``ValueError`` or
-    ``TypeError`` included -- is a bug: an internal error, exit 70; ``-v`` prints the traceback
-    of every error."""
+    (OSError, MemoryError) 1 (a missing file 2), a module that is not installed
+    (ModuleNotFoundError) 2. Anything else -- a builtin ``ValueError``, ``TypeError`` or
+    ``ImportError`` included -- is a bug: an internal error, exit 70; ``-v`` prints the
+    traceback of every error."""
     code = EXIT_USAGE
     try:
         return fn()
@@ -38,6 +39,9 @@ def _guard(fn, verbose: bool = False) -> int:
         return EXIT_ENV
     except SnowbenchError as exc:
         err, msg = exc, str(exc) or type(exc).__name__
+    except ModuleNotFoundError as exc:
+        # An optional library that is not installed (a plugin's torch): the environment, not a bug.
+        err, msg = exc, f"{exc} (a library this command needs is not installed)"
     except OSError as exc:
         # Unwritable/full disk, not a directory, missing file: the environment, not the input.
         code = EXIT_USAGE if isinstance(exc, (FileNotFoundError, NotADirectoryError)) else EXIT_ENV

@@ -300,13 +300,18 @@ def _time_check(name, dk, pb, pr, same_machine, bmach, rmach, max_time_ratio) ->
 
 
 def format_checks(checks: list[Check], show_all: bool = True) -> str:
-    import pandas as pd
+    """The checks (``show_all=False``: the failed ones) as plain aligned text, by the one table
+    renderer (:class:`snowbench.report.render.Table`); details are listed below the table."""
+    from snowbench.report.render import Col, Table
 
     rows = [asdict(c) for c in checks if show_all or c.result == FAIL]
     if not rows:
         return "" if checks and not show_all else "(nothing to compare)"
-    df = pd.DataFrame(rows).drop(columns=["detail"])  # details are listed below the table
-    return df.to_string(index=False)
+    names = [f for f in rows[0] if f != "detail"]
+    t = Table([Col(n) for n in names])
+    for r in rows:
+        t.add([str(r[n]) for n in names])
+    return t.text()
 
 
 def _parse_tol(items) -> dict:
