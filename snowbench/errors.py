@@ -3,7 +3,8 @@
 Every error the harness raises for bad input, or for a state it refuses (a run in use, a
 checkpoint that does not fit), is a :class:`SnowbenchError`, usually together with the builtin
 type callers would expect (``class DatasetError(SnowbenchError, ValueError)``). The CLI prints
-these as one line with exit status 2; any other exception is an internal error (a bug).
+these as one line with exit status 2; any other exception, apart from the environment's
+(OSError, MemoryError, a module that is not installed), is an internal error (a bug).
 
 Modules with their own family keep their own subclass (``DatasetError``, ``CheckpointError``,
 ``FilterParamError`` ...); the generic ones below are for everything else.
