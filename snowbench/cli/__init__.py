@@ -14,7 +14,7 @@ import argparse
 import logging
 import sys
 
-from snowbench.cli.commands import _plugin, cmd_study, cmd_train
+from snowbench.cli.commands import _plugin, cmd_check, cmd_list, cmd_run, cmd_show, cmd_study, cmd_train  # noqa: F401
 from snowbench.cli.guard import (  # noqa: F401 - re-exported: the CLI's public and tested names
     EXIT_ENV,
     EXIT_INTERNAL,
@@ -25,8 +25,16 @@ from snowbench.cli.guard import (  # noqa: F401 - re-exported: the CLI's public 
     CLIError,
     _guard,
 )
-from snowbench.cli.parser import CORE_COMMANDS, _delegated_commands, build_parser
-from snowbench.cli.specs import _dataset_specs, _filter_specs, parse_kv, parse_overrides  # noqa: F401 - re-exported
+from snowbench.cli.options import RUN_EPILOG, add_executor_options, add_shared_options, add_table_options  # noqa: F401
+from snowbench.cli.parser import CORE_COMMANDS, EPILOG, _delegated_commands, build_parser  # noqa: F401
+from snowbench.cli.specs import (  # noqa: F401 - re-exported: the names of the former cli.py
+    RUN_DEFAULTS,
+    _dataset_specs,
+    _filter_specs,
+    parse_kv,
+    parse_overrides,
+)
+from snowbench.cli.sweep import cmd_sweep  # noqa: F401
 
 __all__ = ["main", "build_parser", "CLIError"]
 
