@@ -113,7 +113,7 @@ def parse_objective(text: str, *, average: str = "pooled", min_recall: float | N
     if average not in ("pooled", "per-frame"):
         raise ConfigError(f"average must be pooled or per-frame, got {average!r}")
     if min_recall is not None and not 0.0 <= float(min_recall) <= 1.0:
-        raise ConfigError(f"--min-recall must be between 0 and 1, got {min_recall}")
+        raise ConfigError(f"min_recall must be between 0 and 1, got {min_recall}")
     return Objective(m.name, average, None if min_recall is None else float(min_recall))
 
 
@@ -142,12 +142,13 @@ def _num(d: Decimal, integral: bool):
     return int(d) if integral else float(d)
 
 
-def parse_axes(items, filter_name: str, param_names, option: str = "--grid") -> dict[str, tuple]:
+def parse_axes(items, filter_name: str, param_names, option: str = "grid") -> dict[str, tuple]:
     """``["dror.radius_multiplier=2:4:0.5", "dror.min_neighbors=2,3,4"]`` →
     ``{"radius_multiplier": (2.0, 2.5, 3.0, 3.5, 4.0), "min_neighbors": (2, 3, 4)}``.
 
     ``START:STOP:STEP`` includes STOP when it lies on the grid (decimal arithmetic, so 0.1 steps
-    are exact); integers stay integers. ``A,B,C`` is a list of values (parsed like ``--set``)."""
+    are exact); integers stay integers. ``A,B,C`` is a list of values (parsed like ``--set``).
+    A ConfigError names a bad item after ``option`` (the CLI: ``--grid``)."""
     out: dict[str, tuple] = {}
     for item in items or ():
         param, value = _split_item(item, filter_name, option, param_names)
@@ -175,24 +176,25 @@ def parse_axes(items, filter_name: str, param_names, option: str = "--grid") -> 
     return out
 
 
-def parse_ranges(items, filter_name: str, param_names, defaults: dict | None = None) -> dict[str, tuple]:
+def parse_ranges(items, filter_name: str, param_names, defaults: dict | None = None,
+                 option: str = "ranges") -> dict[str, tuple]:
     """``["dror.radius_multiplier=2:4", "dror.min_neighbors=2:6"]`` → ``{param: (lo, hi)}``;
     random search draws integers uniformly from LO..HI (both ends) when both are written as
     integers and the parameter's default (``defaults``) is not a float, floats uniformly from
-    [LO, HI) otherwise."""
+    [LO, HI) otherwise. A ConfigError names a bad item after ``option`` (the CLI: ``--range``)."""
     out: dict[str, tuple] = {}
     for item in items or ():
-        param, value = _split_item(item, filter_name, "--range", param_names)
+        param, value = _split_item(item, filter_name, option, param_names)
         parts = value.split(":")
         if len(parts) != 2:
-            raise ConfigError(f"--range {item!r}: expected LO:HI")
+            raise ConfigError(f"{option} {item!r}: expected LO:HI")
         lo, hi = (_decimal(p, item) for p in parts)
         if hi <= lo:
-            raise ConfigError(f"--range {item!r}: need LO < HI")
+            raise ConfigError(f"{option} {item!r}: need LO < HI")
         integral = all(p.strip().lstrip("+-").isdigit() for p in parts) and \
             not isinstance((defaults or {}).get(param), float)
         if param in out:
-            raise ConfigError(f"--range: {filter_name}.{param} given twice")
+            raise ConfigError(f"{option}: {filter_name}.{param} given twice")
         out[param] = (_num(lo, integral), _num(hi, integral))
     return out
 
@@ -206,17 +208,18 @@ class SearchSpaceError(ConfigError):
         self.code = code
 
 
-def search_space(filter_name: str, *, grid=None, ranges=None, trials: int | None = None,
-                 seed: int = 0) -> tuple[list[dict], dict]:
+def search_space(filter_name: str, *, grid=None, ranges=None, trials: int | None = None, seed: int = 0,
+                 options: tuple[str, str] = ("grid", "ranges")) -> tuple[list[dict], dict]:
     """The configurations of a sweep of registered filter ``filter_name`` and the ``search``
     record stored in ``sweep.json``: every combination of the ``grid`` axes (:func:`parse_axes`),
     or, with ``trials``, that many random draws (:func:`random_configs`, seeded by ``seed``)
-    from the ``ranges`` (:func:`parse_ranges`) and the ``grid`` values."""
+    from the ``ranges`` (:func:`parse_ranges`) and the ``grid`` values. ``options`` are the
+    names a bad grid or range item is given under (the CLI: ``("--grid", "--range")``)."""
     from snowbench.registry import filters as reg
 
     names = reg.get(filter_name)._param_names()
-    axes = parse_axes(grid, filter_name, names)
-    rng = parse_ranges(ranges, filter_name, names, defaults=reg.create(filter_name).get_params())
+    axes = parse_axes(grid, filter_name, names, option=options[0])
+    rng = parse_ranges(ranges, filter_name, names, defaults=reg.create(filter_name).get_params(), option=options[1])
     if trials is not None:
         configs = random_configs(rng, axes, trials, seed)
         return configs, {"kind": "random", "trials": trials, "seed": seed,

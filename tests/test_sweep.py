@@ -67,6 +67,10 @@ def test_search_space_builds_the_grid_or_the_draws_and_refuses_in_its_own_terms(
         with pytest.raises(ValueError) as info:
             search_space("dror", **kw)
         assert info.value.code == code and "--" not in str(info.value)
+    with pytest.raises(ValueError, match=r"^ranges 'dror.x=1:2': dror has no parameter 'x'"):
+        search_space("dror", ranges=["dror.x=1:2"], trials=1)
+    with pytest.raises(ValueError, match=r"^--range 'dror.x=1:2'"):
+        search_space("dror", ranges=["dror.x=1:2"], trials=1, options=("--grid", "--range"))
     assert main(["sweep", "dror", "--tune-split", "a", "--eval-split", "b", "--range", "dror.radius_multiplier=2:4"]) == 2
 
 

@@ -50,9 +50,12 @@ def _new_sweep(args) -> dict:
     reg.entry(args.filter)
     reg.get(args.filter)
     try:
-        configs, search = search_space(args.filter, grid=args.grid, ranges=args.range, trials=args.trials, seed=args.seed or 0)
+        configs, search = search_space(args.filter, grid=args.grid, ranges=args.range, trials=args.trials,
+                                       seed=args.seed or 0, options=("--grid", "--range"))
     except SearchSpaceError as exc:
         raise CLIError(_SEARCH_MESSAGES.get(exc.code, str(exc))) from None
+    if args.min_recall is not None and not 0.0 <= args.min_recall <= 1.0:
+        raise CLIError(f"--min-recall must be between 0 and 1, got {args.min_recall}")
     objective = parse_objective(args.objective, average=args.average, min_recall=args.min_recall)
     if args.dataset and "," in args.dataset:
         raise CLIError("a sweep tunes on one dataset; --dataset takes one name")
