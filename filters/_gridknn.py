@@ -228,6 +228,182 @@ def _upper(sc, lo, hi, v):
     return lo
 
 
+#: Index of an empty slot (no point inserted yet) while a query runs with indices.
+_NO_INDEX = 2147483647
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cell_range(q, rho, o, h, n):
+    """First and last column (clipped to 0..n-1) that the interval q ± rho meets on one axis."""
+    lo = min(max(int(math.floor((q - rho - o) / h)), 0), n - 1)
+    hi = min(max(int(math.floor((q + rho - o) / h)), 0), n - 1)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _gap(o, i, h, q, tol):
+    """Distance along one grid axis from q to column i's side (0 inside), less tol, at least 0."""
+    e = max((o + i * h) - q, q - (o + (i + 1) * h), 0.0)
+    return max(e - tol, 0.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _window(sc, start_all, c, qc, rho2, e2):
+    """Slots of column c (start_all index) whose third coordinate is within sqrt(rho² − e²) of qc
+    (the whole column when it holds at most 16 points)."""
+    lo = start_all[c]
+    hi = start_all[c + 1]
+    if hi - lo > 16:
+        wz = math.sqrt(rho2 - e2)
+        lo = _lower(sc, lo, hi, qc - wz)
+        hi = _upper(sc, lo, hi, qc + wz)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _search_pass(hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
+                 a0, b0, lev, q, rho, tol, best, best_i, k, cd, cp, with_index):
+    """One pass: scan into st's slots every column of level ``lev`` that comes within rho of the
+    query in the grid plane, each cut on the third axis to the ball's extent over it."""
+    qx, qy, qz, qa, qb, qc = q
+    h = hs[lev]
+    nb = nbs[lev]
+    base = col_off[lev] + lev  # each level's start array has ncol + 1 entries
+    sp = sorted_all[lev]
+    sc = sorted_c_all[lev]
+    ia0, ia1 = _cell_range(qa, rho, a0, h, nas[lev])
+    ib0, ib1 = _cell_range(qb, rho, b0, h, nb)
+    rho2 = rho * rho
+    for ia in range(ia0, ia1 + 1):
+        ea = _gap(a0, ia, h, qa, tol)
+        for ib in range(ib0, ib1 + 1):
+            eb = _gap(b0, ib, h, qb, tol)
+            e2 = ea * ea + eb * eb
+            if e2 >= rho2:
+                continue  # the whole column is outside the ball of radius rho
+            lo, hi = _window(sc, start_all, base + ia * nb + ib, qc, rho2, e2)
+            if with_index:
+                _scan_idx(sp, order_all[lev], lo, hi, qx, qy, qz, best, best_i, k, cd, cp)
+            else:
+                _scan(sp, lo, hi, qx, qy, qz, best, k, cd)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _empty_slot(best, best_i, j, sent, with_index):
+    """Whether slot j still holds the pass's sentinel (no point was inserted there)."""
+    return (best_i[j] == _NO_INDEX) if with_index else (best[j] == sent)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _settled(rho, tol, far, kth, bound2, rho_cap):
+    """Whether a pass of radius rho whose k-th squared distance is kth (inf: fewer than k seen)
+    ends the query (the ball held the bounding box, the k found are certain, or the bound is met)."""
+    if rho - tol > far:
+        return True  # the ball holds the whole cloud's bounding box
+    re = rho - tol
+    if re > 0.0:
+        # relative margin on rho² covers float32 distance rounding (~4e-7 relative); the
+        # absolute margin tol covers float64 rounding of the column edges
+        r2 = re * re * (1.0 - 1e-5)
+        if kth < r2 or (bound2 >= 0.0 and bound2 <= r2):
+            return True
+    return rho >= rho_cap  # searched out to the bound: the rest is beyond it
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _grow(rho, kth, tol, best, k, sent, rho_cap):
+    """The next pass's radius: just above the k-th distance found, or (m < k points seen within
+    rho) grown as if they lay on a surface (area ~ count), by 1.15·sqrt(k / m), at most 2×."""
+    if kth < np.inf:
+        rho = math.sqrt(kth) * (1.0 + 1e-4) + 2.0 * tol + 1e-30
+    else:
+        m = 0
+        for j in range(k):
+            if best[j] < sent:
+                m += 1
+        grow = 2.0 if m == 0 else min(2.0, 1.15 * math.sqrt(k / m))
+        rho = grow * rho + 1e-30
+    return min(rho, rho_cap)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _query(hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
+           a0, b0, q, rho, tol, far, box, best, best_i, k, cd, cp, with_index):
+    """Search passes of one query until settled; returns the last pass's sentinel and radius.
+
+    A sentinel of rho² in every slot: points outside the ball are never inserted (fewer
+    insertions, fewer mispredicted branches). Exact: a pass is accepted only with its k-th
+    distance below (rho - tol)² (1 - 1e-5) < rho², so every sentinel has been displaced by then;
+    a sentinel left in the k-th slot means "fewer than k points seen within rho": rho grows by
+    an estimate from the count seen, and after two such passes the query's later passes go
+    without a sentinel (their k-th distance sets the next rho)."""
+    bound2, rho_cap, cell_factor = box
+    inf32 = np.float32(np.inf)
+    sent_left = 2  # passes that may still start with a sentinel
+    while True:
+        sent = np.float32(rho * rho) if sent_left > 0 else inf32
+        if not sent < inf32:
+            sent = inf32
+        for j in range(k):
+            best[j] = sent
+            best_i[j] = _NO_INDEX
+        lev = 0
+        while lev < hs.shape[0] - 1 and hs[lev] < cell_factor * rho:
+            lev += 1  # the finest level whose column side is >= cell_factor·rho
+        _search_pass(hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
+                     a0, b0, lev, q, rho, tol, best, best_i, k, cd, cp, with_index)
+        left = _empty_slot(best, best_i, k - 1, sent, with_index)
+        kth = np.inf if left else np.float64(best[k - 1])
+        sent_left -= 1 if left else 0
+        if _settled(rho, tol, far, kth, bound2, rho_cap):
+            return sent, rho
+        rho = _grow(rho, kth, tol, best, k, sent, rho_cap)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _store(i, best, best_i, k, sent, with_index, out, out_idx):
+    """Row i of out (and out_idx): the slots, sentinels left after a whole-cloud or bounded
+    search as inf (index -1: no such neighbour)."""
+    for j in range(k):
+        if _empty_slot(best, best_i, j, sent, with_index):
+            best[j] = np.float32(np.inf)
+        out[i, j] = best[j]
+        if with_index:
+            out_idx[i, j] = best_i[j] if best[j] < np.float32(np.inf) else -1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _next_rho(kth, rho, log_typ, first, h0):
+    """(first radius of the next query, running log typical k-th distance, first): a little above
+    this query's k-th distance, but not above the recent typical one (a running geometric mean),
+    so that one isolated point does not make its dense neighbour search a huge box."""
+    if kth < np.inf and kth > 0.0:
+        lk = 0.5 * math.log(kth)
+        log_typ = lk if first else 0.8 * log_typ + 0.2 * lk
+        return math.exp(min(lk, log_typ)) * 1.25 + 1e-30, log_typ, False
+    if kth == 0.0:
+        return (h0 if first else math.exp(log_typ) * 1.25 + 1e-30), log_typ, first
+    return rho, log_typ, first
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _query_geometry(pts, i, geo):
+    """(query tuple, tol, distance to the farthest bounding-box corner) of point i."""
+    ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1 = geo
+    qa = np.float64(pts[i, ax_a])
+    qb = np.float64(pts[i, ax_b])
+    qc = np.float64(pts[i, ax_c])
+    tol = 1e-9 * (abs(qa) + abs(qb) + abs(qc) + abs(a0) + abs(b0) + 1.0)
+    fa = max(qa - a0, a1 - qa)
+    fb = max(qb - b0, b1 - qb)
+    fc = max(qc - c0, c1 - qc)
+    far = math.sqrt(fa * fa + fb * fb + fc * fc)
+    qx = pts[i, 0]
+    qy = pts[i, 1]
+    qz = pts[i, 2]
+    return qx, qy, qz, qa, qb, qc, tol, far
+
+
 @njit(parallel=True, cache=True, nogil=True)
 def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, col_off, start_all,
                sorted_all, sorted_c_all, order_all, pending, bound2, cell_factor, n_threads, out, with_index, out_idx):
@@ -235,147 +411,56 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
     with ``with_index``, out_idx[i, :] = their original indices (-1 if missing), ties in
     distance ordered by index (:func:`_scan_idx`).
 
-    Each query searches the ball of radius rho around itself: the columns of one level that
-    come within rho of it in the grid plane, each cut on the third axis (columns are sorted on
-    it) to the ball's extent over that column, |dc| <= sqrt(rho² − e²) with e the column's
-    distance from the query in the plane, so no unseen point is within rho. It is settled when its k-th
-    squared distance is below rho²; otherwise it searches again with rho = that k-th distance
-    (then it is settled for sure) or, with fewer than k points seen, 2·rho. The first rho is a
-    little above the previous query's k-th distance: queries run in column order, so the
+    Each query searches the ball of radius rho around itself (:func:`_search_pass`): the
+    columns of one level that come within rho of it in the grid plane, each cut on the third
+    axis (columns are sorted on it) to the ball's extent over that column, |dc| <= sqrt(rho² −
+    e²) with e the column's distance from the query in the plane, so no unseen point is within
+    rho. It is settled when its k-th squared distance is below rho² (:func:`_settled`);
+    otherwise it searches again with rho = that k-th distance (then it is settled for sure) or,
+    with fewer than k points seen, a larger rho (:func:`_grow`). The first rho is a little above
+    the previous query's k-th distance (:func:`_next_rho`): queries run in column order, so the
     previous one is a neighbour with about the same point spacing. The level is the finest whose
     column side is >= cell_factor·rho (few columns per box).
     Queries are handed to threads in blocks of BLOCK sorted points, round-robin (load balance).
     ``bound2`` >= 0: never search beyond the bound (the caller sets entries beyond it to inf).
     """
-    n = pts.shape[0]
-    n_levels = hs.shape[0]
-    inf32 = np.float32(np.inf)
-    n_blocks = (n + BLOCK - 1) // BLOCK
-    # relative margin on rho² covers float32 distance rounding (~4e-7 relative); the absolute
-    # margin covers float64 rounding of the box edges: generous, and costs nothing
-    rel = 1.0 - 1e-5
-    rho_cap = np.inf if bound2 < 0.0 else math.sqrt(bound2)
-    order0 = order_all[0]
+    box = (bound2, np.inf if bound2 < 0.0 else math.sqrt(bound2), cell_factor)
+    geo = (ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1)
     for t in prange(n_threads):
-        best = np.empty(k, dtype=np.float32)
-        best_i = np.empty(k, dtype=np.int32)
-        cd = np.empty(RUN, dtype=np.float32)  # a run's candidate distances (_scan)
-        cp = np.empty(RUN, dtype=np.int32)  # and their slots
-        for blk in range(t, n_blocks, n_threads):
-            rho = hs[0]
-            log_typ = 0.0
-            first = True
-            for s_i in range(blk * BLOCK, min(n, (blk + 1) * BLOCK)):
-                i = order0[s_i]
-                if not pending[i]:
-                    continue
-                qx = pts[i, 0]
-                qy = pts[i, 1]
-                qz = pts[i, 2]
-                qa = np.float64(pts[i, ax_a])
-                qb = np.float64(pts[i, ax_b])
-                qc = np.float64(pts[i, ax_c])
-                tol = 1e-9 * (abs(qa) + abs(qb) + abs(qc) + abs(a0) + abs(b0) + 1.0)
-                fa = max(qa - a0, a1 - qa)
-                fb = max(qb - b0, b1 - qb)
-                fc = max(qc - c0, c1 - qc)
-                far = math.sqrt(fa * fa + fb * fb + fc * fc)  # to the farthest bounding-box corner
-                rho = min(rho, rho_cap)
-                sent_left = 2  # passes that may still start with a sentinel
-                while True:
-                    # a sentinel of rho² in every slot: points outside the ball are never
-                    # inserted (fewer insertions, fewer mispredicted branches). Exact: a pass is
-                    # accepted only with its k-th distance below (rho - tol)² (1 - 1e-5) < rho²,
-                    # so every sentinel has been displaced by then; a sentinel left in the k-th
-                    # slot means "fewer than k points seen within rho": rho grows by an estimate
-                    # from the count seen, and after two such passes the query's later passes go
-                    # without a sentinel (as before: their k-th distance sets the next rho).
-                    sent = np.float32(rho * rho) if sent_left > 0 else inf32
-                    if not sent < inf32:
-                        sent = inf32
-                    for j in range(k):
-                        best[j] = sent
-                        best_i[j] = 2147483647
-                    lev = 0
-                    while lev < n_levels - 1 and hs[lev] < cell_factor * rho:
-                        lev += 1
-                    h = hs[lev]
-                    na = nas[lev]
-                    nb = nbs[lev]
-                    base = col_off[lev] + lev  # each level's start array has ncol + 1 entries
-                    sp = sorted_all[lev]
-                    sc = sorted_c_all[lev]
-                    ia0 = min(max(int(math.floor((qa - rho - a0) / h)), 0), na - 1)
-                    ia1 = min(max(int(math.floor((qa + rho - a0) / h)), 0), na - 1)
-                    ib0 = min(max(int(math.floor((qb - rho - b0) / h)), 0), nb - 1)
-                    ib1 = min(max(int(math.floor((qb + rho - b0) / h)), 0), nb - 1)
-                    rho2 = rho * rho
-                    for ia in range(ia0, ia1 + 1):
-                        row = base + ia * nb
-                        # distance in the grid plane from the query to the column's side
-                        ea = max((a0 + ia * h) - qa, qa - (a0 + (ia + 1) * h), 0.0)
-                        ea = max(ea - tol, 0.0)
-                        for ib in range(ib0, ib1 + 1):
-                            eb = max((b0 + ib * h) - qb, qb - (b0 + (ib + 1) * h), 0.0)
-                            eb = max(eb - tol, 0.0)
-                            e2 = ea * ea + eb * eb
-                            if e2 >= rho2:
-                                continue  # the whole column is outside the ball of radius rho
-                            lo = start_all[row + ib]
-                            hi = start_all[row + ib + 1]
-                            if hi - lo > 16:
-                                # only |dc| <= sqrt(rho² - e²) can be inside the ball
-                                wz = math.sqrt(rho2 - e2)
-                                lo = _lower(sc, lo, hi, qc - wz)
-                                hi = _upper(sc, lo, hi, qc + wz)
-                            if with_index:
-                                _scan_idx(sp, order_all[lev], lo, hi, qx, qy, qz, best, best_i, k, cd, cp)
-                            else:
-                                _scan(sp, lo, hi, qx, qy, qz, best, k, cd)
-                    left = (best_i[k - 1] == 2147483647) if with_index else (best[k - 1] == sent)
-                    kth = np.inf if left else np.float64(best[k - 1])
-                    if left:
-                        sent_left -= 1
-                    if rho - tol > far:
-                        break  # the ball holds the whole cloud's bounding box
-                    re = rho - tol
-                    if re > 0.0:
-                        r2 = re * re * rel
-                        if kth < r2 or (bound2 >= 0.0 and bound2 <= r2):
-                            break
-                    if rho >= rho_cap:
-                        break  # searched out to the bound: the rest is beyond it
-                    if kth < np.inf:
-                        rho = math.sqrt(kth) * (1.0 + 1e-4) + 2.0 * tol + 1e-30
-                    else:
-                        # m < k points seen within rho: grow rho as if they lay on a surface
-                        # (area ~ count), by 1.15·sqrt(k / m), at most 2×
-                        m = 0
-                        for j in range(k):
-                            if best[j] < sent:
-                                m += 1
-                        grow = 2.0 if m == 0 else min(2.0, 1.15 * math.sqrt(k / m))
-                        rho = grow * rho + 1e-30
-                    rho = min(rho, rho_cap)
-                for j in range(k):
-                    # sentinels left after a whole-cloud or bounded search: no such neighbour
-                    if (best_i[j] == 2147483647) if with_index else (best[j] == sent):
-                        best[j] = inf32
-                    out[i, j] = best[j]
-                if with_index:
-                    for j in range(k):
-                        out_idx[i, j] = best_i[j] if best[j] < inf32 else -1
-                # next query's first guess: a little above this one's k-th distance, but not
-                # above the recent typical one (a running geometric mean), so that one isolated
-                # point does not make its dense neighbour search a huge box
-                kth = np.float64(best[k - 1])
-                if kth < np.inf and kth > 0.0:
-                    lk = 0.5 * math.log(kth)
-                    log_typ = lk if first else 0.8 * log_typ + 0.2 * lk
-                    first = False
-                    rho = math.exp(min(lk, log_typ)) * 1.25 + 1e-30
-                elif kth == 0.0:
-                    rho = hs[0] if first else math.exp(log_typ) * 1.25 + 1e-30
+        _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
+                      a0, b0, box, pending, with_index, out, out_idx)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
+                  a0, b0, box, pending, with_index, out, out_idx):
+    """Thread t's share of :func:`_query_all`: blocks t, t + n_threads, ... of BLOCK sorted points.
+    Inlined into the parallel loop: as a separate (called) function the same queries took
+    12-36 % longer. Helpers return flat tuples of scalars: numba's parfor array analysis fails
+    on a nested tuple unpacked here."""
+    n = pts.shape[0]
+    n_blocks = (n + BLOCK - 1) // BLOCK
+    order0 = order_all[0]
+    best = np.empty(k, dtype=np.float32)  # a query's k slots
+    best_i = np.empty(k, dtype=np.int32)  # and their indices
+    cd = np.empty(RUN, dtype=np.float32)  # a run's candidate distances (_scan)
+    cp = np.empty(RUN, dtype=np.int32)  # and their slots
+    for blk in range(t, n_blocks, n_threads):
+        rho = hs[0]
+        log_typ = 0.0
+        first = True
+        for s_i in range(blk * BLOCK, min(n, (blk + 1) * BLOCK)):
+            i = order0[s_i]
+            if not pending[i]:
+                continue
+            qx, qy, qz, qa, qb, qc, tol, far = _query_geometry(pts, i, geo)
+            q = (qx, qy, qz, qa, qb, qc)
+            sent, rho = _query(hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
+                               a0, b0, q, min(rho, box[1]), tol, far, box, best, best_i, k, cd, cp, with_index)
+            _store(i, best, best_i, k, sent, with_index, out, out_idx)
+            rho, log_typ, first = _next_rho(np.float64(best[k - 1]), rho, log_typ, first, hs[0])
+
+
 @njit(cache=True, nogil=True)
 def _bbox(pts):
     """(lo (3,), hi (3,)) float64 bounding box, and whether every coordinate is finite.
