@@ -7,8 +7,9 @@ per WADS frame, is never built):
 
 - conv1: numba gathers each point's 9 (distance + 1, x, y, z, intensity) rows into a reused
   (chunk, 45) buffer; ``torch.addmm`` multiplies it by the (45, 32) weight (the per-rank
-  ``dw`` folded into the distance rows) and adds the bias; BatchNorm as a per-channel scale
-  and shift, LeakyReLU(0.2);
+  ``dw`` folded into the distance rows) and adds the bias; one numba pass applies BatchNorm
+  as a per-channel scale and shift and LeakyReLU(0.2) (the same float32 operations as torch's
+  three in-place ones, bit for bit);
 - conv2 (288 products per output channel, ~90 % of the arithmetic): numba gathers the 9
   neighbours' conv1 rows into a reused (chunk, 288) buffer, ``torch.mm`` multiplies it by the
   (288, 32) weight; BatchNorm, plus the skip projection, LeakyReLU, the linear layer.
@@ -102,6 +103,17 @@ def _gather(h1, ind, i0, i1, g):
                 g[b, j * c + q] = h1[src, q]
 
 
+@njit(cache=True, nogil=True)
+def _bn_lrelu(h, s, t):
+    """h = LeakyReLU_0.2(h * s + t) in place, per channel (BatchNorm as scale and shift): the
+    separate float32 multiply, add and select of torch's ``mul_``, ``add_``, ``leaky_relu_``."""
+    slope = np.float32(0.2)
+    for b in range(h.shape[0]):
+        for c in range(h.shape[1]):
+            v = h[b, c] * s[c] + t[c]
+            h[b, c] = v if v > 0 else v * slope
+
+
 class EvalWeights:
     """The network's eval-mode constants as float32 numpy arrays (BatchNorm as scale/shift)."""
 
@@ -163,7 +175,7 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
             _gather1(x, dist, ind, i0, i1, g)
             h = h1t[i0:i1]
             torch.addmm(t["b1"], gt[:i1 - i0], t["w1flat"], out=h)  # conv1: bias + per-rank products
-            fn.leaky_relu_(h.mul_(t["s1"]).add_(t["t1"]), 0.2)  # BN1, LeakyReLU
+            _bn_lrelu(h1[i0:i1], w.s1, w.t1)  # BN1, LeakyReLU
 
     def conv2(chunks):
         g = np.empty((m, w.w2flat.shape[0]), dtype=np.float32)  # (chunk, K * C) neighbour rows
