@@ -165,7 +165,8 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
     xt = torch.from_numpy(x)
     h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
     h1t = torch.from_numpy(h1)
-    out = torch.empty((n, w.bfc.shape[0]), dtype=torch.float32)
+    out_t = torch.empty((w.bfc.shape[0], n), dtype=torch.float32)  # (2, N): the logits, transposed
+    wfc_t, bfc_col = t["wfc"].t().contiguous(), t["bfc"][:, None]  # (2, C), (2, 1)
 
     def conv1(chunks):
         g = np.empty((m, w.w1flat.shape[0]), dtype=np.float32)  # (chunk, K * 5) distances and input rows
@@ -188,7 +189,9 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
             torch.mm(gt[:i1 - i0], t["w2flat"], out=ai)  # conv2 (no bias)
             ai.mul_(t["s2"]).add_(t["t2"]).addmm_(xt[i0:i1], t["wds"])  # BN2 + skip projection
             fn.leaky_relu_(ai, 0.2)
-            torch.addmm(t["bfc"], ai, t["wfc"], out=out[i0:i1])  # dropout is identity in eval; fc
+            # dropout is identity in eval; fc as (2, C) @ (C, chunk): a wide product (the
+            # (chunk, C) @ (C, 2) one took ~4x longer), the same sums in another rounding
+            torch.addmm(bfc_col, wfc_t, ai.t(), out=out_t[:, i0:i1])
 
     with torch_threads(1):
         if threads == 1:
@@ -199,7 +202,7 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
                 for stage in (conv1, conv2):
                     nxt = itertools.count()
                     list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
-    return out.numpy()
+    return out_t.numpy().T
 
 
 def _take(counter, n_items):
