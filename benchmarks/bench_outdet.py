@@ -2,12 +2,15 @@
 
 One de-duplicated wads-mini frame; each round runs both jobs once, in turn (load changes hit
 both alike); figures are medians over rounds, and the ratio outdet / ROR is the figure to
-compare across machines. outdet end to end = kNN (9 nearest, with indices) + features +
-forward + decision + score (``predict_with_score``, what runs time); ROR = the ``ror`` filter
-with its defaults. Each round also times outdet's stages one by one (kNN with indices;
-features; forward = conv1, gather, conv2 product, head; decision + score), so the output says
-where the time goes. Threads: ``OMP_NUM_THREADS`` (set it to 2 for the README figure; the
-filter runs with ``threads=2``).
+compare across machines (the median of the per-round ratios, with their range). outdet end to
+end = kNN (9 nearest, with indices) + features + forward + decision + score
+(``predict_with_score``, what runs time); ROR = the ``ror`` filter with its defaults. Each
+round also times outdet's stages one by one (kNN with indices; features; forward at the
+filter's 2 threads; decision + score) and, single-threaded, each layer of the forward pass
+(gathers, matrix products, BatchNorm/activation, head) in wall and thread CPU time; the
+per-layer replica of :func:`snowbench_outdet.fast.logits` is checked to give the same logits.
+Threads: ``OMP_NUM_THREADS`` (set it to 2 for the README figure; the filter runs with
+``threads=2``).
 
 Usage (from the repository root)::
 
@@ -27,22 +30,51 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 FRAME = "042231"
+LAYERS = ("conv1 gather", "conv1 addmm", "BN1 + LeakyReLU", "conv2 + skip gather", "conv2 + BN2 + skip addmm",
+          "LeakyReLU", "fc addmm (transposed)")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=9)
-    args = ap.parse_args()
-    from _wads import wads_scans
+def layer_times(w, x, d, ind, acc):
+    """fast.logits' single-thread path, layer by layer; adds (wall ms, CPU ms) per layer to acc;
+    returns the logits."""
+    import numpy as np
+    import torch
+    import torch.nn.functional as fn
+    from snowbench_outdet import fast
 
-    import snowbench
+    n, c, step = len(x), w.b1.shape[0], fast.CHUNK
+    t = {k: torch.from_numpy(v) for k, v in vars(w).items()}
+    h1 = np.empty((n, c), np.float32)
+    h1t = torch.from_numpy(h1)
+    g1, g2 = np.empty((step, w.w1flat.shape[0]), np.float32), np.empty((step, w.w2skip.shape[0]), np.float32)
+    a, out_t = torch.empty((step, c)), torch.empty((w.bfc.shape[0], n))
+    wfc_t, bfc_col = t["wfc"].t().contiguous(), t["bfc"][:, None]
+    clock = [time.perf_counter(), time.thread_time()]
 
-    scan = wads_scans(frames=[FRAME])[0]
-    jobs = {"outdet": snowbench.create_filter("outdet", threads=2), "Open3D ROR": snowbench.create_filter("ror")}
-    for f in jobs.values():
-        f.prepare()
-        f.predict_with_score(scan) if f.has_score else f.predict_snow(scan)  # warm-up (numba compile, caches)
-    import numba
+    def lap(name):
+        now = (time.perf_counter(), time.thread_time())
+        acc[name][0] += 1e3 * (now[0] - clock[0])
+        acc[name][1] += 1e3 * (now[1] - clock[1])
+        clock[:] = now
+
+    with fast.torch_threads(1):
+        for i0 in range(0, n, step):
+            i1 = min(n, i0 + step)
+            fast._gather1(x, d, ind, i0, i1, g1), lap("conv1 gather")
+            torch.addmm(t["b1"], torch.from_numpy(g1)[:i1 - i0], t["w1flat"], out=h1t[i0:i1]), lap("conv1 addmm")
+            fast._bn_lrelu(h1[i0:i1], w.s1, w.t1), lap("BN1 + LeakyReLU")
+        for i0 in range(0, n, step):
+            i1 = min(n, i0 + step)
+            ai = a[:i1 - i0]
+            fast._gather(h1, x, ind, i0, i1, g2), lap("conv2 + skip gather")
+            torch.addmm(t["t2"], torch.from_numpy(g2)[:i1 - i0], t["w2skip"], out=ai), lap("conv2 + BN2 + skip addmm")
+            fn.leaky_relu_(ai, 0.2), lap("LeakyReLU")
+            torch.addmm(bfc_col, wfc_t, ai.t(), out=out_t[:, i0:i1]), lap("fc addmm (transposed)")
+    return out_t.numpy().T
+
+
+def run_rounds(jobs, scan, rounds):
+    """Per-round times of the jobs, outdet's stages and its network's layers (ms)."""
     import numpy as np
     from snowbench_outdet import fast
     from snowbench_outdet.filter import MEAN, STD
@@ -50,11 +82,11 @@ def main() -> int:
     from snowbench.neighbors import knn_self
 
     times = {k: [] for k in jobs}
-    stages = {k: [] for k in ("kNN (9, with indices)", "features", "forward", "decision + score")}
+    stages = {k: [] for k in ("kNN (9, with indices)", "features", "forward (2 threads)", "decision + score")}
+    layers = {k: [] for k in LAYERS}
     w = jobs["outdet"].eval_weights_
     xyz, inten = scan.xyz, scan.intensity_as("raw255")
-    print("load before:", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
-    for _ in range(args.rounds):
+    for _ in range(rounds):
         for name, f in jobs.items():
             t = time.perf_counter()
             f.predict_with_score(scan) if f.has_score else f.predict_snow(scan)
@@ -71,16 +103,49 @@ def main() -> int:
         t4 = time.perf_counter()
         for k, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
             stages[k].append(1e3 * dt)
+        acc = {k: [0.0, 0.0] for k in LAYERS}
+        if not np.array_equal(layer_times(w, x, d, ind, acc), lg):
+            raise SystemExit("bench_outdet: the per-layer replica's logits differ from fast.logits'")
+        for k, v in acc.items():
+            layers[k].append(v)
+    return times, stages, layers
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=9)
+    args = ap.parse_args()
+    from _wads import wads_scans
+
+    import snowbench
+
+    scan = wads_scans(frames=[FRAME])[0]
+    jobs = {"outdet": snowbench.create_filter("outdet", threads=2), "Open3D ROR": snowbench.create_filter("ror")}
+    for f in jobs.values():
+        f.prepare()
+        f.predict_with_score(scan) if f.has_score else f.predict_snow(scan)  # warm-up (numba compile, caches)
+    import numba
+
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    print("load before:", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
+    times, stages, layers = run_rounds(jobs, scan, args.rounds)
     print("load after: ", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
     med = {k: statistics.median(v) for k, v in times.items()}
-    print(f"frame 36/{FRAME}, {len(scan)} points (de-duplicated), {args.rounds} rounds, numba threads "
+    ratios = [a / b for a, b in zip(times["outdet"], times["Open3D ROR"], strict=True)]
+    print(f"CPU {cpu}; frame 36/{FRAME}, {len(scan)} points (de-duplicated), {args.rounds} rounds, numba threads "
           f"{numba.get_num_threads()} ({numba.threading_layer()}), median ms:")
     for k, v in med.items():
-        print(f"  {k:<24} {v:8.1f}")
+        print(f"  {k:<24} {v:8.1f}   (range {min(times[k]):.1f}-{max(times[k]):.1f})")
     print("  outdet stages, timed one by one in the same rounds:")
     for k, v in stages.items():
         print(f"    {k:<22} {statistics.median(v):8.1f}")
-    print(f"  ratio outdet / ROR: {med['outdet'] / med['Open3D ROR']:.2f}")
+    net_cpu = sum(statistics.median(v[1] for v in layers[k]) for k in LAYERS)
+    print("  forward pass layer by layer, 1 thread (wall ms, thread CPU ms, share of CPU):")
+    for k in LAYERS:
+        wall, cpu_ms = (statistics.median(v[i] for v in layers[k]) for i in (0, 1))
+        print(f"    {k:<26} {wall:8.1f} {cpu_ms:8.1f} {100 * cpu_ms / net_cpu:5.0f} %")
+    print(f"  ratio outdet / ROR: {statistics.median(ratios):.2f} (per-round median; range {min(ratios):.2f}-{max(ratios):.2f}; "
+          f"ratio of medians {med['outdet'] / med['Open3D ROR']:.2f})")
     print(f"  ratio kNN alone / ROR: {statistics.median(stages['kNN (9, with indices)']) / med['Open3D ROR']:.2f}")
     return 0
 

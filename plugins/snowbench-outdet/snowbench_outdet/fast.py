@@ -11,8 +11,10 @@ per WADS frame, is never built):
   as a per-channel scale and shift and LeakyReLU(0.2) (the same float32 operations as torch's
   three in-place ones, bit for bit);
 - conv2 (288 products per output channel, ~90 % of the arithmetic): numba gathers the 9
-  neighbours' conv1 rows into a reused (chunk, 288) buffer, ``torch.mm`` multiplies it by the
-  (288, 32) weight; BatchNorm, plus the skip projection, LeakyReLU, the linear layer.
+  neighbours' conv1 rows and the point's 4 inputs into a reused (chunk, 292) buffer;
+  ``torch.addmm`` multiplies it by one (292, 32) matrix, conv2's weight times BatchNorm's
+  scale over the skip projection's weight, and adds BatchNorm's shift; LeakyReLU; the linear
+  layer as a (2, 32) @ (32, chunk) product.
 
 The numba kernels are serial and, like torch's operations, release the GIL; :func:`logits`
 runs the chunks on a pool of Python threads with torch's intra-op threads set to 1 (numba's
@@ -92,8 +94,9 @@ def _gather1(x, dist, ind, i0, i1, g):
 
 
 @njit(cache=True, nogil=True)
-def _gather(h1, ind, i0, i1, g):
-    """g[b, j * C + q] = h1[ind[i0 + b, j], q] for the chunk i0..i1-1 (the 9 neighbours' rows)."""
+def _gather(h1, x, ind, i0, i1, g):
+    """g[b, j * C + q] = h1[ind[i0 + b, j], q] for the chunk i0..i1-1 (the 9 neighbours' rows),
+    then g[b, K * C + q] = x[i0 + b, q] (the point's own inputs, for the skip projection)."""
     k = ind.shape[1]
     c = h1.shape[1]
     for b in range(i1 - i0):
@@ -101,6 +104,8 @@ def _gather(h1, ind, i0, i1, g):
             src = ind[i0 + b, j]
             for q in range(c):
                 g[b, j * c + q] = h1[src, q]
+        for q in range(x.shape[1]):
+            g[b, k * c + q] = x[i0 + b, q]
 
 
 @njit(cache=True, nogil=True)
@@ -134,6 +139,8 @@ class EvalWeights:
         self.wds = np.ascontiguousarray(a(blk.downsample.weight)[:, :, 0].T)  # (4, 32)
         self.s1, self.t1 = _bn(blk.bn1, a)
         self.s2, self.t2 = _bn(blk.bn2, a)
+        # conv2 with BN2's scale folded in, then the skip projection's rows: ((K * 32) + 4, 32)
+        self.w2skip = np.ascontiguousarray(np.concatenate([self.w2flat * self.s2[None, :], self.wds]))
         self.wfc = np.ascontiguousarray(a(net.fc.weight).T)  # (32, 2)
         self.bfc = a(net.fc.bias)
 
@@ -162,7 +169,6 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
     threads = max(1, min(int(threads), n_chunks))
     m = min(n, CHUNK)
     t = {k: torch.from_numpy(v) for k, v in vars(w).items()}
-    xt = torch.from_numpy(x)
     h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
     h1t = torch.from_numpy(h1)
     out_t = torch.empty((w.bfc.shape[0], n), dtype=torch.float32)  # (2, N): the logits, transposed
@@ -179,15 +185,14 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
             _bn_lrelu(h1[i0:i1], w.s1, w.t1)  # BN1, LeakyReLU
 
     def conv2(chunks):
-        g = np.empty((m, w.w2flat.shape[0]), dtype=np.float32)  # (chunk, K * C) neighbour rows
+        g = np.empty((m, w.w2skip.shape[0]), dtype=np.float32)  # (chunk, K * C + 4) neighbour rows, inputs
         a = torch.empty((m, c), dtype=torch.float32)  # (chunk, C) conv2 sums
         gt = torch.from_numpy(g)
         for ci in chunks:
             i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
-            _gather(h1, ind, i0, i1, g)
+            _gather(h1, x, ind, i0, i1, g)
             ai = a[:i1 - i0]
-            torch.mm(gt[:i1 - i0], t["w2flat"], out=ai)  # conv2 (no bias)
-            ai.mul_(t["s2"]).add_(t["t2"]).addmm_(xt[i0:i1], t["wds"])  # BN2 + skip projection
+            torch.addmm(t["t2"], gt[:i1 - i0], t["w2skip"], out=ai)  # conv2 * BN2 scale + skip, + BN2 shift
             fn.leaky_relu_(ai, 0.2)
             # dropout is identity in eval; fc as (2, C) @ (C, chunk): a wide product (the
             # (chunk, C) @ (C, 2) one took ~4x longer), the same sums in another rounding
