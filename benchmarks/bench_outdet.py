@@ -10,11 +10,13 @@ filter's 2 threads; decision + score) and, single-threaded, each layer of the fo
 (gathers, matrix products, BatchNorm/activation, head) in wall and thread CPU time; the
 per-layer replica of :func:`snowbench_outdet.fast.logits` is checked to give the same logits.
 Threads: ``OMP_NUM_THREADS`` (set it to 2 for the README figure; the filter runs with
-``threads=2``).
+``threads=2``). With ``--against REV``, a third job in the same rounds runs the same steps with
+``plugins/snowbench-outdet/snowbench_outdet/fast.py`` and ``filters/_gridknn.py`` as they are
+at git revision REV (the before/after of a speed change, with its ratio to ROR).
 
 Usage (from the repository root)::
 
-    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_outdet.py --rounds 9
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_outdet.py --rounds 9 [--against main]
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import argparse
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -73,6 +76,41 @@ def layer_times(w, x, d, ind, acc):
     return out_t.numpy().T
 
 
+def load_at(rev: str, path: str, tmp: str):
+    """The module at ``path`` (repository-relative) as it is at git revision ``rev``."""
+    import importlib.util
+
+    src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=HERE.parent, capture_output=True, text=True)
+    if src.returncode != 0:
+        raise SystemExit(f"bench_outdet: cannot read {path} at {rev!r}: {src.stderr.strip()}")
+    name = "at_rev_" + Path(path).stem
+    file = Path(tmp) / f"{name}.py"
+    file.write_text(src.stdout)
+    spec = importlib.util.spec_from_file_location(name, file)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def outdet_at(rev: str, net, tmp: str):
+    """A job running outdet's inference (kNN, features, forward, decision + score) with fast.py
+    and _gridknn.py as they are at ``rev``."""
+    import numpy as np
+    from snowbench_outdet.filter import MEAN, STD
+
+    fast, grid = (load_at(rev, p, tmp) for p in ("plugins/snowbench-outdet/snowbench_outdet/fast.py", "filters/_gridknn.py"))
+    w = fast.EvalWeights(net)
+
+    def job(scan):
+        d, ind = grid.grid_knn_sqdist(scan.xyz, 9, return_index=True)
+        np.sqrt(d, out=d)
+        x = fast.features(scan.xyz, scan.intensity_as("raw255"), d, MEAN, STD)
+        lg = fast.logits(w, x, d, ind, threads=2)
+        z = (lg[:, 1] - lg[:, 0]).astype(np.float64)
+        return lg[:, 1] > lg[:, 0], (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+    return job
+
+
 def run_rounds(jobs, scan, rounds):
     """Per-round times of the jobs, outdet's stages and its network's layers (ms)."""
     import numpy as np
@@ -89,7 +127,7 @@ def run_rounds(jobs, scan, rounds):
     for _ in range(rounds):
         for name, f in jobs.items():
             t = time.perf_counter()
-            f.predict_with_score(scan) if f.has_score else f.predict_snow(scan)
+            f(scan) if callable(f) else f.predict_with_score(scan) if f.has_score else f.predict_snow(scan)
             times[name].append(1e3 * (time.perf_counter() - t))
         t0 = time.perf_counter()
         d, ind = knn_self(xyz, 9, return_index=True)
@@ -114,7 +152,9 @@ def run_rounds(jobs, scan, rounds):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=9)
+    ap.add_argument("--against", metavar="REV", help="also time outdet's fast.py and _gridknn.py at this git revision")
     args = ap.parse_args()
+    import numpy as np
     from _wads import wads_scans
 
     import snowbench
@@ -124,6 +164,11 @@ def main() -> int:
     for f in jobs.values():
         f.prepare()
         f.predict_with_score(scan) if f.has_score else f.predict_snow(scan)  # warm-up (numba compile, caches)
+    tmp = tempfile.TemporaryDirectory()
+    if args.against:
+        jobs[f"outdet at {args.against}"] = outdet_at(args.against, jobs["outdet"].net_, tmp.name)
+        if not np.array_equal(jobs[f"outdet at {args.against}"](scan)[0], jobs["outdet"].predict_snow(scan)):
+            print(f"note: outdet's masks at {args.against} differ from the working tree's on this frame")
     import numba
 
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
@@ -147,6 +192,12 @@ def main() -> int:
     print(f"  ratio outdet / ROR: {statistics.median(ratios):.2f} (per-round median; range {min(ratios):.2f}-{max(ratios):.2f}; "
           f"ratio of medians {med['outdet'] / med['Open3D ROR']:.2f})")
     print(f"  ratio kNN alone / ROR: {statistics.median(stages['kNN (9, with indices)']) / med['Open3D ROR']:.2f}")
+    for k in times:
+        if k.startswith("outdet at "):
+            r = [a / b for a, b in zip(times[k], times["Open3D ROR"], strict=True)]
+            print(f"  ratio {k} / ROR: {statistics.median(r):.2f} (range {min(r):.2f}-{max(r):.2f}); "
+                  f"working tree / {k[10:]}: {med['outdet'] / med[k]:.2f}")
+    tmp.cleanup()
     return 0
 
 
