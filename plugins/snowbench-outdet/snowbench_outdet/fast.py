@@ -7,11 +7,14 @@ per WADS frame, is never built):
 
 - conv1: numba gathers each point's 9 (distance + 1, x, y, z, intensity) rows into a reused
   (chunk, 45) buffer; ``torch.addmm`` multiplies it by the (45, 32) weight (the per-rank
-  ``dw`` folded into the distance rows) and adds the bias; BatchNorm as a per-channel scale
-  and shift, LeakyReLU(0.2);
+  ``dw`` folded into the distance rows) and adds the bias; one numba pass applies BatchNorm
+  as a per-channel scale and shift and LeakyReLU(0.2) (the same float32 operations as torch's
+  three in-place ones, bit for bit);
 - conv2 (288 products per output channel, ~90 % of the arithmetic): numba gathers the 9
-  neighbours' conv1 rows into a reused (chunk, 288) buffer, ``torch.mm`` multiplies it by the
-  (288, 32) weight; BatchNorm, plus the skip projection, LeakyReLU, the linear layer.
+  neighbours' conv1 rows and the point's 4 inputs into a reused (chunk, 292) buffer;
+  ``torch.addmm`` multiplies it by one (292, 32) matrix, conv2's weight times BatchNorm's
+  scale over the skip projection's weight, and adds BatchNorm's shift; LeakyReLU; the linear
+  layer as a (2, 32) @ (32, chunk) product.
 
 The numba kernels are serial and, like torch's operations, release the GIL; :func:`logits`
 runs the chunks on a pool of Python threads with torch's intra-op threads set to 1 (numba's
@@ -91,8 +94,9 @@ def _gather1(x, dist, ind, i0, i1, g):
 
 
 @njit(cache=True, nogil=True)
-def _gather(h1, ind, i0, i1, g):
-    """g[b, j * C + q] = h1[ind[i0 + b, j], q] for the chunk i0..i1-1 (the 9 neighbours' rows)."""
+def _gather(h1, x, ind, i0, i1, g):
+    """g[b, j * C + q] = h1[ind[i0 + b, j], q] for the chunk i0..i1-1 (the 9 neighbours' rows),
+    then g[b, K * C + q] = x[i0 + b, q] (the point's own inputs, for the skip projection)."""
     k = ind.shape[1]
     c = h1.shape[1]
     for b in range(i1 - i0):
@@ -100,6 +104,19 @@ def _gather(h1, ind, i0, i1, g):
             src = ind[i0 + b, j]
             for q in range(c):
                 g[b, j * c + q] = h1[src, q]
+        for q in range(x.shape[1]):
+            g[b, k * c + q] = x[i0 + b, q]
+
+
+@njit(cache=True, nogil=True)
+def _bn_lrelu(h, s, t):
+    """h = LeakyReLU_0.2(h * s + t) in place, per channel (BatchNorm as scale and shift): the
+    separate float32 multiply, add and select of torch's ``mul_``, ``add_``, ``leaky_relu_``."""
+    slope = np.float32(0.2)
+    for b in range(h.shape[0]):
+        for c in range(h.shape[1]):
+            v = h[b, c] * s[c] + t[c]
+            h[b, c] = v if v > 0 else v * slope
 
 
 class EvalWeights:
@@ -122,6 +139,8 @@ class EvalWeights:
         self.wds = np.ascontiguousarray(a(blk.downsample.weight)[:, :, 0].T)  # (4, 32)
         self.s1, self.t1 = _bn(blk.bn1, a)
         self.s2, self.t2 = _bn(blk.bn2, a)
+        # conv2 with BN2's scale folded in, then the skip projection's rows: ((K * 32) + 4, 32)
+        self.w2skip = np.ascontiguousarray(np.concatenate([self.w2flat * self.s2[None, :], self.wds]))
         self.wfc = np.ascontiguousarray(a(net.fc.weight).T)  # (32, 2)
         self.bfc = a(net.fc.bias)
 
@@ -150,10 +169,10 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
     threads = max(1, min(int(threads), n_chunks))
     m = min(n, CHUNK)
     t = {k: torch.from_numpy(v) for k, v in vars(w).items()}
-    xt = torch.from_numpy(x)
     h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
     h1t = torch.from_numpy(h1)
-    out = torch.empty((n, w.bfc.shape[0]), dtype=torch.float32)
+    out_t = torch.empty((w.bfc.shape[0], n), dtype=torch.float32)  # (2, N): the logits, transposed
+    wfc_t, bfc_col = t["wfc"].t().contiguous(), t["bfc"][:, None]  # (2, C), (2, 1)
 
     def conv1(chunks):
         g = np.empty((m, w.w1flat.shape[0]), dtype=np.float32)  # (chunk, K * 5) distances and input rows
@@ -163,20 +182,21 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
             _gather1(x, dist, ind, i0, i1, g)
             h = h1t[i0:i1]
             torch.addmm(t["b1"], gt[:i1 - i0], t["w1flat"], out=h)  # conv1: bias + per-rank products
-            fn.leaky_relu_(h.mul_(t["s1"]).add_(t["t1"]), 0.2)  # BN1, LeakyReLU
+            _bn_lrelu(h1[i0:i1], w.s1, w.t1)  # BN1, LeakyReLU
 
     def conv2(chunks):
-        g = np.empty((m, w.w2flat.shape[0]), dtype=np.float32)  # (chunk, K * C) neighbour rows
+        g = np.empty((m, w.w2skip.shape[0]), dtype=np.float32)  # (chunk, K * C + 4) neighbour rows, inputs
         a = torch.empty((m, c), dtype=torch.float32)  # (chunk, C) conv2 sums
         gt = torch.from_numpy(g)
         for ci in chunks:
             i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
-            _gather(h1, ind, i0, i1, g)
+            _gather(h1, x, ind, i0, i1, g)
             ai = a[:i1 - i0]
-            torch.mm(gt[:i1 - i0], t["w2flat"], out=ai)  # conv2 (no bias)
-            ai.mul_(t["s2"]).add_(t["t2"]).addmm_(xt[i0:i1], t["wds"])  # BN2 + skip projection
+            torch.addmm(t["t2"], gt[:i1 - i0], t["w2skip"], out=ai)  # conv2 * BN2 scale + skip, + BN2 shift
             fn.leaky_relu_(ai, 0.2)
-            torch.addmm(t["bfc"], ai, t["wfc"], out=out[i0:i1])  # dropout is identity in eval; fc
+            # dropout is identity in eval; fc as (2, C) @ (C, chunk): a wide product (the
+            # (chunk, C) @ (C, 2) one took ~4x longer), the same sums in another rounding
+            torch.addmm(bfc_col, wfc_t, ai.t(), out=out_t[:, i0:i1])
 
     with torch_threads(1):
         if threads == 1:
@@ -187,7 +207,7 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
                 for stage in (conv1, conv2):
                     nxt = itertools.count()
                     list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
-    return out.numpy()
+    return out_t.numpy().T
 
 
 def _take(counter, n_items):
