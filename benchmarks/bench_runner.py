@@ -48,12 +48,13 @@ def np_unique_dedup(points):
     return u, idx.astype(np.int64), inv.reshape(-1).astype(np.int64)
 
 
-def compressed_save(path, **arrays):
+def compressed_save(path, *, durable=True, **arrays):
     from snowbench.results import atomic_write_bytes
 
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue(), durable=durable)
+    return len(buf.getvalue())
 
 
 class Stages:
@@ -83,8 +84,9 @@ def patched(variant: str, stages: Stages, cache_dir: Path):
     import snowbench.datasets.synthetic as syn
     import snowbench.datasets.wads as wads
 
+    import snowbench.evaluate as evaluate
     import snowbench.metrics as metrics
-    import snowbench.runner as runner
+    import snowbench.store as store
     from snowbench.base import SnowFilter
 
     saved = []
@@ -99,7 +101,7 @@ def patched(variant: str, stages: Stages, cache_dir: Path):
         os.environ["SNOWBENCH_NO_CACHE"] = "1"
         put(io_mod, "dedup_points", np_unique_dedup)
         put(wads, "dedup_points", np_unique_dedup)
-        put(runner, "atomic_save_npz", compressed_save)
+        put(store, "atomic_save_npz", compressed_save)
     else:
         os.environ.pop("SNOWBENCH_NO_CACHE", None)
     put(io_mod, "dedup_points", stages.wrap("dedup", io_mod.dedup_points))
@@ -108,9 +110,9 @@ def patched(variant: str, stages: Stages, cache_dir: Path):
         put(cls, "load", stages.wrap("load", cls.load))
     put(SnowFilter, "score_snow", stages.wrap("score", SnowFilter.score_snow))
     put(metrics, "confusion_counts", stages.wrap("counts", metrics.confusion_counts))
-    put(runner, "_range_bin_rows", stages.wrap("counts", runner._range_bin_rows))
-    put(runner, "_write_part", stages.wrap("storage", runner._write_part))
-    put(runner, "_finalize", stages.wrap("storage", runner._finalize))
+    put(evaluate, "binned_counts", stages.wrap("counts", evaluate.binned_counts))
+    put(store.RunStore, "write_part", stages.wrap("storage", store.RunStore.write_part))
+    put(store.RunStore, "finalize", stages.wrap("storage", store.RunStore.finalize))
     try:
         yield
     finally:

@@ -312,7 +312,7 @@ def _resolved_invocation(args) -> dict:
         inv["scores"] = not args.no_scores
         inv["filters"], inv["datasets"] = _filter_specs(args), _dataset_specs(args)
         return inv
-    from snowbench.runner import read_invocation
+    from snowbench.store import read_invocation
 
     inv = read_invocation(args.resume)
     for k in RUN_DEFAULTS:
@@ -337,7 +337,6 @@ def cmd_run(args) -> int:
     inv = _resolved_invocation(args)
     executor = _executor(args)
     try:
-        executor.check_specs(inv["filters"], inv["datasets"])  # before anything is written or started
         with executor:
             path = run_benchmark(
                 inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,

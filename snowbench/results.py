@@ -74,10 +74,13 @@ def _umask() -> int:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike):
+def atomic_path(path: str | os.PathLike, *, durable: bool = True):
     """Yield a temporary path next to ``path``; on success it is fsynced and renamed onto
     ``path``, so readers see the old file or the whole new one (never a half-written file,
     also on a full disk). On any error the temporary file is removed and ``path`` is untouched.
+    ``durable=False`` skips the fsync (the rename is still atomic for other processes; after an
+    operating-system crash the file may be empty): for files that a later step checks or syncs,
+    such as a run's parts (:mod:`snowbench.store`).
 
     For writers that want a file name (``savefig``, ``torch.save``, ``ndarray.tofile``)::
 
@@ -91,8 +94,8 @@ def atomic_path(path: str | os.PathLike):
     try:
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; use the user's umask
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
+        if durable:
+            fsync_file(tmp)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -100,6 +103,12 @@ def atomic_path(path: str | os.PathLike):
         except FileNotFoundError:
             pass
         raise
+
+
+def fsync_file(path: str | os.PathLike) -> None:
+    """Flush ``path``'s data to the disk."""
+    with open(path, "rb+") as fh:
+        os.fsync(fh.fileno())
 
 
 def _make_parent(path: Path) -> None:
@@ -125,9 +134,10 @@ def check_writable(path: str | os.PathLike, what: str = "output") -> None:
         pass
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, durable: bool = True) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one
+    (``durable``: see :func:`atomic_path`)."""
+    with atomic_path(path, durable=durable) as tmp, open(tmp, "wb") as fh:
         fh.write(data)
 
 
@@ -187,20 +197,23 @@ class RunLock:
         self.release()
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
+def atomic_write_text(path: str | os.PathLike, text: str, *, durable: bool = True) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"), durable=durable)
 
 
-def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
+def atomic_save_npz(path: str | os.PathLike, *, durable: bool = True, **arrays) -> int:
     """An ``.npz`` of ``arrays``, written atomically and uncompressed: compressing masks and
-    scores cost a run about as much as some filters (issue 16), and ``np.load`` reads either."""
+    scores cost a run about as much as some filters (issue 16), and ``np.load`` reads either.
+    Returns the file's size in bytes."""
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
+    data = buf.getvalue()
+    atomic_write_bytes(path, data, durable=durable)
+    return len(data)
 
 
-def write_json(path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+def write_json(path, obj, *, durable: bool = True) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n", durable=durable)
 
 
 def _json_default(o):

@@ -44,6 +44,7 @@ from snowbench.params import parse_value
 from snowbench.results import RunLock, atomic_path, atomic_write_text, load_run, write_json
 from snowbench.runner import DatasetSpec, FilterSpec, RunError, run_benchmark
 from snowbench.seen import SeenData
+from snowbench.store import is_finished, run_status
 
 __all__ = ["Objective", "parse_objective", "parse_axes", "parse_ranges", "grid_configs", "random_configs",
            "check_disjoint", "run_sweep", "frontier_table", "format_frontier", "SweepResult", "SWEEP_FILE"]
@@ -276,14 +277,10 @@ def _now() -> str:
 
 def _phase(run_dir: Path, filters, dataset: DatasetSpec, *, executor, max_scans, warmup, scores, keep_arrays,
            seed, seen, progress, command) -> Path:
-    manifest = run_dir / "manifest.json"
-    resume = False
-    if manifest.exists():
-        status = json.loads(manifest.read_text()).get("status")
-        if status in ("complete", "complete_with_errors"):
-            return run_dir
-        resume = True
-    return run_benchmark(filters, [dataset], run_dir=run_dir, resume=resume, executor=executor, max_scans=max_scans,
+    status = run_status(run_dir)
+    if is_finished(status):
+        return run_dir
+    return run_benchmark(filters, [dataset], run_dir=run_dir, resume=status is not None, executor=executor, max_scans=max_scans,
                          keep_arrays=keep_arrays, warmup=warmup, scores=scores, seed=seed, progress=progress,
                          seen_data=seen, command=command)
 

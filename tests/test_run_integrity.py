@@ -365,11 +365,11 @@ def test_full_disk_during_a_run_is_one_line_and_keeps_finished_parts(tmp_path, c
     real = R.atomic_write_bytes
     calls = {"n": 0}
 
-    def flaky(path, data):
+    def flaky(path, data, **kw):
         if Path(path).name == "records.csv":
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         calls["n"] += 1
-        return real(path, data)
+        return real(path, data, **kw)
 
     monkeypatch.setattr(R, "atomic_write_bytes", flaky)
     out = tmp_path / "out"

@@ -1,0 +1,207 @@
+"""Evaluation: what is measured on every scan of a work unit, as a list of measures.
+
+After the timed call, the runner hands each scan's outcome (a :class:`ScanOutcome`: the scan, the
+filter's mask and score, the dataset protocol's scored view and the scan's record) to every
+entry of :data:`MEASURES`, in order. A measure writes into the scan's record (``record``), into
+the unit's :class:`~snowbench.executors.UnitResult` (range-bin rows, kept arrays) or into the
+unit's ``state`` (a dict per unit), and may have a ``finish`` step run once at the end of the
+unit (the score sample is concatenated there). A new per-scan measure is one :class:`Measure`
+entry (:func:`register_measure`); where its output is stored is the store's business
+(:mod:`snowbench.store`): record fields need a column in
+:data:`~snowbench.results.RECORD_COLUMNS`, unit-level outputs a field of ``UnitResult``.
+
+Confusion counts of the scan and of every 3-D range bin come from one ``np.bincount`` over
+(range bin, label class, prediction) per scan (:func:`binned_counts`), which gives exactly the
+counts of :func:`snowbench.metrics.confusion_counts` on the whole view and on each bin's subset.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from snowbench.errors import ConfigError, InputError
+from snowbench.results import RANGE_BINS
+from snowbench.scan import IGNORED, NOT_SNOW, SNOW
+
+__all__ = ["ScanOutcome", "Measure", "MEASURES", "register_measure", "measure_scan", "finish_unit",
+           "binned_counts", "range_bin_rows", "SCORE_SAMPLE_PER_SCAN"]
+
+SCORE_SAMPLE_PER_SCAN = 20000  # points per scan kept (uniformly at random) for PR curves
+
+# Upper edges of the first bins; the last bin is [40, inf): a point at inf or NaN range, or at a
+# negative one, is in no bin (it still counts in the scan's totals).
+_EDGES = np.array([hi for _, hi, _ in RANGE_BINS[:-1]], dtype=np.float64)
+_N_BINS = len(RANGE_BINS)
+_NO_BIN = _N_BINS            # slot of the points outside every bin
+_CLASSES = 4                 # label class: 0 snow, 1 not snow, 2 ignored, 3 any other value
+
+
+class ProtocolShapeError(InputError, ValueError):
+    """A scored view whose mask and labels differ in length."""
+
+
+@dataclass(frozen=True)
+class BinnedCounts:
+    """Counts per (bin, label class, prediction): ``table[b, c, p]``; bin ``_N_BINS`` holds the
+    points in no range bin."""
+
+    table: np.ndarray  # (_N_BINS + 1, _CLASSES, 2) int64
+    labelled: bool
+
+    def counts(self, rows: slice | int) -> dict:
+        t = self.table[rows]
+        t = t.reshape(-1, _CLASSES, 2).sum(axis=0)
+        tp, fp = int(t[0, 1]), int(t[1, 1])
+        return {"tp": tp, "fp": fp, "fn": int(t[0].sum()) - tp, "tn": int(t[1].sum()) - fp, "ignored": int(t[2].sum())}
+
+    def n_points(self, rows: slice | int) -> int:
+        return int(self.table[rows].sum())
+
+    def n_pred(self, rows: slice | int) -> int:
+        return int(self.table[rows][..., 1].sum())
+
+
+def binned_counts(pred: np.ndarray, label: np.ndarray | None, range_m: np.ndarray) -> BinnedCounts:
+    """One ``np.bincount`` of (3-D range bin of :data:`~snowbench.results.RANGE_BINS`, label
+    class, prediction) over the scored elements."""
+    pred = np.asarray(pred, dtype=bool)
+    rng = np.asarray(range_m)
+    if label is not None and np.shape(label) != pred.shape:
+        raise ProtocolShapeError(f"mask shape {pred.shape} does not match label shape {np.shape(label)}")
+    bins = np.searchsorted(_EDGES, rng, side="right")
+    bins[~((rng >= 0.0) & (rng < np.inf))] = _NO_BIN  # NaN, negative and infinite ranges
+    if label is None:
+        cls = np.full(pred.shape, 3, dtype=np.intp)
+    else:
+        lab = np.asarray(label)
+        cls = np.full(pred.shape, 3, dtype=np.intp)
+        cls[lab == SNOW] = 0
+        cls[lab == NOT_SNOW] = 1
+        cls[lab == IGNORED] = 2
+    key = (bins * _CLASSES + cls) * 2 + pred
+    table = np.bincount(key.ravel(), minlength=(_N_BINS + 1) * _CLASSES * 2).reshape(_N_BINS + 1, _CLASSES, 2)
+    return BinnedCounts(table, label is not None)
+
+
+def range_bin_rows(bc: BinnedCounts) -> list[dict]:
+    """One row per range bin: ``bin``, ``n_points``, ``n_pred_snow`` and, when labelled, the
+    confusion counts of the points in that bin."""
+    rows = []
+    for b, (_, _, name) in enumerate(RANGE_BINS):
+        row = {"bin": name, "n_points": bc.n_points(b), "n_pred_snow": bc.n_pred(b)}
+        if bc.labelled:
+            row.update(bc.counts(b))
+        rows.append(row)
+    return rows
+
+
+@dataclass
+class ScanOutcome:
+    """One scan of a unit after its timed call: what every measure reads."""
+
+    unit: Any              # the WorkUnit (filter_key, dataset_key, keep_arrays, ...)
+    index: int             # scan index in the dataset
+    scan: Any              # the Scan
+    mask: np.ndarray       # (N,) bool, the filter's decision per point
+    score: np.ndarray | None
+    view: Any              # the dataset protocol's ScoredView
+    record: dict = field(default_factory=dict)
+
+    @cached_property
+    def binned(self) -> BinnedCounts:
+        """The scan's counts per range bin, computed once for every measure that needs them."""
+        return binned_counts(self.view.pred, self.view.label, self.view.range_m)
+
+
+@dataclass(frozen=True)
+class Measure:
+    """One per-scan measure: ``scan(outcome, result, state)`` after every scan of a unit,
+    ``finish(result, state)`` once at the end of the unit (None: nothing to finish)."""
+
+    name: str
+    scan: Callable[[ScanOutcome, Any, dict], None]
+    finish: Callable[[Any, dict], None] | None = None
+
+
+def _counts(o: ScanOutcome, res, state: dict) -> None:
+    o.record["n_pred_snow"] = int(np.count_nonzero(o.mask))
+    if o.view.label is not None:
+        o.record.update(o.binned.counts(slice(None)))
+        o.record["n_label_snow"] = int(o.binned.table[:, 0, :].sum())
+
+
+def _range_bins(o: ScanOutcome, res, state: dict) -> None:
+    u = o.unit
+    for row in range_bin_rows(o.binned):
+        row.update(filter_key=u.filter_key, dataset_key=u.dataset_key, scan_index=o.index)
+        res.range_bins.append(row)
+
+
+def _kept_arrays(o: ScanOutcome, res, state: dict) -> None:
+    if o.index not in o.unit.keep_arrays:
+        return
+    entry = {"mask_packed": np.packbits(o.mask), "n": np.int64(len(o.mask))}
+    if o.score is not None:
+        entry["score"] = o.score.astype(np.float32)
+    res.arrays[o.index] = entry
+    scene = {"xyz": np.asarray(o.scan.xyz), "range": o.scan.range}
+    if o.scan.label is not None:
+        scene["label"] = np.asarray(o.scan.label)
+    res.scene[o.index] = scene
+
+
+def _score_sample(o: ScanOutcome, res, state: dict) -> None:
+    view = o.view
+    if view.score is None or view.label is None:
+        return
+    label = view.label
+    scored = np.flatnonzero(label >= 0)
+    take = scored
+    if scored.size > SCORE_SAMPLE_PER_SCAN:
+        g = np.random.default_rng(zlib.crc32(f"{o.unit.filter_key}/{o.scan.source_id}".encode()))
+        take = np.sort(g.choice(scored, SCORE_SAMPLE_PER_SCAN, replace=False))
+    state.setdefault("score_sample", []).append(
+        {"score": view.score[take], "label": label[take], "scan_index": np.full(take.size, o.index, np.int32),
+         "weight": np.full(take.size, scored.size / max(take.size, 1), np.float32)})
+
+
+def _finish_score_sample(res, state: dict) -> None:
+    samples = state.get("score_sample")
+    if samples:
+        res.score_sample = {k: np.concatenate([s[k] for s in samples]) for k in samples[0]}
+
+
+#: The per-scan measures, run in this order after every timed call.
+MEASURES: list[Measure] = [
+    Measure("counts", _counts),
+    Measure("range_bins", _range_bins),
+    Measure("kept_arrays", _kept_arrays),
+    Measure("score_sample", _score_sample, _finish_score_sample),
+]
+
+
+def register_measure(measure: Measure) -> Measure:
+    """Append ``measure`` to :data:`MEASURES` (ConfigError when its name is taken)."""
+    if any(m.name == measure.name for m in MEASURES):
+        raise ConfigError(f"per-scan measure {measure.name!r} is already registered")
+    MEASURES.append(measure)
+    return measure
+
+
+def measure_scan(outcome: ScanOutcome, res, state: dict, measures: list[Measure] | None = None) -> None:
+    """Run every measure on one scan's outcome."""
+    for m in MEASURES if measures is None else measures:
+        m.scan(outcome, res, state)
+
+
+def finish_unit(res, state: dict, measures: list[Measure] | None = None) -> None:
+    """Run the ``finish`` step of every measure that has one, once per unit."""
+    for m in MEASURES if measures is None else measures:
+        if m.finish is not None:
+            m.finish(res, state)

@@ -1,0 +1,58 @@
+"""Executors: where work units run.
+
+One interface, :meth:`Executor.map_unordered`, behind which
+
+- :class:`SerialExecutor` runs units one after another in the coordinating process: no
+  isolation and no timeout, nothing between the filter and the clock but the timing call;
+- :class:`ProcessExecutor` runs them in supervised worker processes (``spawn``): a unit whose
+  worker hangs past the per-scan timeout, calls ``os._exit``, segfaults or is killed for
+  memory is reported as that unit's failure (filter, scan, signal or exit code named), the
+  worker is replaced, and every other unit still runs. This is the default of ``snowbench run``;
+- :class:`DaskExecutor` runs each unit as one task on a Dask cluster (a ``LocalCluster`` it
+  starts, or an existing scheduler): results stream back with ``as_completed``, a unit whose
+  worker died is rerun by the scheduler up to a stated number of times, and workers refuse to
+  run when their snowbench code or their view of the data differs from the coordinator's.
+  Needs the extra ``snowbench[dask]``; ``distributed`` is imported only when it is used.
+
+Workers never write files: they *return* :class:`UnitResult` objects and the
+coordinator alone writes the run directory. A unit function takes ``(unit, on_scan=None)`` and
+calls ``on_scan(scan_index)`` before each scan, which is how the supervisor knows what a worker
+is doing when it has to be stopped.
+"""
+
+from snowbench.executors.base import (
+    DEFAULT_TIMEOUT_S,
+    WORKERS_ENV,
+    Executor,
+    ExecutorConfigError,
+    UnitResult,
+    describe_exit,
+    failed_result,
+)
+from snowbench.executors.dask_exec import (
+    _PATH_PARAM,
+    DEFAULT_DASK_RETRIES,
+    PROGRESS_TOPIC,
+    DaskClusterError,
+    DaskExecutor,
+    NoWorkersError,
+    WorkerMismatchError,
+    _dask_task,
+    _run_watched,
+    _worker_mismatch,
+    code_identity,
+)
+from snowbench.executors.local import ProcessExecutor, SerialExecutor
+from snowbench.executors.registry import (
+    EXECUTORS,
+    ExecutorKind,
+    make_executor,
+    register_executor,
+    unregister_executor,
+)
+
+__all__ = ["UnitResult", "Executor", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "WORKERS_ENV",
+           "EXECUTORS", "ExecutorKind", "ExecutorConfigError", "register_executor", "unregister_executor",
+           "DEFAULT_TIMEOUT_S", "DEFAULT_DASK_RETRIES", "describe_exit", "code_identity", "WorkerMismatchError",
+           "DaskClusterError", "NoWorkersError", "PROGRESS_TOPIC", "failed_result",
+           "_worker_mismatch", "_run_watched", "_dask_task", "_PATH_PARAM"]

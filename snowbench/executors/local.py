@@ -1,0 +1,237 @@
+"""Executors on this machine: :class:`SerialExecutor` (in the coordinating process) and
+:class:`ProcessExecutor` (supervised ``spawn`` worker processes)."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import time
+from collections import deque
+from collections.abc import Callable
+from multiprocessing.connection import wait
+from typing import Any
+
+from snowbench.executors.base import DEFAULT_TIMEOUT_S, WORKERS_ENV, Executor, describe_exit, failed_result
+
+__all__ = ["SerialExecutor", "ProcessExecutor"]
+
+
+class SerialExecutor(Executor):
+    """In the coordinating process, one unit at a time: the mode for publishable timings.
+
+    A filter that raises, or calls ``sys.exit``, fails only its scan; one that hangs or crashes
+    the interpreter takes the run with it (use :class:`ProcessExecutor` for isolation).
+    """
+
+    kind = "serial"
+
+    def map_unordered(self, fn, units, on_scan=None):
+        old = os.environ.get(WORKERS_ENV)
+        os.environ[WORKERS_ENV] = "1"
+        try:
+            for u in units:
+                cb = on_scan
+                yield fn(u) if cb is None else fn(u, on_scan=lambda i, _uid=u.unit_id, _cb=cb: _cb(_uid, i))
+        finally:
+            if old is None:
+                os.environ.pop(WORKERS_ENV, None)
+            else:
+                os.environ[WORKERS_ENV] = old
+
+
+def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
+    """A supervised worker: receive a unit, run it, send the result; ``None`` ends it."""
+    # The coordinator handles Ctrl-C (it stops the workers and keeps what finished).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ[WORKERS_ENV] = str(jobs)
+    import importlib
+
+    for mod in preload:  # the filters' modules, imported while the coordinator runs pre-flight
+        try:
+            importlib.import_module(mod)
+        except Exception:  # noqa: BLE001 - the unit itself will report the import error
+            pass
+    while True:
+        try:
+            unit = conn.recv()
+        except (EOFError, OSError):
+            return  # the coordinator is gone
+        if unit is None:
+            return
+
+        def on_scan(idx, _uid=unit.unit_id):
+            conn.send(("scan", _uid, int(idx)))
+
+        try:
+            res = fn(unit, on_scan=on_scan)
+        except BaseException as exc:  # noqa: BLE001 - reported as the unit's failure
+            conn.send(("error", unit.unit_id, f"{type(exc).__name__}: {exc}"))
+            continue
+        conn.send(("done", unit.unit_id, res))
+
+
+class _Worker:
+    def __init__(self, ctx, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
+        self.fn = fn
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, preload), daemon=True)
+        self.proc.start()
+        child.close()  # so that a dead worker reads as EOF here
+        self.unit = None
+        self.scan: int | None = None
+        self.since = time.monotonic()
+
+    def assign(self, unit) -> None:
+        self.unit, self.scan, self.since = unit, None, time.monotonic()
+        self.conn.send(unit)
+
+    def stop(self, grace_s: float = 2.0) -> None:
+        if self.proc.is_alive():
+            try:
+                self.conn.send(None)
+            except (OSError, ValueError):
+                pass
+            self.proc.join(grace_s)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(grace_s)
+        self.conn.close()
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(5.0)
+        self.conn.close()
+
+
+class ProcessExecutor(Executor):
+    """Supervised local worker processes (``spawn``: safe with torch and OpenMP pools).
+
+    Parameters
+    ----------
+    jobs : int
+        Worker processes, i.e. units running at once (>= 1). For timings you publish use 1.
+    timeout_s : float or None
+        A worker that sends no sign of progress for this long (the setup of a unit, or one scan
+        with its warm-up) is killed and its unit recorded as failed. ``None``: no limit.
+    """
+
+    kind = "process"
+    isolated = True
+    _on_scan: Callable | None = None
+
+    def __init__(self, jobs: int = 1, timeout_s: float | None = DEFAULT_TIMEOUT_S) -> None:
+        if int(jobs) < 1:
+            raise ValueError(f"jobs must be >= 1, got {jobs}")
+        if timeout_s is not None and not float(timeout_s) > 0:
+            raise ValueError(f"timeout_s must be > 0 seconds (or None), got {timeout_s}")
+        self.jobs = int(jobs)
+        self.timeout_s = None if timeout_s is None else float(timeout_s)
+        self._ready: list[_Worker] = []  # started by start(), not yet used
+
+    def start(self, fn, preload=()) -> None:
+        """Spawn the workers now: their start-up (interpreter, imports) overlaps the
+        coordinator's pre-flight instead of following it."""
+        ctx = multiprocessing.get_context("spawn")
+        while len(self._ready) < self.jobs:
+            self._ready.append(_Worker(ctx, fn, self.jobs, tuple(preload)))
+
+    def shutdown(self) -> None:
+        ready, self._ready = self._ready, []
+        for w in ready:
+            w.stop()
+
+    @staticmethod
+    def _where(w: _Worker) -> str:
+        u = w.unit
+        at = "while setting up its unit" if w.scan is None else f"on scan index {w.scan}"
+        return f"filter {u.filter.name!r} ({u.filter_key}) {at} (dataset {u.dataset_key})"
+
+    def _take_ready(self, fn) -> list[_Worker]:
+        """The workers :meth:`start` spawned for ``fn`` and still alive; the others are stopped."""
+        idle = [w for w in self._ready if w.fn is fn and w.proc.is_alive()]
+        for w in self._ready:
+            if w not in idle:
+                w.stop()
+        self._ready = []
+        return idle
+
+    def _wait_timeout(self, busy: list[_Worker]) -> float | None:
+        if self.timeout_s is None:
+            return None
+        now = time.monotonic()
+        return max(0.0, min(w.since + self.timeout_s - now for w in busy)) + 0.01
+
+    def _outcome(self, w: _Worker, ready: set):
+        """What worker ``w`` has to report: a result, ``"dead"``, ``"timeout"`` or None (working)."""
+        out: Any = None
+        if w.conn in ready or w.proc.sentinel in ready:
+            out = self._drain(w)
+        if out is None and self.timeout_s is not None and time.monotonic() - w.since > self.timeout_s:
+            return "timeout"
+        return out
+
+    def _settle(self, w: _Worker, out, idle: list[_Worker]):
+        """The result to yield for worker ``w``'s outcome ``out``; the worker is reused or killed."""
+        if isinstance(out, str) and out == "timeout":
+            w.kill()
+            return failed_result(w.unit, f"TimeoutError: {self._where(w)} made no progress for "
+                                         f"{self.timeout_s:g} s (--timeout-s); the worker was killed")
+        if isinstance(out, str) and out == "dead":
+            res = failed_result(w.unit, f"WorkerDied: the worker process running {self._where(w)} "
+                                        f"{describe_exit(w.proc.exitcode)}")
+            w.kill()
+            return res
+        idle.append(w)
+        return out
+
+    def map_unordered(self, fn, units, on_scan=None):
+        self._on_scan = on_scan  # told by _drain of each scan a worker starts
+        ctx = multiprocessing.get_context("spawn")
+        pending: deque = deque(units)
+        idle = self._take_ready(fn)
+        busy: list[_Worker] = []
+        try:
+            while pending or busy:
+                while pending and len(busy) < self.jobs:
+                    w = idle.pop() if idle else _Worker(ctx, fn, self.jobs)
+                    w.assign(pending.popleft())
+                    busy.append(w)
+                ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], self._wait_timeout(busy)))
+                for w in list(busy):
+                    out = self._outcome(w, ready)
+                    if out is not None:
+                        busy.remove(w)
+                        yield self._settle(w, out, idle)
+        finally:
+            for w in busy:
+                w.kill()
+            for w in idle:
+                w.stop()
+
+    def _drain(self, w: _Worker):
+        """Read what the worker sent: a result, ``"dead"``, or None (still working)."""
+        eof = False
+        while True:
+            try:
+                if not w.conn.poll():
+                    break
+                msg = w.conn.recv()
+            except (EOFError, OSError):
+                eof = True
+                break
+            kind, _uid, payload = msg
+            if kind == "scan":
+                w.scan, w.since = payload, time.monotonic()
+                if self._on_scan is not None:
+                    self._on_scan(_uid, payload)
+            elif kind == "done":
+                return payload
+            elif kind == "error":
+                return failed_result(w.unit, payload)
+        if eof or not w.proc.is_alive():
+            w.proc.join(5.0)  # the pipe closes a moment before the exit code is known
+            return "dead"
+        return None
+

@@ -1,0 +1,358 @@
+"""The run store: one run directory, written by the coordinator alone (the last step of
+plan -> execute -> evaluate -> store).
+
+Layout: see :mod:`snowbench.results`. The API is small on purpose, so the storage format can
+change behind it:
+
+- :meth:`RunStore.start` / :meth:`RunStore.resume` (inside ``with RunStore(path)``, which holds its lock): a new run's
+  manifest, or an interrupted run's manifest checked against this invocation and its data;
+- :meth:`RunStore.write_part`: one finished work unit (its kept arrays, score sample and records);
+- :meth:`RunStore.done_units` / :meth:`RunStore.iter_parts`: what is stored so far;
+- :meth:`RunStore.finalize`: the run's tables (``records.csv``, ``range_bins.csv``, ``scores/``,
+  ``summary.csv``) and final status, after which the parts are removed;
+- :func:`run_status` (what a sweep's phase resumes), :func:`read_invocation`, :func:`load_run`
+  and :class:`~snowbench.results.RunResult` (``summary()``) to read a run back.
+
+Parts are written without an fsync each (the hot path of a run): every file is still replaced
+atomically, and each part lists the files it wrote with their sizes, so a part whose files did
+not all reach the disk (an operating-system crash) reads as not done and its unit is rerun. The
+kept arrays are synced once, in :meth:`RunStore.finalize`, before the manifest says ``complete``;
+the tables and the manifest are written with an fsync.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import os
+import shlex
+import shutil
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from snowbench.plan import INVOCATION_KEYS, DatasetSpec, FilterSpec, RunError, WorkUnit, _short_hash
+from snowbench.provenance import git_info, machine_info, package_versions, thread_info
+from snowbench.results import (
+    RECORD_COLUMNS,
+    RunLock,
+    RunResult,
+    atomic_save_npz,
+    atomic_write_text,
+    fsync_file,
+    load_run,
+    summarize,
+    write_json,
+)
+from snowbench.seen import in_sample_from_meta
+
+__all__ = ["RunStore", "read_invocation", "read_manifest", "run_status", "is_finished", "new_manifest", "new_run_id", "failed_unit_records",
+           "load_run", "RunResult"]
+
+log = logging.getLogger("snowbench.store")
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def new_run_id(payload: Any) -> str:
+    """``<UTC time>-<hash>``: sortable by start time, unique per call."""
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    return f"{stamp}-{_short_hash([payload, time.time_ns()], 6)}"
+
+
+def argv_command() -> str:
+    return " ".join(shlex.quote(a) for a in sys.argv)
+
+
+def read_manifest(run_dir: Path) -> dict:
+    """The manifest of the run in ``run_dir``; RunError when it is not a readable run."""
+    p = Path(run_dir) / "manifest.json"
+    if not Path(run_dir).is_dir():
+        raise RunError(f"{run_dir} does not exist; --resume takes the directory of an earlier run")
+    if not p.is_file():
+        raise RunError(f"{run_dir} is not a snowbench run (it has no manifest.json)")
+    try:
+        return json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RunError(f"{p} is unreadable ({exc}); this run cannot be resumed") from None
+
+
+def run_status(run_dir: str | os.PathLike) -> str | None:
+    """The stored status of the run in ``run_dir`` (``incomplete``, ``complete``,
+    ``complete_with_errors``), or None when it holds no run yet."""
+    p = Path(run_dir) / "manifest.json"
+    if not p.exists():
+        return None
+    return read_manifest(Path(run_dir)).get("status") or "incomplete"
+
+
+def is_finished(status: str | None) -> bool:
+    """True for the statuses of a run with every unit stored (nothing to resume)."""
+    return status in ("complete", "complete_with_errors")
+
+
+def read_invocation(run_dir: str | os.PathLike) -> dict:
+    """The stored invocation of a run: ``{"filters": [FilterSpec], "datasets": [DatasetSpec],
+    "max_scans", "keep_arrays", "warmup", "scores", "seed"}`` — what ``--resume RUN_DIR`` reruns."""
+    manifest = read_manifest(Path(run_dir))
+    inv = manifest.get("invocation")
+    if not inv:
+        raise RunError(f"{run_dir} was written by an older snowbench that did not store its invocation; "
+                       "resume it by repeating its original flags with --resume")
+    out = {k: inv.get(k) for k in INVOCATION_KEYS}
+    out["filters"] = [FilterSpec.of(f["name"], **f["params"]) for f in inv["filters"]]
+    out["datasets"] = [DatasetSpec.of(d["name"], **d["params"]) for d in inv["datasets"]]
+    return out
+
+
+def _resume_diffs(manifest: dict, invocation: dict, fmeta: dict, dmeta: dict) -> list[str]:
+    stored = manifest.get("invocation") or {}
+    diffs = []
+    for what, given in (("filters", fmeta), ("datasets", dmeta)):
+        have = sorted(manifest.get(what, {}))
+        if have != sorted(given):
+            diffs.append(f"{what} (stored {', '.join(have)}; given {', '.join(sorted(given))})")
+    for k in INVOCATION_KEYS:
+        if k in stored and stored[k] != invocation[k]:
+            diffs.append(f"{k} (stored {stored[k]!r}, given {invocation[k]!r})")
+    return diffs
+
+
+def check_resume(run_dir: Path, manifest: dict, invocation: dict, fmeta: dict, dmeta: dict) -> None:
+    """RunError unless this invocation and the data identity of pre-flight match the stored run."""
+    diffs = _resume_diffs(manifest, invocation, fmeta, dmeta)
+    if diffs:
+        raise RunError(f"cannot resume {run_dir}: this invocation differs from the stored run in "
+                       f"{'; '.join(diffs)}. Run `snowbench run --resume {run_dir}` with no other flags "
+                       "to continue it as stored")
+    for dkey, meta in dmeta.items():
+        old = manifest["datasets"][dkey]
+        for field_ in ("fingerprint", "data_stamp", "scan_ids"):
+            if field_ in old and old[field_] != meta[field_]:
+                raise RunError(f"cannot resume {run_dir}: the data of dataset {meta['name']!r} changed since the "
+                               f"run started ({field_} differs); start a new run")
+
+
+def refuse_existing(run_dir: Path) -> None:
+    """RunError when ``run_dir`` holds a run, or is something other than an empty folder."""
+    if (run_dir / "manifest.json").exists():
+        raise RunError(f"{run_dir} already holds a run; continue it with `snowbench run --resume {run_dir}`, "
+                       "or choose another --out")
+    if run_dir.exists() and (not run_dir.is_dir() or any(p.name != ".lock" for p in run_dir.iterdir())):
+        raise RunError(f"output directory {run_dir} exists and is not a snowbench run; choose another --out")
+
+
+def new_manifest(run_id: str, *, invocation: dict, fmeta: dict, dmeta: dict, executor, command: str | None) -> dict:
+    """The manifest of a run that starts now (status ``incomplete``)."""
+    return {
+        "run_id": run_id, "status": "incomplete", "started_at": _now(), "finished_at": None,
+        "snowbench_version": package_versions().get("snowbench"),
+        "command": command or argv_command(), "invocation": invocation,
+        "git": git_info(), "versions": package_versions(), "machine": machine_info(),
+        "threads": thread_info(executor.jobs), "executor": executor.describe(), "seed": invocation["seed"],
+        "timing": {"warmup_scans": invocation["warmup"], "clock": "time.perf_counter", "cuda_sync": True,
+                   "timed": "predict_snow only, one scan at a time; for filters whose score is free "
+                            "(score_is_free) predict_with_score, mask and score together",
+                   "timed_call": {k: v["timed_call"] for k, v in fmeta.items()}},
+        "max_scans": invocation["max_scans"], "keep_arrays": invocation["keep_arrays"],
+        "filters": fmeta, "datasets": dmeta,
+        # Which filters saw the evaluated scans (trained, tuned, calibrated): snowbench.seen.
+        "in_sample": in_sample_from_meta(fmeta, dmeta),
+    }
+
+
+def failed_unit_records(unit: WorkUnit, manifest: dict, error: str) -> list[dict]:
+    """One ``error`` record per scan of a unit that failed as a whole (the only place they are made)."""
+    scan_ids = manifest["datasets"].get(unit.dataset_key, {}).get("scan_ids", [])
+    out = []
+    for idx in unit.scan_indices:
+        rec = dict.fromkeys(RECORD_COLUMNS)
+        rec.update(run_id=manifest["run_id"], filter_key=unit.filter_key, filter=unit.filter.name,
+                   params_hash=manifest["filters"].get(unit.filter_key, {}).get("params_hash"),
+                   dataset_key=unit.dataset_key, dataset=unit.dataset.name, scan_index=idx,
+                   scan_id=scan_ids[idx] if idx < len(scan_ids) else None,
+                   sequence=unit.sequence, status="error", error=f"unit failed: {error}")
+        out.append(rec)
+    return out
+
+
+class RunStore:
+    """The run directory ``path``; one process writes it at a time (``with RunStore(path) as store``)."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.manifest: dict = {}
+        self._lock: RunLock | None = None
+
+    # -- opening ------------------------------------------------------------------------------
+    def check_new(self) -> None:
+        """Before the lock: a folder that is not a run is refused without being touched."""
+        if not (self.path / "manifest.json").exists():
+            refuse_existing(self.path)
+
+    def __enter__(self) -> RunStore:
+        """Hold the run's lock (:class:`~snowbench.results.RunLock`) until the ``with`` block ends;
+        another process writing the run is :class:`~snowbench.results.RunLockedError` (with its pid)."""
+        self._lock = RunLock(self.path).acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def start(self, manifest: dict) -> dict:
+        """Write the manifest of a new run (RunError if the directory holds anything)."""
+        refuse_existing(self.path)  # again, now that the lock is held
+        self.manifest = manifest
+        self.write_manifest()
+        return manifest
+
+    def resume(self, invocation: dict, fmeta: dict, dmeta: dict, *, executor, command: str | None) -> dict:
+        """The stored manifest of an interrupted run, checked against this invocation and data."""
+        manifest = read_manifest(self.path)
+        if is_finished(manifest.get("status")):
+            raise RunError(f"run {self.path} is already {manifest['status']}; nothing to resume (start a new run instead)")
+        check_resume(self.path, manifest, invocation, fmeta, dmeta)
+        manifest.setdefault("resumed_at", []).append(
+            {"at": _now(), "executor": executor.describe(), "command": command or argv_command()})
+        self.manifest = manifest
+        self.write_manifest()
+        return manifest
+
+    def write_manifest(self) -> None:
+        write_json(self.path / "manifest.json", self.manifest)
+
+    # -- parts --------------------------------------------------------------------------------
+    def _save(self, rel: str, arrays: dict, files: dict) -> None:
+        files[rel] = atomic_save_npz(self.path / rel, durable=False, **arrays)
+
+    def write_part(self, res) -> None:
+        """Store one finished unit: arrays first, then the part record that marks it done and
+        lists the files written with it."""
+        rec = res.records[0] if res.records else {}
+        dkey, fkey = rec.get("dataset_key", "_"), rec.get("filter_key", "_")
+        files: dict[str, int] = {}
+        for idx, entry in res.arrays.items():
+            self._save(f"arrays/{dkey}/{fkey}/{idx}.npz", entry, files)
+        for idx, scene in res.scene.items():
+            rel = f"arrays/{dkey}/{idx}.npz"
+            p = self.path / rel
+            if p.exists():
+                files[rel] = p.stat().st_size
+            else:
+                self._save(rel, scene, files)
+        if res.score_sample is not None:
+            self._save(f"parts/scores/{res.unit_id}.npz", res.score_sample, files)
+        part = {"unit_id": res.unit_id, "records": res.records, "range_bins": res.range_bins, "error": res.error,
+                "files": files}
+        write_json(self.path / "parts" / f"{res.unit_id}.json", part, durable=False)
+
+    def _intact(self, part: dict) -> bool:
+        for rel, size in (part.get("files") or {}).items():
+            try:
+                if (self.path / rel).stat().st_size != size:
+                    return False
+            except OSError:
+                return False
+        return True
+
+    def iter_parts(self) -> Iterator[dict]:
+        """Every stored part whose files are all on disk, in unit-id order."""
+        d = self.path / "parts"
+        if not d.exists():
+            return
+        for p in sorted(d.glob("*.json")):
+            try:
+                part = json.loads(p.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                continue  # a part cut short by a crash: its unit runs again
+            if self._intact(part):
+                yield part
+
+    def done_units(self) -> set[str]:
+        return {p["unit_id"] for p in self.iter_parts()}
+
+    # -- finalize -----------------------------------------------------------------------------
+    def finalize(self, units: list[WorkUnit]) -> dict:
+        """Write the run's tables from its parts and its final status; remove the parts when
+        every unit is stored. Returns the manifest."""
+        parts = {p["unit_id"]: p for p in self.iter_parts()}
+        rec_df = self._write_records(units, parts)
+        self._write_score_samples(units)
+        self._sync_arrays(parts)
+        import pandas as pd
+
+        summary = summarize(rec_df, in_sample=self.manifest.get("in_sample", {})) if len(rec_df) else pd.DataFrame()
+        atomic_write_text(self.path / "summary.csv", summary.to_csv(index=False))
+        complete = all(u.unit_id in parts for u in units)
+        failed = {u.unit_id: parts[u.unit_id]["error"] for u in units if parts.get(u.unit_id, {}).get("error")}
+        self._close_manifest(rec_df, failed, complete)
+        if complete:
+            # Every part is now in records.csv / range_bins.csv / scores/: the resume area is
+            # redundant (and the largest folder of a run). Removed only after the manifest says so.
+            shutil.rmtree(self.path / "parts", ignore_errors=True)
+        return self.manifest
+
+    def _write_records(self, units: list[WorkUnit], parts: dict):
+        import pandas as pd
+
+        records, bins = [], []
+        for u in units:
+            part = parts.get(u.unit_id)
+            if part is None:
+                continue
+            if part.get("error"):
+                records.extend(failed_unit_records(u, self.manifest, part["error"]))
+            records.extend(part["records"])
+            bins.extend(part["range_bins"])
+        rec_df = pd.DataFrame(records, columns=RECORD_COLUMNS).sort_values(["filter_key", "dataset_key", "scan_index"])
+        atomic_write_text(self.path / "records.csv", rec_df.to_csv(index=False))
+        if bins:
+            atomic_write_text(self.path / "range_bins.csv", pd.DataFrame(bins).to_csv(index=False))
+        return rec_df
+
+    def _write_score_samples(self, units: list[WorkUnit]) -> None:
+        """Score samples per (dataset, filter), for PR curves."""
+        groups: dict[tuple[str, str], list[Path]] = {}
+        for u in units:
+            p = self.path / "parts" / "scores" / f"{u.unit_id}.npz"
+            if p.exists():
+                groups.setdefault((u.dataset_key, u.filter_key), []).append(p)
+        for (dkey, fkey), paths in groups.items():
+            chunks = []
+            for p in paths:
+                with np.load(p) as z:
+                    chunks.append({k: z[k] for k in z.files})
+            atomic_save_npz(self.path / "scores" / dkey / f"{fkey}.npz",
+                            **{k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]})
+
+    def _sync_arrays(self, parts: dict) -> None:
+        """The kept arrays were written without an fsync (write_part): sync them once, here."""
+        for rel in sorted({r for p in parts.values() for r in (p.get("files") or {}) if r.startswith("arrays/")}):
+            try:
+                fsync_file(self.path / rel)
+            except OSError as exc:
+                log.warning("cannot sync %s: %s", self.path / rel, exc)
+
+    def _close_manifest(self, rec_df, failed: dict, complete: bool) -> None:
+        m = self.manifest
+        n_errors = int((rec_df["status"] == "error").sum()) if len(rec_df) else 0
+        if not complete:
+            m["status"] = "incomplete"
+        else:
+            m["status"] = "complete_with_errors" if n_errors else "complete"
+        m["finished_at"] = _now() if complete else None
+        m["failed_units"] = failed
+        # Thread settings again at the end: learned filters load torch (and set its threads) lazily.
+        m["threads_at_end"] = thread_info(m.get("executor", {}).get("jobs"))
+        m["n_errors"] = n_errors
+        m["n_scan_results"] = int(len(rec_df))
+        self.write_manifest()
