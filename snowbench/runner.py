@@ -15,7 +15,8 @@ measures) and :mod:`snowbench.store` (the run directory). This module ties them 
 Timing protocol (see :mod:`snowbench.timing`): per unit, ``warmup`` untimed calls on the first
 scan, then every scan's call is timed alone with ``perf_counter``: ``predict_with_score`` (mask
 and score together) for filters that declare ``score_is_free`` when scores are wanted,
-``predict_snow`` otherwise (the score then comes from an untimed ``score_snow`` pass). For
+``predict_snow`` otherwise (the score then comes from an untimed ``score_snow`` pass), decided
+once by pre-flight (:func:`snowbench.plan.timed_call_of`) and carried by each unit. For
 timings that you will publish use ``jobs=1`` (the default): parallel units share the cores.
 """
 

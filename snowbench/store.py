@@ -190,6 +190,7 @@ class RunStore:
         self.path = Path(path)
         self.manifest: dict = {}
         self._lock: RunLock | None = None
+        self._scenes: dict[str, int] = {}  # scene files this process wrote: relative path -> size
 
     # -- opening ------------------------------------------------------------------------------
     def check_new(self) -> None:
@@ -242,13 +243,13 @@ class RunStore:
         files: dict[str, int] = {}
         for idx, entry in res.arrays.items():
             self._save(f"arrays/{dkey}/{fkey}/{idx}.npz", entry, files)
-        for idx, scene in res.scene.items():
+        for idx, scene in res.scene.items():  # shared by every filter: written once per session
             rel = f"arrays/{dkey}/{idx}.npz"
-            p = self.path / rel
-            if p.exists():
-                files[rel] = p.stat().st_size
+            if rel in self._scenes:
+                files[rel] = self._scenes[rel]
             else:
                 self._save(rel, scene, files)
+                self._scenes[rel] = files[rel]
         if res.score_sample is not None:
             self._save(f"parts/scores/{res.unit_id}.npz", res.score_sample, files)
         part = {"unit_id": res.unit_id, "records": res.records, "range_bins": res.range_bins, "error": res.error,

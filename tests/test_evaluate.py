@@ -54,7 +54,7 @@ def test_binned_counts_refuse_mismatched_labels():
 
 
 def _units(tmp_path, **kw):
-    plan = preflight([FilterSpec.of("dror")], [DatasetSpec.of("synthetic", n_scans=2)], max_scans=None)
+    plan = preflight([FilterSpec.of("dror")], [DatasetSpec.of("toy", n_scans=3)], max_scans=None)
     return plan, plan_units(plan.filters, plan.datasets, max_scans=None, keep_arrays=1, warmup=0, scores=True,
                             run_id="t", filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta, **kw)
 

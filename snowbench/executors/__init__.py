@@ -17,7 +17,13 @@ One interface, :meth:`Executor.map_unordered`, behind which
 Workers never write files: they *return* :class:`UnitResult` objects and the
 coordinator alone writes the run directory. A unit function takes ``(unit, on_scan=None)`` and
 calls ``on_scan(scan_index)`` before each scan, which is how the supervisor knows what a worker
-is doing when it has to be stopped.
+is doing when it has to be stopped. The runner's pre-flight calls :meth:`Executor.check_specs`
+once per run and :meth:`Executor.start` while it checks the datasets.
+
+The package: :mod:`~snowbench.executors.base` (the interface, :class:`UnitResult`,
+:func:`failed_result`), :mod:`~snowbench.executors.local` (serial and process executors),
+:mod:`~snowbench.executors.dask_exec` (Dask) and :mod:`~snowbench.executors.registry`
+(:data:`EXECUTORS`, :func:`make_executor`); every public name is importable from here.
 """
 
 from snowbench.executors.base import (
