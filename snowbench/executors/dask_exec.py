@@ -413,6 +413,11 @@ class DaskExecutor(Executor):
         run's manifest records the workers."""
         self._connect()
 
+    def shutdown(self) -> None:
+        """Close the cluster :meth:`start` connected, unless a ``with`` block keeps it."""
+        if self._held <= 0:
+            self.close()
+
     def map_unordered(self, fn, units, on_scan=None):
         """Results of ``fn(unit)`` as the cluster finishes them. The specs were checked by the
         runner's pre-flight (:meth:`check_specs`); every worker checks its code and data first."""
