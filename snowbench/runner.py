@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Generator, Iterable
 from pathlib import Path
 
 from snowbench.cache import use_cache
@@ -271,13 +271,17 @@ def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progres
     todo = [u for u in units if u.unit_id not in done]
     log.info("run %s: %d units (%d already done)", store.manifest.get("run_id"), len(units), len(units) - len(todo))
     n_done = len(units) - len(todo)
+    # Per-scan progress when the caller gave a ScanProgress (snowbench.progress), else per unit.
+    tracker = tracker_for(progress, todo)
+    results = executor.map_unordered(run_unit, todo, on_scan=tracker.on_scan)
     try:
-        # Per-scan progress when the caller gave a ScanProgress (snowbench.progress), else per unit.
-        tracker = tracker_for(progress, todo)
-        for res in tracker.wrap(executor.map_unordered(run_unit, todo, on_scan=tracker.on_scan)):
+        for res in tracker.wrap(results):
             store.write_part(res)
             n_done += 1
             if res.error:
                 log.warning("unit %s failed: %s", res.unit_id, res.error)
     except KeyboardInterrupt:
         raise RunInterrupted(store.path, n_done, len(units)) from None
+    finally:
+        if isinstance(results, Generator):  # an executor's generator stops its workers now, not when collected
+            results.close()

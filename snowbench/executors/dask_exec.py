@@ -545,9 +545,11 @@ class _DaskRun:
                 f"died {n + 1} time(s) (rerun {n} time(s), the limit; --dask-retries): {exc}")
 
     def close(self) -> None:
+        if self.ex.client_ is None:  # the executor was shut down first (its cluster is gone)
+            return
         for f in self.futures:
             f.cancel()
-        if self.subscribed and self.ex.client_ is not None:
+        if self.subscribed:
             try:
                 self.ex.client_.unsubscribe_topic(PROGRESS_TOPIC)
             except Exception:  # noqa: BLE001 - closing down
