@@ -187,7 +187,10 @@ MEASURES: list[Measure] = [
 
 
 def register_measure(measure: Measure) -> Measure:
-    """Append ``measure`` to :data:`MEASURES` (ConfigError when its name is taken)."""
+    """Append ``measure`` to :data:`MEASURES` of this process (ConfigError when its name is
+    taken). Worker processes (the process and Dask executors) build their own list when they
+    import this module: they run the measure only if the registering module is imported there
+    too (a filter's own module is, when the unit builds the filter before its first scan)."""
     if any(m.name == measure.name for m in MEASURES):
         raise ConfigError(f"per-scan measure {measure.name!r} is already registered")
     MEASURES.append(measure)
