@@ -9,7 +9,7 @@ derived from them, as in ann-benchmarks)::
     summary.csv          pooled and per-frame metrics, ms and Hz (derived from records.csv)
     arrays/...           xyz/label of the first K scans and each filter's mask/score on them
     scores/...           sampled per-point scores and labels of thresholdable filters (PR curves)
-    parts/...            per-work-unit results written as units finish (resume)
+    parts/...            per-work-unit results written as units finish (resume; snowbench.store)
 
 Every file is written atomically (temporary file in the same folder, then ``os.replace``), so
 an interrupted run never leaves a half-written file, and finished work units are kept.
