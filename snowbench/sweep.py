@@ -52,6 +52,7 @@ from snowbench.results import RunLock, atomic_path, atomic_write_text, load_run,
 from snowbench.runner import DatasetSpec, FilterSpec, RunError, run_benchmark
 from snowbench.search_optuna import edge_warnings, optuna_search, search_kind
 from snowbench.seen import SeenData
+from snowbench.store import is_finished, run_status
 
 __all__ = ["Objective", "parse_objective", "parse_axes", "parse_ranges", "grid_configs", "random_configs",
            "check_disjoint", "run_sweep", "search_space", "SearchSpaceError", "frontier_table", "format_frontier",
@@ -327,14 +328,10 @@ def _now() -> str:
 
 def _phase(run_dir: Path, filters, dataset: DatasetSpec, *, executor, max_scans, warmup, scores, keep_arrays,
            seed, seen, progress, command) -> Path:
-    manifest = run_dir / "manifest.json"
-    resume = False
-    if manifest.exists():
-        status = json.loads(manifest.read_text()).get("status")
-        if status in ("complete", "complete_with_errors"):
-            return run_dir
-        resume = True
-    return run_benchmark(filters, [dataset], run_dir=run_dir, resume=resume, executor=executor, max_scans=max_scans,
+    status = run_status(run_dir)
+    if is_finished(status):
+        return run_dir
+    return run_benchmark(filters, [dataset], run_dir=run_dir, resume=status is not None, executor=executor, max_scans=max_scans,
                          keep_arrays=keep_arrays, warmup=warmup, scores=scores, seed=seed, progress=progress,
                          seen_data=seen, command=command)
 

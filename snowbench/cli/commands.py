@@ -66,7 +66,6 @@ def cmd_run(args) -> int:
     inv = _resolved_invocation(args)
     executor = _executor(args)
     try:
-        executor.check_specs(inv["filters"], inv["datasets"])  # before anything is written or started
         with executor:
             path = run_benchmark(
                 inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,

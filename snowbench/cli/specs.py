@@ -171,7 +171,7 @@ def _resolved_invocation(args) -> dict:
         inv["scores"] = not args.no_scores
         inv["filters"], inv["datasets"] = _filter_specs(args), _dataset_specs(args)
         return inv
-    from snowbench.runner import read_invocation
+    from snowbench.store import read_invocation
 
     inv = read_invocation(args.resume)
     for k in RUN_DEFAULTS:
