@@ -44,12 +44,19 @@ from liornet.model import (  # re-exported (public names)
     load_model,
     make_arch,
 )
-from snowbench.resume import add_resume_option, continue_into, resume_path, resume_source
+from snowbench.resume import add_resume_option, resume_path, resume_source
 
 __all__ = ["TrainConfig", "train", "export_weights", "train_main", "build_parser", "ARCH_VERSION", "make_arch", "LIORNetModule",
            "training_provenance", "recipe_provenance"]
 
 UW_MODES = ("none", "last20", "all")
+
+# Settings a resumed checkpoint must share with the call that continues it (they shape the
+# schedule, the batches, the pseudo-labels or the loss; the learning rate comes back with the
+# optimizer state); threads and the seed of the remaining epochs may change.
+RESUME_KEYS = ("backbone", "base_channels", "deep_supervision", "uw", "epochs", "crop_width", "batch_size",
+               "crops_per_scan", "lr_final_factor", "lambdas", "alpha", "beta", "gamma", "t_int", "t_range_m",
+               "t_ground_m", "second_pass_training", "pseudo")
 
 
 @dataclass
@@ -154,8 +161,8 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     ``out``: checkpoint path written after every epoch (atomic). ``resume``: False, True
     (continue from ``out`` when it exists) or a checkpoint path (continue from it; it is copied
     to ``out``, which training goes on writing), the same values as LiSnowNet's ``train``; the
-    checkpoint must have this configuration's architecture (its other settings are not
-    compared). ``stop_after_epochs``: run at most this many epochs in this call (time-boxed
+    checkpoint must have this configuration's architecture and its :data:`RESUME_KEYS` settings
+    (:func:`snowbench.nn.trainer.resume_into`). ``stop_after_epochs``: run at most this many epochs in this call (time-boxed
     sessions; the schedule still spans ``cfg.epochs``, resume later).
     Returns a :class:`snowbench.nn.training.TrainResult`: the module (``.net``,
     ``.criterion``), the per-epoch history (loss, each term, log sigma) and the record stored in
@@ -166,13 +173,13 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     import torch
 
     from liornet.pseudolabels import PseudoLabelConfig
+    from snowbench.nn.trainer import resume_into
     from snowbench.nn.training import (
         TrainResult,
         collate_range_images,
         make_adam,
         make_exponential_decay,
         random_crop_width,
-        resume_training,
         run_epochs,
         seed_everything,
     )
@@ -199,10 +206,8 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     module = LIORNetModule(arch, cfg.lambdas, cfg.alpha, cfg.beta, cfg.gamma, cfg.t_int, cfg.t_range_m, cfg.t_ground_m)
     opt = make_adam(module, lr=cfg.lr)
     sched = make_exponential_decay(opt, cfg.epochs, cfg.lr_final_factor)
-    start, history = 0, []
-    if resume_from is not None:
-        start, history, _ = resume_training(resume_from, model=module, optimizer=opt, scheduler=sched, expected_arch=arch)
-        continue_into(resume_from, out)
+    start, history, _ = resume_into(resume_from, out, model=module, optimizer=opt, scheduler=sched, arch=arch,
+                                    settings=cfg.to_dict(), keys=RESUME_KEYS, settings_key="train_config")
     n = len(samples)
     bs = int(cfg.batch_size)
 

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snowbench.resume import add_resume_option, continue_into, resume_path, resume_source
+from snowbench.resume import add_resume_option, resume_path, resume_source
 
 __all__ = ["TrainConfig", "train", "build_parser", "config_from_args", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
 
@@ -174,12 +174,12 @@ def randomised_synthetic_scan(seed: int, sensors: tuple[str, ...]):
 def _validation_pass(model, scans, taus, device) -> dict:
     """Pooled point-wise P/R/F1/IoU of the model on labelled scans (eval mode, no gradients)."""
     import tempfile
-    from pathlib import Path
 
     from snowbench.filters.lisnownet.filter import LiSnowNet, default_tau, snow_rule
 
     from snowbench import metrics as M
     from snowbench.nn.checkpoint import save_checkpoint
+    from snowbench.nn.trainer import validation_figures
 
     was_training = model.training
     with tempfile.TemporaryDirectory() as tmp:
@@ -196,9 +196,7 @@ def _validation_pass(model, scans, taus, device) -> dict:
     model.train(was_training)
     out = {}
     for t, c in counts.items():
-        pool = M.pooled(c, ("precision", "recall", "f1", "iou"))
-        key = "val" if t == "default" else f"val_tau{t:g}"
-        out.update({f"{key}_{m}": round(float(v), 6) for m, v in pool.items()})
+        out.update(validation_figures(c, "val" if t == "default" else f"val_tau{t:g}"))
     out["val_tau"] = default_tau(scans[0].profile) if scans else None
     return out
 
@@ -247,32 +245,41 @@ class TrainConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        from snowbench.sensors import PROFILES
+        self._check_counts()
+        self._check_rates()
+        self._check_sensors()
 
-        def number(name: str, kind=int):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or (kind is int and value != int(value)):
-                raise ValueError(f"{name} must be {'an integer' if kind is int else 'a number'}, got {value!r}")
-            return kind(value)
+    def _number(self, name: str, kind=int):
+        value = getattr(self, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (kind is int and value != int(value)):
+            raise ValueError(f"{name} must be {'an integer' if kind is int else 'a number'}, got {value!r}")
+        return kind(value)
 
+    def _check_counts(self) -> None:
         for name, low in (("epochs", 1), ("batch_size", 1), ("crops_per_scan", 1), ("shuffle_buffer", 1),
                           ("synthetic_scans", 0), ("c0", 1), ("seed", 0), ("crop_width", 0)):
-            if number(name) < low:
+            if self._number(name) < low:
                 raise ValueError(f"{name} must be >= {low}, got {getattr(self, name)}")
-        if self.threads is not None and number("threads") < 1:
+        if self.threads is not None and self._number("threads") < 1:
             raise ValueError(f"threads must be >= 1 (or None: torch's choice), got {self.threads}")
-        if not number("lr", float) > 0:
+
+    def _check_rates(self) -> None:
+        if not self._number("lr", float) > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not 0.0 <= number("beta", float) <= 1.0:
+        if not 0.0 <= self._number("beta", float) <= 1.0:
             raise ValueError(f"beta must be in [0, 1] (weight of L_DWT against L_FFT), got {self.beta}")
-        if self.alpha is not None and not number("alpha", float) > 0:
+        if self.alpha is not None and not self._number("alpha", float) > 0:
             raise ValueError(f"alpha must be > 0 (or None: per sensor), got {self.alpha}")
         if not (str(self.device) == "cpu" or str(self.device).startswith("cuda")):
             raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
         if int(self.crop_width) % 64:
             raise ValueError(f"crop_width must be 0 or a multiple of 64 (wavelet levels of the loss), got {self.crop_width}")
-        if not 0.0 < number("min_keep", float) <= 1.0:
+        if not 0.0 < self._number("min_keep", float) <= 1.0:
             raise ValueError(f"min_keep must be in (0, 1], got {self.min_keep}")
+
+    def _check_sensors(self) -> None:
+        from snowbench.sensors import PROFILES
+
         if isinstance(self.synthetic_sensors, str):
             self.synthetic_sensors = tuple(x.strip() for x in self.synthetic_sensors.split(",") if x.strip())
         self.synthetic_sensors = tuple(self.synthetic_sensors)
@@ -326,6 +333,262 @@ def _scan_source(scans):
     return seq.__getitem__, len(seq), [str(s.source_id) for s in seq], ""
 
 
+@dataclass
+class _Plan:
+    """What :func:`train` has checked before any training: the scan sources and their records."""
+
+    load: object
+    n: int
+    real_ids: list
+    fingerprint: str
+    name: str | None
+    sensors: tuple
+    profiles: list
+    val_list: list
+    val_info: dict | None
+    val_taus: tuple
+
+
+def _check_runtime(cfg: TrainConfig) -> None:
+    """Device available; torch threads set."""
+    import torch
+
+    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {cfg.device!r}: CUDA is not available here (torch {torch.__version__}); use device='cpu'")
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+
+
+def _check_export_best(export_best, export, val_scans, val_taus, select_min_precision) -> None:
+    if not export_best:
+        return
+    keys = ("val", *(f"val_tau{t:g}" for t in val_taus), *(("val_sel",) if select_min_precision is not None else ()))
+    known = [f"{key}_{m}" for key in keys for m in ("precision", "recall", "f1", "iou")]
+    if not (export and val_scans is not None):
+        raise ValueError("export_best needs export and validation scans")
+    if export_best not in known:
+        raise ValueError(f"export_best {export_best!r}: not a validation figure; known: {', '.join(known)}")
+
+
+def _training_profiles(load, n: int, name: str | None, cfg: TrainConfig) -> list:
+    """Sensor profiles of the training scans (the first real scan's, the synthetic ones), checked."""
+    from snowbench.nn.training import strip_labels
+    from snowbench.sensors import get_profile
+
+    profiles = []
+    if n:
+        try:
+            first = strip_labels(load(0))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"training scans{f' of {name!r}' if name else ''}: {exc}") from exc
+        if first.intensity is None or first.profile is None:
+            raise ValueError(f"LiSnowNet needs intensity and a sensor profile; scan {first.source_id!r} lacks one")
+        profiles.append(first.profile)
+    profiles += [get_profile(x) for x in cfg.synthetic_sensors] if cfg.synthetic_scans else []
+    for prof in profiles:
+        if prof.n_rings % 16:
+            raise ValueError(f"sensor {prof.name!r} has {prof.n_rings} rings; the network needs a multiple of 16")
+        crop = cfg.crop_width or prof.range_image_width
+        if crop > prof.range_image_width or prof.range_image_width % 64:
+            raise ValueError(f"crop_width {crop} does not fit the {prof.range_image_width}-column range image of {prof.name!r}")
+    return profiles
+
+
+def _load_validation(val_scans, val_name, val_split, val_params, export_best, select_min_precision):
+    """(labelled validation Scans, their record) or ([], None) without ``val_scans``."""
+    if val_scans is None:
+        return [], None
+    what = f"validation scans{f' of {val_name!r}' if val_name else ''}"
+    try:
+        vload, vn, vids, vfp = _scan_source(val_scans)
+        val_list = [vload(i) for i in range(vn)]
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{what}: {exc}") from exc
+    if not val_list or any(s.label is None for s in val_list):
+        raise ValueError(f"{what}: needs labelled scans, and some (or all) have no labels")
+    used = (["per-epoch figure", "never the loss"] + (["selects the exported epoch (--export-best)"] if export_best else [])
+            + (["calibrates tau (--select-min-precision)"] if select_min_precision is not None else []))
+    return val_list, {"dataset": val_name, "split": val_split, "params": {k: str(v) for k, v in (val_params or {}).items()},
+                      "scan_ids": vids, "fingerprint": vfp, "protocol": "points (every point, label 110 = snow)",
+                      "used_for": "; ".join(used)}
+
+
+def _plan(scans, cfg: TrainConfig, *, val_scans, val_split, val_taus, select_min_precision, export, export_best,
+          name, val_name, val_params, provenance, writes: bool) -> _Plan:
+    """Every check of :func:`train` that needs no model: sources, options, sensors, validation scans."""
+    from snowbench.seen import is_dataset, require_source_provenance
+
+    _check_runtime(cfg)
+    load, n, real_ids, fingerprint = _scan_source(scans)
+    name = name or getattr(getattr(scans, "card", None), "name", None)
+    require_source_provenance(scans, provenance, writes=writes)
+    if val_scans is not None:
+        if not is_dataset(val_scans):
+            raise ValueError("val_scans must be a dataset (len, load(i), scan_ids()): its scan ids are recorded as the "
+                             "scans that validated or selected the weights")
+        val_name = val_name or getattr(getattr(val_scans, "card", None), "name", None)
+    if n == 0 and cfg.synthetic_scans == 0:
+        raise ValueError("no training scans: give a dataset and/or synthetic scans")
+    val_taus = tuple(float(t) for t in val_taus)
+    _check_export_best(export_best, export, val_scans, val_taus, select_min_precision)
+    profiles = _training_profiles(load, n, name, cfg)
+    val_list, val_info = _load_validation(val_scans, val_name, val_split, val_params, export_best, select_min_precision)
+    return _Plan(load, n, real_ids, fingerprint, name, tuple(cfg.synthetic_sensors), profiles, val_list, val_info, val_taus)
+
+
+def _seen_records(plan: _Plan, val_split, export_best, select_min_precision) -> list:
+    """The ``seen`` records of this run: training scans (points) and validation scans (labels) by role."""
+    seen = []
+    if plan.n:
+        seen.append({"dataset": plan.name, "scan_ids": plan.real_ids[:1000], "read": "points", "role": "trained",
+                     "what": "self-supervised training scans, labels stripped", "fingerprint": plan.fingerprint})
+    if plan.val_info is None:
+        return seen
+    roles = [("validated", f"per-epoch validation P/R on split {val_split!r}")]
+    if export_best:
+        roles.append(("selected", f"exported epoch = best {export_best} on split {val_split!r}"))
+    if select_min_precision is not None:
+        roles.append(("calibrated", f"tau with the best validation recall at precision >= {select_min_precision:g}"))
+    return seen + [{"dataset": plan.val_info["dataset"], "scan_ids": plan.val_info["scan_ids"], "read": "labels",
+                    "role": role, "what": what, "fingerprint": plan.val_info["fingerprint"]} for role, what in roles]
+
+
+def _run_provenance(provenance, scans, plan: _Plan, seen: list) -> dict:
+    """``provenance`` (default: the training dataset's record) plus the validation roles."""
+    from snowbench.nn.trainer import add_seen
+    from snowbench.seen import is_dataset, provenance_of
+
+    if provenance is None:
+        provenance = {"seen": []}
+        if plan.n and is_dataset(scans):
+            provenance = provenance_of(scans, plan.real_ids, read="points", role="trained", name=plan.name,
+                                       what="LiSnowNet weights, self-supervised (labels stripped)")
+    return add_seen(provenance, [r for r in seen if r["role"] != "trained"])
+
+
+def _extra_record(cfg: TrainConfig, plan: _Plan, seen: list, params, command) -> dict:
+    """The record stored in every checkpoint (settings compared on resume: :data:`RESUME_KEYS`)."""
+    import torch
+
+    synth = bool(cfg.synthetic_scans)
+    alphas = sorted({(prof.name, cfg.alpha_of(prof.name)) for prof in plan.profiles})
+    return {"dataset": plan.name, "dataset_params": {k: str(v) for k, v in (params or {}).items()}, "n_scans": plan.n,
+            "dataset_fingerprint": plan.fingerprint, "scan_ids": plan.real_ids[:1000],
+            "synthetic_scans_per_epoch": cfg.synthetic_scans, "synthetic_sensors": list(plan.sensors) if synth else [],
+            "synthetic_randomisation": {k: list(v) if isinstance(v, tuple) else v for k, v in SYNTH_RANDOMISATION.items()}
+            if synth else None,
+            "scans_per_epoch": plan.n + cfg.synthetic_scans, "shuffle_buffer": cfg.shuffle_buffer,
+            "epochs": cfg.epochs, "batch_size": cfg.batch_size,
+            "crop_width": cfg.crop_width, "crops_per_scan": cfg.crops_per_scan,
+            "alpha": alphas[0][1] if len(alphas) == 1 else dict(alphas),
+            "beta": cfg.beta, "lr": cfg.lr, "min_keep": cfg.min_keep,
+            "augment": cfg.augment, "sensor": plan.profiles[0].name, "command": command,
+            "torch_threads": torch.get_num_threads(), "labels_read": False, "validation": plan.val_info,
+            "provenance": {"seen": seen}, "train_config": cfg.to_dict()}
+
+
+class _Batches:
+    """``batches(epoch, rng)`` of :func:`~snowbench.nn.training.run_epochs`: scans streamed through a
+    shuffle buffer, augmented, random crops bucketed by sensor into batches."""
+
+    def __init__(self, cfg: TrainConfig, plan: _Plan, device) -> None:
+        self.cfg, self.plan, self.device = cfg, plan, device
+        self.per_epoch = plan.n + cfg.synthetic_scans
+
+    def load_item(self, epoch: int, item: int):
+        from snowbench.nn.training import derive_seed, strip_labels
+
+        if item < self.plan.n:
+            return strip_labels(self.plan.load(item))  # labels dropped the moment a scan is read
+        return randomised_synthetic_scan(derive_seed(self.cfg.seed, epoch, item - self.plan.n), self.plan.sensors)
+
+    def images(self, epoch: int, chunk, rng) -> tuple[list, list]:
+        """(2, H, W) float32 range images and sensor names of one buffer of scans."""
+        import torch
+        from snowbench.filters.lisnownet.filter import FEATURE_CHANNELS
+
+        from snowbench.nn.rangeimage import scan_to_range_image
+        from snowbench.nn.training import random_point_drop, random_sign_flip
+
+        images, names = [], []
+        for item in chunk:
+            s = self.load_item(epoch, int(item))
+            assert s.label is None, "labels reached the training loop"
+            if self.cfg.augment:
+                s = random_sign_flip(random_point_drop(s, rng, self.cfg.min_keep), rng)
+            images.append(torch.from_numpy(scan_to_range_image(s, FEATURE_CHANNELS)[0]))  # (2, H, W) float32
+            names.append(s.profile.name)
+        return images, names
+
+    def __call__(self, epoch: int, rng: np.random.Generator):
+        from snowbench.nn.training import collate_range_images, random_crop_width
+
+        cfg, per_epoch = self.cfg, self.per_epoch
+        items = rng.permutation(per_epoch) if per_epoch > cfg.shuffle_buffer else np.arange(per_epoch)
+        buckets: dict[str, list] = {}
+        for c0 in range(0, per_epoch, cfg.shuffle_buffer):
+            chunk = items[c0:c0 + cfg.shuffle_buffer]
+            images, names = self.images(epoch, chunk, rng)
+            for i in rng.permutation(len(chunk) * cfg.crops_per_scan) % len(chunk):
+                img = images[int(i)]
+                bucket = buckets.setdefault(names[int(i)], [])
+                bucket.append(random_crop_width(img, cfg.crop_width or img.shape[-1], rng))
+                if len(bucket) == cfg.batch_size:
+                    yield names[int(i)], collate_range_images(bucket).to(self.device)  # (B, 2, H, crop)
+                    bucket.clear()
+        for bname, bucket in buckets.items():
+            if bucket:
+                yield bname, collate_range_images(bucket).to(self.device)
+
+
+class _EpochEnd:
+    """``on_epoch_end`` of :func:`~snowbench.nn.training.run_epochs`: validation figures, and the
+    weights-only export of each epoch that beats the best ``export_best`` figure so far."""
+
+    def __init__(self, model, plan: _Plan, *, history, export, export_best, select_min_precision, val_split,
+                 save_kwargs: dict, per_epoch: int) -> None:
+        from snowbench.nn.trainer import BestEpoch
+
+        self.model, self.plan, self.export, self.export_best = model, plan, export, export_best
+        self.select_min_precision, self.val_split = select_min_precision, val_split
+        self.save_kwargs, self.per_epoch = save_kwargs, per_epoch
+        self.best = BestEpoch(export_best, history) if export_best else None
+        self.done = list(history)  # records of finished epochs, for the exported file
+
+    def __call__(self, epoch: int, record: dict) -> dict:
+        rec = {"scans_seen": epoch * self.per_epoch}
+        if self.plan.val_list:
+            rec.update(_validation_pass(self.model, self.plan.val_list, self.plan.val_taus, self.save_kwargs["device"]))
+            if self.select_min_precision is not None:
+                rec.update(_select_tau(rec, self.plan.val_taus, self.select_min_precision))
+        self.done.append({**record, **rec})
+        if self.best is not None and self.best.offer(rec[self.export_best]):  # the earliest epoch wins a tie
+            self._export(epoch, rec)
+        return rec
+
+    def _export(self, epoch: int, rec: dict) -> None:
+        from snowbench.nn.checkpoint import save_checkpoint
+
+        kw = self.save_kwargs
+        tau_sel = {self.plan.val_list[0].profile.name: rec["val_sel_tau"]} if rec.get("val_sel_tau") is not None else {}
+        save_checkpoint(self.export, self.model, arch=kw["arch"], epoch=epoch, provenance=kw["provenance"],
+                        extra={**kw["extra"], "seed": kw["seed"], "history": list(self.done), "tau_by_profile": tau_sel,
+                               "selected_on": {"split": self.val_split, "metric": self.export_best,
+                                               "value": rec[self.export_best], "epoch": epoch}})
+
+
+def _export_last(res_extra: dict, *, model, arch, cfg, history, seconds, provenance, export, best) -> None:
+    """The weights-only export of the last epoch, unless an ``export_best`` epoch was exported."""
+    from snowbench.nn.checkpoint import save_checkpoint
+
+    if best is not None and best.value is None:
+        print(f"lisnownet: no epoch had a defined {best.metric}; the export gets the last epoch", file=sys.stderr)
+    if export and (best is None or best.value is None):
+        save_checkpoint(export, model, arch=arch, epoch=cfg.epochs,
+                        extra={**res_extra, "seed": cfg.seed, "history": history, "seconds_this_run": round(seconds, 1)},
+                        provenance=provenance)
+
+
 def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False, val_scans=None,
           val_split: str = "val", val_taus=(), select_min_precision: float | None = None, export=None,
           export_best: str | None = None, name: str | None = None, params: dict | None = None,
@@ -354,216 +617,50 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
     is not a file), CheckpointError (an unusable ``resume`` checkpoint), FloatingPointError (a
     NaN loss).
     """
-    import torch
-    from snowbench.filters.lisnownet.filter import FEATURE_CHANNELS
-    from snowbench.filters.lisnownet.model import LiSnowNetModel, lisnownet_loss
+    from snowbench.filters.lisnownet.losses import lisnownet_loss
+    from snowbench.filters.lisnownet.networks import LiSnowNetModel
 
-    from snowbench.nn.checkpoint import save_checkpoint
-    from snowbench.nn.rangeimage import scan_to_range_image
-    from snowbench.nn.training import (
-        TrainResult,
-        collate_range_images,
-        derive_seed,
-        make_adam,
-        make_exponential_decay,
-        random_crop_width,
-        random_point_drop,
-        random_sign_flip,
-        resume_training,
-        run_epochs,
-        seed_everything,
-        strip_labels,
-    )
-    from snowbench.seen import is_dataset, provenance_of, require_source_provenance
-    from snowbench.sensors import get_profile
+    from snowbench.nn.trainer import as_path, resume_into
+    from snowbench.nn.training import TrainResult, make_adam, make_exponential_decay, run_epochs, seed_everything
 
     cfg = cfg or TrainConfig()
     t_start = time.perf_counter()
     resume_from = resume_path(resume, out)  # a missing checkpoint is named before any work
-    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {cfg.device!r}: CUDA is not available here (torch {torch.__version__}); use device='cpu'")
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    load, n, real_ids, fingerprint = _scan_source(scans)
-    name = name or getattr(getattr(scans, "card", None), "name", None)
-    require_source_provenance(scans, provenance, writes=out is not None or export is not None)
-    if val_scans is not None:
-        if not is_dataset(val_scans):
-            raise ValueError("val_scans must be a dataset (len, load(i), scan_ids()): its scan ids are recorded as the "
-                             "scans that validated or selected the weights")
-        val_name = val_name or getattr(getattr(val_scans, "card", None), "name", None)
-    if n == 0 and cfg.synthetic_scans == 0:
-        raise ValueError("no training scans: give a dataset and/or synthetic scans")
-    sensors = tuple(cfg.synthetic_sensors)
-    val_taus = tuple(float(t) for t in val_taus)
-    if export_best:
-        keys = ("val", *(f"val_tau{t:g}" for t in val_taus), *(("val_sel",) if select_min_precision is not None else ()))
-        known = [f"{key}_{m}" for key in keys for m in ("precision", "recall", "f1", "iou")]
-        if not (export and val_scans is not None):
-            raise ValueError("export_best needs export and validation scans")
-        if export_best not in known:
-            raise ValueError(f"export_best {export_best!r}: not a validation figure; known: {', '.join(known)}")
-
-    profiles = []
-    if n:
-        try:
-            first = strip_labels(load(0))
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"training scans{f' of {name!r}' if name else ''}: {exc}") from exc
-        if first.intensity is None or first.profile is None:
-            raise ValueError(f"LiSnowNet needs intensity and a sensor profile; scan {first.source_id!r} lacks one")
-        profiles.append(first.profile)
-    profiles += [get_profile(x) for x in sensors] if cfg.synthetic_scans else []
-    for prof in profiles:
-        if prof.n_rings % 16:
-            raise ValueError(f"sensor {prof.name!r} has {prof.n_rings} rings; the network needs a multiple of 16")
-        crop = cfg.crop_width or prof.range_image_width
-        if crop > prof.range_image_width or prof.range_image_width % 64:
-            raise ValueError(f"crop_width {crop} does not fit the {prof.range_image_width}-column range image of {prof.name!r}")
-
-    val_list, val_info = [], None
-    if val_scans is not None:
-        what = f"validation scans{f' of {val_name!r}' if val_name else ''}"
-        try:
-            vload, vn, vids, vfp = _scan_source(val_scans)
-            val_list = [vload(i) for i in range(vn)]
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{what}: {exc}") from exc
-        if not val_list or any(s.label is None for s in val_list):
-            raise ValueError(f"{what}: needs labelled scans, and some (or all) have no labels")
-        val_info = {"dataset": val_name, "split": val_split, "params": {k: str(v) for k, v in (val_params or {}).items()},
-                    "scan_ids": vids, "fingerprint": vfp,
-                    "protocol": "points (every point, label 110 = snow)",
-                    "used_for": "; ".join(["per-epoch figure", "never the loss"]
-                                          + (["selects the exported epoch (--export-best)"] if export_best else [])
-                                          + (["calibrates tau (--select-min-precision)"] if select_min_precision is not None else []))}
-
+    plan = _plan(scans, cfg, val_scans=val_scans, val_split=val_split, val_taus=val_taus,
+                 select_min_precision=select_min_precision, export=export, export_best=export_best, name=name,
+                 val_name=val_name, val_params=val_params, provenance=provenance, writes=out is not None or export is not None)
     seed_everything(cfg.seed)
-    device = cfg.device
-    model = LiSnowNetModel(c0=cfg.c0).to(device)
+    model = LiSnowNetModel(c0=cfg.c0).to(cfg.device)
     optimizer = make_adam(model, lr=cfg.lr)
     scheduler = make_exponential_decay(optimizer, cfg.epochs)
     arch = model.arch()
-    per_epoch = n + cfg.synthetic_scans
-    alphas = sorted({(prof.name, cfg.alpha_of(prof.name)) for prof in profiles})
-    seen = []
-    if n:
-        seen.append({"dataset": name, "scan_ids": real_ids[:1000], "read": "points", "role": "trained",
-                     "what": "self-supervised training scans, labels stripped", "fingerprint": fingerprint})
-    if val_info is not None:
-        roles = [("validated", f"per-epoch validation P/R on split {val_split!r}")]
-        if export_best:
-            roles.append(("selected", f"exported epoch = best {export_best} on split {val_split!r}"))
-        if select_min_precision is not None:
-            roles.append(("calibrated", f"tau with the best validation recall at precision >= {select_min_precision:g}"))
-        for role, what in roles:
-            seen.append({"dataset": val_name, "scan_ids": val_info["scan_ids"], "read": "labels", "role": role,
-                         "what": what, "fingerprint": val_info["fingerprint"]})
-    if provenance is None:
-        provenance = {"seen": []}
-        if n and is_dataset(scans):
-            provenance = provenance_of(scans, real_ids, read="points", role="trained", name=name,
-                                       what="LiSnowNet weights, self-supervised (labels stripped)")
-    provenance = {**provenance, "seen": list(provenance.get("seen", [])) + [r for r in seen if r["role"] != "trained"]}
-    extra = {"dataset": name, "dataset_params": {k: str(v) for k, v in (params or {}).items()}, "n_scans": n,
-             "dataset_fingerprint": fingerprint, "scan_ids": real_ids[:1000],
-             "synthetic_scans_per_epoch": cfg.synthetic_scans, "synthetic_sensors": list(sensors) if cfg.synthetic_scans else [],
-             "synthetic_randomisation": {k: list(v) if isinstance(v, tuple) else v for k, v in SYNTH_RANDOMISATION.items()}
-             if cfg.synthetic_scans else None,
-             "scans_per_epoch": per_epoch, "shuffle_buffer": cfg.shuffle_buffer,
-             "epochs": cfg.epochs, "batch_size": cfg.batch_size,
-             "crop_width": cfg.crop_width, "crops_per_scan": cfg.crops_per_scan,
-             "alpha": alphas[0][1] if len(alphas) == 1 else dict(alphas),
-             "beta": cfg.beta, "lr": cfg.lr, "min_keep": cfg.min_keep,
-             "augment": cfg.augment, "sensor": profiles[0].name, "command": command,
-             "torch_threads": torch.get_num_threads(), "labels_read": False, "validation": val_info,
-             "provenance": {"seen": seen}, "train_config": cfg.to_dict()}
-    start, history = 0, []
-    if resume_from is not None:
-        start, history, old = resume_training(resume_from, model=model, optimizer=optimizer, scheduler=scheduler,
-                                              expected_arch=arch)
-        for key in RESUME_KEYS:
-            if key in old and old[key] != extra[key]:
-                raise ValueError(f"resume {resume_from}: it was trained with {key}={old[key]!r}, now {extra[key]!r}; "
-                                 "resume with the same settings")
-        continue_into(resume_from, out)
-        if start >= cfg.epochs and not quiet:
-            print(f"{resume_from}: already trained for {start} epoch(s); nothing to do")
-    n_batches = (per_epoch * cfg.crops_per_scan + cfg.batch_size - 1) // cfg.batch_size
-
-    def load_item(epoch: int, item: int):
-        if item < n:
-            return strip_labels(load(item))  # labels dropped the moment a scan is read
-        return randomised_synthetic_scan(derive_seed(cfg.seed, epoch, item - n), sensors)
-
-    def batches(epoch: int, rng: np.random.Generator):
-        items = np.arange(per_epoch)
-        if per_epoch > cfg.shuffle_buffer:
-            items = rng.permutation(per_epoch)
-        buckets: dict[str, list] = {}
-        for c0 in range(0, per_epoch, cfg.shuffle_buffer):
-            chunk = items[c0:c0 + cfg.shuffle_buffer]
-            images, names = [], []
-            for item in chunk:
-                s = load_item(epoch, int(item))
-                assert s.label is None, "labels reached the training loop"
-                if cfg.augment:
-                    s = random_sign_flip(random_point_drop(s, rng, cfg.min_keep), rng)
-                images.append(torch.from_numpy(scan_to_range_image(s, FEATURE_CHANNELS)[0]))  # (2, H, W) float32
-                names.append(s.profile.name)
-            order = rng.permutation(len(chunk) * cfg.crops_per_scan) % len(chunk)
-            for i in order:
-                img = images[int(i)]
-                bucket = buckets.setdefault(names[int(i)], [])
-                bucket.append(random_crop_width(img, cfg.crop_width or img.shape[-1], rng))
-                if len(bucket) == cfg.batch_size:
-                    yield names[int(i)], collate_range_images(bucket).to(device)  # (B, 2, H, crop)
-                    bucket.clear()
-        for bname, bucket in buckets.items():
-            if bucket:
-                yield bname, collate_range_images(bucket).to(device)
+    seen = _seen_records(plan, val_split, export_best, select_min_precision)
+    provenance = _run_provenance(provenance, scans, plan, seen)
+    extra = _extra_record(cfg, plan, seen, params, command)
+    start, history, _ = resume_into(resume_from, out, model=model, optimizer=optimizer, scheduler=scheduler, arch=arch,
+                                    settings=extra, keys=RESUME_KEYS)
+    if resume_from is not None and start >= cfg.epochs and not quiet:
+        print(f"{resume_from}: already trained for {start} epoch(s); nothing to do")
+    batches = _Batches(cfg, plan, cfg.device)
+    n_batches = (batches.per_epoch * cfg.crops_per_scan + cfg.batch_size - 1) // cfg.batch_size
 
     def step(batch):
         bname, x = batch
         valid, y = model(x)
         return lisnownet_loss(x, y, valid, alpha=cfg.alpha_of(bname), beta=cfg.beta)
 
-    earlier = [v for h in history if isinstance(v := h.get(export_best), (int, float)) and v == v] if export_best else []
-    best = {"value": max(earlier, default=-1.0) if export_best else None}  # NaN figures never win
-    done = list(history)  # records of finished epochs, for the exported file
-
-    def on_epoch_end(epoch: int, record: dict) -> dict:
-        rec = {"scans_seen": epoch * per_epoch}
-        if val_list:
-            rec.update(_validation_pass(model, val_list, val_taus, device))
-            if select_min_precision is not None:
-                rec.update(_select_tau(rec, val_taus, select_min_precision))
-        done.append({**record, **rec})
-        if export_best:
-            if rec[export_best] > best["value"]:  # strictly greater: the earliest epoch wins a tie
-                best["value"] = rec[export_best]
-                tau_sel = ({val_list[0].profile.name: rec["val_sel_tau"]}
-                           if rec.get("val_sel_tau") is not None else {})
-                save_checkpoint(export, model, arch=arch, epoch=epoch, provenance=provenance,
-                                extra={**extra, "seed": cfg.seed, "history": list(done), "tau_by_profile": tau_sel,
-                                       "selected_on": {"split": val_split, "metric": export_best,
-                                                       "value": rec[export_best], "epoch": epoch}})
-        return rec
-
+    end = _EpochEnd(model, plan, history=history, export=export, export_best=export_best,
+                    select_min_precision=select_min_precision, val_split=val_split, per_epoch=batches.per_epoch,
+                    save_kwargs={"arch": arch, "provenance": provenance, "extra": extra, "seed": cfg.seed, "device": cfg.device})
     history = run_epochs(model=model, optimizer=optimizer, scheduler=scheduler, epochs=cfg.epochs, batches=batches,
                          step=step, seed=cfg.seed, n_batches=n_batches, start_epoch=start, history=history,
                          checkpoint_path=out, arch=arch, extra=extra, quiet=quiet, desc=desc,
-                         on_epoch_end=on_epoch_end, provenance=provenance)
+                         on_epoch_end=end, provenance=provenance)
     seconds = time.perf_counter() - t_start
-    if export_best and best["value"] == -1.0:
-        print(f"lisnownet: no epoch had a defined {export_best}; the export gets the last epoch", file=sys.stderr)
-    if export and (not export_best or best["value"] == -1.0):
-        save_checkpoint(export, model, arch=arch, epoch=cfg.epochs,
-                        extra={**extra, "seed": cfg.seed, "history": history, "seconds_this_run": round(seconds, 1)},
-                        provenance=provenance)
+    _export_last(extra, model=model, arch=arch, cfg=cfg, history=history, seconds=seconds, provenance=provenance,
+                 export=export, best=end.best)
     model.eval()
-    return TrainResult(model=model, history=history, extra=extra, seconds=seconds,
-                       out=Path(out) if out is not None else None, export=Path(export) if export is not None else None)
+    return TrainResult(model=model, history=history, extra=extra, seconds=seconds, out=as_path(out), export=as_path(export))
 
 
 def config_from_args(args) -> TrainConfig:
@@ -583,67 +680,102 @@ def _as_flags(message: str) -> str:
     return f"--{word.replace('_', '-')}{head[len(word):]} {rest}" if word in flags else message
 
 
-def train_main(argv: list[str] | None = None) -> int:
-    """Entry point of ``snowbench train lisnownet``; returns a process exit code."""
-    args = build_parser().parse_args(argv)
-    try:
-        cfg = config_from_args(args)
-    except ValueError as exc:
-        return _fail(_as_flags(str(exc)))
+class _UsageError(Exception):
+    """A one-line message of ``snowbench train lisnownet`` (exit 2)."""
+
+
+def _check_args(args) -> tuple[float, ...]:
+    """Flag combinations and output paths, before any data is read; returns the ``--val-taus``."""
+    from snowbench.results import check_writable
+
     if args.export_best and not (args.export and args.val_dataset):
-        return _fail("--export-best needs --export and --val-dataset")
+        raise _UsageError("--export-best needs --export and --val-dataset")
     if args.dataset is None and args.synthetic_scans == 0:
-        return _fail("no training scans: give --dataset NAME and/or --synthetic-scans N")
+        raise _UsageError("no training scans: give --dataset NAME and/or --synthetic-scans N")
     try:
         val_taus = tuple(float(t) for t in args.val_taus.split(",") if t.strip())
     except ValueError:
-        return _fail(f"--val-taus must be comma-separated numbers, got {args.val_taus!r}")
-    from snowbench.results import check_writable
-
+        raise _UsageError(f"--val-taus must be comma-separated numbers, got {args.val_taus!r}") from None
     try:  # before any training: an unwritable --out must not cost an epoch
         check_writable(args.out, "--out")
         if args.export:
             check_writable(args.export, "--export")
     except OSError as exc:
-        return _fail(f"cannot write there: {exc}")
+        raise _UsageError(f"cannot write there: {exc}") from None
+    return val_taus
 
+
+def _training_source(args) -> tuple[object, dict, list]:
+    """(dataset or its first ``--max-scans`` scans, its parameters, scan ids) of ``--dataset``."""
     import snowbench
-    from snowbench.nn.checkpoint import CheckpointError
     from snowbench.nn.training import parse_key_values
 
-    source, params = None, {}
-    if args.dataset is not None:
-        try:
-            params = parse_key_values(args.dataset_param)
-            if args.split:
-                params["split"] = args.split
-            ds = snowbench.create_dataset(args.dataset, **params)
-            n = len(ds) if args.max_scans is None else min(len(ds), args.max_scans)
-            if n < 1:
-                return _fail(f"dataset {args.dataset!r} has no scans")
-            source = ds if n == len(ds) else _FirstScans(ds, n)
-            real_ids = list(source.scan_ids())
-        except (ValueError, KeyError, TypeError, ImportError, OSError) as exc:
-            return _fail(f"dataset {args.dataset!r}: {exc}")
-    val_ds, vparams = None, {}
-    if args.val_dataset is not None:
-        try:
-            vparams = parse_key_values(args.val_param, option="--val-param")
-            val_ds = snowbench.create_dataset(args.val_dataset, **vparams)
-        except (ValueError, KeyError, TypeError, ImportError, OSError) as exc:
-            return _fail(f"validation dataset {args.val_dataset!r}: {exc}")
-
-        # Scan ids name the same scan when the two datasets differ only in which scans they select.
-        def same_source(a: dict, b: dict) -> bool:
-            sel = ("frames", "sequences", "split", "subset")
-            return {k: v for k, v in a.items() if k not in sel} == {k: v for k, v in b.items() if k not in sel}
-
-        overlap = (sorted(set(val_ds.scan_ids()) & set(real_ids))
-                   if source is not None and args.dataset == args.val_dataset and same_source(params, vparams) else [])
-        if overlap:
-            return _fail(f"validation scan {overlap[0]!r} is also a training scan; keep the validation split out of --dataset")
+    if args.dataset is None:
+        return None, {}, []
     try:
+        params = parse_key_values(args.dataset_param)
+        if args.split:
+            params["split"] = args.split
+        ds = snowbench.create_dataset(args.dataset, **params)
+        n = len(ds) if args.max_scans is None else min(len(ds), args.max_scans)
+        if n < 1:
+            raise _UsageError(f"dataset {args.dataset!r} has no scans")
+        source = ds if n == len(ds) else _FirstScans(ds, n)
+        return source, params, list(source.scan_ids())
+    except (ValueError, KeyError, TypeError, ImportError, OSError) as exc:
+        raise _UsageError(f"dataset {args.dataset!r}: {exc}") from None
+
+
+def _same_source(a: dict, b: dict) -> bool:
+    """Scan ids name the same scan when two datasets' parameters differ only in which scans they select."""
+    sel = ("frames", "sequences", "split", "subset")
+    return {k: v for k, v in a.items() if k not in sel} == {k: v for k, v in b.items() if k not in sel}
+
+
+def _validation_source(args, params: dict, real_ids: list) -> tuple[object, dict]:
+    """(dataset, parameters) of ``--val-dataset``, refused when it shares a scan with the training scans."""
+    import snowbench
+    from snowbench.nn.training import parse_key_values
+
+    if args.val_dataset is None:
+        return None, {}
+    try:
+        vparams = parse_key_values(args.val_param, option="--val-param")
+        val_ds = snowbench.create_dataset(args.val_dataset, **vparams)
+    except (ValueError, KeyError, TypeError, ImportError, OSError) as exc:
+        raise _UsageError(f"validation dataset {args.val_dataset!r}: {exc}") from None
+    overlap = (sorted(set(val_ds.scan_ids()) & set(real_ids))
+               if real_ids and args.dataset == args.val_dataset and _same_source(params, vparams) else [])
+    if overlap:
+        raise _UsageError(f"validation scan {overlap[0]!r} is also a training scan; keep the validation split out of --dataset")
+    return val_ds, vparams
+
+
+def _print_summary(args, res) -> None:
+    if res.history:
+        h = res.history[-1]
+        val = f"; val P {h['val_precision']:.3f} R {h['val_recall']:.3f}" if "val_precision" in h else ""
+        print(f"lisnownet: {len(res.history)} epoch(s) of {res.extra['scans_per_epoch']} scan(s) "
+              f"({res.extra['n_scans']} from {args.dataset}, {args.synthetic_scans} synthetic); last epoch loss "
+              f"{h['loss']:.5f}{val}; {res.seconds:.1f} s; checkpoint {args.out}")
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``snowbench train lisnownet``; returns a process exit code."""
+    from snowbench.nn.checkpoint import CheckpointError
+
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except ValueError as exc:
+        return _fail(_as_flags(str(exc)))
+    try:
+        val_taus = _check_args(args)
+        source, params, real_ids = _training_source(args)
+        val_ds, vparams = _validation_source(args, params, real_ids if source is not None else [])
         resume_from = resume_source(args.resume, args.out)
+    except _UsageError as exc:
+        return _fail(str(exc))
     except FileNotFoundError as exc:
         return _fail(str(exc))
     command = "snowbench train lisnownet " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
@@ -657,12 +789,7 @@ def train_main(argv: list[str] | None = None) -> int:
         return _fail(str(exc))
     except (ValueError, KeyError, TypeError, OSError) as exc:
         return _fail(_as_flags(str(exc)))
-    if res.history:
-        h = res.history[-1]
-        val = f"; val P {h['val_precision']:.3f} R {h['val_recall']:.3f}" if "val_precision" in h else ""
-        print(f"lisnownet: {len(res.history)} epoch(s) of {res.extra['scans_per_epoch']} scan(s) "
-              f"({res.extra['n_scans']} from {args.dataset}, {args.synthetic_scans} synthetic); last epoch loss "
-              f"{h['loss']:.5f}{val}; {res.seconds:.1f} s; checkpoint {args.out}")
+    _print_summary(args, res)
     return 0
 
 

@@ -125,6 +125,25 @@ def _loss_and_logs(out: Any) -> tuple[torch.Tensor, dict]:
     raise TypeError("run_epochs(): step must return a loss tensor or (loss tensor, dict of floats)")
 
 
+def _epoch_steps(bar, optimizer, step, nan_message: str) -> tuple[list[float], dict[str, list[float]]]:
+    """One epoch's optimizer steps over the batches of ``bar``; (batch losses, logged values)."""
+    losses: list[float] = []
+    logs: dict[str, list[float]] = {}
+    for b, batch in enumerate(bar):
+        optimizer.zero_grad(set_to_none=True)
+        loss, blogs = _loss_and_logs(step(batch))
+        if not torch.isfinite(loss):
+            raise FloatingPointError(nan_message.format(loss.item(), b + 1))
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        for k, v in blogs.items():
+            logs.setdefault(k, []).append(float(v))
+        if hasattr(bar, "set_postfix"):
+            bar.set_postfix(loss=f"{losses[-1]:.4g}")
+    return losses, logs
+
+
 def run_epochs(
     *,
     model: torch.nn.Module,
@@ -197,22 +216,9 @@ def run_epochs(
         torch.manual_seed(derive_seed(seed, epoch))
         model.train()
         lr = float(optimizer.param_groups[0]["lr"])
-        losses: list[float] = []
-        logs: dict[str, list[float]] = {}
         bar = progress(batches(epoch, rng), total=n_batches, desc=f"{desc} {epoch + 1}/{epochs}",
                        quiet=True if quiet else None)
-        for b, batch in enumerate(bar):
-            optimizer.zero_grad(set_to_none=True)
-            loss, blogs = _loss_and_logs(step(batch))
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"{desc}: loss is {loss.item()} at epoch {epoch + 1}, batch {b + 1}")
-            loss.backward()
-            optimizer.step()
-            losses.append(float(loss.detach()))
-            for k, v in blogs.items():
-                logs.setdefault(k, []).append(float(v))
-            if hasattr(bar, "set_postfix"):
-                bar.set_postfix(loss=f"{losses[-1]:.4g}")
+        losses, logs = _epoch_steps(bar, optimizer, step, f"{desc}: loss is {{}} at epoch {epoch + 1}, batch {{}}")
         if scheduler is not None:
             scheduler.step()
         rec = {"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else math.nan, "lr": lr,

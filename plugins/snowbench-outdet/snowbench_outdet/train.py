@@ -37,6 +37,10 @@ __all__ = ["TrainConfig", "train", "train_main", "class_weights", "lovasz_softma
 OFFICIAL_SNOW_POINTS = 15_966_358
 OFFICIAL_ALL_POINTS = 133_334_764
 
+#: Settings a resumed checkpoint must share with the call that continues it (they shape the
+#: schedule or the augmentation; learning rate and weight decay come back with the optimizer state).
+RESUME_KEYS = ("epochs", "milestones", "gamma", "rotate_p", "jitter_p", "jitter_std")
+
 
 def class_weights() -> tuple[float, float]:
     """Cross-entropy weights (not snow, snow) = 1 / (class frequency + 1e-3), official."""
@@ -135,6 +139,41 @@ def _evaluate(model, samples) -> dict:
     return {"val_precision": p, "val_recall": r, "val_iou": iou, "val_tp": tp, "val_fp": fp, "val_fn": fn}
 
 
+def _augmented(s: dict, cfg: TrainConfig, rng) -> np.ndarray:
+    """Normalised (N, 4) input of one sample: rotated about z with probability ``rotate_p``, x, y, z
+    jittered with probability ``jitter_p`` (draws in this order from ``rng``)."""
+    xyz = s["xyz"]
+    if rng.random() < cfg.rotate_p:
+        a = np.deg2rad(rng.random() * 360.0)
+        c, si = np.cos(a), np.sin(a)
+        xyz = xyz.copy()
+        xy = xyz[:, :2].astype(np.float64)
+        xyz[:, 0] = xy[:, 0] * c - xy[:, 1] * si
+        xyz[:, 1] = xy[:, 0] * si + xy[:, 1] * c
+    x = _normalise(xyz, s["i"])
+    if rng.random() < cfg.jitter_p:
+        x[:, :3] += rng.normal(0.0, cfg.jitter_std, size=(len(x), 3)).astype(np.float32)
+    return x
+
+
+def _provenances(scans, val_scans, provenance, val_provenance) -> tuple[dict, dict, dict]:
+    """(training scans', ``--out``'s, ``--export``'s) provenance: the training scans (labels read),
+    plus the validation scans as ``validated`` (every epoch's checkpoint) or ``selected`` (the export)."""
+    from snowbench.nn.trainer import add_seen
+    from snowbench.seen import is_dataset, provenance_of
+
+    what = "snowbench train outdet (supervised: per-point labels read)"
+    prov = provenance if provenance is not None else (provenance_of(scans, read="labels", role="trained", what=what)
+                                                      if is_dataset(scans) else {"seen": []})
+    vprov_sel = vprov_val = {"seen": []}
+    if val_scans is not None:
+        base = val_provenance if val_provenance is not None else provenance_of(
+            val_scans, read="labels", role="selected", what="validation IoU chose the exported epoch")
+        vprov_sel = base
+        vprov_val = {"seen": [{**d, "role": "validated", "what": "validation figures reported"} for d in base["seen"]]}
+    return prov, {"seen": add_seen(prov, vprov_val["seen"])["seen"]}, {"seen": add_seen(prov, vprov_sel["seen"])["seen"]}
+
+
 def _scans_of(source):
     from snowbench.seen import is_dataset
 
@@ -148,7 +187,8 @@ def train(scans, cfg: TrainConfig | None = None, *, out=None, resume=False, val_
     """Train 3D-OutDet on labelled ``scans`` (a dataset, or a list of Scans with ``provenance=``).
 
     ``out``: checkpoint after every epoch (resumable; ``resume=True`` or a path continues
-    bit-identically on CPU). ``val_scans``: labelled dataset (or Scans with
+    bit-identically on CPU; a checkpoint whose :data:`RESUME_KEYS` settings differ is refused,
+    :func:`snowbench.nn.trainer.resume_into`). ``val_scans``: labelled dataset (or Scans with
     ``val_provenance=``) scored after every epoch (``val_iou``, ``val_precision``,
     ``val_recall``). ``export``: the weights of the best validation IoU so far (the last epoch
     without ``val_scans``), written whenever it improves. Returns a
@@ -157,9 +197,10 @@ def train(scans, cfg: TrainConfig | None = None, *, out=None, resume=False, val_
     import torch
 
     from snowbench.nn import save_checkpoint
-    from snowbench.nn.training import TrainResult, resume_training, run_epochs, seed_everything
-    from snowbench.resume import continue_into, resume_path
-    from snowbench.seen import is_dataset, provenance_of, require_source_provenance
+    from snowbench.nn.trainer import BestEpoch, as_path, resume_into
+    from snowbench.nn.training import TrainResult, run_epochs, seed_everything
+    from snowbench.resume import resume_path
+    from snowbench.seen import is_dataset, require_source_provenance
     from snowbench.threads import resolve_threads, torch_threads
 
     from .model import ARCH, OutDetNet
@@ -170,17 +211,7 @@ def train(scans, cfg: TrainConfig | None = None, *, out=None, resume=False, val_
     if val_scans is not None and not is_dataset(val_scans) and val_provenance is None and (out or export):
         raise ValueError("validation Scans need val_provenance= (they select the exported epoch)")
     resume_from = resume_path(resume, out)
-    what = "snowbench train outdet (supervised: per-point labels read)"
-    prov = provenance if provenance is not None else (provenance_of(scans, read="labels", role="trained", what=what)
-                                                      if is_dataset(scans) else {"seen": []})
-    vprov_sel = vprov_val = {"seen": []}
-    if val_scans is not None:
-        base = val_provenance if val_provenance is not None else provenance_of(
-            val_scans, read="labels", role="selected", what="validation IoU chose the exported epoch")
-        vprov_sel = base
-        vprov_val = {"seen": [{**d, "role": "validated", "what": "validation figures reported"} for d in base["seen"]]}
-    train_prov = {"seen": prov["seen"] + vprov_val["seen"]}
-    export_prov = {"seen": prov["seen"] + vprov_sel["seen"]}
+    prov, train_prov, export_prov = _provenances(scans, val_scans, provenance, val_provenance)
 
     seed_everything(cfg.seed)
     with torch_threads(resolve_threads(cfg.threads)):
@@ -191,28 +222,14 @@ def train(scans, cfg: TrainConfig | None = None, *, out=None, resume=False, val_
         model = OutDetNet()
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=list(cfg.milestones), gamma=cfg.gamma)
-        start, history = 0, []
-        if resume_from is not None:
-            start, history, _ = resume_training(resume_from, model=model, optimizer=optimizer, scheduler=scheduler,
-                                                expected_arch=ARCH)
-            continue_into(resume_from, out)
+        start, history, _ = resume_into(resume_from, out, model=model, optimizer=optimizer, scheduler=scheduler,
+                                        arch=ARCH, settings=cfg.to_dict(), keys=RESUME_KEYS, settings_key="recipe")
         criterion = torch.nn.CrossEntropyLoss(weight=torch.tensor(class_weights(), dtype=torch.float32), ignore_index=-1)
 
         def batches(epoch, rng):
             for k in rng.permutation(len(samples)):
                 s = samples[int(k)]
-                xyz = s["xyz"]
-                if rng.random() < cfg.rotate_p:
-                    a = np.deg2rad(rng.random() * 360.0)
-                    c, si = np.cos(a), np.sin(a)
-                    xyz = xyz.copy()
-                    xy = xyz[:, :2].astype(np.float64)
-                    xyz[:, 0] = xy[:, 0] * c - xy[:, 1] * si
-                    xyz[:, 1] = xy[:, 0] * si + xy[:, 1] * c
-                x = _normalise(xyz, s["i"])
-                if rng.random() < cfg.jitter_p:
-                    x[:, :3] += rng.normal(0.0, cfg.jitter_std, size=(len(x), 3)).astype(np.float32)
-                yield x, s
+                yield _augmented(s, cfg, rng), s
 
         def step(batch):
             x, s = batch
@@ -222,15 +239,11 @@ def train(scans, cfg: TrainConfig | None = None, *, out=None, resume=False, val_
             loss = criterion(logit, lab) + lovasz_softmax_flat(torch.softmax(logit[valid], 1), lab[valid])
             return loss
 
-        best = max((h.get("val_iou", float("nan")) for h in history), default=float("nan"), key=lambda v: -1 if v != v else v)
+        best = BestEpoch("val_iou", history, ties="latest")  # NaN never wins; later epochs win ties
 
         def on_epoch_end(epoch, rec):
-            nonlocal best
             extra_rec = _evaluate(model, vsamples) if vsamples else {}
-            v = extra_rec.get("val_iou", float("nan"))
-            improved = not vsamples or (v == v and (best != best or v >= best))
-            if improved:
-                best = v
+            improved = best.offer(extra_rec.get("val_iou")) if vsamples else True
             if export is not None and improved:
                 save_checkpoint(export, model, arch=ARCH, epoch=epoch, provenance=export_prov if vsamples else prov,
                                 extra={"recipe": cfg.to_dict(), "command": command, "selected_epoch": epoch, **extra_rec})
@@ -245,8 +258,7 @@ def train(scans, cfg: TrainConfig | None = None, *, out=None, resume=False, val_
                              on_epoch_end=on_epoch_end)
     model.eval()
     return TrainResult(model=model, history=history, extra=extra, seconds=time.perf_counter() - t0,
-                       out=None if out is None else __import__("pathlib").Path(out),
-                       export=None if export is None else __import__("pathlib").Path(export))
+                       out=as_path(out), export=as_path(export))
 
 
 def build_parser() -> argparse.ArgumentParser:
