@@ -63,7 +63,7 @@ def print_table(rows, title):
         print(f"| {name} | " + " | ".join(fmt(p.get(m)) for m in METRICS) + " | " + " | ".join(pf) + " |")
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", help="evaluate this checkpoint instead of training")
     ap.add_argument("--out", default=str(ROOT / "results" / "liornet-wads.pt"))
@@ -77,45 +77,29 @@ def main(argv=None) -> int:
     ap.add_argument("--no-classical", action="store_true")
     ap.add_argument("--timing-repeats", type=int, default=5)
     ap.add_argument("--json", help="write all numbers here")
-    args = ap.parse_args(argv)
-    if not DATA.is_dir():
-        print(f"skip: {DATA} not found (the wads-mini sample scans)")
-        return 0
-    import torch
+    return ap
 
-    torch.set_num_threads(args.threads)
-    from liornet.filter import LIORNetFilter
-    from liornet.pseudolabels import cascade
+
+def _train(args, argv, train_scans, train_ds, out: dict) -> str:
+    """Train (or take ``--checkpoint``); the checkpoint path."""
     from liornet.train import TrainConfig, train, training_provenance
-    from snowbench.nn.training import strip_labels
 
-    train_ds = snowbench.create_dataset("wads", root=str(DATA), frames=TRAIN_FRAMES)
-    eval_ds = snowbench.create_dataset("wads", root=str(DATA), frames=EVAL_FRAMES)
-    out = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": args.threads,
-                       "torch": torch.__version__, "nproc": os.cpu_count()}}
+    if args.checkpoint is not None:
+        return args.checkpoint
+    cfg = TrainConfig(backbone="unetpp", deep_supervision=True, uw="none", epochs=args.epochs,
+                      crop_width=args.crop_width, batch_size=args.batch_size, crops_per_scan=args.crops_per_scan, lr=args.lr,
+                      seed=args.seed, threads=args.threads)
+    res = train(train_scans, cfg, out=args.out, resume=True, quiet=False,
+                extra={"command": "benchmarks/liornet_wads.py " + " ".join(argv or sys.argv[1:]),
+                       "dataset": {"name": "wads", "frames": TRAIN_FRAMES}},
+                provenance=training_provenance(train_ds))
+    out["train_seconds"] = res.seconds
+    out["train_history_last"] = res.history[-1]
+    return args.out
 
-    # Label-free PP range estimate from the training frames' pseudo-labels.
-    train_scans = [strip_labels(train_ds.load(i)) for i in range(len(train_ds))]
-    pl_ranges = np.concatenate([s.range[cascade(s).final] for s in train_scans])
-    pp_auto = float(np.percentile(pl_ranges, 99))
-    out["pp_auto_m"] = pp_auto
 
-    ckpt = args.checkpoint
-    if ckpt is None:
-        cfg = TrainConfig(backbone="unetpp", deep_supervision=True, uw="none", epochs=args.epochs,
-                          crop_width=args.crop_width, batch_size=args.batch_size, crops_per_scan=args.crops_per_scan, lr=args.lr,
-                          seed=args.seed, threads=args.threads)
-        res = train(train_scans, cfg, out=args.out, resume=True, quiet=False,
-                    extra={"command": "benchmarks/liornet_wads.py " + " ".join(argv or sys.argv[1:]),
-                           "dataset": {"name": "wads", "frames": TRAIN_FRAMES}},
-                    provenance=training_provenance(train_ds))
-        out["train_seconds"] = res.seconds
-        out["train_history_last"] = res.history[-1]
-        ckpt = args.out
-    out["checkpoint"] = str(ckpt)
-
-    eval_scans = [eval_ds.load(i) for i in range(len(eval_ds))]
-    variants = {
+def _variants(pp_auto: float) -> dict:
+    return {
         "LIORNet U-Net++ DS, PP 71.235 m (primary)": dict(postprocess=True, pp_range_m=71.235),
         "LIORNet U-Net++ DS, PP 20 m (paper's table)": dict(postprocess=True, pp_range_m=20.0),
         f"LIORNet U-Net++ DS, PP {pp_auto:.1f} m (label-free p99)": dict(postprocess=True, pp_range_m=pp_auto),
@@ -124,6 +108,13 @@ def main(argv=None) -> int:
             postprocess=True, pp_range_m=71.235, collision="pixel"),
         "LIORNet U-Net++ DS, no PP, collided points take the pixel's decision": dict(postprocess=False, collision="pixel"),
     }
+
+
+def _accuracy_rows(args, ckpt, eval_scans, variants: dict) -> tuple[list, dict]:
+    """Table rows of every LIORNet variant, the pseudo-labels and the classical filters; per-frame rows of each variant."""
+    from liornet.filter import LIORNetFilter
+    from liornet.pseudolabels import cascade
+
     rows, per_frame_rows = [], {}
     for name, kw in variants.items():
         f = LIORNetFilter(weights=ckpt, threads=args.threads, **kw)
@@ -140,6 +131,77 @@ def main(argv=None) -> int:
                 rows.append(row(f"{fname} (defaults)", counts))
             except Exception as exc:  # a filter still being written must not stop the report
                 print(f"note: {fname} unavailable: {type(exc).__name__}: {exc}")
+    return rows, per_frame_rows
+
+
+def _median_ms(call, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        call()
+        times.append((time.perf_counter() - t0) * 1000)
+    return float(np.median(times))
+
+
+def _timing(args, ckpt, s) -> dict:
+    """CPU inference timing: one 64x2048 scan at a time, after warm-up; whole predict_snow call,
+    the network forward alone, and LIOR / D-LIOR in the same run."""
+    import torch as _t
+
+    from liornet.data import prepare_sample
+    from liornet.filter import LIORNetFilter
+    from snowbench.projection import project_scan
+
+    f = LIORNetFilter(weights=ckpt, threads=args.threads)
+    f.prepare()
+    f.predict_snow(s)
+    predict = _median_ms(lambda: f.predict_snow(s), args.timing_repeats)
+    proj = project_scan(s)
+    x = _t.from_numpy(prepare_sample(s, with_labels=False, projection=proj)["x"])[None]
+    with _t.inference_mode():
+        net = _median_ms(lambda: f.net_(x), args.timing_repeats)
+    classical_t = {}
+    for fname in ("lior", "dlior"):
+        try:
+            flt = snowbench.create_filter(fname)
+            flt.predict_snow(s)
+            classical_t[fname] = _median_ms(lambda flt=flt: flt.predict_snow(s), args.timing_repeats)
+        except Exception as exc:  # noqa: BLE001
+            print(f"note: {fname} timing unavailable: {exc}")
+    print(f"\nCPU inference per {x.shape[2]}x{x.shape[3]} scan ({args.threads} threads, median of {args.timing_repeats}): "
+          f"predict_snow {predict:.0f} ms, network forward {net:.0f} ms; same run: "
+          + ", ".join(f"{k} {v:.0f} ms (LIORNet/{k} = {predict / v:.1f}x)" for k, v in classical_t.items()))
+    return {"predict_snow_median": predict, "network_only_median": net, "classical_same_run": classical_t,
+            "image": list(x.shape), "threads": args.threads, "repeats": args.timing_repeats}
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    if not DATA.is_dir():
+        print(f"skip: {DATA} not found (the wads-mini sample scans)")
+        return 0
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from liornet.pseudolabels import cascade
+    from snowbench.nn.training import strip_labels
+
+    train_ds = snowbench.create_dataset("wads", root=str(DATA), frames=TRAIN_FRAMES)
+    eval_ds = snowbench.create_dataset("wads", root=str(DATA), frames=EVAL_FRAMES)
+    out = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": args.threads,
+                       "torch": torch.__version__, "nproc": os.cpu_count()}}
+
+    # Label-free PP range estimate from the training frames' pseudo-labels.
+    train_scans = [strip_labels(train_ds.load(i)) for i in range(len(train_ds))]
+    pl_ranges = np.concatenate([s.range[cascade(s).final] for s in train_scans])
+    pp_auto = float(np.percentile(pl_ranges, 99))
+    out["pp_auto_m"] = pp_auto
+    ckpt = _train(args, argv, train_scans, train_ds, out)
+    out["checkpoint"] = str(ckpt)
+
+    eval_scans = [eval_ds.load(i) for i in range(len(eval_ds))]
+    variants = _variants(pp_auto)
+    rows, per_frame_rows = _accuracy_rows(args, ckpt, eval_scans, variants)
     print_table(rows, f"wads-mini seq 36, validation frames {EVAL_FRAMES} (de-duplicated, 110 = snow), trained on {TRAIN_FRAMES}")
     print("\nPaper (WADS, per-frame mean):")
     for k, v in PAPER.items():
@@ -147,49 +209,7 @@ def main(argv=None) -> int:
     print("\nPer-frame, primary variant:")
     for sid, r in zip(eval_ds.scan_ids(), per_frame_rows[list(variants)[0]], strict=True):
         print(f"  {sid}: " + ", ".join(f"{m} {v:.3f}" for m, v in r.items()))
-
-    # CPU inference timing: one 64x2048 scan at a time, after warm-up; whole predict_snow call.
-    f = LIORNetFilter(weights=ckpt, threads=args.threads)
-    f.prepare()
-    s = eval_scans[0]
-    f.predict_snow(s)
-    times = []
-    for _ in range(args.timing_repeats):
-        t0 = time.perf_counter()
-        f.predict_snow(s)
-        times.append((time.perf_counter() - t0) * 1000)
-    import torch as _t
-
-    from liornet.data import prepare_sample
-    from snowbench.projection import project_scan
-
-    proj = project_scan(s)
-    x = _t.from_numpy(prepare_sample(s, with_labels=False, projection=proj)["x"])[None]
-    net_t = []
-    with _t.inference_mode():
-        for _ in range(args.timing_repeats):
-            t0 = time.perf_counter()
-            f.net_(x)
-            net_t.append((time.perf_counter() - t0) * 1000)
-    classical_t = {}
-    for fname in ("lior", "dlior"):
-        try:
-            flt = snowbench.create_filter(fname)
-            flt.predict_snow(s)
-            tt = []
-            for _ in range(args.timing_repeats):
-                t0 = time.perf_counter()
-                flt.predict_snow(s)
-                tt.append((time.perf_counter() - t0) * 1000)
-            classical_t[fname] = float(np.median(tt))
-        except Exception as exc:  # noqa: BLE001
-            print(f"note: {fname} timing unavailable: {exc}")
-    out["timing_ms"] = {"predict_snow_median": float(np.median(times)), "network_only_median": float(np.median(net_t)),
-                        "classical_same_run": classical_t,
-                        "image": list(x.shape), "threads": args.threads, "repeats": args.timing_repeats}
-    print(f"\nCPU inference per {x.shape[2]}x{x.shape[3]} scan ({args.threads} threads, median of {args.timing_repeats}): "
-          f"predict_snow {np.median(times):.0f} ms, network forward {np.median(net_t):.0f} ms; same run: "
-          + ", ".join(f"{k} {v:.0f} ms (LIORNet/{k} = {np.median(times) / v:.1f}x)" for k, v in classical_t.items()))
+    out["timing_ms"] = _timing(args, ckpt, eval_scans[0])
     out["rows"] = [{"method": n, "pooled": p, "per_frame": fr} for n, p, fr in rows]
     out["per_frame_primary"] = per_frame_rows[list(variants)[0]]
     if args.json:

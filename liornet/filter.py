@@ -1,4 +1,4 @@
-"""LIORNet as a snowbench filter (registered through the ``snowbench.filters`` entry point).
+"""LIORNet as a snowbench filter (a built-in of the registry, ``snowbench/registry.py``).
 
 Paper: J.-i. Park and I. Shim, "LIORNet: Self-Supervised LiDAR Snow Removal Framework for
 Autonomous Driving under Adverse Weather Conditions" (manuscript; docs/sources.md#liornet).
@@ -167,10 +167,7 @@ class LIORNetFilter(SnowFilter):
     device = None  # type: ignore[assignment]
 
     def validate_params(self) -> None:
-        if not 0.0 <= float(self.threshold) <= 1.0:
-            raise FilterParamError(f"liornet: threshold must be in [0, 1], got {self.threshold!r}")
-        if not float(self.pp_range_m) > 0:
-            raise FilterParamError(f"liornet: pp_range_m must be > 0 metres, got {self.pp_range_m!r}")
+        self._validate_numbers()
         if self.reflectivity not in ("auto", "intensity_r2", "zero", "scan"):
             raise FilterParamError(f"liornet: reflectivity must be auto, intensity_r2, zero or scan, got {self.reflectivity!r}")
         if self.device not in ("cpu", "cuda"):
@@ -186,6 +183,13 @@ class LIORNetFilter(SnowFilter):
                 f"liornet: backend='torch-bf16' needs a CPU with bfloat16 instructions (AVX512_BF16 or AMX-BF16); "
                 f"this one ({cpu_isa()}) has none, so torch would emulate bf16, about 10x slower than float32 "
                 f"(measured on an AVX2 AMD EPYC): use backend='torch'")
+
+    def _validate_numbers(self) -> None:
+        """Threshold, post-processing range, threads and width (the other checks: :meth:`validate_params`)."""
+        if not 0.0 <= float(self.threshold) <= 1.0:
+            raise FilterParamError(f"liornet: threshold must be in [0, 1], got {self.threshold!r}")
+        if not float(self.pp_range_m) > 0:
+            raise FilterParamError(f"liornet: pp_range_m must be > 0 metres, got {self.pp_range_m!r}")
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, (int, np.integer))
                                          or self.threads < 1):
             raise FilterParamError(f"liornet: threads must be a positive integer or None, got {self.threads!r}")

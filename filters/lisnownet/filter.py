@@ -159,18 +159,7 @@ class LiSnowNet(SnowFilter):
 
     def validate_params(self) -> None:
         name = self.card.name
-        if self.tau is not None and (not isinstance(self.tau, (int, float)) or not np.isfinite(self.tau)):
-            raise FilterParamError(f"{name}: tau must be a finite number or None (per-sensor default), got {self.tau!r}")
-        for p in ("z_min_m", "intensity_max_unit", "near_range_m"):
-            v = getattr(self, p)
-            if not isinstance(v, (int, float)) or not np.isfinite(v):
-                raise FilterParamError(f"{name}: {p} must be a finite number, got {v!r}")
-        if not 0.0 <= self.intensity_max_unit <= 1.0:
-            raise FilterParamError(f"{name}: intensity_max_unit is on the [0, 1] scale, got {self.intensity_max_unit!r}")
-        if self.near_range_m < 0:
-            raise FilterParamError(f"{name}: near_range_m must be >= 0 m, got {self.near_range_m!r}")
-        if self.width is not None and (not isinstance(self.width, (int, np.integer)) or self.width < 16 or self.width % 16):
-            raise FilterParamError(f"{name}: width must be a positive multiple of 16 (four Haar levels), got {self.width!r}")
+        self._validate_rule_params(name)
         dev = self.device
         if not isinstance(dev, str) or not (dev in ("cpu", "cuda", "auto") or dev.startswith("cuda:")):
             raise FilterParamError(f"{name}: device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {dev!r}")
@@ -183,6 +172,21 @@ class LiSnowNet(SnowFilter):
             raise FilterParamError(f"{name}: backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.weights is not None and not isinstance(self.weights, (str, Path)):
             raise FilterParamError(f"{name}: weights must be a checkpoint path or None, got {self.weights!r}")
+
+    def _validate_rule_params(self, name: str) -> None:
+        """The decision rule's numbers (tau, heights, intensity, range) and the image width."""
+        if self.tau is not None and (not isinstance(self.tau, (int, float)) or not np.isfinite(self.tau)):
+            raise FilterParamError(f"{name}: tau must be a finite number or None (per-sensor default), got {self.tau!r}")
+        for p in ("z_min_m", "intensity_max_unit", "near_range_m"):
+            v = getattr(self, p)
+            if not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise FilterParamError(f"{name}: {p} must be a finite number, got {v!r}")
+        if not 0.0 <= self.intensity_max_unit <= 1.0:
+            raise FilterParamError(f"{name}: intensity_max_unit is on the [0, 1] scale, got {self.intensity_max_unit!r}")
+        if self.near_range_m < 0:
+            raise FilterParamError(f"{name}: near_range_m must be >= 0 m, got {self.near_range_m!r}")
+        if self.width is not None and (not isinstance(self.width, (int, np.integer)) or self.width < 16 or self.width % 16):
+            raise FilterParamError(f"{name}: width must be a positive multiple of 16 (four Haar levels), got {self.width!r}")
 
     # ---- weights ------------------------------------------------------------------------
     def _torch_device(self) -> str:
