@@ -171,63 +171,7 @@ def pseudolabels_main(argv: list[str] | None = None) -> int:
 
 
 # ---- studies ------------------------------------------------------------------------------------
-def _split_datasets(args):
-    import snowbench
-    from snowbench.nn.training import parse_key_values
-
-    base = parse_key_values(args.dataset_param)
-    tp = parse_key_values(args.train_param, option="--train-param")
-    ep = parse_key_values(args.eval_param, option="--eval-param")
-    if tp or ep:
-        tr = snowbench.create_dataset(args.dataset, **{**base, **tp})
-        ev = snowbench.create_dataset(args.dataset, **{**base, **ep})
-        train_idx = range(min(len(tr), args.scans))
-        eval_idx = range(min(len(ev), args.eval_scans))
-        return [tr.load(i) for i in train_idx], [ev.load(i) for i in eval_idx]
-    ds = snowbench.create_dataset(args.dataset, **base)
-    n = len(ds)
-    if args.scans + args.eval_scans > n:
-        raise ValueError(f"dataset {args.dataset!r} has {n} scans, fewer than --scans {args.scans} + --eval-scans {args.eval_scans}")
-    return ([ds.load(i) for i in range(args.scans)],
-            [ds.load(i) for i in range(args.scans, args.scans + args.eval_scans)])
-
-
-def _evaluate(net, scans, pp_flags, pp_range_m):
-    """Per-frame counts for each PP flag from one forward pass per scan."""
-    from liornet.filter import predict_points
-    from liornet.postprocess import postprocess
-    from snowbench.metrics import confusion_counts
-
-    out = {pp: [] for pp in pp_flags}
-    net.eval()
-    for s in scans:
-        mask = predict_points(net, s) > 0.5
-        for pp in pp_flags:
-            m = postprocess(mask, s.range, s.xyz[:, 2], range_limit_m=pp_range_m,
-                            ground_z_m=-s.profile.mounting_height_m, ground_margin_m=0.25) if pp else mask
-            out[pp].append(confusion_counts(m, s.label))
-    return out
-
-
-def _ms(vals):
-    vals = np.asarray([v for v in vals if not np.isnan(v)])
-    if vals.size == 0:
-        return "–"
-    sd = vals.std(ddof=1) if vals.size > 1 else 0.0
-    return f"{vals.mean():.3f} ± {sd:.3f}"
-
-
-def _frame_metrics(counts):
-    from snowbench.metrics import f_beta, fnr, fpr, iou, pooled, precision, recall
-
-    cols = {"Precision": [precision(c) for c in counts], "Recall (TPR)": [recall(c) for c in counts],
-            "FPR": [fpr(c) for c in counts], "FNR": [fnr(c) for c in counts], "IoU": [iou(c) for c in counts],
-            "F1": [f_beta(c, 1.0) for c in counts]}
-    return {k: _ms(v) for k, v in cols.items()}, pooled(counts, ("f1",))["f1"]
-
-
-def study_main(argv: list[str] | None = None) -> int:
-    """``snowbench study liornet {config,ablation}``: the paper's studies, small on a CPU."""
+def _study_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="snowbench study liornet",
                                 description="LIORNet configuration study (Table model_compare) and cumulative ablation (Table ablation).",
                                 epilog="example: snowbench study liornet ablation --dataset wads "
@@ -251,62 +195,160 @@ def study_main(argv: list[str] | None = None) -> int:
     p.add_argument("--pp-range-m", type=float, default=71.235)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int)
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="run directory of the evaluation, trained weights in DIR/weights/ "
+                        "(default runs/study-liornet-STUDY-YYYYmmdd-HHMMSS)")
     p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
+    return p
+
+
+def _split_datasets(args):
+    """(training Scans, evaluation dataset spec, number of evaluation scans).
+
+    With ``--train-param``/``--eval-param`` the two sets are the first ``--scans`` and
+    ``--eval-scans`` of two parameterisations of ``--dataset``; without, the first ``--scans``
+    scans train and the next ``--eval-scans`` (dataset ``scan-range``) are evaluated."""
+    import json
+
+    import snowbench
+    from snowbench.nn.study import register_scan_range
+    from snowbench.params import parse_key_values
+    from snowbench.runner import DatasetSpec
+
+    base = parse_key_values(args.dataset_param)
+    tp = parse_key_values(args.train_param, option="--train-param")
+    ep = parse_key_values(args.eval_param, option="--eval-param")
+    if tp or ep:
+        tr = snowbench.create_dataset(args.dataset, **{**base, **tp})
+        spec = DatasetSpec.of(args.dataset, **{**base, **ep})
+        return [tr.load(i) for i in range(min(len(tr), args.scans))], spec, args.eval_scans
+    ds = snowbench.create_dataset(args.dataset, **base)
+    n = len(ds)
+    if args.scans + args.eval_scans > n:
+        raise ValueError(f"dataset {args.dataset!r} has {n} scans, fewer than --scans {args.scans} + --eval-scans {args.eval_scans}")
+    register_scan_range()
+    spec = DatasetSpec.of("scan-range", dataset=args.dataset, params=json.dumps(base, sort_keys=True, default=str),
+                          start=args.scans, stop=args.scans + args.eval_scans)
+    return [ds.load(i) for i in range(args.scans)], spec, args.eval_scans
+
+
+def _ms(vals):
+    vals = np.asarray([v for v in vals if not np.isnan(v)])
+    if vals.size == 0:
+        return "–"
+    sd = vals.std(ddof=1) if vals.size > 1 else 0.0
+    return f"{vals.mean():.3f} ± {sd:.3f}"
+
+
+def _frame_metrics(counts):
+    from snowbench.metrics import f_beta, fnr, fpr, iou, pooled, precision, recall
+
+    cols = {"Precision": [precision(c) for c in counts], "Recall (TPR)": [recall(c) for c in counts],
+            "FPR": [fpr(c) for c in counts], "FNR": [fnr(c) for c in counts], "IoU": [iou(c) for c in counts],
+            "F1": [f_beta(c, 1.0) for c in counts]}
+    return {k: _ms(v) for k, v in cols.items()}, pooled(counts, ("f1",))["f1"]
+
+
+class _Study:
+    """Trains the study's configurations, saves their weights, and scores them in one harness run."""
+
+    def __init__(self, args, train_scans, weights_dir: Path) -> None:
+        self.args, self.train_scans, self.weights_dir = args, train_scans, weights_dir
+        self.common = dict(backbone="unetpp", epochs=args.epochs, crop_width=args.crop_width,
+                           crops_per_scan=args.crops_per_scan, batch_size=args.batch_size,
+                           base_channels=args.base_channels, lr=args.lr, seed=args.seed, threads=args.threads)
+        self.samples: dict = {}
+
+    def samples_for(self, stages: int):
+        from liornet.pseudolabels import PseudoLabelConfig
+        from liornet.train import prepare_training_samples
+
+        if stages not in self.samples:
+            self.samples[stages] = prepare_training_samples(self.train_scans, PseudoLabelConfig(stages=stages))[0]
+        return self.samples[stages]
+
+    def weights(self, tag: str, stages: int, **cfg_kw) -> str:
+        """Train one configuration on the study's samples; its weights file."""
+        from liornet.model import make_arch
+        from liornet.train import TrainConfig, train
+        from snowbench.nn.checkpoint import save_checkpoint
+
+        cfg = TrainConfig(**cfg_kw, **self.common)
+        res = train(None, cfg, samples=self.samples_for(stages), quiet=self.args.quiet, desc=tag)
+        path = self.weights_dir / f"{tag}.pt"
+        save_checkpoint(path, res.model, arch=make_arch(cfg.backbone, cfg.base_channels, cfg.deep_supervision),
+                        epoch=len(res.history), extra=res.extra)
+        return str(path)
+
+    def spec(self, weights: str, pp: bool):
+        """The ``liornet`` filter the study scores: the reference inference path (the trained
+        modules unchanged), post-processing at ``--pp-range-m`` or none."""
+        from snowbench.runner import FilterSpec
+
+        kw = {"threads": self.args.threads} if self.args.threads else {}
+        return FilterSpec.of("liornet", weights=weights, postprocess=bool(pp), pp_range_m=self.args.pp_range_m,
+                             backend="torch-reference", **kw)
+
+
+def _config_rows(study: _Study) -> list:
+    """[(row cells, filter spec)] of Table model_compare, the weights of each (UW, DS) trained once."""
+    weights = {(uw, ds): study.weights(f"uw-{uw}_ds-{ds}", 4, uw=uw, deep_supervision=ds)
+               for uw in ("none", "last20", "all") for ds in (False, True)}
+    return [((str(i), UW_LABEL[uw], "O" if pp else "X", "O" if ds else "X"), study.spec(weights[(uw, ds)], pp))
+            for i, uw, pp, ds in CONFIG_STUDY]
+
+
+def _ablation_rows(study: _Study) -> list:
+    """[(row cells, filter spec)] of Table ablation; "full - postprocess" reuses the full model's weights."""
+    rows, full = [], None
+    for label, stages, lambdas, pp in ABLATION_STUDY:
+        if label.startswith("full - postprocess") and full is not None:
+            w = full
+        else:
+            w = study.weights(f"ablation-{len(rows) + 1}", stages, uw="none", deep_supervision=True, lambdas=lambdas)
+            full = w if label.endswith("= full") else full
+        rows.append(((label,), study.spec(w, pp)))
+    return rows
+
+
+def _print_table(kind: str, rows: list, counts: list) -> None:
+    if kind == "config":
+        cols, head = ("Precision", "Recall (TPR)", "FPR", "FNR", "IoU"), "| ID | UW | PP | DS | "
+    else:
+        cols, head = ("Precision", "Recall (TPR)", "F1", "IoU"), "| Configuration | "
+    print("\n" + head + " | ".join(cols) + " | F1 pooled |")
+    print("|---" * (head.count("|") - 1) + "|" + "---|" * (len(cols) + 1))
+    for (cells, _), c in zip(rows, counts, strict=True):
+        m, f1 = _frame_metrics(c)
+        print("| " + " | ".join(cells) + " | " + " | ".join(m[k] for k in cols) + f" | {f1:.3f} |")
+
+
+def study_main(argv: list[str] | None = None) -> int:
+    """``snowbench study liornet {config,ablation}``: the paper's studies, small on a CPU.
+
+    The trained weights are scored by :func:`snowbench.run_benchmark` (one run, every
+    configuration a ``liornet`` filter spec), so the tables come with a run directory and its
+    manifest; the tables are then computed from the run's per-scan counts."""
+    from snowbench.nn.study import evaluate, frame_counts
+
+    args = _study_parser().parse_args(argv)
     try:
-        train_scans, eval_scans = _split_datasets(args)
+        train_scans, eval_spec, n_eval = _split_datasets(args)
+        if not eval_spec.build().has_labels:
+            raise ValueError("the evaluation scans have no labels")
     except (ValueError, KeyError, TypeError, ImportError) as exc:
         print(f"snowbench study liornet: error: {exc}", file=sys.stderr)
         return 2
-    if any(s.label is None for s in eval_scans):
-        print("snowbench study liornet: error: the evaluation scans have no labels", file=sys.stderr)
-        return 2
-    from liornet.pseudolabels import PseudoLabelConfig
-    from liornet.train import TrainConfig, prepare_training_samples, train
-
-    common = dict(backbone="unetpp", epochs=args.epochs, crop_width=args.crop_width, crops_per_scan=args.crops_per_scan,
-                  batch_size=args.batch_size, base_channels=args.base_channels, lr=args.lr, seed=args.seed,
-                  threads=args.threads)
+    run_dir = Path(args.out or f"runs/study-liornet-{args.study}-{time.strftime('%Y%m%d-%H%M%S')}")
     t_start = time.perf_counter()
-    print(f"study {args.study}: train {len(train_scans)} scans, evaluate {len(eval_scans)} scans of {args.dataset}, "
+    print(f"study {args.study}: train {len(train_scans)} scans, evaluate {n_eval} scans of {args.dataset}, "
           f"{args.epochs} epochs, crops {args.crops_per_scan}x{args.crop_width} columns, PP {args.pp_range_m} m")
-    cache = {}
-
-    def samples_for(stages):
-        if stages not in cache:
-            cache[stages] = prepare_training_samples(train_scans, PseudoLabelConfig(stages=stages))[0]
-        return cache[stages]
-
-    if args.study == "config":
-        cols = ("Precision", "Recall (TPR)", "FPR", "FNR", "IoU")
-        print("\n| ID | UW | PP | DS | " + " | ".join(cols) + " | F1 pooled |")
-        print("|---|---|---|---|" + "---|" * (len(cols) + 1))
-        results = {}
-        for uw in ("none", "last20", "all"):
-            for ds in (False, True):
-                res = train(None, TrainConfig(uw=uw, deep_supervision=ds, **common), samples=samples_for(4),
-                            quiet=args.quiet, desc=f"uw={uw} ds={ds}")
-                results[(uw, ds)] = _evaluate(res.model.net, eval_scans, (False, True), args.pp_range_m)
-        for i, uw, pp, ds in CONFIG_STUDY:
-            m, f1 = _frame_metrics(results[(uw, ds)][pp])
-            print(f"| {i} | {UW_LABEL[uw]} | {'O' if pp else 'X'} | {'O' if ds else 'X'} | "
-                  + " | ".join(m[c] for c in cols) + f" | {f1:.3f} |")
-    else:
-        cols = ("Precision", "Recall (TPR)", "F1", "IoU")
-        print("\n| Configuration | " + " | ".join(cols) + " | F1 pooled |")
-        print("|---|" + "---|" * (len(cols) + 1))
-        full = None
-        for label, stages, lambdas, pp in ABLATION_STUDY:
-            if label.startswith("full - postprocess") and full is not None:
-                counts = full[False]
-            else:
-                res = train(None, TrainConfig(uw="none", deep_supervision=True, lambdas=lambdas, **common),
-                            samples=samples_for(stages), quiet=args.quiet, desc=label)
-                ev = _evaluate(res.model.net, eval_scans, (False, True), args.pp_range_m)
-                counts = ev[pp]
-                if label.endswith("= full"):
-                    full = ev
-            m, f1 = _frame_metrics(counts)
-            print(f"| {label} | " + " | ".join(m[c] for c in cols) + f" | {f1:.3f} |")
-    print(f"\n(per-frame mean ± sample std over {len(eval_scans)} scans; {time.perf_counter() - t_start:.0f} s)")
+    study = _Study(args, train_scans, run_dir / "weights")
+    rows = _config_rows(study) if args.study == "config" else _ablation_rows(study)
+    specs = list(dict.fromkeys(spec for _, spec in rows))
+    command = "snowbench study liornet " + " ".join(argv if argv is not None else sys.argv[1:])
+    evaluate(specs, eval_spec, run_dir=run_dir, max_scans=n_eval, command=command)
+    _print_table(args.study, rows, frame_counts(run_dir, [spec for _, spec in rows]))
+    print(f"\n(per-frame mean ± sample std over {n_eval} scans; {time.perf_counter() - t_start:.0f} s)")
+    print(f"run: {run_dir} (snowbench show {run_dir}; weights in {study.weights_dir})")
     return 0
