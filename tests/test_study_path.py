@@ -58,3 +58,54 @@ def test_frame_counts_of_a_run_equal_a_direct_count(tmp_path):
     assert len(ds) == 3 and ds.scan_ids() == base.scan_ids()[1:]
     for spec, counts in zip(specs, got, strict=True):
         assert [(c.tp, c.fp, c.fn, c.tn) for c in counts] == _direct_counts(spec.build(), ds)
+
+
+@pytest.mark.slow
+@pytest.mark.torch
+def test_liornet_study_scores_as_its_own_loop_did(tmp_path):
+    """The study's liornet specs, run through run_benchmark, give the counts of the loop the
+    study ran before: reference forward > 0.5, then post-processing at pp_range_m, ground
+    -mounting height + 0.25 m."""
+    pytest.importorskip("torch")
+    import torch
+
+    import snowbench
+    from liornet.cli import _Study
+    from liornet.filter import predict_points
+    from liornet.model import LIORNetModule, load_model, make_arch
+    from liornet.postprocess import postprocess
+    from snowbench.metrics import confusion_counts
+    from snowbench.nn.checkpoint import save_checkpoint
+    from snowbench.nn.study import evaluate, frame_counts
+    from snowbench.runner import DatasetSpec
+
+    # A tiny random U-Net whose head is shifted so that about half the points score > 0.5.
+    arch = make_arch("unet", 4, False)
+    torch.manual_seed(0)
+    module = LIORNetModule(arch)
+    ds = snowbench.create_dataset("toy", n_scans=2)
+    probs = np.concatenate([predict_points(module.net.eval(), ds.load(i)) for i in range(len(ds))])
+    med = float(np.clip(np.median(probs), 1e-6, 1 - 1e-6))
+    with torch.no_grad():
+        module.net.heads[0].bias -= float(np.log(med / (1 - med)))
+    weights = str(tmp_path / "half.pt")
+    save_checkpoint(weights, module, arch=arch)
+    args = type("A", (), {"threads": None, "pp_range_m": 12.0, "quiet": True})()
+    study = _Study.__new__(_Study)
+    study.args = args
+    specs = [study.spec(weights, False), study.spec(weights, True)]
+    run = evaluate(specs, DatasetSpec.of("toy", n_scans=2), run_dir=tmp_path / "run")
+    got = frame_counts(run, specs)
+    net, _ = load_model(weights)
+    for pp, counts in zip((False, True), got, strict=True):
+        want = []
+        for i in range(len(ds)):
+            s = ds.load(i)
+            m = predict_points(net, s) > 0.5
+            if pp:
+                m = postprocess(m, s.range, s.xyz[:, 2], range_limit_m=12.0,
+                                ground_z_m=-s.profile.mounting_height_m, ground_margin_m=0.25)
+            want.append(confusion_counts(m, s.label))
+        assert counts == want
+    assert all(0 < c.tp + c.fp < c.tp + c.fp + c.fn + c.tn for c in got[0]), "masks all one value: a vacuous comparison"
+    assert got[0] != got[1], "post-processing changed nothing: a vacuous comparison"
