@@ -196,7 +196,7 @@ def _study_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int)
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="run directory of the evaluation, trained weights in DIR/weights/ "
+                   help="run directory of the evaluation (a new one), trained weights in DIR-weights/ "
                         "(default runs/study-liornet-STUDY-YYYYmmdd-HHMMSS)")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -332,18 +332,20 @@ def study_main(argv: list[str] | None = None) -> int:
     from snowbench.nn.study import evaluate, frame_counts
 
     args = _study_parser().parse_args(argv)
+    run_dir = Path(args.out or f"runs/study-liornet-{args.study}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
+        if run_dir.exists():  # checked before any training
+            raise ValueError(f"--out {run_dir} exists; the study writes a new run there, choose another")
         train_scans, eval_spec, n_eval = _split_datasets(args)
         if not eval_spec.build().has_labels:
             raise ValueError("the evaluation scans have no labels")
     except (ValueError, KeyError, TypeError, ImportError) as exc:
         print(f"snowbench study liornet: error: {exc}", file=sys.stderr)
         return 2
-    run_dir = Path(args.out or f"runs/study-liornet-{args.study}-{time.strftime('%Y%m%d-%H%M%S')}")
     t_start = time.perf_counter()
     print(f"study {args.study}: train {len(train_scans)} scans, evaluate {n_eval} scans of {args.dataset}, "
           f"{args.epochs} epochs, crops {args.crops_per_scan}x{args.crop_width} columns, PP {args.pp_range_m} m")
-    study = _Study(args, train_scans, run_dir / "weights")
+    study = _Study(args, train_scans, run_dir.with_name(run_dir.name + "-weights"))
     rows = _config_rows(study) if args.study == "config" else _ablation_rows(study)
     specs = list(dict.fromkeys(spec for _, spec in rows))
     command = "snowbench study liornet " + " ".join(argv if argv is not None else sys.argv[1:])

@@ -38,8 +38,9 @@ OFFICIAL_SNOW_POINTS = 15_966_358
 OFFICIAL_ALL_POINTS = 133_334_764
 
 #: Settings a resumed checkpoint must share with the call that continues it (they shape the
-#: schedule or the augmentation; learning rate and weight decay come back with the optimizer state).
-RESUME_KEYS = ("epochs", "milestones", "gamma", "rotate_p", "jitter_p", "jitter_std")
+#: schedule or the augmentation; learning rate and weight decay come back with the optimizer
+#: state). ``epochs`` may grow: the milestone schedule does not depend on it.
+RESUME_KEYS = ("milestones", "gamma", "rotate_p", "jitter_p", "jitter_std")
 
 
 def class_weights() -> tuple[float, float]:
