@@ -48,3 +48,21 @@ def test_liornet_resume_from_another_checkpoint(tmp_path, capsys):
     capsys.readouterr()
     assert train_main([*base, "--epochs", "2", "--out", str(b), "--resume", str(tmp_path / "nope.pt")]) == 2
     assert "no checkpoint file there" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_liornet_refuses_to_resume_with_other_settings(tmp_path, capsys):
+    """The trainers share one resume check (snowbench.nn.trainer.resume_into): LIORNet, like
+    LiSnowNet, names the setting that differs and exits 2 before training."""
+    pytest.importorskip("torch")
+    from liornet.train import train_main
+
+    base = ["--dataset", "toy", "--dataset-param", "n_scans=2", "--base-channels", "4", "--threads", "1",
+            "--no-ds", "--backbone", "unet", "--quiet", "--epochs", "2"]
+    a = tmp_path / "a.pt"
+    assert train_main([*base, "--crop-width", "64", "--stop-after-epochs", "1", "--out", str(a)]) == 0
+    capsys.readouterr()
+    assert train_main([*base, "--crop-width", "128", "--out", str(tmp_path / "b.pt"), "--resume", str(a)]) == 2
+    err = capsys.readouterr().err
+    assert "crop_width=64, now 128" in err and "resume with the same settings" in err
+    assert not (tmp_path / "b.pt").exists()
