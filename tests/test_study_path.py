@@ -109,3 +109,12 @@ def test_liornet_study_scores_as_its_own_loop_did(tmp_path):
         assert counts == want
     assert all(0 < c.tp + c.fp < c.tp + c.fp + c.fn + c.tn for c in got[0]), "masks all one value: a vacuous comparison"
     assert got[0] != got[1], "post-processing changed nothing: a vacuous comparison"
+
+
+def test_the_study_module_imports_no_torch():
+    """Studies of classical filters (benchmarks/accuracy_classical.py) run without torch."""
+    import subprocess
+    import sys
+
+    code = "import sys, snowbench.nn.study; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"

@@ -1,7 +1,10 @@
 """Shared PyTorch plumbing for the learned filters (LiSnowNet, LIORNet, plugins such as 3D-OutDet).
 
-Importing this package imports torch, so nothing in ``snowbench/__init__`` imports it; learned
-filters import it inside their methods (or from modules that only the registry loads).
+Most modules here import torch, so nothing in ``snowbench/__init__`` imports them; learned
+filters import them inside their methods (or from modules that only the registry loads). The
+package itself imports torch only when one of the checkpoint names below is first used
+(``from snowbench.nn import save_checkpoint``), so :mod:`snowbench.nn.study` stays torch-free
+for studies of classical filters.
 
 Modules
 -------
@@ -20,12 +23,13 @@ Modules
   and per-point back-projection of pixel outputs, on top of :mod:`snowbench.projection`.
 """
 
-from snowbench.nn.checkpoint import (
-    Checkpoint,
-    CheckpointError,
-    load_checkpoint,
-    load_state_into,
-    save_checkpoint,
-)
-
 __all__ = ["Checkpoint", "CheckpointError", "load_checkpoint", "load_state_into", "save_checkpoint"]
+
+
+def __getattr__(name: str):
+    """The names of :mod:`snowbench.nn.checkpoint`, imported (with torch) on first use."""
+    if name in __all__:
+        from snowbench.nn import checkpoint
+
+        return getattr(checkpoint, name)
+    raise AttributeError(f"module 'snowbench.nn' has no attribute {name!r}")

@@ -1,4 +1,4 @@
-"""Studies of learned methods through the harness's one evaluation path (no torch at import).
+"""Studies through the harness's one evaluation path (imports no torch).
 
 A study (``snowbench study liornet``, ``benchmarks/lisnownet_wads.py``, ...) trains weights and
 scores them. Scoring goes through :func:`snowbench.run_benchmark` like every other number of
