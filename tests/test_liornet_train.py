@@ -202,13 +202,17 @@ def test_pseudolabels_cli_on_bin_with_labels(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_study_cli_prints_paper_tables(capsys):
+def test_study_cli_prints_paper_tables(capsys, tmp_path):
     from liornet.cli import study_main
+    from snowbench.results import load_run
 
     rc = study_main(["config", "--dataset", "toy", "--dataset-param", "n_scans=2", "--scans", "1", "--eval-scans", "1",
                      "--epochs", "1", "--base-channels", "4", "--crop-width", "32", "--crops-per-scan", "1",
-                     "--threads", "1", "--quiet"])
+                     "--threads", "1", "--quiet", "--out", str(tmp_path / "run")])
     assert rc == 0
+    run = load_run(tmp_path / "run")  # the tables' counts are a run of the harness, with its manifest
+    assert run.manifest["status"] == "complete" and len(run.manifest["filters"]) == 12
+    assert len(list((tmp_path / "run-weights").glob("*.pt"))) == 6
     rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
     assert [int(r.split("|")[1]) for r in rows] == list(range(1, 13))
     assert [r.split("|")[2].strip() for r in rows] == ["X"] * 4 + ["20%"] * 4 + ["100%"] * 4
