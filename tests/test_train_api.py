@@ -222,3 +222,28 @@ def test_unknown_synthetic_sensor_names_the_flag(tmp_path, capsys):
 
     assert train_main(["--synthetic-scans", "1", "--synthetic-sensors", "hdl64", "--out", str(tmp_path / "x.pt")]) == 2
     assert "--synthetic-sensors: unknown sensor 'hdl64'" in capsys.readouterr().err
+
+
+def test_lisnownet_validation_keywords_are_checked():
+    from snowbench.filters.lisnownet.train import Validation, train
+
+    with pytest.raises(TypeError, match="unexpected keyword argument 'val_scan'"):
+        train(_toy(1), val_scan=_toy(1))
+    with pytest.raises(TypeError, match="not both"):
+        train(_toy(1), validation=Validation(_toy(1)), val_scans=_toy(1))
+
+
+@pytest.mark.slow
+def test_lisnownet_validation_object_equals_the_keywords(tmp_path):
+    """validation=Validation(...) and the earlier val_* keywords train and record the same."""
+    from snowbench.filters.lisnownet.train import TrainConfig, Validation, train
+
+    cfg = TrainConfig(epochs=1, batch_size=2, crop_width=128, threads=1)
+    a = train(_toy(), cfg, name="toy", out=tmp_path / "a.pt", val_scans=_toy(2, seed=9), val_name="toy", val_taus=(1e-3,))
+    b = train(_toy(), cfg, name="toy", out=tmp_path / "b.pt",
+              validation=Validation(_toy(2, seed=9), name="toy", taus=(1e-3,)))
+    assert [{k: v for k, v in h.items() if k != "seconds"} for h in a.history] == \
+           [{k: v for k, v in h.items() if k != "seconds"} for h in b.history]
+    wa, wb = _weights(tmp_path / "a.pt"), _weights(tmp_path / "b.pt")
+    assert all(torch.equal(wa.state_dict[k], wb.state_dict[k]) for k in wa.state_dict)
+    assert wa.provenance == wb.provenance and "val_tau0.001_f1" in b.history[-1]

@@ -46,7 +46,7 @@ import numpy as np
 
 from snowbench.resume import add_resume_option, resume_path, resume_source
 
-__all__ = ["TrainConfig", "train", "build_parser", "config_from_args", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
+__all__ = ["TrainConfig", "Validation", "train", "build_parser", "config_from_args", "train_main", "ALPHA_BY_PROFILE", "shipped_provenance"]
 
 # Settings a resumed checkpoint must share with the call that continues it (they shape the
 # learning-rate schedule, the batches or the loss); others (threads, validation) may change.
@@ -589,11 +589,45 @@ def _export_last(res_extra: dict, *, model, arch, cfg, history, seconds, provena
                         provenance=provenance)
 
 
-def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False, val_scans=None,
-          val_split: str = "val", val_taus=(), select_min_precision: float | None = None, export=None,
-          export_best: str | None = None, name: str | None = None, params: dict | None = None,
-          val_name: str | None = None, val_params: dict | None = None, provenance: dict | None = None,
-          command: str | None = None, quiet: bool = True, desc: str = "lisnownet"):
+@dataclass
+class Validation:
+    """Labelled scans scored after every epoch (never the loss) and what their figures decide.
+
+    ``scans``: a dataset (its scan ids are recorded as the scans that validated or selected the
+    weights); ``name``/``params``/``split`` name it in the record; each tau of ``taus`` is also
+    scored (``val_tau<t>_*``); ``select_min_precision``: per epoch, also pick the tau with the
+    highest validation recall at that precision (``val_sel_*``).
+    """
+
+    scans: object
+    split: str = "val"
+    taus: tuple = ()
+    select_min_precision: float | None = None
+    name: str | None = None
+    params: dict | None = None
+
+
+#: :func:`train`'s keywords of earlier versions, each a field of :class:`Validation`.
+VALIDATION_KEYWORDS = {"val_scans": "scans", "val_split": "split", "val_taus": "taus",
+                       "select_min_precision": "select_min_precision", "val_name": "name", "val_params": "params"}
+
+
+def _validation_of(validation: Validation | None, keywords: dict) -> Validation | None:
+    """``validation``, or the one the :data:`VALIDATION_KEYWORDS` keywords describe (None without ``val_scans``)."""
+    unknown = sorted(set(keywords) - set(VALIDATION_KEYWORDS))
+    if unknown:
+        raise TypeError(f"train() got an unexpected keyword argument {unknown[0]!r}")
+    if keywords and validation is not None:
+        raise TypeError("train(): give validation= or the val_* keywords, not both")
+    if validation is not None or keywords.get("val_scans") is None:
+        return validation
+    return Validation(**{VALIDATION_KEYWORDS[k]: v for k, v in keywords.items()})
+
+
+def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False, export=None,
+          export_best: str | None = None, validation: Validation | None = None, name: str | None = None,
+          params: dict | None = None, provenance: dict | None = None, command: str | None = None,
+          quiet: bool = True, desc: str = "lisnownet", **val_keywords):
     """Train LiSnowNet self-supervised on ``scans`` (labels stripped) plus ``cfg.synthetic_scans``
     on-the-fly synthetic scans per epoch; the function behind ``snowbench train lisnownet``.
 
@@ -602,10 +636,10 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
     scans only; ``name``/``params`` name it in the record. ``out``: checkpoint written after every
     epoch (atomic). ``resume``: False, True (continue from ``out`` when it exists) or a checkpoint
     path (continue from it; it is copied to ``out``, which training goes on writing); a checkpoint
-    whose :data:`RESUME_KEYS` settings differ is refused. ``val_scans`` (labelled dataset or
-    Scans; ``val_name``/``val_params``/``val_split`` recorded): pooled P/R/F1/IoU per epoch with
-    the filter's rule, plus each tau of ``val_taus``; never the loss. ``select_min_precision``: also pick per epoch the tau with the highest
-    validation recall at that precision (``val_sel_*``). ``export``: weights-only file written at
+    whose :data:`RESUME_KEYS` settings differ is refused. ``validation`` (:class:`Validation`):
+    pooled P/R/F1/IoU per epoch with the filter's rule; never the loss (the keywords of earlier
+    versions, ``val_scans=``, ``val_split=``, ... :data:`VALIDATION_KEYWORDS`, still work).
+    ``export``: weights-only file written at
     the end, or, with ``export_best`` (a validation figure, e.g. ``val_f1``), the best epoch.
     ``provenance`` defaults to the training scans' record (:func:`snowbench.seen.provenance_of`
     for a dataset); validation roles are added. Returns a :class:`snowbench.nn.training.TrainResult`.
@@ -625,6 +659,9 @@ def train(scans=None, cfg: TrainConfig | None = None, *, out=None, resume=False,
 
     cfg = cfg or TrainConfig()
     t_start = time.perf_counter()
+    v = _validation_of(validation, val_keywords) or Validation(None)
+    val_scans, val_split, val_taus, select_min_precision = v.scans, v.split, v.taus, v.select_min_precision
+    val_name, val_params = v.name, v.params
     resume_from = resume_path(resume, out)  # a missing checkpoint is named before any work
     plan = _plan(scans, cfg, val_scans=val_scans, val_split=val_split, val_taus=val_taus,
                  select_min_precision=select_min_precision, export=export, export_best=export_best, name=name,
@@ -780,11 +817,12 @@ def train_main(argv: list[str] | None = None) -> int:
         return _fail(str(exc))
     command = "snowbench train lisnownet " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     try:
+        validation = None if val_ds is None else Validation(val_ds, split=args.val_split, taus=val_taus,
+                                                            select_min_precision=args.select_min_precision,
+                                                            name=args.val_dataset, params=vparams)
         res = train(source, cfg, out=args.out, resume=resume_from if resume_from is not None else False,
-                    val_scans=val_ds, val_split=args.val_split, val_taus=val_taus,
-                    select_min_precision=args.select_min_precision, export=args.export, export_best=args.export_best,
-                    name=args.dataset, params=params, val_name=args.val_dataset, val_params=vparams, command=command,
-                    quiet=args.quiet)
+                    export=args.export, export_best=args.export_best, validation=validation,
+                    name=args.dataset, params=params, command=command, quiet=args.quiet)
     except CheckpointError as exc:
         return _fail(str(exc))
     except (ValueError, KeyError, TypeError, OSError) as exc:
