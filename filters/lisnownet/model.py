@@ -10,7 +10,7 @@ import path of earlier versions). Imports torch.
 from __future__ import annotations
 
 import torch
-from snowbench.filters.lisnownet.inference import inference_model, residual_image
+from snowbench.filters.lisnownet.inference import inference_model, pad_circular_reflect_once, residual_image
 from snowbench.filters.lisnownet.losses import (
     flip_cat,
     fourier_sparsity,
@@ -52,6 +52,7 @@ __all__ = [
     "loss_weight_w1",
     "residual_image",
     "inference_model",
+    "pad_circular_reflect_once",
     "is_official_state_dict",
     "official_to_snowbench_state",
     "load_lisnownet_checkpoint",
@@ -64,7 +65,6 @@ def build_model(arch: dict) -> LiSnowNetModel:
     if arch.get("model") != "lisnownet" or int(arch.get("levels", 4)) != 4:
         raise ValueError(f"not a LiSnowNet architecture record: {arch!r}")
     return LiSnowNetModel(c0=int(arch["c0"]), in_channels=int(arch["in_channels"]), dropout=float(arch.get("dropout", 0.5)))
-
 
 
 # ---- checkpoints of the official code ----------------------------------------------------
