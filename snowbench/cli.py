@@ -41,7 +41,7 @@ RUN_EPILOG = """exit status:
 # the group "snowbench.commands"); `train METHOD` and `study METHOD` dispatch through the
 # "snowbench.trainers" and "snowbench.studies" groups. All load lazily, so `snowbench list`
 # never imports torch. The core names no learned method: they declare themselves.
-CORE_COMMANDS = ("list", "run", "sweep", "show", "check", "train", "study")
+CORE_COMMANDS = ("list", "run", "sweep", "show", "check", "train", "study", "history")
 COMMAND_HELP = {  # the core's own delegated commands (plugins: their function's docstring)
     "synth": "write synthetic snowfall scans (SemanticKITTI layout)",
     "report": "Markdown/HTML/CSV/LaTeX report of stored runs",
@@ -349,6 +349,7 @@ def cmd_run(args) -> int:
         print(f"snowbench: interrupted; {exc.n_done} of {exc.n_units} work units are kept. Continue with:\n"
               f"  snowbench run --resume {shlex.quote(str(exc.run_dir))}", file=sys.stderr)
         return EXIT_INTERRUPTED
+    _record_history(args, path)  # issue 23: the run history (snowbench/history/cli.py)
     run = load_run(path)
     print(_summary_text(run, args))
     errs = int(run.manifest.get("n_errors", 0))
@@ -524,6 +525,7 @@ def cmd_sweep(args) -> int:
     dkey = res.spec["filter_keys"][res.spec["default_index"]]
     who = f"{c['filter_key']} = chosen" + (f", {dkey} = defaults" if dkey != c["filter_key"] else " (= defaults)")
     print(f"\nheld-out evaluation on split {res.spec['eval_split']!r} ({who}):")
+    _record_history(args, res.eval_run)  # issue 23: the held-out evaluation run goes into the history
     run = load_run(res.eval_run)
     print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets")), run.manifest.get("filters")))
     print(f"\nsweep directory: {res.path}  (plots in {res.path / 'plots'})")
@@ -694,6 +696,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--allow-errors", action="store_true", help="exit 0 even if scans failed (default: exit 3)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     add_table_options(sp)
+    _add_history_options(sp)
     sp.set_defaults(func=cmd_run)
 
     sp = sub.add_parser("sweep", help="tune one filter's parameters on one split, evaluate the choice on another",
@@ -732,6 +735,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_executor_options(sp)
     sp.add_argument("--allow-errors", action="store_true", help="exit 0 even if scans failed (default: exit 3)")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_history_options(sp)
     sp.set_defaults(func=cmd_sweep)
 
     sp = sub.add_parser("show", help="print a stored run's table",
@@ -758,10 +762,31 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("method", nargs="?", default=None)
     sp.set_defaults(func=cmd_study, passthrough=True)
 
+    _add_history_parser(sub)
+
     for name in _delegated_commands():
         sp = sub.add_parser(name, help=_command_help(name), add_help=False)
         sp.set_defaults(delegate=name)
     return p
+
+
+# ---- the run history (issue 23): its options, recording and command live in snowbench/history/cli.py
+def _add_history_options(sp) -> None:
+    from snowbench.history.cli import add_history_options
+
+    add_history_options(sp)
+
+
+def _add_history_parser(sub) -> None:
+    from snowbench.history.cli import add_history_parser
+
+    add_history_parser(sub)
+
+
+def _record_history(args, run_dir) -> None:
+    from snowbench.history.cli import record_after_run
+
+    record_after_run(args, run_dir)
 
 
 def _version_text() -> str:

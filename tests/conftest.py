@@ -29,6 +29,19 @@ def _private_snowbench_cache():
                 os.environ["SNOWBENCH_CACHE"] = old
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_snowbench_history(tmp_path_factory):
+    """Runs the suite makes are recorded in a temporary history file (snowbench/history), never in
+    results/runs/history.duckdb of the checkout; tests of the history choose their own file."""
+    old = os.environ.get("SNOWBENCH_HISTORY")
+    os.environ["SNOWBENCH_HISTORY"] = str(tmp_path_factory.mktemp("snowbench-history") / "history.duckdb")
+    yield
+    if old is None:
+        os.environ.pop("SNOWBENCH_HISTORY", None)
+    else:
+        os.environ["SNOWBENCH_HISTORY"] = old
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not (SHARED_DATA / "wads-mini").is_dir():
