@@ -161,6 +161,21 @@ def test_import_old_run_directories_idempotent(tmp_path, capsys):
                 assert (v is None and np.isnan(want)) or v == pytest.approx(want, rel=1e-12, abs=0)
 
 
+def test_list_selects_by_params_machine_and_filter(tmp_path, capsys):
+    hist = tmp_path / "h.duckdb"
+    assert main(["history", "import", str(BASELINE), "--history", str(hist)]) == 0
+    m = json.loads((BASELINE / "manifest.json").read_text())
+    rid, machine = m["run_id"], m["machine"]["machine_id"]
+    stored = m["filters"]["dror-b57caddd"]["params"]["radius_multiplier"]
+    capsys.readouterr()
+    for argv, hit in ([f"--param=dror.radius_multiplier={stored:g}"], True), ([f"--param=radius_multiplier={stored + 1:g}"], False), \
+            (["--machine", machine], True), (["--machine", "elsewhere"], False), (["--filter", "nosuchfilter"], False):
+        assert main(["history", "list", "--history", str(hist), "--filter", "dror", *argv]) == 0
+        assert (rid in capsys.readouterr().out) == hit, argv
+    assert main(["history", "list", "--history", str(hist), "--param", "radius_multiplier"]) == 2
+    assert "expected KEY=VALUE" in capsys.readouterr().err
+
+
 def test_no_history_and_env_variable(tmp_path, monkeypatch, probe):
     hist = tmp_path / "env.duckdb"
     monkeypatch.setenv("SNOWBENCH_HISTORY", str(hist))
@@ -173,19 +188,24 @@ def test_no_history_and_env_variable(tmp_path, monkeypatch, probe):
     assert (tmp_path / "runs" / "history.duckdb").exists()  # the default: under --runs-dir
 
 
-@pytest.mark.parametrize("kind", ["garbage", "newer"])
+@pytest.mark.parametrize("kind", ["garbage", "empty", "truncated", "newer"])
 def test_bad_history_file_warns_and_leaves_the_run_alone(tmp_path, probe, capsys, kind):
     import duckdb
+
+    from snowbench.history import record_run
 
     hist = tmp_path / "h.duckdb"
     if kind == "garbage":
         hist.write_bytes(b"this is not a database\n" * 100)
+    elif kind == "empty":
+        hist.write_bytes(b"")
     else:
-        from snowbench.history import record_run
-
         record_run(BASELINE, hist)
-        with duckdb.connect(str(hist)) as con:
-            con.execute("UPDATE snowbench_history SET value = '99' WHERE key = 'schema_version'")
+        if kind == "truncated":
+            hist.write_bytes(hist.read_bytes()[:20000])
+        else:
+            with duckdb.connect(str(hist)) as con:
+                con.execute("UPDATE snowbench_history SET value = '99' WHERE key = 'schema_version'")
     before = hist.read_bytes()
     capsys.readouterr()
     out = _run(tmp_path, "a", "--history", str(hist))  # exit status 0 (asserted in _run)
@@ -254,3 +274,26 @@ def test_latency_ratio_drift(tmp_path, capsys):
 def test_import_snowbench_history_does_not_import_duckdb():
     code = "import sys, snowbench, snowbench.history, snowbench.history.cli; print('duckdb' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
+
+
+_KILLED = """
+import os, sys
+import snowbench.history.store as S
+S.History._insert_summary = lambda self, rid, summary: os._exit(9)   # dies inside the transaction
+with S.open_history(sys.argv[2], write=True) as h:
+    h.add_run(sys.argv[1])
+"""
+
+
+def test_writer_killed_mid_recording_leaves_the_history_as_it_was(tmp_path):
+    from snowbench.history import open_history, record_run
+
+    hist = tmp_path / "h.duckdb"
+    record_run(BASELINE, hist)
+    other = ROOT / "results" / "baselines" / "wads-mini"
+    assert subprocess.run([sys.executable, "-c", _KILLED, str(other), str(hist)]).returncode == 9
+    n_base = len(pd.read_csv(BASELINE / "records.csv"))
+    with open_history(hist) as h:
+        assert h.frame("SELECT count(*) AS n FROM runs")["n"].iloc[0] == 1
+        assert h.frame("SELECT count(*) AS n FROM records")["n"].iloc[0] == n_base
+    assert record_run(other, hist)[1] is True  # and the run can be recorded afterwards

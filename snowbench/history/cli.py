@@ -117,7 +117,8 @@ def _cmd_check(args) -> int:
 
     with open_history(_history_path(args)) as h:
         drifts = check(h, metrics=args.metric or ("f1",), count_tol=args.count_tol, metric_tol=args.metric_tol,
-                       reference=args.reference, window=args.window, latency_tol=args.latency_tol, **_selection(args))
+                       reference=args.reference, window=args.window, latency_tol=args.latency_tol, min_ms=args.min_ms,
+                       **_selection(args))
     n = sum(len(d.lines) for d in drifts)
     for d in drifts:
         for line in d.lines:
@@ -199,6 +200,8 @@ def add_history_parser(sub) -> None:
                     help="check latency as a ratio to this filter in the same run, against the median of earlier runs on the same machine")
     sp.add_argument("--window", type=_nonnegative_int, default=5, help="earlier runs in the latency median (default 5)")
     sp.add_argument("--latency-tol", type=_positive_float, default=0.25, help="allowed relative change of the latency ratio (default 0.25)")
+    sp.add_argument("--min-ms", type=_positive_float, default=1.0,
+                    help="latency: skip configurations whose median is under this many ms (default 1)")
     sp.add_argument("--verbose-notes", action="store_true", help="also say what could not be checked (stderr)")
 
 

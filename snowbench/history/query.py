@@ -1,7 +1,8 @@
 """What ``snowbench history`` computes from the history file: run lists, trends and drift checks.
 
 Run order ("commit order"): by the committer time of each run's git commit when it was known
-at recording time, else by the run's start time; ties by start time, then run id. A
+at recording time, else by the run's start time (to the second); ties by start time, then by
+the order the runs were recorded in. A
 *configuration* is one filter key (name and parameter hash) on one dataset key.
 """
 
@@ -20,18 +21,18 @@ COUNT_COLUMNS = ("n_points", "n_pred_snow", "n_label_snow", "tp", "fp", "fn", "t
 
 _CONFIGS_SQL = """
 SELECT c.run_id, c.filter_key, c.filter, c.params_hash, c.params, c.dataset_key, c.dataset, c.dataset_fingerprint,
-       c.n_scans, c.n_failed, r.started_at, r.status, r.git_commit, r.git_dirty, r.commit_time, r.machine_id
+       c.n_scans, c.n_failed, r.started_at, r.status, r.git_commit, r.git_dirty, r.commit_time, r.machine_id, r.seq
 FROM configs c JOIN runs r USING (run_id)
 """
 
 
 def _ordered(df):
-    """``df`` (rows with run_id, started_at, commit_time) in commit order."""
+    """``df`` (rows with started_at, commit_time, seq) in commit order."""
     import pandas as pd
 
     start = pd.to_datetime(df["started_at"], utc=True, errors="coerce")
     key = df["commit_time"].astype("float64").where(df["commit_time"].notna(), start.astype("int64") / 1e9)
-    return df.assign(_order=key, _start=start).sort_values(["_order", "_start", "run_id"], kind="stable") \
+    return df.assign(_order=key, _start=start).sort_values(["_order", "_start", "seq"], kind="stable") \
         .drop(columns=["_order", "_start"]).reset_index(drop=True)
 
 
@@ -47,9 +48,21 @@ def commits_in_range(spec: str, cwd=None) -> set[str]:
     return set(out.stdout.split())
 
 
+def _same_value(stored, given: str) -> bool:
+    """``given`` (command-line text) names the stored parameter value: as JSON (``3`` is 3.0,
+    ``null`` is None, ``[1,2]`` a list) or as the text itself."""
+    try:
+        parsed = json.loads(given)
+    except ValueError:
+        parsed = given
+    if isinstance(parsed, (int, float)) and isinstance(stored, (int, float)) and not isinstance(stored, bool):
+        return float(parsed) == float(stored)
+    return parsed == stored or str(stored) == given
+
+
 def _param_matches(params_json: str, wanted: dict) -> bool:
     params = json.loads(params_json or "{}")
-    return all(k in params and str(params[k]) == v for k, v in wanted.items())
+    return all(k in params and _same_value(params[k], v) for k, v in wanted.items())
 
 
 def parse_params(items) -> dict:
@@ -210,11 +223,20 @@ def _metric_drifts(h, new, base, metrics, metric_tol: float) -> list[str]:
     return lines
 
 
-def _latency_drift(h, rows, reference: str, window: int, latency_tol: float) -> tuple[list[str], list[str]]:
+def _median_ms(h, run_id, fk, dk) -> float:
+    got = h.con.execute("SELECT value FROM summary WHERE run_id = ? AND filter_key = ? AND dataset_key = ? AND name = 'ms_median'",
+                        [run_id, fk, dk]).fetchone()
+    return math.nan if not got or got[0] is None else float(got[0])
+
+
+def _latency_drift(h, rows, reference: str, window: int, latency_tol: float, min_ms: float) -> tuple[list[str], list[str]]:
     import numpy as np
 
     new = rows.iloc[-1]
     where = f"{new['filter_key']} on {new['dataset_key']}"
+    ms = _median_ms(h, new["run_id"], new["filter_key"], new["dataset_key"])
+    if not ms >= min_ms:
+        return [], [f"{where}: latency not checked (median {ms:.3g} ms, under {min_ms:g} ms)"]
     same = rows.iloc[:-1]
     same = same[same["machine_id"] == new["machine_id"]].tail(window)
     ratio = latency_ratio(h, new["run_id"], new["filter_key"], new["dataset_key"], reference)
@@ -231,11 +253,12 @@ def _latency_drift(h, rows, reference: str, window: int, latency_tol: float) -> 
 
 
 def check(h, metrics=("f1",), count_tol: int = 0, metric_tol: float = 0.0, reference: str | None = None,
-          window: int = 5, latency_tol: float = 0.25, **filters) -> list[Drift]:
+          window: int = 5, latency_tol: float = 0.25, min_ms: float = 1.0, **filters) -> list[Drift]:
     """Each configuration's newest run against the previous one (counts scan by scan within
     ``count_tol``, ``metrics`` within ``metric_tol`` absolute) and, with ``reference``, its
     latency ratio against the median of the last ``window`` earlier runs on the same machine
-    (relative bound ``latency_tol``)."""
+    (relative bound ``latency_tol``; configurations whose newest median latency is under
+    ``min_ms`` milliseconds are not checked: timer noise)."""
     df = configs(h, **filters)
     out = []
     for (fk, dk), rows in df.groupby(["filter_key", "dataset_key"], sort=True):
@@ -252,7 +275,7 @@ def check(h, metrics=("f1",), count_tol: int = 0, metric_tol: float = 0.0, refer
         d.lines += _count_drifts(h, new, base, count_tol)
         d.lines += _metric_drifts(h, new, base, metrics, metric_tol)
         if reference:
-            lines, notes = _latency_drift(h, rows, reference, window, latency_tol)
+            lines, notes = _latency_drift(h, rows, reference, window, latency_tol, min_ms)
             d.lines += lines
             d.notes += notes
         out.append(d)

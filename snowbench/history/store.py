@@ -7,7 +7,8 @@ the run path wrote it. Tables (schema version :data:`SCHEMA_VERSION`):
 ``snowbench_history``  key/value facts of the file itself (``schema_version``)
 ``runs``               one row per run: run id, times, git commit/branch/dirty, commit time,
                        machine id, host, CPU, snowbench and library versions, seed, command,
-                       status, where the run directory was, the whole manifest (JSON text)
+                       status, where the run directory was, the whole manifest (JSON text),
+                       ``seq`` (1, 2, ... in the order runs were recorded)
 ``configs``            one row per filter configuration x dataset in a run: filter key, name,
                        params (JSON) and params hash, dataset key, name, params, fingerprint,
                        protocol (JSON), scans, failed scans
@@ -53,7 +54,7 @@ _SCHEMA = [
     """CREATE TABLE runs (run_id VARCHAR PRIMARY KEY, started_at VARCHAR, finished_at VARCHAR, recorded_at VARCHAR,
         status VARCHAR, git_commit VARCHAR, git_branch VARCHAR, git_dirty BOOLEAN, commit_time BIGINT,
         machine_id VARCHAR, host VARCHAR, cpu_model VARCHAR, snowbench_version VARCHAR, versions VARCHAR,
-        seed BIGINT, command VARCHAR, path VARCHAR, manifest VARCHAR)""",
+        seed BIGINT, command VARCHAR, path VARCHAR, manifest VARCHAR, seq BIGINT)""",
     """CREATE TABLE configs (run_id VARCHAR, filter_key VARCHAR, filter VARCHAR, params_hash VARCHAR, params VARCHAR,
         dataset_key VARCHAR, dataset VARCHAR, dataset_params VARCHAR, dataset_fingerprint VARCHAR, protocol VARCHAR,
         n_scans INTEGER, n_failed INTEGER, PRIMARY KEY (run_id, filter_key, dataset_key))""",
@@ -103,7 +104,7 @@ class _FileLock:
     def acquire(self) -> None:
         try:
             import fcntl
-        except ImportError:  # pragma: no cover - Windows: DuckDB's own file lock, retried by History
+        except ImportError:  # pragma: no cover - Windows: DuckDB's own file lock, retried by History._connect
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fh = open(self.path, "a+")
@@ -161,6 +162,11 @@ class History:
         try:
             self.con = self._connect()
             self._check_schema()
+        except _duckdb().Error as exc:
+            self.close()
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise HistoryFileError(f"history {self.path} cannot be read ({first}); move it away or choose another "
+                                   f"with --history / ${HISTORY_ENV}") from None
         except BaseException:
             self.close()
             raise
@@ -176,13 +182,23 @@ class History:
         self._lock.release()
 
     def _connect(self):
+        """A DuckDB connection; while DuckDB's own file lock is held (a process that does not take
+        ``<file>.lock``, or Windows) it retries until the timeout."""
         duckdb = _duckdb()
-        try:
-            return duckdb.connect(str(self.path), read_only=not self.write)
-        except duckdb.Error as exc:
-            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise HistoryFileError(f"history {self.path} cannot be opened as a DuckDB database ({first}); "
-                                   f"move it away or choose another with --history / ${HISTORY_ENV}") from None
+        deadline = time.monotonic() + self._lock.timeout_s
+        while True:
+            try:
+                return duckdb.connect(str(self.path), read_only=not self.write)
+            except duckdb.Error as exc:
+                first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                if "lock" in first.lower() and time.monotonic() < deadline:
+                    time.sleep(0.2)
+                    continue
+                if "lock" in first.lower():
+                    raise HistoryBusyError(f"history {self.path} stayed locked by another process for "
+                                           f"{self._lock.timeout_s:g} s ({first})") from None
+                raise HistoryFileError(f"history {self.path} cannot be opened as a DuckDB database ({first}); "
+                                       f"move it away or choose another with --history / ${HISTORY_ENV}") from None
 
     def _check_schema(self) -> None:
         tables = {r[0] for r in self.con.execute("SELECT table_name FROM information_schema.tables").fetchall()}
@@ -232,7 +248,7 @@ class History:
         m = run.manifest
         git, machine = m.get("git") or {}, m.get("machine") or {}
         self.con.execute(
-            "INSERT INTO runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO runs SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, coalesce(max(seq), 0) + 1 FROM runs",
             [rid, m.get("started_at"), m.get("finished_at"), datetime.now(timezone.utc).isoformat(timespec="seconds"),
              m.get("status"), git.get("commit"), git.get("branch"), git.get("dirty"), _commit_time(git.get("commit")),
              machine.get("machine_id"), machine.get("node"), machine.get("cpu_model"), m.get("snowbench_version"),
