@@ -224,14 +224,14 @@ class History:
 
     def add_run(self, run_dir: str | os.PathLike) -> tuple[str, bool]:
         """Record the run at ``run_dir``; (run id, False) when it was already recorded."""
-        from snowbench.results import load_run
+        from snowbench.results import load_run, summarize
 
         run = load_run(run_dir)
         rid = str(run.run_id)
         if self.has_run(rid):
             return rid, False
         records = run.records
-        summary = run.summary()
+        summary = summarize(records, in_sample=run.manifest.get("in_sample", {}))  # = run.summary(), records read once
         self.con.execute("BEGIN TRANSACTION")
         try:
             self._insert_run(run, rid)
@@ -282,18 +282,21 @@ class History:
             self.con.unregister("_sb_frame")
 
     def _insert_summary(self, rid: str, summary) -> None:
-        rows = []
-        for _, r in summary.iterrows():
-            for col, v in r.items():
-                if col in ("filter_key", "dataset_key"):
-                    continue
-                try:
-                    val = float(v)
-                except (TypeError, ValueError):
-                    continue
-                rows.append([rid, r["filter_key"], r["dataset_key"], col, None if math.isnan(val) else val])
-        if rows:
-            self.con.executemany("INSERT INTO summary VALUES (?, ?, ?, ?, ?)", rows)
+        """The summary's numeric (and boolean) columns in long form, one INSERT for all."""
+        import pandas as pd
+
+        if not len(summary):
+            return
+        keys = ["filter_key", "dataset_key"]
+        num = summary.drop(columns=keys).apply(pd.to_numeric, errors="coerce").astype("float64")
+        num = num.loc[:, num.notna().any() | summary.drop(columns=keys).isna().all()]  # text columns are left out
+        long = pd.concat([summary[keys], num], axis=1).melt(id_vars=keys, var_name="name", value_name="value")
+        long.insert(0, "run_id", rid)
+        self.con.register("_sb_summary", long[["run_id", "filter_key", "dataset_key", "name", "value"]])
+        try:
+            self.con.execute("INSERT INTO summary SELECT * FROM _sb_summary")
+        finally:
+            self.con.unregister("_sb_summary")
 
     # ---- reading ---------------------------------------------------------------------------
     def frame(self, sql: str, params: list | None = None):
