@@ -174,6 +174,23 @@ def test_list_selects_by_params_machine_and_filter(tmp_path, capsys):
         assert (rid in capsys.readouterr().out) == hit, argv
     assert main(["history", "list", "--history", str(hist), "--param", "radius_multiplier"]) == 2
     assert "expected KEY=VALUE" in capsys.readouterr().err
+    assert main(["history", "--history", str(hist), "--filter", "dror"]) == 0  # no subcommand: list
+    assert rid in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["trend", "--filter", "dror", "--metric", "nosuch"], "--metric 'nosuch': not a summary column"),
+    (["trend", "--filter", "nosuchfilter", "--no-plot"], "no recorded runs of filter 'nosuchfilter'"),
+    (["check", "--filter", "nosuchfilter"], "no recorded configuration matches"),
+    (["list", "--commits", "0000000..1111111"], "--commits 0000000..1111111: not a commit range"),
+])
+def test_history_errors_are_one_line(tmp_path, capsys, argv, needle):
+    hist = tmp_path / "h.duckdb"
+    assert main(["history", "import", str(BASELINE), "--history", str(hist)]) == 0
+    capsys.readouterr()
+    assert main(["history", *argv, "--history", str(hist)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
 
 
 def test_no_history_and_env_variable(tmp_path, monkeypatch, probe):

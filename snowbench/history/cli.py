@@ -119,14 +119,14 @@ def _cmd_check(args) -> int:
         drifts = check(h, metrics=args.metric or ("f1",), count_tol=args.count_tol, metric_tol=args.metric_tol,
                        reference=args.reference, window=args.window, latency_tol=args.latency_tol, min_ms=args.min_ms,
                        **_selection(args))
+    if not drifts:  # a misspelt --filter in CI must not pass as "nothing drifted"
+        raise ConfigError("history check: no recorded configuration matches the selection (see `snowbench history list`)")
     n = sum(len(d.lines) for d in drifts)
     for d in drifts:
         for line in d.lines:
             print(f"drift: {line}")
         for line in d.notes if args.verbose_notes else ():
             print(f"note: {line}", file=sys.stderr)
-    if not drifts:
-        print("history check: no recorded configuration matches", file=sys.stderr)
     print(f"history check: {len(drifts)} configuration(s), {n} drift(s)", file=sys.stderr)
     return _CHECK_DRIFT if n else _CHECK_OK
 
