@@ -314,3 +314,15 @@ def test_writer_killed_mid_recording_leaves_the_history_as_it_was(tmp_path):
         assert h.frame("SELECT count(*) AS n FROM runs")["n"].iloc[0] == 1
         assert h.frame("SELECT count(*) AS n FROM records")["n"].iloc[0] == n_base
     assert record_run(other, hist)[1] is True  # and the run can be recorded afterwards
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_sweep_records_its_held_out_run(tmp_path, wads_root):
+    hist = tmp_path / "h.duckdb"
+    assert main(["sweep", "dror", "--dataset", "wads", "--data-root", str(wads_root), "--tune-split", "train",
+                 "--eval-split", "val", "--grid", "dror.radius_multiplier=2,3", "--max-scans", "1", "--executor", "serial",
+                 "--quiet", "--out", str(tmp_path / "sw"), "--history", str(hist)]) == 0
+    eval_id = json.loads((tmp_path / "sw" / "eval" / "manifest.json").read_text())["run_id"]
+    with _db(hist) as con:
+        assert [r[0] for r in con.execute("SELECT run_id FROM runs").fetchall()] == [eval_id]
