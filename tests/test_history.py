@@ -176,11 +176,16 @@ def test_list_selects_by_params_machine_and_filter(tmp_path, capsys):
     assert "expected KEY=VALUE" in capsys.readouterr().err
     assert main(["history", "--history", str(hist), "--filter", "dror"]) == 0  # no subcommand: list
     assert rid in capsys.readouterr().out
+    # options before the subcommand are kept
+    assert main(["history", "--history", str(hist), "--machine", "elsewhere", "list"]) == 0
+    assert rid not in capsys.readouterr().out
+    assert main(["history", "--history", str(hist), "--filter", "nosuchfilter", "check"]) == 2
 
 
 @pytest.mark.parametrize("argv, needle", [
     (["trend", "--filter", "dror", "--metric", "nosuch"], "--metric 'nosuch': not a summary column"),
     (["trend", "--filter", "nosuchfilter", "--no-plot"], "no recorded runs of filter 'nosuchfilter'"),
+    (["trend", "--no-plot"], "history trend needs --filter NAME"),
     (["check", "--filter", "nosuchfilter"], "no recorded configuration matches"),
     (["list", "--commits", "0000000..1111111"], "--commits 0000000..1111111: not a commit range"),
 ])

@@ -131,18 +131,22 @@ def _cmd_check(args) -> int:
     return _CHECK_DRIFT if n else _CHECK_OK
 
 
-def _selection_options(sp, filter_option: bool = True) -> None:
+def _selection_options(sp, filter_option: bool = True, sub: bool = False) -> None:
+    """The selection options; on a subcommand (``sub``) without defaults of their own, so that one
+    given before the subcommand (``history --filter dror check``) is kept."""
+    d = {"default": argparse.SUPPRESS} if sub else {}
     if filter_option:
-        sp.add_argument("--filter", help="filter name or key (e.g. dror, dror-b57caddd)")
-    sp.add_argument("--dataset", help="dataset name or key")
-    sp.add_argument("--param", action="append", metavar="KEY=VALUE", help="only configurations with this stored parameter value")
-    sp.add_argument("--commits", metavar="A..B", help="only runs whose commit is in `git rev-list A..B` (run in the repository)")
-    sp.add_argument("--machine", help="only runs on this machine id")
+        sp.add_argument("--filter", help="filter name or key (e.g. dror, dror-b57caddd)", **d)
+    sp.add_argument("--dataset", help="dataset name or key", **d)
+    sp.add_argument("--param", action="append", metavar="KEY=VALUE", help="only configurations with this stored parameter value", **d)
+    sp.add_argument("--commits", metavar="A..B", help="only runs whose commit is in `git rev-list A..B` (run in the repository)", **d)
+    sp.add_argument("--machine", help="only runs on this machine id", **d)
 
 
-def _common(sp) -> None:
-    sp.add_argument("--history", metavar="PATH", help="history file (default: $SNOWBENCH_HISTORY, else RUNS_DIR/history.duckdb)")
-    sp.add_argument("--runs-dir", default="results/runs", help="where the default history file is")
+def _common(sp, sub: bool = False) -> None:
+    d = {"default": argparse.SUPPRESS} if sub else {}
+    sp.add_argument("--history", metavar="PATH", help="history file (default: $SNOWBENCH_HISTORY, else RUNS_DIR/history.duckdb)", **d)
+    sp.add_argument("--runs-dir", help="where the default history file is (default results/runs)", **d)
 
 
 def _positive_float(text: str) -> float:
@@ -168,31 +172,32 @@ def add_history_parser(sub) -> None:
                                     "(docs/history.md). Without a subcommand: list.")
     _common(hp)
     _selection_options(hp)
+    hp.set_defaults(runs_dir="results/runs")
     hp.add_argument("--limit", type=_nonnegative_int, help="list: only the newest N runs")
     hp.set_defaults(func=cmd_history, history_command="list")
     hs = hp.add_subparsers(dest="history_command", metavar="SUBCOMMAND")
 
     sp = hs.add_parser("list", help="recorded runs in commit order")
-    _common(sp)
-    _selection_options(sp)
-    sp.add_argument("--limit", type=_nonnegative_int, help="only the newest N runs")
+    _common(sp, sub=True)
+    _selection_options(sp, sub=True)
+    sp.add_argument("--limit", type=_nonnegative_int, help="only the newest N runs", default=argparse.SUPPRESS)
 
     sp = hs.add_parser("import", help="add existing run directories (idempotent by run id)")
-    _common(sp)
+    _common(sp, sub=True)
     sp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
 
     sp = hs.add_parser("trend", help="a metric per run in commit order, printed and plotted (PNG)")
-    _common(sp)
+    _common(sp, sub=True)
     sp.add_argument("--metric", default="f1", help="summary column or metric (f1 means f1_pooled) or a count (tp, fp, ...)")
-    _selection_options(sp, filter_option=False)
-    sp.add_argument("--filter", required=True, help="filter name or key")
+    _selection_options(sp, filter_option=False, sub=True)
+    sp.add_argument("--filter", help="filter name or key (required)", default=argparse.SUPPRESS)
     sp.add_argument("--reference", metavar="FILTER", help="also print latency as a ratio to this filter in the same run")
     sp.add_argument("--plot", metavar="PNG", help="where the plot goes (default: history-FILTER-METRIC.png beside the history)")
     sp.add_argument("--no-plot", action="store_true", help="print only")
 
     sp = hs.add_parser("check", help="newest run of each configuration vs its baseline; exit 1 on drift")
-    _common(sp)
-    _selection_options(sp)
+    _common(sp, sub=True)
+    _selection_options(sp, sub=True)
     sp.add_argument("--metric", action="append", help="summary metric also compared to the previous run (repeatable; default f1)")
     sp.add_argument("--count-tol", type=_nonnegative_int, default=0, help="allowed change of each count per scan (default 0)")
     sp.add_argument("--metric-tol", type=_positive_float, default=0.0, help="allowed absolute change of --metric (default 0)")
@@ -206,4 +211,16 @@ def add_history_parser(sub) -> None:
 
 
 def cmd_history(args) -> int:
-    return {"list": _cmd_list, "import": _cmd_import, "trend": _cmd_trend, "check": _cmd_check}[args.history_command or "list"](args)
+    """Run a history subcommand; a DuckDB error while reading a history that opened (a damaged or
+    foreign table layout) is a HistoryFileError naming the file."""
+    from snowbench.history.store import HistoryFileError, _duckdb
+
+    cmd = args.history_command or "list"
+    if cmd == "trend" and not args.filter:
+        raise ConfigError("history trend needs --filter NAME (a filter name or key; see `snowbench history list`)")
+    duckdb = _duckdb()
+    try:
+        return {"list": _cmd_list, "import": _cmd_import, "trend": _cmd_trend, "check": _cmd_check}[cmd](args)
+    except duckdb.Error as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise HistoryFileError(f"history {_history_path(args)}: {first}") from None
