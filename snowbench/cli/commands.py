@@ -75,6 +75,7 @@ def cmd_run(args) -> int:
             )
     except RunInterrupted as exc:
         return interrupted(exc, "run", exc.run_dir)
+    record_history(args, path)  # the run history (snowbench/history/cli.py)
     run = load_run(path)
     print(_summary_text(run, args))
     errs = int(run.manifest.get("n_errors", 0))
@@ -169,3 +170,10 @@ def cmd_study(args, rest) -> int:
     from snowbench.registry import studies
 
     return int(_plugin(studies, args.method, "to study")(rest) or 0)
+
+
+def record_history(args, run_dir) -> None:
+    """Record a finished run in the history unless --no-history (a failure is a warning only)."""
+    from snowbench.history.cli import record_after_run
+
+    record_after_run(args, run_dir)

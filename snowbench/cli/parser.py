@@ -33,7 +33,7 @@ EPILOG = """examples:
 # the group "snowbench.commands"); `train METHOD` and `study METHOD` dispatch through the
 # "snowbench.trainers" and "snowbench.studies" groups. All load lazily, so `snowbench list`
 # never imports torch. The core names no learned method: they declare themselves.
-CORE_COMMANDS = ("list", "run", "sweep", "show", "check", "train", "study")
+CORE_COMMANDS = ("list", "run", "sweep", "show", "check", "train", "study", "history")
 
 
 COMMAND_HELP = {  # the core's own delegated commands (plugins: their function's docstring)
@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="log progress details")
     p.add_argument("--version", action="version", version=_version_text())
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_list, _add_describe, _add_run, _add_sweep, _add_show, _add_check, _add_methods):
+    for add in (_add_list, _add_describe, _add_run, _add_sweep, _add_show, _add_check, _add_methods, _add_history):
         add(sub)
     for name in _delegated_commands():
         sp = sub.add_parser(name, help=_command_help(name), add_help=False)
@@ -127,6 +127,7 @@ def _add_run(sub) -> None:
     sp.add_argument("--no-scores", action="store_true", help="do not compute per-point scores")
     add_shared_options(sp, "run", "--seed", "--allow-errors", "--quiet")
     add_table_options(sp)
+    add_history_options(sp)
     sp.set_defaults(func=cmd_run)
 
 
@@ -159,6 +160,7 @@ def _add_sweep(sub) -> None:
                        "--out", "--resume", "--runs-dir")
     add_executor_options(sp)
     add_shared_options(sp, "sweep", "--allow-errors", "--quiet")
+    add_history_options(sp)
     sp.set_defaults(func=cmd_sweep)
 
 
@@ -197,3 +199,17 @@ def _version_text() -> str:
     from snowbench import __version__
 
     return f"snowbench {__version__} (Python {sys.version.split()[0]})"
+
+
+def _add_history(sub) -> None:
+    """``snowbench history``: its parser lives with the history (snowbench/history/cli.py)."""
+    from snowbench.history.cli import add_history_parser
+
+    add_history_parser(sub)
+
+
+def add_history_options(sp) -> None:
+    """--history PATH / --no-history of run and sweep (snowbench/history/cli.py)."""
+    from snowbench.history.cli import add_history_options as add
+
+    add(sp)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from snowbench.cli.commands import record_history
 from snowbench.cli.guard import EXIT_OK, EXIT_SCAN_ERRORS, CLIError, interrupted
 from snowbench.cli.options import _executor, _progress
 from snowbench.cli.specs import _dataset_specs
@@ -88,6 +89,7 @@ def _print_sweep(res, args) -> int:
     dkey = res.spec["filter_keys"][res.spec["default_index"]]
     who = f"{c['filter_key']} = chosen" + (f", {dkey} = defaults" if dkey != c["filter_key"] else " (= defaults)")
     print(f"\nheld-out evaluation on split {res.spec['eval_split']!r} ({who}):")
+    record_history(args, res.eval_run)  # the held-out evaluation run goes into the history
     run = load_run(res.eval_run)
     print(format_summary(run.summary(), dataset_titles(run.manifest.get("datasets")), run.manifest.get("filters")))
     print(f"\nsweep directory: {res.path}  (plots in {res.path / 'plots'})")
