@@ -101,6 +101,12 @@ class RangeProjection:
             raise ValueError(
                 f"image(): values must have shape ({self.n_points},) or ({self.n_points}, C), got {v.shape}"
             )
+        if v.dtype.kind in "biu" or v.dtype in (np.float32, np.float64):
+            # one pass over the pixels (numba); the same values as the indexing below
+            out = np.full((1 if v.ndim == 1 else v.shape[1], self.height, self.width), fill, dtype=v.dtype)
+            _kernels().gather_kernel(np.ascontiguousarray(v.reshape(self.n_points, out.shape[0])), self.pixel_index.reshape(-1),
+                                     out.reshape(out.shape[0], -1))
+            return out[0] if v.ndim == 1 else out
         valid = self.valid()
         safe = np.where(valid, self.pixel_index, 0)  # (H, W) int64; 0 is a dummy for empty pixels
         if v.ndim == 1:
@@ -128,11 +134,6 @@ class RangeProjection:
         )
 
 
-def _range_f64(xyz: np.ndarray) -> np.ndarray:
-    x = np.asarray(xyz).astype(np.float64)
-    return np.sqrt(np.einsum("ij,ij->i", x, x))  # (N,) float64 range, metres (decides pixel winners)
-
-
 def project_subset(projection: RangeProjection, xyz, index) -> RangeProjection:
     """The projection of the points ``xyz[index]`` alone, on the same image.
 
@@ -146,25 +147,36 @@ def project_subset(projection: RangeProjection, xyz, index) -> RangeProjection:
     xyz = np.asarray(xyz)
     if xyz.shape != (projection.n_points, 3):
         raise ValueError(f"project_subset(): xyz must have shape ({projection.n_points}, 3), got {xyz.shape}")
-    return _build(projection.row[idx], projection.col[idx], _range_f64(xyz[idx]), projection.height, projection.width)
+    if idx.size and (idx.min() < -projection.n_points or idx.max() >= projection.n_points):
+        raise IndexError(f"project_subset(): index values must lie in [0, {projection.n_points}), "
+                         f"got {idx.min()}..{idx.max()}")
+    idx = np.ascontiguousarray(np.where(idx < 0, idx + projection.n_points, idx))
+    h, w = projection.height, projection.width
+    row, col, pixel_index = _kernels().subset_kernel(projection.row, projection.col, _xyz_for_kernel(xyz), idx, h, w)
+    return _result(row, col, pixel_index, h, w)
 
 
-def _build(row: np.ndarray, col: np.ndarray, rng: np.ndarray, height: int, width: int) -> RangeProjection:
-    n = row.shape[0]
-    flat = row.astype(np.int64) * width + col  # (N,) int64 pixel id
-    # Sort by pixel, then range (lexsort is stable, so equal ranges keep index order): the first
-    # entry of each pixel run is the winner.
-    order = np.lexsort((rng, flat))  # (N,) int64
-    flat_sorted = flat[order]
-    first = np.ones(n, dtype=bool)
-    first[1:] = flat_sorted[1:] != flat_sorted[:-1]
-    pixel_index = np.full(height * width, -1, dtype=np.int64)
-    pixel_index[flat_sorted[first]] = order[first]
+def _kernels():
+    """The numba kernels (imported on first use, so that ``import snowbench`` never imports numba)."""
+    from snowbench import _projection_kernels
+
+    return _projection_kernels
+
+
+def _result(row: np.ndarray, col: np.ndarray, pixel_index: np.ndarray, height: int, width: int) -> RangeProjection:
     return RangeProjection(
         height=int(height), width=int(width),
-        row=_readonly(row.astype(np.int32)), col=_readonly(col.astype(np.int32)),
+        row=_readonly(row.astype(np.int32, copy=False)), col=_readonly(col.astype(np.int32, copy=False)),
         pixel_index=_readonly(pixel_index.reshape(height, width)),
     )
+
+
+def _xyz_for_kernel(xyz: np.ndarray) -> np.ndarray:
+    # float32 and float64 go in as they are (the kernel converts each value to float64, as
+    # astype(float64) does); other numeric types are converted first.
+    if xyz.dtype not in (np.float32, np.float64):
+        xyz = xyz.astype(np.float64)
+    return np.ascontiguousarray(xyz)
 
 
 def project_points(xyz, elevation_deg, width, ring=None) -> RangeProjection:
@@ -183,8 +195,6 @@ def project_points(xyz, elevation_deg, width, ring=None) -> RangeProjection:
         Ring index of every point into the ascending table. Without it, rings come from
         :func:`snowbench.sensors.ring_from_elevation` (nearest table elevation).
     """
-    from snowbench.sensors import ring_from_elevation
-
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"project_points(): xyz must have shape (N, 3), got {xyz.shape}")
@@ -202,7 +212,6 @@ def project_points(xyz, elevation_deg, width, ring=None) -> RangeProjection:
     if ring is None:
         if np.any(np.diff(table) <= 0):
             raise ValueError("project_points(): elevation_deg must be strictly ascending")
-        ring_arr = ring_from_elevation(xyz, table)[0].astype(np.int64)
     else:
         ring_arr = np.asarray(ring)
         if ring_arr.shape != (xyz.shape[0],) or ring_arr.dtype.kind not in "iu":
@@ -216,9 +225,13 @@ def project_points(xyz, elevation_deg, width, ring=None) -> RangeProjection:
                 f"project_points(): ring values must lie in [0, {height}) for a {height}-ring table, "
                 f"got {ring_arr.min()}..{ring_arr.max()}"
             )
-    row = (height - 1) - ring_arr  # (N,) int64; highest ring on top
-    col = azimuth_column(xyz, width)  # (N,) int32
-    return _build(row, col, _range_f64(xyz), height, width)
+    # Rings (when not given), row = H - 1 - ring (highest ring on top), azimuth_column and the
+    # nearest-wins winners (:mod:`snowbench._projection_kernels`).
+    k = _kernels()
+    xyz = _xyz_for_kernel(xyz)
+    row = k.rows_kernel(xyz, table, height) if ring is None else ((height - 1) - ring_arr).astype(np.int32)
+    col = k.columns_kernel(xyz, width)
+    return _result(row, col, k.points_winners_kernel(xyz, row, col, height, width), height, width)
 
 
 def project_scan(scan, width=None) -> RangeProjection:

@@ -1,7 +1,8 @@
 """Compile the numba kernels of the available classical filters (and the kNN with indices that
-the outdet plugin uses) once, on a toy scan. numba caches them on disk (``cache=True``), so the
-first test run or benchmark after ``make setup`` does not pay for the compilation: measured on a
-2-core AMD EPYC, ``make test`` took 254 s with a cold cache and 221 s with a warm one."""
+the outdet plugin uses, and the range-image projection of the learned filters) once, on a toy
+scan. numba caches them on disk (``cache=True``), so the first test run or benchmark after
+``make setup`` does not pay for the compilation: measured on a 2-core AMD EPYC, ``make test`` took
+254 s with a cold cache and 221 s with a warm one."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ from snowbench.datasets.toy import make_toy_scan
 
 import snowbench
 from snowbench.neighbors import knn_self
+from snowbench.projection import project_points, project_subset
+from snowbench.sensors import WADS64
 
 SKIP = {"lisnownet", "liornet"}  # torch networks: nothing for numba to compile
 
@@ -22,6 +25,12 @@ def main() -> int:
     for name in names:
         snowbench.create_filter(name).predict_snow(scan)
     knn_self(scan.xyz, 9, return_index=True)
+    # the range-image projection of the learned filters (float32 and float64 points, one image each)
+    for xyz in (scan.xyz, scan.xyz.astype("float64")):
+        proj = project_points(xyz, WADS64.elevation_table(), 2048)
+        sub = project_subset(proj, xyz, [0])
+        proj.image(xyz.astype("float32"))
+        sub.image(xyz[[0], 0].astype("float64"))
     print(f"numba kernels ready for {', '.join(names)} ({time.monotonic() - t0:.0f} s)")
     return 0
 
