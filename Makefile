@@ -13,7 +13,7 @@ TORCH_INDEX ?=
 TORCH_INDEX_FLAG := $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
 STAMP  := $(VENV)/.snowbench-installed
 # The extras the set-up installs and the lock covers.
-EXTRAS := torch,open3d,dask,dev
+EXTRAS := torch,open3d,dask,onnx,openvino,dev
 
 .PHONY: setup demo test test-fast test-isa test-latest bench lint lock clean system-deps
 

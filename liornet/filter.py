@@ -121,7 +121,11 @@ class LIORNetFilter(SnowFilter):
         (the trained modules unchanged, one forward per pass: the reference path) or
         ``"torch-bf16"`` (bfloat16 autocast; numerically different; on the CPU refused with a
         one-line error unless the CPU has bfloat16 instructions, AVX512_BF16 or AMX-BF16, since
-        torch emulates it otherwise, about 10x slower than float32 on an AVX2 AMD EPYC). See
+        torch emulates it otherwise, about 10x slower than float32 on an AVX2 AMD EPYC),
+        ``"onnxruntime"`` or ``"openvino"`` (the float32 inference copy exported to ONNX at
+        ``prepare()`` and run by ONNX Runtime or OpenVINO on the CPU; optional extras
+        ``snowbench[onnx]`` / ``snowbench[openvino]``; scores agree with ``"torch"`` to rounding,
+        see :mod:`snowbench.nn.backends` and ``docs/learned-speed.md``). See
         :mod:`liornet.inference`.
     """
 
@@ -181,6 +185,7 @@ class LIORNetFilter(SnowFilter):
             raise FilterParamError("liornet: max_passes must be >= 1 and collision_tol_log > 0")
         if self.backend not in BACKENDS:
             raise FilterParamError(f"liornet: backend must be one of {BACKENDS}, got {self.backend!r}")
+        self._check_exported_backend()
         if self.backend == "torch-bf16" and self.device == "cpu" and not native_bf16():
             raise FilterParamError(
                 f"liornet: backend='torch-bf16' needs a CPU with bfloat16 instructions (AVX512_BF16 or AMX-BF16); "
@@ -191,6 +196,13 @@ class LIORNetFilter(SnowFilter):
             raise FilterParamError(f"liornet: threads must be a positive integer or None, got {self.threads!r}")
         if self.width is not None and int(self.width) < 16:
             raise FilterParamError(f"liornet: width must be >= 16 columns, got {self.width!r}")
+
+    def _check_exported_backend(self) -> None:
+        """onnxruntime / openvino: the runtime installed (else MissingDependencyError), device cpu."""
+        if self.backend in ("onnxruntime", "openvino"):
+            from snowbench.nn.backends import check_backend  # (snowbench.nn imports torch)
+
+            check_backend(self.backend, self.device, "liornet")
 
     def weights_path(self) -> Path:
         return SHIPPED_WEIGHTS if self.weights is None else Path(self.weights)
@@ -205,6 +217,13 @@ class LIORNetFilter(SnowFilter):
         net, ckpt = load_model(self.weights_path())
         self.net_ = net.to(self.device)
         self.infer_net_ = None if self.backend == "torch-reference" else inference_network(self.net_)
+        if self.backend in ("onnxruntime", "openvino"):  # the inference copy exported (snowbench.nn.backends)
+            from snowbench.nn import backends
+            from snowbench.threads import resolve_threads
+
+            self.infer_net_ = backends.exported_network(self.backend, backends.liornet_probability(self.infer_net_),
+                                                        backends.example_image(4), "liornet", self.weights_path(),
+                                                        resolve_threads(self.threads))
         self.loaded_from_ = self.weights_path()
         self.loaded_key_ = key
         self.checkpoint_extra_ = ckpt.extra

@@ -26,6 +26,9 @@ Backends (the filter's ``backend`` parameter):
   torch emulates it (network 10x slower than float32 on an AVX2 AMD EPYC), so the filter refuses
   it there (:class:`liornet.filter.LIORNetFilter`). :func:`forward_probabilities` itself does
   not check, so the accuracy bound can be measured on any CPU.
+- ``"onnxruntime"``, ``"openvino"``: the inference copy exported to ONNX and run by that
+  runtime in float32 (:mod:`snowbench.nn.backends`; ``net`` is then the
+  :class:`~snowbench.nn.backends.ExportedNet`).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from liornet.model import BACKENDS
 from liornet.networks import ResidualBlock
+from snowbench.nn.backends import EXPORTED_BACKENDS
 
 __all__ = ["BACKENDS", "inference_network", "build_pass_images", "predict_points", "predict_points_reference",
            "forward_probabilities"]
@@ -122,6 +126,8 @@ def build_pass_images(scan, *, width=None, reflectivity: str = "auto", collision
 
 def forward_probabilities(net: nn.Module, images: np.ndarray, device: str = "cpu", backend: str = "torch") -> np.ndarray:
     """Sigmoid of the main head for a batch of images (P, 4, H, W) -> (P, H, W) float32, one forward."""
+    if backend in EXPORTED_BACKENDS:  # net: the exported network (snowbench.nn.backends.ExportedNet)
+        return net(images)
     x = torch.from_numpy(np.ascontiguousarray(images)).to(device)
     if backend != "torch-reference":
         x = x.contiguous(memory_format=torch.channels_last)

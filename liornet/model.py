@@ -11,7 +11,7 @@ __all__ = ["ARCH_VERSION", "BACKENDS", "make_arch", "LIORNetModule", "load_model
 ARCH_VERSION = 1  # bumped when the architecture record or the module layout changes
 
 #: Inference backends (:mod:`liornet.inference`); the first is the default.
-BACKENDS = ("torch", "torch-reference", "torch-bf16")
+BACKENDS = ("torch", "torch-reference", "torch-bf16", "onnxruntime", "openvino")  # the last two: snowbench.nn.backends
 
 
 def make_arch(backbone: str, base_channels: int, deep_supervision: bool) -> dict:

@@ -105,9 +105,9 @@ def test_every_dependency_of_the_setup_is_pinned_in_the_lock_within_its_range():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     extras = project["optional-dependencies"]
     wanted = list(project["dependencies"])
-    for extra in ("torch", "open3d", "dask", "dev"):  # what `make setup` installs (EXTRAS in the Makefile)
+    for extra in ("torch", "open3d", "dask", "onnx", "openvino", "dev"):  # what `make setup` installs (EXTRAS in the Makefile)
         wanted += extras[extra]
-    assert "EXTRAS := torch,open3d,dask,dev" in (ROOT / "Makefile").read_text()
+    assert "EXTRAS := torch,open3d,dask,onnx,openvino,dev" in (ROOT / "Makefile").read_text()
     pins = _lock()
     for spec in wanted:
         req = Requirement(spec)

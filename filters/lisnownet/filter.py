@@ -49,7 +49,7 @@ TAU_BY_PROFILE = {"wads64": 8e-3, "vlp32c": 1.2e-2}
 _TAU_FALLBACK = 8e-3  # other sensors: the WADS value (unverified for them)
 
 #: Inference backends; the first is the default.
-BACKENDS = ("torch", "torch-reference")
+BACKENDS = ("torch", "torch-reference", "onnxruntime")  # the last: snowbench.nn.backends
 
 
 def default_tau(profile) -> float:
@@ -116,7 +116,10 @@ class LiSnowNet(SnowFilter):
         ``"torch"`` (default): an inference copy of the network
         (:func:`~snowbench.filters.lisnownet.model.inference_model`: BatchNorm folded into the
         convolutions, no dropout, in-place ReLU and sums, one copy per padding), float32;
-        ``"torch-reference"``: the trained modules unchanged (the reference path).
+        ``"torch-reference"``: the trained modules unchanged (the reference path);
+        ``"onnxruntime"``: the inference copy exported to ONNX at ``prepare()`` and run by ONNX
+        Runtime on the CPU in float32 (optional extra ``snowbench[onnx]``; scores agree with
+        ``"torch"`` to rounding, see :mod:`snowbench.nn.backends` and ``docs/learned-speed.md``).
     """
 
     #: Mask and score come from one forward pass; runs time ``predict_with_score``.
@@ -181,8 +184,16 @@ class LiSnowNet(SnowFilter):
             raise FilterParamError(f"{name}: threads must be a positive integer or None, got {self.threads!r}")
         if self.backend not in BACKENDS:
             raise FilterParamError(f"{name}: backend must be one of {BACKENDS}, got {self.backend!r}")
+        self._check_exported_backend()
         if self.weights is not None and not isinstance(self.weights, (str, Path)):
             raise FilterParamError(f"{name}: weights must be a checkpoint path or None, got {self.weights!r}")
+
+    def _check_exported_backend(self) -> None:
+        """onnxruntime / openvino: the runtime installed (else MissingDependencyError), device cpu."""
+        if self.backend in ("onnxruntime", "openvino"):
+            from snowbench.nn.backends import check_backend  # (snowbench.nn imports torch)
+
+            check_backend(self.backend, self.device, self.card.name)
 
     # ---- weights ------------------------------------------------------------------------
     def _torch_device(self) -> str:
@@ -222,6 +233,13 @@ class LiSnowNet(SnowFilter):
         model.to(dev).eval()
         self.model_ = model
         self.infer_model_ = model if self.backend == "torch-reference" else inference_model(model)
+        if self.backend == "onnxruntime":  # the inference copy exported (snowbench.nn.backends)
+            from snowbench.nn import backends
+            from snowbench.threads import resolve_threads
+
+            self.infer_model_ = backends.exported_network(self.backend, backends.lisnownet_residual(self.infer_model_),
+                                                          backends.example_image(len(FEATURE_CHANNELS)), "lisnownet",
+                                                          path, resolve_threads(self.threads))
         # A checkpoint may carry tau per sensor chosen on its validation split (train --select-min-precision).
         tau_ck = ckpt.extra.get("tau_by_profile") or {}
         self.checkpoint_tau_ = {str(k): float(v) for k, v in tau_ck.items()}
@@ -275,7 +293,10 @@ class LiSnowNet(SnowFilter):
         from snowbench.threads import resolve_threads, torch_threads
 
         with torch_threads(resolve_threads(self.threads)):
-            res = residual_image(self.infer_model_, img, self._torch_device())
+            if self.backend == "onnxruntime":  # snowbench.nn.backends.ExportedNet
+                res = self.infer_model_(img[None])[0]
+            else:
+                res = residual_image(self.infer_model_, img, self._torch_device())
         res = res[:, :h]  # (2, H, W) float32
         pix_score = res[0] * res[1] ** 3  # (H, W) float32
         return proj.back_project(pix_score).astype(np.float32), proj

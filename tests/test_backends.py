@@ -1,0 +1,138 @@
+"""ONNX Runtime and OpenVINO backends of the learned filters (snowbench.nn.backends): export
+cache, a missing runtime, and masks against the torch path on the 12 wads-mini frames. No
+timings here (speed: benchmarks/bench_learned.py, docs/learned-speed.md)."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from numerics import assert_masks_agree_off_threshold  # noqa: E402
+
+from snowbench.errors import MissingDependencyError  # noqa: E402
+from snowbench.nn import backends  # noqa: E402
+
+# The runtimes' float32 kernels order the arithmetic differently from torch's: scores agree to
+# rounding (measured <= 1.1e-6 on wads-mini), decisions exactly except within this of the threshold.
+SCORE_ATOL = 1e-5
+
+
+
+def _installed(backend: str) -> bool:
+    from importlib.util import find_spec
+
+    return all(find_spec(m) is not None for m in (backends.EXPORTED_BACKENDS[backend][0], "onnx", "onnxscript"))
+
+
+RUNTIMES = [pytest.param(b, marks=pytest.mark.skipif(not _installed(b), reason=f"{b} not installed (pip install 'snowbench[{e}]')"))
+            for b, (_, e) in backends.EXPORTED_BACKENDS.items()]
+CASES = [pytest.param("liornet", "onnxruntime", marks=RUNTIMES[0].marks, id="liornet-onnxruntime"),
+         pytest.param("liornet", "openvino", marks=RUNTIMES[1].marks, id="liornet-openvino"),
+         pytest.param("lisnownet", "onnxruntime", marks=RUNTIMES[0].marks, id="lisnownet-onnxruntime")]
+
+
+class _Tiny(torch.nn.Module):
+    """Circular padding in width and reflection in height (as LiSnowNet's convolutions; OpenVINO
+    reads no ONNX ``wrap`` padding, so for it zero padding as LIORNet's), a 2x pool."""
+
+    def __init__(self, circular: bool):
+        super().__init__()
+        self.circular = circular
+        self.conv = torch.nn.Conv2d(2, 3, 3, padding=0 if circular else 1)
+        torch.nn.init.normal_(self.conv.weight, generator=torch.Generator().manual_seed(1))
+
+    def forward(self, x):
+        if self.circular:
+            x = torch.nn.functional.pad(x, (1, 1, 0, 0), mode="circular")
+            x = torch.nn.functional.pad(x, (0, 0, 1, 1), mode="reflect")
+        return torch.nn.functional.avg_pool2d(torch.relu(self.conv(x)), 2)
+
+
+@pytest.mark.parametrize("backend", RUNTIMES)
+@pytest.mark.slow
+def test_export_is_cached_by_weights_digest_and_has_dynamic_shapes(backend, tmp_path, monkeypatch):
+    monkeypatch.setenv("SNOWBENCH_CACHE", str(tmp_path))
+    mod = _Tiny(circular=backend == "onnxruntime").eval()
+    ex = torch.rand(2, 2, 8, 16)
+    path = backends.export_onnx(mod, ex, "tiny", "ab" * 32)
+    assert path.parent == tmp_path / "exports-v1" and "abababab" in path.name
+    stamp = path.stat().st_mtime_ns
+    assert backends.export_onnx(mod, ex, "tiny", "ab" * 32) == path and path.stat().st_mtime_ns == stamp  # reused
+    assert backends.export_onnx(mod, ex, "tiny", "cd" * 32) != path  # other weights: another file
+    net = backends.ExportedNet(backend, path)
+    for shape in [(1, 2, 8, 16), (3, 2, 4, 32)]:  # batch, height and width other than the example's
+        x = torch.rand(shape, generator=torch.Generator().manual_seed(sum(shape)))
+        with torch.no_grad():
+            want = mod(x).numpy()
+        got = net(x.numpy(), threads=1)
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    copy = pickle.loads(pickle.dumps(net))  # sessions are not pickled; the copy compiles its own
+    assert copy._sessions == {} and copy.onnx_path == path
+    np.testing.assert_allclose(copy(x.numpy(), threads=1), want, atol=1e-5)
+
+
+@pytest.mark.parametrize("name,backend", [("liornet", "onnxruntime"), ("liornet", "openvino"), ("lisnownet", "onnxruntime")])
+def test_missing_runtime_is_a_one_line_error_naming_the_extra(monkeypatch, name, backend):
+    import importlib
+
+    real = importlib.import_module
+
+    def fake(mod, *a, **k):
+        if mod == backends.EXPORTED_BACKENDS[backend][0]:
+            raise ImportError(f"No module named {mod!r}")
+        return real(mod, *a, **k)
+
+    monkeypatch.setattr(backends.importlib, "import_module", fake)
+    f = _make(name, backend=backend)
+    with pytest.raises(MissingDependencyError, match=rf"snowbench\[{backends.EXPORTED_BACKENDS[backend][1]}\]") as e:
+        f.validate_params()
+    assert "\n" not in str(e.value) and backend in str(e.value)
+
+
+def test_exported_backends_refuse_a_gpu():
+    from snowbench.base import FilterParamError
+
+    with pytest.raises(FilterParamError, match="CPU only"):
+        _make("liornet", backend="onnxruntime", device="cuda").validate_params()
+    with pytest.raises(FilterParamError, match="CPU only"):
+        _make("lisnownet", backend="onnxruntime", device="cuda").validate_params()
+
+
+def _make(name, **kw):
+    if name == "liornet":
+        from liornet.filter import LIORNetFilter
+
+        return LIORNetFilter(threads=1, **kw)
+    from snowbench.filters.lisnownet import LiSnowNet
+
+    return LiSnowNet(threads=1, **kw)
+
+
+@pytest.fixture(scope="module")
+def wads_scans(wads_root):
+    import snowbench
+
+    ds = snowbench.create_dataset("wads", root=str(wads_root))
+    return [ds.load(i) for i in range(len(ds))]
+
+
+@pytest.mark.data
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("name,backend", CASES)
+def test_masks_match_the_torch_path_on_wads_mini(wads_scans, name, backend):
+    ref, fast = _make(name), _make(name, backend=backend)
+    fast.prepare()
+    assert isinstance(fast.infer_model_ if name == "lisnownet" else fast.infer_net_, backends.ExportedNet)
+    assert len(wads_scans) == 12
+    for scan in wads_scans:
+        ref_mask, ref_score = ref.predict_with_score(scan)
+        mask, score = fast.predict_with_score(scan)
+        np.testing.assert_allclose(score, ref_score, atol=SCORE_ATOL, rtol=0)
+        thr = ref.threshold if name == "liornet" else ref.resolved_tau(scan.profile)
+        assert_masks_agree_off_threshold(mask, ref_mask, ref_score, thr, SCORE_ATOL)
