@@ -13,7 +13,13 @@ alike), for 1 and 2 torch threads, in one process. Jobs:
 - LiSnowNet and LIORNet per stage (projection, second pass, network, back-projection), end to
   end (``predict_with_score``: mask and score, as runs time them) and end to end on the
   reference path (``backend="torch-reference"``: the trained modules unchanged);
-- LIORNet with ``backend="torch-bf16"`` (numerically different; bound in the README).
+- LIORNet with ``backend="torch-bf16"`` (numerically different; bound in the README);
+- the exported backends (:mod:`snowbench.nn.backends`), network alone and end to end:
+  ``backend="onnxruntime"`` for both filters, ``backend="openvino"`` for LIORNet, each where
+  its runtime is installed (``snowbench[onnx]``, ``snowbench[openvino]``); the first run exports
+  the networks to ONNX (cached by weights digest, not timed);
+- ``range-image projection alone``: :func:`snowbench.projection.project_scan` (ring, column,
+  nearest-wins winners), the part the 8 ms goal of docs/learned-speed.md is set for.
 
 Then the oversubscription rows: the end-to-end time per scan of a learned filter in a process
 alone (``SNOWBENCH_WORKERS=1``: threads = all usable cores) against two processes at once
@@ -91,7 +97,8 @@ def _jobs(scan):
     bf16_native = native_bf16()
     lior_bf16 = LIORNetFilter(backend="torch-bf16") if bf16_native else None
     ror = filters.create("ror")
-    learned = tuple(f for f in (lsn, lsn_ref, lior, lior_ref, lior_bf16) if f is not None)
+    exported = _exported_filters()  # (filter name, backend) -> prepared filter
+    learned = tuple(f for f in (lsn, lsn_ref, lior, lior_ref, lior_bf16, *exported.values()) if f is not None)
     for f in learned:
         f.prepare()
     res = residual_image(lsn.infer_model_, img_lsn)
@@ -144,7 +151,40 @@ def _jobs(scan):
     }
     if bf16_native:
         jobs["LIORNet end to end, bf16"] = lambda: lior_bf16.predict_with_score(scan)
+    jobs["range-image projection alone (project_scan)"] = lambda: project_scan(scan)
+    jobs.update(_exported_jobs(exported, scan, img_lsn, images))
     return jobs, learned, len(passes)
+
+
+def _exported_jobs(exported: dict, scan, img_lsn, images) -> dict:
+    from liornet.inference import forward_probabilities
+
+    jobs = {}
+    for (name, backend), f in exported.items():
+        if name == "lisnownet":
+            jobs[f"LiSnowNet: network, {backend}"] = lambda f=f: f.infer_model_(img_lsn[None])
+            jobs[f"LiSnowNet end to end, {backend}"] = lambda f=f: f.predict_with_score(scan)
+        else:
+            jobs[f"LIORNet: network, {backend}"] = lambda f=f: forward_probabilities(f.infer_net_, images, backend=f.backend)
+            jobs[f"LIORNet end to end, {backend}"] = lambda f=f: f.predict_with_score(scan)
+    return jobs
+
+
+def _exported_filters() -> dict:
+    """The filters with an exported backend whose runtime is installed, prepared (export once)."""
+    from snowbench.errors import MissingDependencyError
+    from snowbench.registry import filters
+
+    out = {}
+    for name, backend in (("lisnownet", "onnxruntime"), ("liornet", "onnxruntime"), ("liornet", "openvino")):
+        f = filters.create(name, backend=backend)
+        try:
+            f.prepare()
+        except MissingDependencyError as exc:
+            print(f"# skipped {name} backend={backend}: {exc}")
+            continue
+        out[(name, backend)] = f
+    return out
 
 
 def measure(rounds: int, threads: list[int], scan) -> dict:
@@ -256,6 +296,10 @@ def main(argv=None) -> int:
         "LiSnowNet / ROR": ("LiSnowNet end to end", "Open3D ROR (ror filter)"),
         "LIORNet / ROR": ("LIORNet end to end", "Open3D ROR (ror filter)"),
         "LIORNet bf16 / ROR": ("LIORNet end to end, bf16", "Open3D ROR (ror filter)"),
+        "LiSnowNet onnxruntime / published forward": ("LiSnowNet end to end, onnxruntime",
+                                                      "published LiSnowNet forward (1, 2, 64, 2048)"),
+        "LIORNet onnxruntime / ROR": ("LIORNet end to end, onnxruntime", "Open3D ROR (ror filter)"),
+        "LIORNet openvino / ROR": ("LIORNet end to end, openvino", "Open3D ROR (ror filter)"),
         "LiSnowNet reference / optimised": ("LiSnowNet end to end, reference path", "LiSnowNet end to end"),
         "LIORNet reference / optimised": ("LIORNet end to end, reference path", "LIORNet end to end"),
     }

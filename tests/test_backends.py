@@ -136,3 +136,15 @@ def test_masks_match_the_torch_path_on_wads_mini(wads_scans, name, backend):
         np.testing.assert_allclose(score, ref_score, atol=SCORE_ATOL, rtol=0)
         thr = ref.threshold if name == "liornet" else ref.resolved_tau(scan.profile)
         assert_masks_agree_off_threshold(mask, ref_mask, ref_score, thr, SCORE_ATOL)
+    # another sensor's image size (32 rings, 1024 columns) through the same exported file
+    exported = fast.infer_model_ if name == "lisnownet" else fast.infer_net_
+    x = np.random.default_rng(0).uniform(-1, 1, (2, 2 if name == "lisnownet" else 4, 32, 1024)).astype(np.float32)
+    if name == "lisnownet":
+        from snowbench.filters.lisnownet.model import residual_image
+
+        want = np.stack([residual_image(ref.infer_model_, xi) for xi in x])
+    else:
+        from liornet.inference import forward_probabilities
+
+        want = forward_probabilities(ref.infer_net_, x)
+    np.testing.assert_allclose(exported(x, threads=1), want, atol=1e-4, rtol=0)  # random inputs: larger values

@@ -117,8 +117,8 @@ class LiSnowNet(SnowFilter):
         (:func:`~snowbench.filters.lisnownet.model.inference_model`: BatchNorm folded into the
         convolutions, no dropout, in-place ReLU and sums, one copy per padding), float32;
         ``"torch-reference"``: the trained modules unchanged (the reference path);
-        ``"onnxruntime"``: the inference copy exported to ONNX at ``prepare()`` and run by ONNX
-        Runtime on the CPU in float32 (optional extra ``snowbench[onnx]``; scores agree with
+        ``"onnxruntime"``: the trained model (eval mode) exported to ONNX at ``prepare()`` and run
+        by ONNX Runtime on the CPU in float32 (ONNX Runtime folds the BatchNorm itself) (optional extra ``snowbench[onnx]``; scores agree with
         ``"torch"`` to rounding, see :mod:`snowbench.nn.backends` and ``docs/learned-speed.md``).
     """
 
@@ -233,11 +233,11 @@ class LiSnowNet(SnowFilter):
         model.to(dev).eval()
         self.model_ = model
         self.infer_model_ = model if self.backend == "torch-reference" else inference_model(model)
-        if self.backend == "onnxruntime":  # the inference copy exported (snowbench.nn.backends)
+        if self.backend == "onnxruntime":  # the trained model exported (snowbench.nn.backends)
             from snowbench.nn import backends
             from snowbench.threads import resolve_threads
 
-            self.infer_model_ = backends.exported_network(self.backend, backends.lisnownet_residual(self.infer_model_),
+            self.infer_model_ = backends.exported_network(self.backend, backends.lisnownet_residual(model),
                                                           backends.example_image(len(FEATURE_CHANNELS)), "lisnownet",
                                                           path, resolve_threads(self.threads))
         # A checkpoint may carry tau per sensor chosen on its validation split (train --select-min-precision).

@@ -1,7 +1,9 @@
 """Optional inference backends of the learned filters: ONNX Runtime and OpenVINO (imports torch).
 
 A learned filter with ``backend="onnxruntime"`` or ``backend="openvino"`` exports its float32
-inference network to ONNX at ``prepare()`` (torch's ``torch.onnx.export`` with ``dynamo=True``:
+network to ONNX at ``prepare()`` (LIORNet: its inference copy; LiSnowNet: the trained model in
+eval mode, whose plain ``F.pad`` paddings export with dynamic sizes where the inference copy's
+single-copy padding fixed the image size in the graph) (torch's ``torch.onnx.export`` with ``dynamo=True``:
 batch, image height and width dynamic, so one file serves every sensor) and runs it with that
 runtime instead of torch:
 
@@ -45,7 +47,7 @@ __all__ = ["check_backend", "EXPORTED_BACKENDS", "EXPORT_FORMAT", "ExportedNet",
 #: backend name -> (runtime module, extra that installs it)
 EXPORTED_BACKENDS = {"onnxruntime": ("onnxruntime", "onnx"), "openvino": ("openvino", "openvino")}
 #: Bumped when the export (wrappers, opset, dynamic axes) changes, so old files are not reused.
-EXPORT_FORMAT = "onnx-v1"
+EXPORT_FORMAT = "onnx-v2"
 _OPSET = 18
 # the exporter's own dependencies (torch.onnx.export(dynamo=True))
 _EXPORTER_MODULES = ("onnx", "onnxscript")
@@ -105,7 +107,9 @@ def export_onnx(module, example, name: str, weights_digest: str) -> Path:
     if path.is_file():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    dims = {0: torch.export.Dim("batch", max=64), 2: torch.export.Dim.AUTO, 3: torch.export.Dim.AUTO}
+    # DYNAMIC, not AUTO: an export that would fix the height or width in the graph fails here
+    # instead of giving a file that refuses other sensors' images later
+    dims = {0: torch.export.Dim("batch", max=64), 2: torch.export.Dim.DYNAMIC, 3: torch.export.Dim.DYNAMIC}
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
         warnings.simplefilter("ignore")
