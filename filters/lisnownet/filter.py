@@ -118,8 +118,9 @@ class LiSnowNet(SnowFilter):
         convolutions, no dropout, in-place ReLU and sums, one copy per padding), float32;
         ``"torch-reference"``: the trained modules unchanged (the reference path);
         ``"onnxruntime"``: the trained model (eval mode) exported to ONNX at ``prepare()`` and run
-        by ONNX Runtime on the CPU in float32 (ONNX Runtime folds the BatchNorm itself) (optional extra ``snowbench[onnx]``; scores agree with
-        ``"torch"`` to rounding, see :mod:`snowbench.nn.backends` and ``docs/learned-speed.md``).
+        by ONNX Runtime on the CPU in float32, which folds the BatchNorm itself (optional extra
+        ``snowbench[onnx]``; scores agree with ``"torch"`` to rounding, see
+        :mod:`snowbench.nn.backends` and ``docs/learned-speed.md``).
     """
 
     #: Mask and score come from one forward pass; runs time ``predict_with_score``.
