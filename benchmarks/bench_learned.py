@@ -214,6 +214,46 @@ def measure(rounds: int, threads: list[int], scan) -> dict:
             "jobs": list(jobs), "lior_passes": n_passes}
 
 
+# ---- where LIORNet's network time goes ----------------------------------------------------
+def lior_blocks(scan, rounds: int, threads: int) -> dict:
+    """Median ms per U-Net++ block X^{i,j} of LIORNet's torch inference copy (forward hooks,
+    both pass images in one batch), and the rest of the forward (pooling, upsampling,
+    concatenation, head) as ``other``."""
+    from liornet.filter import LIORNetFilter
+    from liornet.inference import build_pass_images, forward_probabilities
+    from snowbench.threads import torch_threads
+
+    f = LIORNetFilter(threads=threads)
+    f.prepare()
+    images, _ = build_pass_images(scan)
+    net = f.infer_net_
+    per = {}
+    t_start = {}
+
+    def pre(name):
+        return lambda m, a: t_start.__setitem__(name, time.perf_counter())
+
+    def post(name):
+        return lambda m, a, o: per.setdefault(name, []).append((time.perf_counter() - t_start[name]) * 1e3)
+
+    handles = [b.register_forward_pre_hook(pre(k)) for k, b in net.blocks.items()]
+    handles += [b.register_forward_hook(post(k)) for k, b in net.blocks.items()]
+    total = []
+    with torch_threads(threads):
+        forward_probabilities(net, images)  # warm-up
+        per.clear()
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            forward_probabilities(net, images)
+            total.append((time.perf_counter() - t0) * 1e3)
+    for h in handles:
+        h.remove()
+    out = {f"X^{{{k.replace('_', ',')}}}": statistics.median(v) for k, v in per.items()}
+    out["other"] = statistics.median(total) - sum(out.values())
+    out["whole network"] = statistics.median(total)
+    return out
+
+
 # ---- oversubscription: separate processes -------------------------------------------------
 def worker(name: str, scans: int, threads: int | None) -> None:
     from snowbench.registry import filters
@@ -265,6 +305,7 @@ def main(argv=None) -> int:
     ap.add_argument("--over-scans", type=int, default=5, help="scans per process in the oversubscription rows")
     ap.add_argument("--over-repeats", type=int, default=2)
     ap.add_argument("--no-over", action="store_true", help="skip the oversubscription rows")
+    ap.add_argument("--blocks", action="store_true", help="also time LIORNet's network per U-Net++ block (last thread count)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--scans", type=int, default=5, help=argparse.SUPPRESS)
@@ -321,11 +362,16 @@ def main(argv=None) -> int:
             t = o["threads"]
             print(f"| {name} | {o['alone']:.0f} ms ({t['alone']} thr) | {o['two_policy']:.0f} ms ({t['two_policy']} thr) | "
                   f"{o['two_all_cores']:.0f} ms ({t['two_all_cores']} thr) | {o['two_policy'] / o['alone']:.2f}x |")
+    blocks = lior_blocks(scan, args.rounds, ths[-1]) if args.blocks else {}
+    if blocks:
+        print(f"\n| LIORNet torch network per block, {ths[-1]} threads | ms | share |\n|---|---|---|")
+        for k, v in blocks.items():
+            print(f"| {k} | {v:.1f} | {v / blocks['whole network']:.0%} |")
     load_after = _uptime()
     print(f"\n# load after: {load_after}")
     if args.json:
         Path(args.json).write_text(json.dumps({"median_ms": med, "ratios": out_ratios, "oversubscription": over,
-                                               "load_before": load_before, "load_after": load_after, "machine": mi,
+                                               "load_before": load_before, "load_after": load_after, "machine": mi, "lior_blocks": blocks,
                                                "points": len(scan), "rounds": args.rounds}, indent=2))
     return 0
 
