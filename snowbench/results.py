@@ -44,6 +44,7 @@ __all__ = [
     "check_writable",
     "RunLock",
     "RunLockedError",
+    "RunLockLostError",
     "load_run",
     "summarize",
     "in_sample_columns",
@@ -64,6 +65,25 @@ RECORD_COLUMNS = [
     "host", "machine_id", "worker",
 ]
 COUNT_COLUMNS = ["tp", "fp", "fn", "tn", "ignored"]
+# Whole-number columns of records.csv: written as integers (empty where a scan failed).
+INT_RECORD_COLUMNS = ["scan_index", "n_points", "n_pred_snow", "n_label_snow", *COUNT_COLUMNS]
+
+
+def records_csv_text(df) -> str:
+    """``records.csv`` of the records ``df``: the columns of ``INT_RECORD_COLUMNS`` as whole
+    numbers (``6128``, not pandas' ``6128.0`` for a column with an empty cell of a failed scan)."""
+    import pandas as pd
+
+    out = df.copy()
+    for c in INT_RECORD_COLUMNS:
+        if c not in out:
+            continue
+        col = pd.to_numeric(out[c], errors="coerce")
+        vals = col.dropna()
+        # only a column of whole numbers (and empty cells); anything else is written as it is
+        if len(vals) == out[c].notna().sum() and (vals == vals.round()).all():
+            out[c] = col.astype("Int64")
+    return out.to_csv(index=False)
 
 
 # ---- atomic writes ------------------------------------------------------------------------
@@ -145,50 +165,90 @@ class RunLockedError(SnowbenchError, RuntimeError):
     """Another process writes this run directory."""
 
 
+class RunLockLostError(RunLockedError):
+    """The run directory this process locked was removed or replaced while it ran."""
+
+
 class RunLock:
     """An OS-level exclusive lock on a run directory, held for the life of a run.
 
-    ``fcntl.flock`` (POSIX) or ``msvcrt.locking`` (Windows) on ``<run>/.lock``; the kernel
-    drops it when the holder exits, also on ``kill -9``, so a stale lock file never blocks a
-    resume. The file records the holder's pid and start time for the error message.
+    POSIX: ``fcntl.flock`` on an open file descriptor of the run directory itself, so deleting
+    any file inside the run (``.lock`` included) cannot let a second writer in; :meth:`check`
+    (called before every write of the run store) refuses to go on once the path names another
+    directory than the one locked (removed, or replaced by a new one). Windows:
+    ``msvcrt.locking`` on ``<run>/.lock``. The kernel drops the lock when the holder exits, also
+    on ``kill -9``, so a stale lock never blocks a resume. ``<run>/.lock`` records the holder's
+    pid and start time for the error message only.
     """
 
     def __init__(self, run_dir: str | os.PathLike) -> None:
-        self.path = Path(run_dir) / ".lock"
+        self.dir = Path(run_dir)
+        self.path = self.dir / ".lock"
         self._fh = None
+        self._fd: int | None = None
+        self._ident: tuple[int, int] | None = None
+
+    def _refused(self) -> RunLockedError:
+        try:
+            holder = self.path.read_text().strip() or "unknown pid"
+        except OSError:
+            holder = "unknown pid"
+        return RunLockedError(
+            f"run directory {self.dir} is being written by another snowbench process "
+            f"({holder}); wait for it to finish, or choose another --out")
 
     def acquire(self) -> RunLock:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fh = open(self.path, "a+")
-        try:
-            if os.name == "nt":  # pragma: no cover - exercised on Windows only
-                import msvcrt
+        self.dir.mkdir(parents=True, exist_ok=True)
+        if os.name == "nt":  # pragma: no cover - exercised on Windows only
+            import msvcrt
 
+            fh = open(self.path, "a+")
+            try:
                 fh.seek(0)
                 msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
-            else:
-                import fcntl
+            except OSError:
+                fh.close()
+                raise self._refused() from None
+            self._fh = fh
+        else:
+            import fcntl
 
-                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            fh.seek(0)
-            holder = fh.read().strip() or "unknown pid"
-            fh.close()
-            raise RunLockedError(
-                f"run directory {self.path.parent} is being written by another snowbench process "
-                f"({holder}); wait for it to finish, or choose another --out"
-            ) from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n")
-        fh.flush()
-        self._fh = fh
+            fd = os.open(self.dir, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                raise self._refused() from None
+            self._fd = fd
+            st = os.fstat(fd)
+            self._ident = (st.st_dev, st.st_ino)
+        self.check()
+        atomic_write_bytes(self.path, f"pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n".encode(),
+                           durable=False)
         return self
+
+    def check(self) -> None:
+        """RunLockLostError unless the run's path still names the directory this lock holds."""
+        if self._ident is None:
+            return
+        try:
+            st = os.stat(self.dir)
+            same = (st.st_dev, st.st_ino) == self._ident
+        except OSError:
+            same = False
+        if not same:
+            raise RunLockLostError(
+                f"run directory {self.dir} was removed or replaced while this run was writing it; "
+                "this run stopped without writing its final state there")
 
     def release(self) -> None:
         if self._fh is not None:
             self._fh.close()  # closing drops the lock
             self._fh = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        self._ident = None
 
     def __enter__(self) -> RunLock:
         return self.acquire()

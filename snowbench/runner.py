@@ -184,6 +184,7 @@ def run_benchmark(
     progress: ScanProgress | Callable | None = None,
     seen_data: dict | None = None,
     cache: bool = True,
+    retry_failed: bool = False,
 ) -> Path:
     """Run every filter on every dataset; return the run directory.
 
@@ -195,7 +196,11 @@ def run_benchmark(
 
     Everything that can doom the run is checked first (:func:`snowbench.plan.preflight`); a failing scan or
     unit is recorded and the run goes on. The manifest's ``status`` is ``complete`` (every scan
-    ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C raises :class:`RunInterrupted`.
+    ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C, and SIGTERM while this runs in the
+    main thread, raise :class:`RunInterrupted`. ``retry_failed=True`` (with ``resume``) also
+    reruns the units stored with a failed scan, a ``complete_with_errors`` run's included
+    (:meth:`snowbench.store.RunStore.resume`). A new run that fails before its first unit is
+    stored (a refusal of its executor, say) leaves no run directory behind.
 
     ``seen_data`` maps filter specs (or filter keys) to :class:`~snowbench.seen.SeenData`
     records added to those the filters declare, e.g. the scans a sweep tuned a configuration
@@ -217,11 +222,33 @@ def run_benchmark(
     settings = dict(max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, scores=bool(scores),
                     seed=0 if seed is None else seed)
     try:
-        with use_cache(cache):
+        with use_cache(cache), _sigterm_as_interrupt():
             return _run(fspecs, dspecs, settings, runs_dir=runs_dir, run_dir=run_dir, resume=resume,
-                        executor=executor, command=command, progress=progress, seen_data=seen_data, cache=cache)
+                        executor=executor, command=command, progress=progress, seen_data=seen_data, cache=cache,
+                        retry_failed=retry_failed)
     finally:
         executor.shutdown()
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises KeyboardInterrupt in the main thread while a run is on, so that it ends
+    as Ctrl-C does (finished units kept, :class:`RunInterrupted`); elsewhere nothing changes."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGTERM"):
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def _add_seen(plan, invocation: dict, seen_data: dict | None) -> None:
@@ -249,23 +276,31 @@ def _run_dir_for(plan, *, runs_dir, run_dir, resume: bool) -> tuple[Path, str | 
 
 
 def _run(fspecs, dspecs, settings: dict, *, runs_dir, run_dir, resume, executor, command, progress,
-         seen_data=None, cache=True) -> Path:
+         seen_data=None, cache=True, retry_failed=False) -> Path:
     plan = preflight(fspecs, dspecs, max_scans=settings["max_scans"], executor=executor,
                      scores=settings["scores"], unit_fn=run_unit)
     invocation = invocation_of(fspecs, dspecs, **settings)
     _add_seen(plan, invocation, seen_data)
     path, run_id = _run_dir_for(plan, runs_dir=runs_dir, run_dir=run_dir, resume=resume)
+    if retry_failed and not resume:
+        raise RunError("retry_failed needs resume (the run whose failed units to rerun)")
+    existed = path.exists()
     with RunStore(path) as store:
         if resume:
             run_id = store.resume(invocation, plan.filter_meta, plan.dataset_meta, executor=executor,
-                                  command=command)["run_id"]
+                                  command=command, retry_failed=retry_failed)["run_id"]
         else:
             store.start(new_manifest(run_id, invocation=invocation, fmeta=plan.filter_meta,
                                      dmeta=plan.dataset_meta, executor=executor, command=command))
         units = plan_units(plan.filters, plan.datasets, max_scans=settings["max_scans"],
                            keep_arrays=settings["keep_arrays"], warmup=settings["warmup"], scores=settings["scores"],
                            run_id=run_id, cache=cache, filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta)
-        _execute(store, executor, units, progress)
+        try:
+            _execute(store, executor, units, progress)
+        except Exception:
+            if not resume:
+                store.discard_if_empty(remove_dir=not existed)
+            raise
         store.finalize(units)
     return path
 

@@ -41,11 +41,13 @@ from snowbench.provenance import git_info, machine_info, package_versions, threa
 from snowbench.results import (
     RECORD_COLUMNS,
     RunLock,
+    RunLockLostError,
     RunResult,
     atomic_save_npz,
     atomic_write_text,
     fsync_file,
     load_run,
+    records_csv_text,
     summarize,
     write_json,
 )
@@ -193,6 +195,7 @@ class RunStore:
         self.manifest: dict = {}
         self._lock: RunLock | None = None
         self._scenes: dict[str, int] = {}  # scene files this process wrote: relative path -> size
+        self._manifest_ino: int | None = None  # the inode of the manifest this process last wrote
 
     # -- opening ------------------------------------------------------------------------------
     def check_new(self) -> None:
@@ -218,20 +221,83 @@ class RunStore:
         self.write_manifest()
         return manifest
 
-    def resume(self, invocation: dict, fmeta: dict, dmeta: dict, *, executor, command: str | None) -> dict:
-        """The stored manifest of an interrupted run, checked against this invocation and data."""
+    def resume(self, invocation: dict, fmeta: dict, dmeta: dict, *, executor, command: str | None,
+               retry_failed: bool = False) -> dict:
+        """The stored manifest of an interrupted run, checked against this invocation and data.
+
+        ``retry_failed``: also (or, for a ``complete_with_errors`` run, only) the units stored
+        with a failed scan or as failed units run again: their parts are removed here, the run is
+        ``incomplete`` again until :meth:`finalize`, and the manifest's ``resumed_at`` entry
+        lists them under ``retry_failed``."""
         manifest = read_manifest(self.path)
-        if is_finished(manifest.get("status")):
-            raise RunError(f"run {self.path} is already {manifest['status']}; nothing to resume (start a new run instead)")
+        status = manifest.get("status") or "incomplete"
+        if is_finished(status) and not (retry_failed and status == "complete_with_errors"):
+            hint = (f"; rerun its failed units with `snowbench run --resume {self.path} --retry-failed`"
+                    if status == "complete_with_errors" else " (start a new run instead)")
+            raise RunError(f"run {self.path} is already {status}; nothing to resume{hint}")
         check_resume(self.path, manifest, invocation, fmeta, dmeta)
-        manifest.setdefault("resumed_at", []).append(
-            {"at": _now(), "executor": executor.describe(), "command": command or argv_command()})
+        entry = {"at": _now(), "executor": executor.describe(), "command": command or argv_command()}
         self.manifest = manifest
+        if retry_failed:
+            if status == "complete_with_errors" and not (self.path / "parts").is_dir():
+                raise RunError(f"cannot retry the failed units of {self.path}: its parts/ folder was removed "
+                               "(an older snowbench removed it at the end of every run); start a new run")
+            entry["retry_failed"] = self._drop_failed_parts()
+            manifest["status"], manifest["finished_at"] = "incomplete", None
+        manifest.setdefault("resumed_at", []).append(entry)
         self.write_manifest()
         return manifest
 
+    def discard_if_empty(self, *, remove_dir: bool) -> bool:
+        """Remove what :meth:`start` wrote when no unit is stored yet (a run refused before any
+        work leaves nothing behind); ``remove_dir``: the directory too, if then empty. True if
+        removed."""
+        parts = self.path / "parts"
+        if parts.is_dir() and any(parts.iterdir()):
+            return False
+        try:
+            self.check_writer()
+        except RunLockLostError:
+            return False
+        for name in ("manifest.json", ".lock"):
+            (self.path / name).unlink(missing_ok=True)
+        for name in ("parts", "arrays"):
+            shutil.rmtree(self.path / name, ignore_errors=True)
+        if remove_dir:
+            try:
+                self.path.rmdir()
+            except OSError:
+                pass  # something else is in it: left alone
+        return True
+
+    def _drop_failed_parts(self) -> list[str]:
+        """Remove the parts of units that failed or have a failed scan; their unit ids."""
+        failed = [p["unit_id"] for p in self.iter_parts()
+                  if p.get("error") or any(r.get("status") == "error" for r in p.get("records") or [])]
+        for uid in failed:
+            for rel in (f"parts/{uid}.json", f"parts/scores/{uid}.npz"):
+                (self.path / rel).unlink(missing_ok=True)
+        return failed
+
+    def check_writer(self) -> None:
+        """RunLockLostError (:class:`~snowbench.results.RunLockLostError`) unless this process
+        still holds the directory it locked and the manifest there is the one it last wrote."""
+        if self._lock is not None:
+            self._lock.check()
+        if self._manifest_ino is None:
+            return
+        try:
+            ino = (self.path / "manifest.json").stat().st_ino
+        except OSError:
+            ino = None
+        if ino != self._manifest_ino:
+            raise RunLockLostError(f"the manifest of {self.path} was replaced by another process while this run "
+                                   "was writing it; this run stopped without writing its final state there")
+
     def write_manifest(self) -> None:
+        self.check_writer()
         write_json(self.path / "manifest.json", self.manifest)
+        self._manifest_ino = (self.path / "manifest.json").stat().st_ino
 
     # -- parts --------------------------------------------------------------------------------
     def _save(self, rel: str, arrays: dict, files: dict) -> None:
@@ -240,6 +306,7 @@ class RunStore:
     def write_part(self, res) -> None:
         """Store one finished unit: arrays first, then the part record that marks it done and
         lists the files written with it."""
+        self.check_writer()
         rec = res.records[0] if res.records else {}
         dkey, fkey = rec.get("dataset_key", "_"), rec.get("filter_key", "_")
         files: dict[str, int] = {}
@@ -286,7 +353,9 @@ class RunStore:
     # -- finalize -----------------------------------------------------------------------------
     def finalize(self, units: list[WorkUnit]) -> dict:
         """Write the run's tables from its parts and its final status; remove the parts when
-        every unit is stored. Returns the manifest."""
+        every unit is stored and none failed (a ``complete_with_errors`` run keeps them for
+        ``--retry-failed``). Returns the manifest."""
+        self.check_writer()
         parts = {p["unit_id"]: p for p in self.iter_parts()}
         rec_df = self._write_records(units, parts)
         self._write_score_samples(units)
@@ -298,9 +367,10 @@ class RunStore:
         complete = all(u.unit_id in parts for u in units)
         failed = {u.unit_id: parts[u.unit_id]["error"] for u in units if parts.get(u.unit_id, {}).get("error")}
         self._close_manifest(rec_df, failed, complete)
-        if complete:
+        if self.manifest["status"] == "complete":
             # Every part is now in records.csv / range_bins.csv / scores/: the resume area is
             # redundant (and the largest folder of a run). Removed only after the manifest says so.
+            # A run with failed scans keeps it: --retry-failed reruns those units from it.
             shutil.rmtree(self.path / "parts", ignore_errors=True)
         return self.manifest
 
@@ -317,7 +387,7 @@ class RunStore:
             records.extend(part["records"])
             bins.extend(part["range_bins"])
         rec_df = pd.DataFrame(records, columns=RECORD_COLUMNS).sort_values(["filter_key", "dataset_key", "scan_index"])
-        atomic_write_text(self.path / "records.csv", rec_df.to_csv(index=False))
+        atomic_write_text(self.path / "records.csv", records_csv_text(rec_df))
         if bins:
             atomic_write_text(self.path / "range_bins.csv", pd.DataFrame(bins).to_csv(index=False))
         return rec_df

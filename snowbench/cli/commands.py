@@ -62,6 +62,8 @@ def cmd_run(args) -> int:
 
     if args.resume and args.out:
         raise CLIError("give either --out (a new run) or --resume RUN_DIR (continue one), not both")
+    if getattr(args, "retry_failed", False) and not args.resume:
+        raise CLIError("--retry-failed needs --resume RUN_DIR (the run whose failed units to rerun)")
     _table_options(args)  # a bad --metrics is named before any work
     inv = _resolved_invocation(args)
     executor = _executor(args)
@@ -71,7 +73,7 @@ def cmd_run(args) -> int:
                 inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,
                 resume=bool(args.resume), executor=executor, max_scans=inv["max_scans"],
                 keep_arrays=inv["keep_arrays"], warmup=inv["warmup"], scores=inv["scores"], seed=inv["seed"],
-                progress=_progress(args.quiet), cache=not args.no_cache,
+                progress=_progress(args.quiet), cache=not args.no_cache, retry_failed=getattr(args, "retry_failed", False),
             )
     except RunInterrupted as exc:
         return interrupted(exc, "run", exc.run_dir)

@@ -16,6 +16,7 @@ class CLIError(SnowbenchError):
 
 EXIT_OK, EXIT_ENV, EXIT_USAGE, EXIT_SCAN_ERRORS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 EXIT_INTERNAL = 70  # a bug in snowbench or a plugin (sysexits' EX_SOFTWARE)
+EXIT_NO_CANDIDATE = 5  # sweep: nothing failed, but no configuration met --min-recall on the tuning split
 
 
 def _guard(fn, verbose: bool = False) -> int:

@@ -121,6 +121,8 @@ def _add_run(sub) -> None:
     sp.add_argument("--no-dedup", action="store_true", help="protocol: keep exact duplicate points (default: de-duplicate)")
     sp.add_argument("--no-cache", action="store_true", help="read every scan from its source files (no on-disk scan cache)")
     add_shared_options(sp, "run", "--out", "--resume", "--runs-dir")
+    sp.add_argument("--retry-failed", action="store_true",
+                    help="with --resume: rerun the units with a failed scan (also of a complete_with_errors run), keep the rest")
     add_executor_options(sp)
     add_shared_options(sp, "run", "--warmup")
     sp.add_argument("--keep-arrays", type=_int_at_least(0), help="store masks/scores of the first K scans (default 1)")

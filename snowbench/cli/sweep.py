@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from snowbench.cli.commands import record_history
-from snowbench.cli.guard import EXIT_OK, EXIT_SCAN_ERRORS, CLIError, interrupted
+from snowbench.cli.guard import EXIT_NO_CANDIDATE, EXIT_OK, EXIT_SCAN_ERRORS, CLIError, interrupted
 from snowbench.cli.options import _executor, _progress
 from snowbench.cli.specs import _dataset_specs
 
@@ -78,10 +78,7 @@ def _print_sweep(res, args) -> int:
 
     print((res.path / "frontier.txt").read_text())
     if res.chosen is None:
-        why = f" with recall >= {res.spec['objective']['min_recall']:g}" if res.spec["objective"].get("min_recall") is not None else ""
-        print(f"snowbench: error: no configuration without failed scans{why} on the tuning split; nothing to "
-              f"evaluate (see {res.path / 'frontier.csv'})", file=sys.stderr)
-        return EXIT_SCAN_ERRORS
+        return _nothing_chosen(res)
     c = res.spec["chosen"]
     print(*(f"snowbench: warning: {w}\n" for w in res.spec.get("edge_warnings", [])), sep="", end="", file=sys.stderr)
     print(f"chosen: {res.spec['filter']} {c['params'] or '(defaults)'} ({c['filter_key']}), "
@@ -98,6 +95,23 @@ def _print_sweep(res, args) -> int:
               f"{res.path / 'eval'})", file=sys.stderr)
         return EXIT_SCAN_ERRORS
     return EXIT_OK
+
+
+def _nothing_chosen(res) -> int:
+    """No configuration qualified: exit 5 when some configuration ran without failed scans and
+    only ``--min-recall`` ruled it out, else exit 3 (failed scans)."""
+    min_recall = res.spec["objective"].get("min_recall")
+    df = res.frontier
+    clean = df[(df["n_errors"] == 0) & (df["n_scans"] > 0) & df["objective"].notna()] if len(df) else df
+    if min_recall is not None and len(clean):
+        print(f"snowbench: error: no configuration reached recall >= {min_recall:g} on the tuning split "
+              f"(the highest was {clean['recall'].max():.3f}; no scan failed); nothing to evaluate "
+              f"(see {res.path / 'frontier.csv'})", file=sys.stderr)
+        return EXIT_NO_CANDIDATE
+    why = f" with recall >= {min_recall:g}" if min_recall is not None else ""
+    print(f"snowbench: error: no configuration without failed scans{why} on the tuning split; nothing to "
+          f"evaluate (see {res.path / 'frontier.csv'})", file=sys.stderr)
+    return EXIT_SCAN_ERRORS
 
 
 def _default_sweep_dir(args) -> str:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -41,8 +43,41 @@ class SerialExecutor(Executor):
                 os.environ[WORKERS_ENV] = old
 
 
-def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
-    """A supervised worker: receive a unit, run it, send the result; ``None`` ends it."""
+PARENT_CHECK_S = 1.0  # how often a worker checks that its coordinator is alive
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """End this worker when its coordinator ends, even by ``kill -9``, while a filter hangs.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, so the kernel kills this process when the
+    thread that started it ends. Everywhere: a daemon thread that checks every
+    ``PARENT_CHECK_S`` seconds that the parent is still ``parent_pid`` and ends the process with
+    ``os._exit`` otherwise (a filter that holds the GIL in C code delays that check only).
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1: PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass  # the thread below still ends it
+    if os.getppid() != parent_pid:  # the coordinator died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="snowbench-parent-watch", daemon=True).start()
+
+
+def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = (), parent_pid: int | None = None) -> None:
+    """A supervised worker: receive a unit, run it, send the result; ``None`` ends it. It ends
+    with its coordinator ``parent_pid`` (:func:`_die_with_parent`)."""
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
     # The coordinator handles Ctrl-C (it stops the workers and keeps what finished).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ[WORKERS_ENV] = str(jobs)
@@ -76,7 +111,7 @@ class _Worker:
     def __init__(self, ctx, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
         self.fn = fn
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, preload), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, preload, os.getpid()), daemon=True)
         self.proc.start()
         child.close()  # so that a dead worker reads as EOF here
         self.unit = None
