@@ -14,7 +14,7 @@ RUN_EPILOG = """exit status:
        a run directory that is in use or cannot be resumed)
   3    the run completed but some scans or units failed (named on stderr; --allow-errors: 0)
   70   internal error: a bug in snowbench or a plugin (-v prints the traceback)
-  130  interrupted: finished units are kept, and the resume command is printed
+  130  interrupted (Ctrl-C or SIGTERM): finished units are kept, and the resume command is printed
 """
 
 
