@@ -301,6 +301,22 @@ def test_retry_failed_keeps_the_units_that_did_not_fail(tmp_path, fail_once):
     assert m["status"] == "complete" and len(_records(out)) == 6 and (_records(out)["status"] == "ok").all()
 
 
+def test_a_retried_run_replaces_its_entry_in_the_history(tmp_path, fail_once):
+    from snowbench.history.store import open_history
+
+    hist, out = tmp_path / "history.duckdb", tmp_path / "run"
+    base = ["--executor", "serial", "--quiet", "--history", str(hist)]
+    assert main(["run", "--filters", "fail_once", "--set", f"fail_once.marker={tmp_path / 'm'}", "--dataset", "toy",
+                 "--dataset-param", "n_scans=3", "--warmup", "0", "--out", str(out), *base]) == 3
+    assert main(["run", "--resume", str(out), "--retry-failed", *base]) == 0
+    with open_history(hist) as h:
+        runs = h.con.execute("SELECT run_id, status FROM runs").fetchall()
+        n_err = h.con.execute("SELECT count(*) FROM records WHERE status = 'error'").fetchone()[0]
+        n_rec = h.con.execute("SELECT count(*) FROM records").fetchone()[0]
+    rid = json.loads((out / "manifest.json").read_text())["run_id"]
+    assert runs == [(rid, "complete")] and n_err == 0 and n_rec == 3
+
+
 # ---- 9. whole-number counts in records.csv ----------------------------------------------------
 def test_counts_are_whole_numbers_in_records_csv_when_a_scan_failed(tmp_path, fail_once):
     out = tmp_path / "run"

@@ -223,17 +223,23 @@ class History:
         return self.con.execute("SELECT 1 FROM runs WHERE run_id = ?", [run_id]).fetchone() is not None
 
     def add_run(self, run_dir: str | os.PathLike) -> tuple[str, bool]:
-        """Record the run at ``run_dir``; (run id, False) when it was already recorded."""
+        """Record the run at ``run_dir``; (run id, False) when it was already recorded as it is.
+        A run recorded before it was finished again (``snowbench run --resume RUN --retry-failed``:
+        another ``finished_at``) replaces its earlier entry."""
         from snowbench.results import load_run, summarize
 
         run = load_run(run_dir)
         rid = str(run.run_id)
-        if self.has_run(rid):
+        row = self.con.execute("SELECT finished_at FROM runs WHERE run_id = ?", [rid]).fetchone()
+        if row is not None and row[0] == run.manifest.get("finished_at"):
             return rid, False
         records = run.records
         summary = summarize(records, in_sample=run.manifest.get("in_sample", {}))  # = run.summary(), records read once
         self.con.execute("BEGIN TRANSACTION")
         try:
+            if row is not None:
+                for table in ("runs", "configs", "records", "summary"):
+                    self.con.execute(f"DELETE FROM {table} WHERE run_id = ?", [rid])
             self._insert_run(run, rid)
             self._insert_configs(run, rid, records)
             self._insert_frame("records", rid, records, _RECORD_COLS)
