@@ -38,15 +38,21 @@ class FailOnce(SnowFilter):
 
     card = FilterCard(name="fail_once", title="Fails once", family="baseline")
 
-    def __init__(self, marker: str = "", log: str = "") -> None:
+    def __init__(self, marker: str = "", log: str = "", at: str = "scan") -> None:
         self.marker = marker
         self.log = log
+        self.at = at
+
+    def reset(self) -> None:  # called when a unit starts: at="reset" fails the unit as a whole
+        if self.at == "reset" and self.marker and not os.path.exists(self.marker):
+            Path(self.marker).touch()
+            raise RuntimeError("the first attempt fails the unit")
 
     def _predict(self, scan):
         if self.log:
             with open(self.log, "a") as fh:
                 fh.write(f"{self.marker or '-'}\n")
-        if self.marker and not os.path.exists(self.marker):
+        if self.at == "scan" and self.marker and not os.path.exists(self.marker):
             Path(self.marker).touch()
             raise RuntimeError("the first attempt fails")
         return np.zeros(len(scan), dtype=bool)
@@ -299,6 +305,22 @@ def test_retry_failed_keeps_the_units_that_did_not_fail(tmp_path, fail_once):
     retried = m["resumed_at"][-1]["retry_failed"]
     assert len(retried) == 1 and retried[0].startswith(next(iter(failed_keys)))
     assert m["status"] == "complete" and len(_records(out)) == 6 and (_records(out)["status"] == "ok").all()
+
+
+def test_retry_failed_reruns_a_unit_that_failed_as_a_whole(tmp_path, fail_once):
+    fs = [FilterSpec.of("fail_once", marker=str(tmp_path / "m"), at="reset"), FilterSpec.of("none")]
+    ds = [DatasetSpec.of("toy", n_scans=3)]
+    out = tmp_path / "run"
+    run_benchmark(fs, ds, run_dir=out, warmup=0)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["status"] == "complete_with_errors" and len(m["failed_units"]) == 1
+    failed = list(m["failed_units"])
+    run_benchmark(fs, ds, run_dir=out, warmup=0, resume=True, retry_failed=True)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["status"] == "complete" and m["failed_units"] == {}
+    assert m["resumed_at"][-1]["retry_failed"] == failed
+    rec = _records(out)
+    assert len(rec) == 6 and (rec["status"] == "ok").all()
 
 
 def test_a_retried_run_replaces_its_entry_in_the_history(tmp_path, fail_once):
