@@ -247,8 +247,8 @@ def _sigterm_as_interrupt():
     old = signal.signal(signal.SIGTERM, handler)
     try:
         yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
+    finally:  # a handler installed outside Python reads as None: the default is put back then
+        signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
 
 
 def _add_seen(plan, invocation: dict, seen_data: dict | None) -> None:
