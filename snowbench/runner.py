@@ -295,33 +295,44 @@ def _run(fspecs, dspecs, settings: dict, *, runs_dir, run_dir, resume, executor,
         units = plan_units(plan.filters, plan.datasets, max_scans=settings["max_scans"],
                            keep_arrays=settings["keep_arrays"], warmup=settings["warmup"], scores=settings["scores"],
                            run_id=run_id, cache=cache, filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta)
-        try:
-            _execute(store, executor, units, progress)
-        except Exception:
-            if not resume:
-                store.discard_if_empty(remove_dir=not existed)
-            raise
+        # A new run refused before any unit started leaves nothing behind.
+        _execute(store, executor, units, progress,
+                 on_refusal=None if resume else (lambda: store.discard_if_empty(remove_dir=not existed)))
         store.finalize(units)
     return path
 
 
-def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progress) -> None:
-    """Run the units not stored yet; the coordinator alone writes each result as it arrives."""
+def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progress, on_refusal=None) -> None:
+    """Run the units not stored yet; the coordinator alone writes each result as it arrives.
+    ``on_refusal()`` is called when the executor raises before any unit started a scan or ended."""
     done = store.done_units()
     todo = [u for u in units if u.unit_id not in done]
     log.info("run %s: %d units (%d already done)", store.manifest.get("run_id"), len(units), len(units) - len(todo))
     n_done = len(units) - len(todo)
     # Per-scan progress when the caller gave a ScanProgress (snowbench.progress), else per unit.
     tracker = tracker_for(progress, todo)
-    results = executor.map_unordered(run_unit, todo, on_scan=tracker.on_scan)
+    started = []
+
+    def on_scan(unit_id: str, scan_index: int) -> None:
+        if not started:
+            started.append(unit_id)
+        if tracker.on_scan is not None:
+            tracker.on_scan(unit_id, scan_index)
+
+    results = executor.map_unordered(run_unit, todo, on_scan=on_scan)
+    n_new = 0
     try:
         for res in tracker.wrap(results):
             store.write_part(res)
-            n_done += 1
+            n_done, n_new = n_done + 1, n_new + 1
             if res.error:
                 log.warning("unit %s failed: %s", res.unit_id, res.error)
     except KeyboardInterrupt:
         raise RunInterrupted(store.path, n_done, len(units)) from None
+    except Exception:
+        if on_refusal is not None and not started and not n_new:
+            on_refusal()
+        raise
     finally:
         if isinstance(results, Generator):  # an executor's generator stops its workers now, not when collected
             results.close()

@@ -251,6 +251,22 @@ def test_a_refusal_before_any_unit_leaves_no_run_directory(tmp_path):
     assert empty.is_dir() and not any(empty.iterdir())  # a folder the user made stays, emptied
 
 
+@pytest.mark.slow
+def test_a_dask_worker_code_mismatch_leaves_nothing_and_the_command_reruns(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("distributed")
+    import snowbench
+
+    out = tmp_path / "run"
+    argv = ["run", "--filters", "none", "--dataset", "toy", "--executor", "dask", "--dask-workers", "1",
+            "--out", str(out), "--quiet", "--no-history"]
+    with monkeypatch.context() as m:
+        m.setattr(snowbench, "__version__", "9.9.9")  # the coordinator's; workers import the real one
+        assert main(argv) == 2
+    assert "the coordinator runs 9.9.9" in capsys.readouterr().err
+    assert not out.exists(), "a refusal before any unit left a run directory behind"
+    assert main(argv) == 0, capsys.readouterr().err
+
+
 # ---- 8. --retry-failed ----------------------------------------------------------------------
 def _records(run: Path) -> pd.DataFrame:
     df = pd.read_csv(run / "records.csv", dtype={"scan_id": str})
