@@ -199,8 +199,8 @@ def run_benchmark(
     ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C, and SIGTERM while this runs in the
     main thread, raise :class:`RunInterrupted`. ``retry_failed=True`` (with ``resume``) also
     reruns the units stored with a failed scan, a ``complete_with_errors`` run's included
-    (:meth:`snowbench.store.RunStore.resume`). A new run that fails before its first unit is
-    stored (a refusal of its executor, say) leaves no run directory behind.
+    (:meth:`snowbench.store.RunStore.resume`). A new run whose executor raises before any unit
+    started a scan or was stored (a refusal of its workers, say) leaves no run directory behind.
 
     ``seen_data`` maps filter specs (or filter keys) to :class:`~snowbench.seen.SeenData`
     records added to those the filters declare, e.g. the scans a sweep tuned a configuration
