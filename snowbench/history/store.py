@@ -224,14 +224,14 @@ class History:
 
     def add_run(self, run_dir: str | os.PathLike) -> tuple[str, bool]:
         """Record the run at ``run_dir``; (run id, False) when it was already recorded as it is.
-        A run recorded before it was finished again (``snowbench run --resume RUN --retry-failed``:
-        another ``finished_at``) replaces its earlier entry."""
+        A run whose manifest changed since it was recorded (finished again by ``snowbench run
+        --resume RUN --retry-failed``) replaces its earlier entry."""
         from snowbench.results import load_run, summarize
 
         run = load_run(run_dir)
         rid = str(run.run_id)
-        row = self.con.execute("SELECT finished_at FROM runs WHERE run_id = ?", [rid]).fetchone()
-        if row is not None and row[0] == run.manifest.get("finished_at"):
+        row = self.con.execute("SELECT manifest FROM runs WHERE run_id = ?", [rid]).fetchone()
+        if row is not None and row[0] == _js(run.manifest):
             return rid, False
         records = run.records
         summary = summarize(records, in_sample=run.manifest.get("in_sample", {}))  # = run.summary(), records read once
