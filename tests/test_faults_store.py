@@ -151,7 +151,9 @@ def test_a_manifest_replaced_by_another_process_is_not_overwritten_as_complete(t
 @pytest.mark.slow
 def test_rm_lock_during_a_run_refuses_the_second_writer_and_the_first_completes(tmp_path, faulty_env):
     out = tmp_path / "run"
+    # about 7 s of work: longer than the second process needs to start and be refused
     first = subprocess.Popen([sys.executable, "-m", "snowbench.cli", "run", "--filters", "faulty_sleepy,none",
+                              "--set", "faulty_sleepy.seconds_per_scan=1.0",
                               "--dataset", "toy", "--dataset-param", "n_scans=6", "--executor", "serial",
                               "--out", str(out), "--quiet", "--no-history"],
                              env=faulty_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
