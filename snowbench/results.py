@@ -173,12 +173,13 @@ class RunLock:
     """An OS-level exclusive lock on a run directory, held for the life of a run.
 
     POSIX: ``fcntl.flock`` on an open file descriptor of the run directory itself, so deleting
-    any file inside the run (``.lock`` included) cannot let a second writer in; :meth:`check`
-    (called before every write of the run store) refuses to go on once the path names another
-    directory than the one locked (removed, or replaced by a new one). Windows:
-    ``msvcrt.locking`` on ``<run>/.lock``. The kernel drops the lock when the holder exits, also
-    on ``kill -9``, so a stale lock never blocks a resume. ``<run>/.lock`` records the holder's
-    pid and start time for the error message only.
+    any file inside the run (``.lock`` included) cannot let a second writer in. ``<run>/.lock``
+    is flocked as well, as earlier versions did, so that they and this one exclude each other.
+    :meth:`check` (called before every write of the run store) refuses to go on once the path
+    names another directory than the one locked (removed, or replaced by a new one). Windows:
+    ``msvcrt.locking`` on ``<run>/.lock``. The kernel drops the locks when the holder exits,
+    also on ``kill -9``, so a stale lock never blocks a resume. ``<run>/.lock`` holds the
+    holder's pid and start time, for the error message.
     """
 
     def __init__(self, run_dir: str | os.PathLike) -> None:
@@ -222,9 +223,21 @@ class RunLock:
             self._fd = fd
             st = os.fstat(fd)
             self._ident = (st.st_dev, st.st_ino)
+            # <run>/.lock too, the only lock of earlier snowbench versions: a writer of such a
+            # version still at work in this directory is refused (and refuses this one).
+            fh = open(self.path, "a+")
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                fh.close()
+                self.release()
+                raise self._refused() from None
+            self._fh = fh
         self.check()
-        atomic_write_bytes(self.path, f"pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n".encode(),
-                           durable=False)
+        self._fh.seek(0)
+        self._fh.truncate()
+        self._fh.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n")
+        self._fh.flush()
         return self
 
     def check(self) -> None:

@@ -108,6 +108,24 @@ def test_unlinking_the_lock_file_does_not_release_the_lock(tmp_path):
     RunLock(run).acquire().release()  # released: free again
 
 
+@pytest.mark.skipif(os.name == "nt", reason="fcntl")
+def test_a_writer_of_an_earlier_version_holding_the_lock_file_is_respected(tmp_path):
+    import fcntl
+
+    run = tmp_path / "run"
+    run.mkdir()
+    with open(run / ".lock", "a+") as old:  # what earlier versions locked, and only that
+        fcntl.flock(old.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(RunLockedError, match="being written by another snowbench process"):
+            RunLock(run).acquire()
+    held = RunLock(run).acquire()
+    try:
+        with open(run / ".lock", "a+") as old, pytest.raises(OSError):
+            fcntl.flock(old.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    finally:
+        held.release()
+
+
 class _ReplaceDirAfterFirst(SerialExecutor):
     """Moves the run directory away after the first unit and puts an empty one in its place."""
 
