@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snowbench.errors import MissingDependencyError
+from snowbench.errors import ConfigError, MissingDependencyError
 
 __all__ = ["check_backend", "EXPORTED_BACKENDS", "EXPORT_FORMAT", "ExportedNet", "export_dir", "file_digest", "require_backend",
            "export_onnx", "exported_network", "lisnownet_residual", "liornet_probability", "example_image"]
@@ -128,7 +128,7 @@ class ExportedNet:
 
     def __init__(self, backend: str, onnx_path: Path) -> None:
         if backend not in EXPORTED_BACKENDS:
-            raise KeyError(backend)
+            raise ConfigError(f"unknown exported backend {backend!r}; choose {', '.join(EXPORTED_BACKENDS)}")
         self.backend = backend
         self.onnx_path = Path(onnx_path)
         self._sessions: dict[int, object] = {}
