@@ -105,8 +105,8 @@ def filter_key(spec) -> str:
     return f"{spec.name}-{spec.build().params_hash()[:8]}"
 
 
-def frame_counts(run_dir, specs: Sequence | None = None):
-    """Per-scan confusion counts of a stored run (one dataset), in scan order.
+def frame_counts(run_dir, specs: Sequence | None = None, dataset=None):
+    """Per-scan confusion counts of a stored run (one dataset, or the dataset spec ``dataset`` of it), in scan order.
 
     Returns ``{filter key: [Counts, ...]}``, or with ``specs`` (filter specs of the run) one
     list per spec, in their order. Raises :class:`snowbench.errors.InputError` when a scan of
@@ -117,6 +117,8 @@ def frame_counts(run_dir, specs: Sequence | None = None):
     from snowbench.results import COUNT_COLUMNS, load_run
 
     rec = load_run(run_dir).records
+    if dataset is not None:
+        rec = rec[rec["dataset_key"] == dataset.key]
     failed = rec[rec["error"].notna()] if "error" in rec else rec.iloc[:0]
     if len(failed):
         bad = failed.iloc[0]
