@@ -2,10 +2,17 @@
 on the validation frames 042231-042234, report P/R/F1/F3/F5/IoU pooled and per frame beside the paper's numbers, the
 pseudo-labels alone, and the classical filters on the same frames; CPU inference ms per scan.
 
+Every accuracy figure is scored by :func:`snowbench.run_benchmark`: one run (``--run-dir``) of
+every row's filter on the validation frames, with its manifest (``snowbench show RUN_DIR``); the
+pseudo-labels row is the filter ``liornet-pseudolabels``, which this script registers in its own
+process. The tables here are computed from the run's per-scan counts with ``snowbench.metrics``;
+the timing lines are this script's own measurement, not the run's.
+
 Usage (from the repository root; the data lives in ../shared/data)::
 
     nice .venv/bin/python benchmarks/liornet_wads.py --epochs 100 --out results/liornet-wads.pt
     nice .venv/bin/python benchmarks/liornet_wads.py --checkpoint results/liornet-wads.pt  # evaluate only
+    nice .venv/bin/python benchmarks/liornet_wads.py --checkpoint liornet/weights/liornet-unetpp-synthetic.pt --run-dir DIR
 
 Hyperparameters: pseudo-label constants from physics (liornet/pseudolabels.py), fixed loss
 weights, threshold 0.5; two recipe defaults (``collision="second_pass"``,
@@ -31,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import snowbench  # noqa: E402
-from snowbench.metrics import confusion_counts, per_frame, pooled  # noqa: E402
+from snowbench.metrics import per_frame, pooled  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "wads-mini"
 TRAIN_FRAMES = "042223-042230"
@@ -77,6 +84,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-classical", action="store_true")
     ap.add_argument("--timing-repeats", type=int, default=5)
     ap.add_argument("--json", help="write all numbers here")
+    ap.add_argument("--run-dir", default=None, metavar="DIR",
+                    help="run directory of the evaluation (default runs/liornet-wads-YYYYmmdd-HHMMSS)")
     return ap
 
 
@@ -110,27 +119,62 @@ def _variants(pp_auto: float) -> dict:
     }
 
 
-def _accuracy_rows(args, ckpt, eval_scans, variants: dict) -> tuple[list, dict]:
-    """Table rows of every LIORNet variant, the pseudo-labels and the classical filters; per-frame rows of each variant."""
-    from liornet.filter import LIORNetFilter
+def _pseudo_label_filter():
+    """Register ``liornet-pseudolabels`` (LIORNet's pseudo-labels, Algorithm 1 Cond1-4, as a filter) in this process."""
     from liornet.pseudolabels import cascade
+    from snowbench.base import FilterCard, SnowFilter
+    from snowbench.registry import filters
 
-    rows, per_frame_rows = [], {}
-    for name, kw in variants.items():
-        f = LIORNetFilter(weights=ckpt, threads=args.threads, **kw)
-        counts = [confusion_counts(f.predict_snow(s), s.label) for s in eval_scans]
-        rows.append(row(name, counts))
-        per_frame_rows[name] = [{m: round(float(pooled([c], [m])[m]), 4) for m in METRICS} for c in counts]
-    pl_counts = [confusion_counts(cascade(s).final, s.label) for s in eval_scans]
-    rows.append(row("pseudo-labels alone (Algorithm 1, Cond1-4)", pl_counts))
+    class PseudoLabels(SnowFilter):
+        """LIORNet's pseudo-labels alone (Algorithm 1, Conditions 1-4; liornet/pseudolabels.py), no network."""
+
+        card = FilterCard(name="liornet-pseudolabels", title="LIORNet pseudo-labels (Algorithm 1)", family="classical",
+                          citation="seed paper (LIORNet), Algorithm 1", notes="the training targets of LIORNet, scored alone")
+
+        def __init__(self) -> None:
+            pass
+
+        def _predict(self, scan):
+            return cascade(scan).final
+
+    if "liornet-pseudolabels" not in filters:
+        filters.register("liornet-pseudolabels", PseudoLabels)
+
+
+def _row_specs(args, ckpt, variants: dict) -> list:
+    """(row title, filter spec) of every LIORNet variant, the pseudo-labels and the classical filters."""
+    from snowbench.runner import FilterSpec
+
+    _pseudo_label_filter()
+    rows = [(name, FilterSpec.of("liornet", weights=str(ckpt), threads=args.threads, **kw)) for name, kw in variants.items()]
+    rows.append(("pseudo-labels alone (Algorithm 1, Cond1-4)", FilterSpec.of("liornet-pseudolabels")))
     if not args.no_classical:
-        for fname in ("dror", "dsor", "lior", "dlior", "ddior", "lisnownet"):
-            try:
-                flt = snowbench.create_filter(fname)
-                counts = [confusion_counts(flt.predict_snow(s), s.label) for s in eval_scans]
-                rows.append(row(f"{fname} (defaults)", counts))
-            except Exception as exc:  # a filter still being written must not stop the report
-                print(f"note: {fname} unavailable: {type(exc).__name__}: {exc}")
+        rows += [(f"{fname} (defaults)", FilterSpec.of(fname)) for fname in ("dror", "dsor", "lior", "dlior", "ddior", "lisnownet")]
+    out = []
+    for title, spec in rows:
+        try:
+            spec.build().prepare()
+        except Exception as exc:  # a filter still being written must not stop the report
+            print(f"note: {spec.name} unavailable: {type(exc).__name__}: {exc}")
+            continue
+        out.append((title, spec))
+    return out
+
+
+def _accuracy_rows(args, ckpt, eval_spec, variants: dict, run_dir: Path) -> tuple[list, dict]:
+    """Table rows of every LIORNet variant, the pseudo-labels and the classical filters, scored by one
+    :func:`snowbench.run_benchmark` run into ``run_dir``; per-frame rows of each variant."""
+    from snowbench.nn.study import frame_counts
+    from snowbench.runner import run_benchmark
+
+    specs = _row_specs(args, ckpt, variants)
+    run_benchmark(list(dict.fromkeys(s for _, s in specs)), [eval_spec], run_dir=run_dir, keep_arrays=0, warmup=0,
+                  scores=False, command="benchmarks/liornet_wads.py " + " ".join(sys.argv[1:]))
+    rows, per_frame_rows = [], {}
+    for (name, _), counts in zip(specs, frame_counts(run_dir, [s for _, s in specs]), strict=True):
+        rows.append(row(name, counts))
+        if name in variants:
+            per_frame_rows[name] = [{m: round(float(pooled([c], [m])[m]), 4) for m in METRICS} for c in counts]
     return rows, per_frame_rows
 
 
@@ -199,9 +243,13 @@ def main(argv=None) -> int:
     ckpt = _train(args, argv, train_scans, train_ds, out)
     out["checkpoint"] = str(ckpt)
 
-    eval_scans = [eval_ds.load(i) for i in range(len(eval_ds))]
+    from snowbench.runner import DatasetSpec
+
     variants = _variants(pp_auto)
-    rows, per_frame_rows = _accuracy_rows(args, ckpt, eval_scans, variants)
+    run_dir = Path(args.run_dir or f"runs/liornet-wads-{time.strftime('%Y%m%d-%H%M%S')}")
+    eval_spec = DatasetSpec.of("wads", root=str(DATA), frames=EVAL_FRAMES)
+    rows, per_frame_rows = _accuracy_rows(args, ckpt, eval_spec, variants, run_dir)
+    out["run_dir"] = str(run_dir)
     print_table(rows, f"wads-mini seq 36, validation frames {EVAL_FRAMES} (de-duplicated, 110 = snow), trained on {TRAIN_FRAMES}")
     print("\nPaper (WADS, per-frame mean):")
     for k, v in PAPER.items():
@@ -209,7 +257,8 @@ def main(argv=None) -> int:
     print("\nPer-frame, primary variant:")
     for sid, r in zip(eval_ds.scan_ids(), per_frame_rows[list(variants)[0]], strict=True):
         print(f"  {sid}: " + ", ".join(f"{m} {v:.3f}" for m, v in r.items()))
-    out["timing_ms"] = _timing(args, ckpt, eval_scans[0])
+    print(f"\nrun: {run_dir} (snowbench show {run_dir})")
+    out["timing_ms"] = _timing(args, ckpt, eval_ds.load(0))
     out["rows"] = [{"method": n, "pooled": p, "per_frame": fr} for n, p, fr in rows]
     out["per_frame_primary"] = per_frame_rows[list(variants)[0]]
     if args.json:
