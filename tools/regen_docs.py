@@ -55,6 +55,9 @@ class Block:
         return " ".join(["snowbench show", self.run, *self.args])
 
 
+#: accuracy columns only: the latencies of these runs were taken on a loaded machine (see each COMMAND.md)
+ACCURACY = ("--format", "md", "--metrics", "p,r,f1,f3,f5,iou,mean_f1")
+
 BLOCKS: dict[str, Block] = {
     "wads-mini-baseline": Block("results/baselines/wads-mini",
                                 about="every built-in filter, first 3 wads-mini frames (benchmarks/make_baselines.sh)"),
@@ -62,6 +65,8 @@ BLOCKS: dict[str, Block] = {
                                    about="every built-in filter on all 12 wads-mini frames (its COMMAND.md)"),
     "synthetic-default-baseline": Block("results/baselines/synthetic-default",
                                         about="every built-in filter, first 4 synthetic-default scans (benchmarks/make_baselines.sh)"),
+    "accuracy-classical-wads-mini": Block("results/examples/accuracy-classical-wads-mini", ACCURACY,
+                                          about="benchmarks/accuracy_classical.py: classical filters, DROR variants, 12 wads-mini frames"),
 }
 
 OPEN = re.compile(r"^<!-- regen:([A-Za-z0-9_.-]+) -->[ \t]*$", re.M)
