@@ -45,6 +45,14 @@ VARIANTS = {
     "dror α=0.16° (launch file)": ("dror", {"azimuth_resolution_deg": 0.16}),
     "dror paper formula": ("dror", {"radius_formula": "paper"}),
     "dror cubic_2021 (code 2021-02..2022-11)": ("dror", {"radius_formula": "cubic_2021"}),
+    # docs/classical-lior.md: the LIOR and D-LIOR rows that explain their defaults
+    "lior ris_count_self=False": ("lior", {"ris_count_self": False}),
+    'lior intensity_comparison="le" (CRFOR gate)': ("lior", {"intensity_comparison": "le"}),
+    'lior intensity_threshold_mode="physics"': ("lior", {"intensity_threshold_mode": "physics"}),
+    "lior intensity_threshold=1": ("lior", {"intensity_threshold": 1}),
+    'lior ris_radius_mode="range"': ("lior", {"ris_radius_mode": "range"}),
+    "dlior use_current_frame=False": ("dlior", {"use_current_frame": False}),
+    'dlior ris_radius_mode="fixed" (card v1)': ("dlior", {"ris_radius_mode": "fixed"}),
 }
 
 
@@ -96,7 +104,7 @@ def main():
     p.add_argument("--filters", nargs="*", default=["dror", "dsor", "lior", "dlior", "ddior", "ror", "sor"])
     p.add_argument("--param", action="append", help="filter.param=value, repeatable (values as in snowbench run --set)")
     p.add_argument("--raw", action="store_true", help="keep duplicates (not the evaluation protocol)")
-    p.add_argument("--no-variants", action="store_true", help="skip the DROR variant rows")
+    p.add_argument("--no-variants", action="store_true", help="skip the variant rows (DROR, LIOR, D-LIOR)")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.add_argument("--out", default=None, metavar="DIR", help="run directory (default runs/accuracy-classical-YYYYmmdd-HHMMSS)")
     args = p.parse_args()
