@@ -254,6 +254,7 @@ def main(argv=None) -> int:
     results, totals = _evaluate(methods, root, out)
     lines = [f"wads-mini sequence 36: train {TRAIN_FRAMES} (labels never read), validation {VAL_FRAMES} "
              f"({totals['frames']} frames, {totals['points']} de-duplicated points, every point scored)",
+             f"training: none, checkpoint {ckpt} evaluated" if args.checkpoint else
              f"training: {args.epochs} epochs, batch {args.batch_size}, {args.crops_per_scan} crops of {args.crop_width} "
              f"columns per scan, seed {args.seed}, "
              f"{args.threads} torch thread(s), {train_s:.0f} s" + (" (skipped, reused checkpoint)" if args.skip_train else ""),

@@ -67,6 +67,16 @@ BLOCKS: dict[str, Block] = {
                                         about="every built-in filter, first 4 synthetic-default scans (benchmarks/make_baselines.sh)"),
     "accuracy-classical-wads-mini": Block("results/examples/accuracy-classical-wads-mini", ACCURACY,
                                           about="benchmarks/accuracy_classical.py: classical filters, DROR variants, 12 wads-mini frames"),
+    "accuracy-classical-lior": Block("results/examples/accuracy-classical-wads-mini", (*ACCURACY, "--filters", "lior,dlior,ddior"),
+                                     about="the LIOR, D-LIOR and DDIOR rows of accuracy-classical-wads-mini"),
+    "lisnownet-wads-validation": Block("results/examples/lisnownet-wads-shipped/validation", ACCURACY,
+                                       about="benchmarks/lisnownet_wads.py --checkpoint (shipped weights), frames 042231-042234, "
+                                             "three labelings"),
+    "lisnownet-wads-tau": Block("results/examples/lisnownet-wads-shipped/tau-sensitivity", ACCURACY,
+                                about="benchmarks/lisnownet_wads.py --checkpoint (shipped weights): its tau sweep"),
+    "liornet-wads-synthetic-weights": Block("results/examples/liornet-wads-synthetic-weights", ACCURACY,
+                                            about="benchmarks/liornet_wads.py --checkpoint (shipped synthetic weights), "
+                                                  "frames 042231-042234"),
 }
 
 OPEN = re.compile(r"^<!-- regen:([A-Za-z0-9_.-]+) -->[ \t]*$", re.M)
