@@ -61,6 +61,22 @@ def test_frame_counts_of_a_run_equal_a_direct_count(tmp_path):
 
 
 @pytest.mark.slow
+def test_frame_counts_pick_one_dataset_of_a_run_of_several(tmp_path):
+    """benchmarks/lisnownet_wads.py scores one filter under several dataset specs in one run."""
+    import snowbench
+    from snowbench.nn.study import frame_counts
+    from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark
+
+    spec = FilterSpec.of("zero_intensity", max_range_m=30.0)
+    dss = [DatasetSpec.of("toy", n_scans=2, seed=1), DatasetSpec.of("toy", n_scans=3, seed=2)]
+    run = run_benchmark([spec], dss, run_dir=tmp_path / "run", keep_arrays=0, warmup=0, scores=False)
+    for d in dss:
+        counts = frame_counts(run, [spec], d)[0]
+        direct = _direct_counts(spec.build(), snowbench.create_dataset(d.name, **dict(d.params)))
+        assert [(c.tp, c.fp, c.fn, c.tn) for c in counts] == direct
+
+
+@pytest.mark.slow
 @pytest.mark.torch
 def test_liornet_study_scores_as_its_own_loop_did(tmp_path):
     """The study's liornet specs, run through run_benchmark, give the counts of the loop the
