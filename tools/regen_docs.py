@@ -74,6 +74,11 @@ BLOCKS: dict[str, Block] = {
                                              "three labelings"),
     "lisnownet-wads-tau": Block("results/examples/lisnownet-wads-shipped/tau-sensitivity", ACCURACY,
                                 about="benchmarks/lisnownet_wads.py --checkpoint (shipped weights): its tau sweep"),
+    "lisnownet-wads-30-epochs-validation": Block("results/examples/lisnownet-wads-30-epochs/validation", ACCURACY,
+                                                 about="benchmarks/lisnownet_wads.py --epochs 30: trained model, shipped "
+                                                       "weights, classical filters, three labelings"),
+    "lisnownet-wads-30-epochs-tau": Block("results/examples/lisnownet-wads-30-epochs/tau-sensitivity", ACCURACY,
+                                          about="benchmarks/lisnownet_wads.py --epochs 30: the trained model's tau sweep"),
     "liornet-wads-synthetic-weights": Block("results/examples/liornet-wads-synthetic-weights", ACCURACY,
                                             about="benchmarks/liornet_wads.py --checkpoint (shipped synthetic weights), "
                                                   "frames 042231-042234"),
