@@ -55,6 +55,9 @@ class Block:
         return " ".join(["snowbench show", self.run, *self.args])
 
 
+#: accuracy columns only: the latencies of these runs were taken on a loaded machine (see each COMMAND.md)
+ACCURACY = ("--format", "md", "--metrics", "p,r,f1,f3,f5,iou,mean_f1")
+
 BLOCKS: dict[str, Block] = {
     "wads-mini-baseline": Block("results/baselines/wads-mini",
                                 about="every built-in filter, first 3 wads-mini frames (benchmarks/make_baselines.sh)"),
@@ -62,6 +65,23 @@ BLOCKS: dict[str, Block] = {
                                    about="every built-in filter on all 12 wads-mini frames (its COMMAND.md)"),
     "synthetic-default-baseline": Block("results/baselines/synthetic-default",
                                         about="every built-in filter, first 4 synthetic-default scans (benchmarks/make_baselines.sh)"),
+    "accuracy-classical-wads-mini": Block("results/examples/accuracy-classical-wads-mini", ACCURACY,
+                                          about="benchmarks/accuracy_classical.py: classical filters, DROR variants, 12 wads-mini frames"),
+    "accuracy-classical-lior": Block("results/examples/accuracy-classical-wads-mini", (*ACCURACY, "--filters", "lior,dlior,ddior"),
+                                     about="the LIOR, D-LIOR and DDIOR rows of accuracy-classical-wads-mini"),
+    "lisnownet-wads-validation": Block("results/examples/lisnownet-wads-shipped/validation", ACCURACY,
+                                       about="benchmarks/lisnownet_wads.py --checkpoint (shipped weights), frames 042231-042234, "
+                                             "three labelings"),
+    "lisnownet-wads-tau": Block("results/examples/lisnownet-wads-shipped/tau-sensitivity", ACCURACY,
+                                about="benchmarks/lisnownet_wads.py --checkpoint (shipped weights): its tau sweep"),
+    "lisnownet-wads-30-epochs-validation": Block("results/examples/lisnownet-wads-30-epochs/validation", ACCURACY,
+                                                 about="benchmarks/lisnownet_wads.py --epochs 30: trained model, shipped "
+                                                       "weights, classical filters, three labelings"),
+    "lisnownet-wads-30-epochs-tau": Block("results/examples/lisnownet-wads-30-epochs/tau-sensitivity", ACCURACY,
+                                          about="benchmarks/lisnownet_wads.py --epochs 30: the trained model's tau sweep"),
+    "liornet-wads-synthetic-weights": Block("results/examples/liornet-wads-synthetic-weights", ACCURACY,
+                                            about="benchmarks/liornet_wads.py --checkpoint (shipped synthetic weights), "
+                                                  "frames 042231-042234"),
 }
 
 OPEN = re.compile(r"^<!-- regen:([A-Za-z0-9_.-]+) -->[ \t]*$", re.M)
