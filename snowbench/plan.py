@@ -164,6 +164,8 @@ def data_identity(ds, n: int) -> dict:
 def _describe_exc(exc: BaseException) -> str:
     if isinstance(exc, SystemExit):
         return f"SystemExit: the filter called sys.exit({exc.code!r})"
+    if isinstance(exc, MemoryError):
+        return f"MemoryError: out of memory{f' ({exc})' if str(exc) else ''}"
     return f"{type(exc).__name__}: {exc}"
 
 

@@ -35,6 +35,7 @@ from snowbench.evaluate import SCORE_SAMPLE_PER_SCAN, ScanOutcome, finish_unit, 
 from snowbench.executors import (
     DEFAULT_TIMEOUT_S,
     Executor,
+    ExecutorLostError,
     ProcessExecutor,
     SerialExecutor,
     UnitResult,
@@ -160,11 +161,14 @@ def _run_scan(unit: WorkUnit, filt, ds, idx: int, first: bool, rec: dict, res: U
 
 # ---- coordination --------------------------------------------------------------------------
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a run; ``run_dir`` holds the finished units (resume from it)."""
+    """Ctrl-C during a run, or (``lost`` set) the executor's machinery failed
+    (:class:`~snowbench.executors.ExecutorLostError`: a Dask scheduler gone, no worker left);
+    ``run_dir`` holds the finished units (resume from it), units in flight are not recorded."""
 
-    def __init__(self, run_dir: Path, n_done: int, n_units: int) -> None:
-        super().__init__(f"interrupted: {n_done} of {n_units} work units are kept in {run_dir}")
-        self.run_dir, self.n_done, self.n_units = run_dir, n_done, n_units
+    def __init__(self, run_dir: Path, n_done: int, n_units: int, lost: str | None = None) -> None:
+        super().__init__(f"interrupted: {n_done} of {n_units} work units are kept in {run_dir}"
+                         + (f" ({lost})" if lost else ""))
+        self.run_dir, self.n_done, self.n_units, self.lost = run_dir, n_done, n_units, lost
 
 
 def run_benchmark(
@@ -287,6 +291,22 @@ def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progres
                 log.warning("unit %s failed: %s", res.unit_id, res.error)
     except KeyboardInterrupt:
         raise RunInterrupted(store.path, n_done, len(units)) from None
+    except ExecutorLostError as exc:
+        log.info("run %s stopped: %s", store.manifest.get("run_id"), exc)
+        raise RunInterrupted(store.path, n_done, len(units), lost=str(exc)) from exc
     finally:
         if isinstance(results, Generator):  # an executor's generator stops its workers now, not when collected
             results.close()
+        _record_executor(store, executor)
+
+
+def _record_executor(store: RunStore, executor: Executor) -> None:
+    """The executor as it ended (Dask: the workers that ran units, retries) in the manifest's
+    entry of this session: the run's own, or its latest ``resumed_at`` entry."""
+    m = store.manifest
+    entry = m["resumed_at"][-1] if m.get("resumed_at") else m
+    entry["executor"] = executor.describe()
+    try:
+        store.write_manifest()
+    except OSError as exc:  # never hides why the run stopped; finalize writes the manifest again
+        log.warning("cannot update the manifest of %s: %s", store.path, exc)

@@ -93,7 +93,7 @@ def test_local_cluster_reproduces_the_serial_run_exactly(tmp_path, monkeypatch):
     assert man["status"] == "complete"
 
 
-def test_worker_killed_mid_run_every_unit_still_completes_once(tmp_path, faulty_plugins):
+def test_worker_killed_mid_run_every_unit_still_completes_once(tmp_path, faulty_plugins, caplog):
     import dask
     from distributed import Client, LocalCluster
 
@@ -137,6 +137,15 @@ def test_worker_killed_mid_run_every_unit_still_completes_once(tmp_path, faulty_
     killed_units = [k.split("__")[0].removeprefix("snowbench-") for k in killed["keys"]]
     again = rec[rec["filter_key"].isin(killed_units)]
     assert len(again) and (again["worker"] != killed["addr"]).all()
+    # the manifest names the workers that ran units (the replacement, not the dead one), the
+    # dead worker as lost, and the rerun of each unit it was running; the log says so too
+    ex = json.loads((out / "manifest.json").read_text())["executor"]
+    assert set(ex["workers"]) == set(rec["worker"]) and killed["addr"] not in ex["workers"]
+    assert killed["addr"] in ex["workers_lost"]
+    by_unit = {k.split("__")[0] for k in ex["retries"]}
+    assert set(killed_units) <= by_unit and all(n >= 1 for n in ex["retries"].values())
+    assert sum(w["units"] for w in ex["workers"].values()) == 4
+    assert any("was rerun" in r.getMessage() for r in caplog.records)
 
 
 def test_hang_is_timed_out_and_a_crash_is_retried_then_recorded(tmp_path, faulty_plugins):
@@ -162,9 +171,10 @@ def test_no_progress_deadline_stops_a_run_that_would_wait_forever(tmp_path, faul
 
     # No per-unit limit, so only the run's no-progress deadline can end this.
     ex = DaskExecutor(n_workers=1, timeout_s=None, stall_timeout_s=3)
-    with pytest.raises(DaskClusterError, match="made no progress for 3 s"):
+    with pytest.raises(RunInterrupted, match="made no progress for 3 s") as exc:
         run_benchmark([FilterSpec.of("faulty_hang")], [DatasetSpec.of("toy", n_scans=1)], run_dir=tmp_path / "run",
                       executor=ex)
+    assert isinstance(exc.value.__cause__, DaskClusterError)
     assert ex.client_ is None  # the cluster it started is closed, hung worker included
     man = json.loads((tmp_path / "run" / "manifest.json").read_text())
     assert man["status"] == "incomplete"
@@ -194,7 +204,7 @@ def test_no_worker_left_stops_the_run_instead_of_waiting(tmp_path, faulty_plugin
     t = threading.Thread(target=remove_every_worker)
     try:
         t.start()
-        with pytest.raises(DaskClusterError, match="no Dask worker left"):
+        with pytest.raises(RunInterrupted, match="no Dask worker left") as exc:
             run_benchmark([FilterSpec.of("faulty_sleepy", seconds_per_scan=5.0)], [DatasetSpec.of("toy", n_scans=2)],
                           run_dir=tmp_path / "run",
                           executor=DaskExecutor(cluster.scheduler_address, no_worker_grace_s=2))
@@ -202,7 +212,8 @@ def test_no_worker_left_stops_the_run_instead_of_waiting(tmp_path, faulty_plugin
     finally:
         c.close()
         cluster.close()
-    assert removed.is_set()
+    assert removed.is_set() and isinstance(exc.value.__cause__, DaskClusterError)
+    assert not json.loads((tmp_path / "run" / "manifest.json").read_text()).get("failed_units")
 
 
 @pytest.mark.parametrize("timeout_s", [None, 30])
@@ -319,3 +330,123 @@ def test_tables_flag_timings_from_mixed_machines(tmp_path):
     s = load_run(out).summary()
     assert sorted(s["n_machines"]) == [1, 1]
     assert "! timings from 2 machines" in format_summary(s) and "othermachine" in format_summary(s)
+
+
+# ---- infrastructure faults (issue 25): the scheduler killed, a closed port, a replaced worker ----
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_listening(port: int, proc, what: str) -> None:
+    import socket
+
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"{what} exited with {proc.returncode}"
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            return
+        except OSError:
+            time.sleep(0.2)
+    raise AssertionError(f"{what} did not listen on port {port}")
+
+
+def _stop_group(proc) -> None:
+    import signal
+
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait(10)
+
+
+def test_scheduler_killed_mid_run_is_an_interruption_and_resume_completes_it(tmp_path, faulty_plugins):
+    """kill -9 of a separately started `dask scheduler` on loopback: the run stops as interrupted
+    (RunInterrupted with the reason), keeps the finished units, records no failure; a resume on
+    a LocalCluster ends with the counts of an uninterrupted serial run."""
+    import signal
+
+    from snowbench.store import RunStore
+
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    dask_cli = str(Path(sys.executable).with_name("dask"))
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    sched = subprocess.Popen([dask_cli, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                              "--dashboard-address", ":0", "--no-show"], **quiet)
+    workers = None
+    fs = [FilterSpec.of("faulty_sleepy", seconds_per_scan=0.3 + i / 1000) for i in range(4)]
+    ds = [DatasetSpec.of("toy", n_scans=3)]
+
+    def kill_after_first(it, total, desc):
+        for i, res in enumerate(it):
+            yield res
+            if i == 0:
+                os.kill(sched.pid, signal.SIGKILL)  # units are still in flight on the other worker
+
+    try:
+        _wait_listening(port, sched, "dask scheduler")
+        workers = subprocess.Popen([dask_cli, "worker", addr, "--nthreads", "1", "--nworkers", "2", "--no-dashboard"],
+                                   **quiet)
+        ex = DaskExecutor(addr)
+        ex._connect()
+        ex.client_.wait_for_workers(2, timeout=60)
+        with pytest.raises(RunInterrupted) as exc:
+            run_benchmark(fs, ds, run_dir=tmp_path / "run", executor=ex, progress=kill_after_first)
+    finally:
+        _stop_group(sched)
+        if workers is not None:
+            _stop_group(workers)
+    assert exc.value.lost and "lost the Dask scheduler" in exc.value.lost and addr in exc.value.lost
+    assert 1 <= exc.value.n_done < 4
+    run = tmp_path / "run"
+    man = json.loads((run / "manifest.json").read_text())
+    assert man["status"] == "incomplete" and not man.get("failed_units")
+    parts = list(RunStore(run).iter_parts())
+    assert len(parts) == exc.value.n_done and not any(p.get("error") for p in parts)
+    out = run_benchmark(fs, ds, run_dir=run, resume=True, executor=DaskExecutor(n_workers=2))
+    serial = run_benchmark(fs, ds, run_dir=tmp_path / "serial", executor=SerialExecutor())
+    rec = records(out)
+    assert len(rec) == 12 and (rec["status"] == "ok").all()
+    pd.testing.assert_frame_equal(rec[COUNTS], records(serial)[COUNTS])
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["status"] == "complete" and man["failed_units"] == {}
+
+
+def test_scheduler_lost_exits_75_with_the_resume_command(tmp_path, capsys):
+    """The CLI's outcome of a lost cluster: its own exit status, the reason, the resume command."""
+    from snowbench.cli import main
+    from snowbench.executors import DaskClusterError
+
+    def lose_the_cluster(self, fn, units, on_scan=None):
+        raise DaskClusterError("lost the Dask scheduler tcp://127.0.0.1:1 (test)")
+        yield  # a generator, like the real one
+
+    run = tmp_path / "run"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SerialExecutor, "map_unordered", lose_the_cluster)
+        code = main(["run", "--filters", "none", "--dataset", "toy", "--dataset-param", "n_scans=1",
+                     "--executor", "serial", "--out", str(run), "--no-history"])
+    err = capsys.readouterr().err
+    assert code == 75
+    assert "lost the Dask scheduler tcp://127.0.0.1:1" in err and f"snowbench run --resume {run}" in err
+    assert json.loads((run / "manifest.json").read_text())["status"] == "incomplete"
+
+
+def test_an_unreachable_scheduler_is_reported_at_once_with_its_address(tmp_path, capsys):
+    from snowbench.cli import main
+
+    addr = f"tcp://127.0.0.1:{_free_port()}"  # nothing listens there
+    with pytest.raises(OSError, match=f"cannot reach the Dask scheduler at {addr}: Connection refused"):
+        DaskExecutor(addr).start(None)
+    code = main(["run", "--filters", "none", "--dataset", "toy", "--executor", "dask", "--dask-scheduler", addr,
+                 "--runs-dir", str(tmp_path / "runs"), "--no-history"])
+    assert code == 1
+    assert f"cannot reach the Dask scheduler at {addr}" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())

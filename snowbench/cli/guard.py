@@ -16,6 +16,7 @@ class CLIError(SnowbenchError):
 
 EXIT_OK, EXIT_ENV, EXIT_USAGE, EXIT_SCAN_ERRORS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 EXIT_INTERNAL = 70  # a bug in snowbench or a plugin (sysexits' EX_SOFTWARE)
+EXIT_LOST = 75  # the executor's cluster failed mid-run; resume later (sysexits' EX_TEMPFAIL)
 
 
 def _guard(fn, verbose: bool = False) -> int:
@@ -62,10 +63,14 @@ def _guard(fn, verbose: bool = False) -> int:
 
 def interrupted(exc, command: str, path) -> int:
     """What every interrupted command says (``exc``: a :class:`snowbench.runner.RunInterrupted`):
-    how many work units are kept and the command that continues ``path``; exit 130."""
+    how many work units are kept and the command that continues ``path``; exit 130 (Ctrl-C), or
+    75 when the executor's cluster failed (``exc.lost``: its reason, printed first)."""
+    lost = getattr(exc, "lost", None)
+    if lost:
+        print(f"snowbench: error: {lost}", file=sys.stderr)
     print(f"snowbench: interrupted; {exc.n_done} of {exc.n_units} work units are kept. Continue with:\n"
           f"  snowbench {command} --resume {shlex.quote(str(path))}", file=sys.stderr)
-    return EXIT_INTERRUPTED
+    return EXIT_LOST if lost else EXIT_INTERRUPTED
 
 
 def _traceback(exc: BaseException, verbose: bool) -> None:

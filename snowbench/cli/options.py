@@ -14,6 +14,8 @@ RUN_EPILOG = """exit status:
        a run directory that is in use or cannot be resumed)
   3    the run completed but some scans or units failed (named on stderr; --allow-errors: 0)
   70   internal error: a bug in snowbench or a plugin (-v prints the traceback)
+  75   the executor's cluster failed mid-run (Dask scheduler lost, no worker left): finished
+       units are kept, none in flight is recorded as failed, the resume command is printed
   130  interrupted: finished units are kept, and the resume command is printed
 """
 

@@ -31,6 +31,7 @@ from snowbench.executors.base import (
     WORKERS_ENV,
     Executor,
     ExecutorConfigError,
+    ExecutorLostError,
     UnitResult,
     describe_exit,
     failed_result,
@@ -41,6 +42,7 @@ from snowbench.executors.dask_exec import (
     PROGRESS_TOPIC,
     DaskClusterError,
     DaskExecutor,
+    DaskSchedulerUnreachable,
     NoWorkersError,
     WorkerMismatchError,
     _dask_task,
@@ -60,5 +62,5 @@ from snowbench.executors.registry import (
 __all__ = ["UnitResult", "Executor", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "WORKERS_ENV",
            "EXECUTORS", "ExecutorKind", "ExecutorConfigError", "register_executor", "unregister_executor",
            "DEFAULT_TIMEOUT_S", "DEFAULT_DASK_RETRIES", "describe_exit", "code_identity", "WorkerMismatchError",
-           "DaskClusterError", "NoWorkersError", "PROGRESS_TOPIC", "failed_result",
+           "DaskClusterError", "ExecutorLostError", "DaskSchedulerUnreachable", "NoWorkersError", "PROGRESS_TOPIC", "failed_result",
            "_worker_mismatch", "_run_watched", "_dask_task", "_PATH_PARAM"]

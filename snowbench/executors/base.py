@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 from snowbench.errors import SnowbenchError
 
-__all__ = ["UnitResult", "Executor", "ExecutorConfigError", "WORKERS_ENV", "DEFAULT_TIMEOUT_S", "describe_exit",
+__all__ = ["UnitResult", "Executor", "ExecutorConfigError", "ExecutorLostError", "WORKERS_ENV", "DEFAULT_TIMEOUT_S", "describe_exit",
            "failed_result"]
 
 #: Environment variable that tells a unit how many units run at once on this machine (learned
@@ -104,3 +104,9 @@ class ExecutorConfigError(SnowbenchError, ValueError):
         self.kind = kind
 
 
+
+
+class ExecutorLostError(SnowbenchError, ConnectionError):
+    """The machinery that runs the units failed, not a unit: a Dask scheduler that is gone, no
+    worker left, no progress at all. The runner stops the run as *interrupted* (nothing in flight
+    is recorded as failed; finished units stay stored) and the run can be resumed."""

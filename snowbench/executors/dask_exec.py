@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import logging
 import os
 import platform
 import re
+import socket
 import threading
 import time
 import uuid
@@ -16,12 +18,20 @@ from collections import deque
 from collections.abc import Callable
 
 from snowbench.errors import ConfigError, MissingDependencyError, SnowbenchError
-from snowbench.executors.base import DEFAULT_TIMEOUT_S, WORKERS_ENV, Executor, ExecutorConfigError, failed_result
+from snowbench.executors.base import (
+    DEFAULT_TIMEOUT_S,
+    WORKERS_ENV,
+    Executor,
+    ExecutorConfigError,
+    ExecutorLostError,
+    failed_result,
+)
 
-__all__ = ["DaskExecutor", "DaskClusterError", "NoWorkersError", "WorkerMismatchError", "code_identity",
+__all__ = ["DaskExecutor", "DaskClusterError", "DaskSchedulerUnreachable", "NoWorkersError", "WorkerMismatchError", "code_identity",
            "DEFAULT_DASK_RETRIES", "PROGRESS_TOPIC"]
 
 DEFAULT_DASK_RETRIES = 2
+log = logging.getLogger(__name__)
 
 # Parameters that name files: a remote worker resolves a relative one against its own working
 # directory, so it would read other files (or none) than the coordinator did.
@@ -173,6 +183,9 @@ class _Watched:
         return self.box["res"], None
 
 
+# The "scan index" of the event a worker logs when it starts a unit.
+_STARTED = -1
+
 # One topic for every run, each event tagged with its run's batch id: a long-lived scheduler
 # keeps one bounded event log (distributed.admin.low-level-log-length) instead of one per run.
 PROGRESS_TOPIC = "snowbench-progress"
@@ -209,7 +222,10 @@ def _dask_task(fn, unit, expected: dict, timeout_s: float | None, progress_batch
     if why:
         return "mismatch", f"Dask worker {addr} on {platform.node()} {why}", addr
     os.environ[WORKERS_ENV] = str(expected["jobs_by_host"].get(host) or 1)
-    res, err = _run_watched(fn, unit, timeout_s, _progress_reporter(progress_batch, unit.unit_id))
+    report = _progress_reporter(progress_batch, unit.unit_id)
+    if report is not None:
+        report(_STARTED)  # the coordinator counts the starts of each unit: a rerun starts it again
+    res, err = _run_watched(fn, unit, timeout_s, report)
     if err is not None:
         return ("timeout" if err.startswith("TimeoutError") else "failed"), err, addr
     for rec in res.records:
@@ -292,6 +308,9 @@ class DaskExecutor(Executor):
         self.cluster_ = None
         self.allowed_failures_: int | None = None
         self.workers_: dict = {}
+        self.ran_units_: dict[str, int] = {}  # worker address -> units it finished (this executor's runs)
+        self.retries_: dict[str, int] = {}    # unit id -> times it was rerun because its worker died
+        self.workers_seen_: dict = {}         # every worker connected at some point of a run
         self._held = 0
 
     # -- connection -----------------------------------------------------------------------------
@@ -328,6 +347,7 @@ class DaskExecutor(Executor):
                                              scheduler_kwargs={"dashboard_address": ":0"})
             self.client_ = Client(self.cluster_)
         else:
+            _probe_scheduler(self.scheduler, min(self.connect_timeout_s, _PROBE_TIMEOUT_S))
             try:
                 self.client_ = Client(self.scheduler, timeout=self.connect_timeout_s)
             except (OSError, TimeoutError) as exc:
@@ -344,8 +364,9 @@ class DaskExecutor(Executor):
         return self.client_
 
     def _refresh_workers(self) -> None:
-        info = self.client_.scheduler_info(n_workers=-1)["workers"] if self.client_ is not None else {}
+        info = self.client_.scheduler_info(n_workers=-1).get("workers", {}) if self.client_ is not None else {}
         self.workers_ = {a: {"host": w.get("host"), "nthreads": w.get("nthreads")} for a, w in info.items()}
+        self.workers_seen_.update(self.workers_)
         if self.scheduler is not None:
             self.jobs = sum(int(w["nthreads"] or 1) for w in self.workers_.values())
 
@@ -363,9 +384,16 @@ class DaskExecutor(Executor):
         d = super().describe()
         d.update(scheduler=self.scheduler or "LocalCluster", threads_per_worker=1 if self.scheduler is None else None,
                  allowed_failures=self.retries if self.scheduler is None else self.allowed_failures_)
-        if self.workers_:
+        if self.ran_units_:
+            # the workers that actually ran units (a replacement of a dead worker included)
+            d["workers"] = {a: {**self.workers_seen_.get(a, {"host": None, "nthreads": None}), "units": n}
+                            for a, n in sorted(self.ran_units_.items())}
+            d["workers_lost"] = sorted(a for a in self.workers_seen_ if a not in self.workers_)
+            d["retries"] = dict(sorted(self.retries_.items()))
+        elif self.workers_:
             d["workers"] = self.workers_
-            d["threads_per_worker"] = sorted({w["nthreads"] for w in self.workers_.values()})
+        if d.get("workers"):
+            d["threads_per_worker"] = sorted({w["nthreads"] for w in d["workers"].values() if w["nthreads"]})
         return d
 
     # -- specs ----------------------------------------------------------------------------------
@@ -463,6 +491,7 @@ class _DaskRun:
         self.batch = uuid.uuid4().hex[:8]
         self.pending = deque(zip(units, sent, strict=True))
         self.futures: dict = {}
+        self.starts: dict[str, int] = {}  # unit id -> times a worker started it (progress events)
         self.subscribed = False  # to the per-scan progress topic
 
     def check_workers(self) -> None:
@@ -477,7 +506,7 @@ class _DaskRun:
         """Workers log an event before each scan; the handler runs on the client's event loop
         thread, so the progress tracker it calls is thread-safe. Every event is progress for the
         no-progress deadline too, so the coordinator always listens."""
-        ex, batch = self.ex, self.batch
+        ex, batch, starts = self.ex, self.batch, self.starts
         ex._last_progress = time.monotonic()
 
         def on_event(event) -> None:
@@ -485,7 +514,9 @@ class _DaskRun:
                 tag, unit_id, idx = event[1]
                 if tag == batch:
                     ex._last_progress = time.monotonic()
-                    if on_scan is not None:
+                    if int(idx) == _STARTED:
+                        starts[unit_id] = starts.get(unit_id, 0) + 1
+                    elif on_scan is not None:
                         on_scan(unit_id, int(idx))
             except Exception:  # noqa: BLE001 - a progress line must never stop a run
                 pass
@@ -521,10 +552,11 @@ class _DaskRun:
 
     def _result_of(self, f, u):
         if f.status != "finished":
-            return failed_result(u, self._why_lost(f.exception(), u))
+            return self._not_finished(f, u)
         kind, payload, addr = f.result()
         if kind == "mismatch":
             raise WorkerMismatchError(payload)
+        self._note_ran(f, u, addr)
         if kind == "done":
             return payload
         if kind == "timeout":
@@ -533,6 +565,25 @@ class _DaskRun:
             except Exception:  # noqa: BLE001 - a worker without nanny keeps its thread
                 pass
         return failed_result(u, payload)
+
+    def _not_finished(self, f, u):
+        """A future that did not finish: the unit's failure when its worker died too often
+        (``KilledWorker``) or the task itself errored; :class:`DaskClusterError` when the cluster
+        lost it (cancelled, or the scheduler is gone), so nothing in flight is recorded as failed."""
+        if f.status in ("cancelled", "lost") or self.client.status != "running":
+            raise DaskClusterError(_scheduler_lost(self.ex, f"the unit {u.unit_id} was {f.status} by the cluster "
+                                                            f"(client {self.client.status})"))
+        return failed_result(u, self._why_lost(f.exception(), u))
+
+    def _note_ran(self, f, u, addr: str) -> None:
+        """Which worker ran ``u``, and how often it was rerun because a worker died under it."""
+        ex = self.ex
+        ex.ran_units_[addr] = ex.ran_units_.get(addr, 0) + 1
+        n = self.starts.get(u.unit_id, 1) - 1
+        if n > 0:
+            ex.retries_[u.unit_id] = n
+            log.warning("unit %s was rerun %d time(s) because the Dask worker running it died; it finished on %s",
+                        u.unit_id, n, addr)
 
     def _why_lost(self, exc, u) -> str:
         from distributed.scheduler import KilledWorker
@@ -556,9 +607,42 @@ class _DaskRun:
                 pass
 
 
-class DaskClusterError(SnowbenchError, ConnectionError):
-    """The Dask cluster can no longer run the units: no worker left, or no progress at all for
-    longer than the no-progress deadline. Units already finished are stored; resume the run."""
+class DaskClusterError(ExecutorLostError):
+    """The Dask cluster can no longer run the units: the scheduler is gone, no worker left, or no
+    progress at all for longer than the no-progress deadline. Units already finished are stored;
+    the runner ends the run as interrupted (resume it)."""
+
+
+class DaskSchedulerUnreachable(ConnectionRefusedError):
+    """Nothing answers at the Dask scheduler's address (an ``OSError``: the environment)."""
+
+
+_PROBE_TIMEOUT_S = 5.0
+
+
+def _probe_scheduler(address: str, timeout_s: float) -> None:
+    """Fail at once, naming ``address``, when nothing listens there (a closed port answers a TCP
+    connect with a refusal at once; Dask's client would retry for its whole connect timeout)."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(address)
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        return
+    if parts.scheme not in ("tcp", "tls") or not host or port is None:
+        return  # another transport (ucx, inproc): left to Dask
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        raise DaskSchedulerUnreachable(f"cannot reach the Dask scheduler at {address}: {why} "
+                                       f"(is `dask scheduler` running there?)") from None
+
+
+def _scheduler_lost(ex, detail: str) -> str:
+    return (f"lost the Dask scheduler {ex.scheduler or '(LocalCluster)'} ({detail}); units in flight are not "
+            f"recorded, finished units are stored: resume the run once the cluster is back")
 
 
 class _ClusterWatch:
@@ -580,14 +664,15 @@ class _ClusterWatch:
                 f"the Dask cluster made no progress for {stall:g} s (no unit finished, no scan began; "
                 f"per-unit limit --timeout-s {ex.timeout_s if ex.timeout_s is not None else 'none'}); "
                 f"finished units are stored: resume the run once the cluster is healthy")
+        if self.client.status != "running":  # the connection to the scheduler broke
+            raise DaskClusterError(_scheduler_lost(ex, f"client {self.client.status}"))
         if now < self.next_poll:
             return
         self.next_poll = now + 1.0  # ask the scheduler at most once a second
         try:
             n = len(self.client.scheduler_info(n_workers=-1)["workers"])
         except Exception as exc:  # noqa: BLE001 - the scheduler itself is gone
-            raise DaskClusterError(f"lost the Dask scheduler {ex.scheduler or '(LocalCluster)'}: "
-                                   f"{type(exc).__name__}: {exc}") from None
+            raise DaskClusterError(_scheduler_lost(ex, f"{type(exc).__name__}: {exc}")) from None
         if n:
             self.no_worker_since = None
             return

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import signal
@@ -41,8 +42,47 @@ class SerialExecutor(Executor):
                 os.environ[WORKERS_ENV] = old
 
 
+#: Exit status of a worker process that ran out of memory outside a unit (starting, or sending
+#: a result); :func:`snowbench.executors.describe_exit` names memory for it.
+EXIT_NO_MEMORY = 86
+
+
+def address_space_limit() -> int | None:
+    """This process's address-space limit in bytes (``ulimit -v``, RLIMIT_AS), None when unlimited."""
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    except (ImportError, OSError, AttributeError):
+        return None
+    return None if soft == resource.RLIM_INFINITY else int(soft)
+
+
+@contextlib.contextmanager
+def _spawn_env():
+    """The environment a worker is spawned with: under an address-space limit one OpenBLAS thread
+    unless set (OpenBLAS reserves a buffer per thread when it loads; under ``ulimit -v 400000``
+    a numba + scipy worker's OpenBLAS start-up was seen to spin for good instead of failing)."""
+    if address_space_limit() is None or "OPENBLAS_NUM_THREADS" in os.environ:
+        yield
+        return
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    try:
+        yield
+    finally:
+        os.environ.pop("OPENBLAS_NUM_THREADS", None)
+
+
 def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
-    """A supervised worker: receive a unit, run it, send the result; ``None`` ends it."""
+    """A supervised worker: say it is ready, then receive a unit, run it, send the result;
+    ``None`` ends it. Out of memory outside a unit it exits with :data:`EXIT_NO_MEMORY`."""
+    try:
+        _worker_loop(conn, fn, jobs, preload)
+    except MemoryError:
+        os._exit(EXIT_NO_MEMORY)
+
+
+def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
     # The coordinator handles Ctrl-C (it stops the workers and keeps what finished).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ[WORKERS_ENV] = str(jobs)
@@ -51,8 +91,11 @@ def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
     for mod in preload:  # the filters' modules, imported while the coordinator runs pre-flight
         try:
             importlib.import_module(mod)
+        except MemoryError:
+            raise
         except Exception:  # noqa: BLE001 - the unit itself will report the import error
             pass
+    conn.send(("ready", None, os.getpid()))
     while True:
         try:
             unit = conn.recv()
@@ -66,10 +109,20 @@ def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
 
         try:
             res = fn(unit, on_scan=on_scan)
+        except MemoryError as exc:
+            res = None  # frees what the unit held before the message is built
+            conn.send(("error", unit.unit_id, _out_of_memory(exc)))
+            continue
         except BaseException as exc:  # noqa: BLE001 - reported as the unit's failure
             conn.send(("error", unit.unit_id, f"{type(exc).__name__}: {exc}"))
             continue
         conn.send(("done", unit.unit_id, res))
+
+
+def _out_of_memory(exc: BaseException | None = None) -> str:
+    limit = address_space_limit()
+    return (f"MemoryError: out of memory in the worker process{f' ({exc})' if exc and str(exc) else ''}"
+            + (f"; address-space limit {limit // 1024} KiB (ulimit -v)" if limit is not None else ""))
 
 
 class _Worker:
@@ -77,8 +130,10 @@ class _Worker:
         self.fn = fn
         self.conn, child = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, preload), daemon=True)
-        self.proc.start()
+        with _spawn_env():
+            self.proc.start()
         child.close()  # so that a dead worker reads as EOF here
+        self.started = False  # True once the worker said it is ready (its imports done)
         self.unit = None
         self.scan: int | None = None
         self.since = time.monotonic()
@@ -180,8 +235,7 @@ class ProcessExecutor(Executor):
             return failed_result(w.unit, f"TimeoutError: {self._where(w)} made no progress for "
                                          f"{self.timeout_s:g} s (--timeout-s); the worker was killed")
         if isinstance(out, str) and out == "dead":
-            res = failed_result(w.unit, f"WorkerDied: the worker process running {self._where(w)} "
-                                        f"{describe_exit(w.proc.exitcode)}")
+            res = failed_result(w.unit, self._why_dead(w))
             w.kill()
             return res
         idle.append(w)
@@ -211,6 +265,14 @@ class ProcessExecutor(Executor):
             for w in idle:
                 w.stop()
 
+    def _why_dead(self, w: _Worker) -> str:
+        code = w.proc.exitcode
+        how = (_out_of_memory().removeprefix("MemoryError: ") if code == EXIT_NO_MEMORY else describe_exit(code))
+        if not w.started:
+            return (f"WorkerDied: the worker process for {self._where(w)} could not start: {how}"
+                    + (" (out of memory?)" if code == 1 and address_space_limit() is not None else ""))
+        return f"WorkerDied: the worker process running {self._where(w)} {how}"
+
     def _drain(self, w: _Worker):
         """Read what the worker sent: a result, ``"dead"``, or None (still working)."""
         eof = False
@@ -223,7 +285,9 @@ class ProcessExecutor(Executor):
                 eof = True
                 break
             kind, _uid, payload = msg
-            if kind == "scan":
+            if kind == "ready":
+                w.started = True
+            elif kind == "scan":
                 w.scan, w.since = payload, time.monotonic()
                 if self._on_scan is not None:
                     self._on_scan(_uid, payload)
