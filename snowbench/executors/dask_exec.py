@@ -4,6 +4,7 @@ when it is used."""
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import importlib.util
 import logging
@@ -332,8 +333,6 @@ class DaskExecutor(Executor):
             from distributed import Client, LocalCluster
         except ImportError:
             raise MissingDependencyError("the Dask executor needs the extra: pip install 'snowbench[dask]'") from None
-        import logging
-
         if not logging.getLogger().isEnabledFor(logging.INFO):
             # Dask logs every worker start and stop at INFO; outside -v only its errors are shown
             # (a lost unit is recorded and reported by the run itself).
@@ -373,12 +372,21 @@ class DaskExecutor(Executor):
     def close(self) -> None:
         client, cluster = self.client_, self.cluster_
         self.client_ = self.cluster_ = None
-        for thing in (client, cluster):
-            if thing is not None:
-                try:
-                    thing.close()
-                except Exception:  # noqa: BLE001 - shutting down; nothing left to report
-                    pass
+        # A client whose scheduler is gone logs its cancelled reconnection with a traceback as it
+        # closes; the run has said what happened, so that log is kept quiet.
+        quiet = logging.getLogger("distributed.client")
+        level = quiet.level
+        if client is not None and client.status != "running":
+            quiet.setLevel(logging.CRITICAL)
+        try:
+            for thing in (client, cluster):
+                if thing is not None:
+                    try:
+                        thing.close()
+                    except Exception:  # noqa: BLE001 - shutting down; nothing left to report
+                        pass
+        finally:
+            quiet.setLevel(level)
 
     def describe(self) -> dict:
         d = super().describe()
@@ -553,7 +561,11 @@ class _DaskRun:
     def _result_of(self, f, u):
         if f.status != "finished":
             return self._not_finished(f, u)
-        kind, payload, addr = f.result()
+        try:
+            kind, payload, addr = f.result()
+        except (OSError, asyncio.CancelledError) as exc:  # the result could not be fetched: a comm error
+            raise DaskClusterError(_scheduler_lost(self.ex, f"the result of {u.unit_id} could not be fetched: "
+                                                            f"{type(exc).__name__}: {exc}")) from None
         if kind == "mismatch":
             raise WorkerMismatchError(payload)
         self._note_ran(f, u, addr)
