@@ -5,6 +5,7 @@ when it is used."""
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import hashlib
 import importlib.util
 import logging
@@ -563,7 +564,8 @@ class _DaskRun:
             return self._not_finished(f, u)
         try:
             kind, payload, addr = f.result()
-        except (OSError, asyncio.CancelledError) as exc:  # the result could not be fetched: a comm error
+        except (OSError, asyncio.CancelledError, concurrent.futures.CancelledError) as exc:
+            # the result could not be fetched (a comm error), or the future was cancelled meanwhile
             raise DaskClusterError(_scheduler_lost(self.ex, f"the result of {u.unit_id} could not be fetched: "
                                                             f"{type(exc).__name__}: {exc}")) from None
         if kind == "mismatch":
