@@ -570,7 +570,7 @@ class _DaskRun:
                                                             f"{type(exc).__name__}: {exc}")) from None
         if kind == "mismatch":
             raise WorkerMismatchError(payload)
-        self._note_ran(f, u, addr)
+        self._note_ran(u, addr)
         if kind == "done":
             return payload
         if kind == "timeout":
@@ -589,7 +589,7 @@ class _DaskRun:
                                                             f"(client {self.client.status})"))
         return failed_result(u, self._why_lost(f.exception(), u))
 
-    def _note_ran(self, f, u, addr: str) -> None:
+    def _note_ran(self, u, addr: str) -> None:
         """Which worker ran ``u``, and how often it was rerun because a worker died under it."""
         ex = self.ex
         ex.ran_units_[addr] = ex.ran_units_.get(addr, 0) + 1
