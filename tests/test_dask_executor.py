@@ -145,6 +145,7 @@ def test_worker_killed_mid_run_every_unit_still_completes_once(tmp_path, faulty_
     by_unit = {k.split("__")[0] for k in ex["retries"]}
     assert set(killed_units) <= by_unit and all(n >= 1 for n in ex["retries"].values())
     assert sum(w["units"] for w in ex["workers"].values()) == 4
+    assert all(w["host"] == "127.0.0.1" and w["nthreads"] == 1 for w in ex["workers"].values())
     assert any("was rerun" in r.getMessage() for r in caplog.records)
 
 

@@ -558,6 +558,7 @@ class _DaskRun:
             if self.pending:
                 self.ex._refresh_workers()  # workers may have joined or left
                 self.submit(done)
+        self.ex._refresh_workers()  # the workers at the end: those that left are recorded as lost
 
     def _result_of(self, f, u):
         if f.status != "finished":
@@ -592,6 +593,8 @@ class _DaskRun:
     def _note_ran(self, u, addr: str) -> None:
         """Which worker ran ``u``, and how often it was rerun because a worker died under it."""
         ex = self.ex
+        if addr not in ex.workers_seen_:
+            ex._refresh_workers()  # a worker that joined since (a replacement): its host and threads
         ex.ran_units_[addr] = ex.ran_units_.get(addr, 0) + 1
         n = self.starts.get(u.unit_id, 1) - 1
         if n > 0:
