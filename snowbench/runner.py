@@ -199,7 +199,9 @@ def run_benchmark(
 
     Everything that can doom the run is checked first (:func:`snowbench.plan.preflight`); a failing scan or
     unit is recorded and the run goes on. The manifest's ``status`` is ``complete`` (every scan
-    ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C raises :class:`RunInterrupted`.
+    ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C raises :class:`RunInterrupted`, and so
+    does an executor whose cluster fails (:class:`~snowbench.executors.ExecutorLostError`, kept
+    as ``__cause__``; ``lost`` says why): finished units stay stored, units in flight are not.
 
     ``seen_data`` maps filter specs (or filter keys) to :class:`~snowbench.seen.SeenData`
     records added to those the filters declare, e.g. the scans a sweep tuned a configuration
