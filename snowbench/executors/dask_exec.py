@@ -256,16 +256,18 @@ class DaskExecutor(Executor):
         charged. With ``scheduler`` the scheduler's own setting applies (default 3) and is read
         back into :meth:`describe`.
     connect_timeout_s : float
-        How long to wait for the scheduler and for its first worker.
+        How long to wait for the scheduler and for its first worker (a closed port at the
+        scheduler's address is refused at once: :class:`DaskSchedulerUnreachable`).
     stall_timeout_s : float or None
         The no-progress deadline of the whole run: when no unit finishes and no scan begins on
-        any worker for this long, the run stops with :class:`DaskClusterError` (finished units
-        stay stored). Default: ``2 * timeout_s + 60`` (a stuck unit is timed out by its worker
-        after ``timeout_s`` and restarted, so a healthy cluster always moves sooner); ``None``
-        with ``timeout_s=None``.
+        any worker for this long, ``map_unordered`` raises :class:`DaskClusterError` (the
+        runner ends the run as interrupted; finished units stay stored). Default:
+        ``2 * timeout_s + 60`` (a stuck unit is timed out by its worker after ``timeout_s`` and
+        restarted, so a healthy cluster always moves sooner); ``None`` with ``timeout_s=None``.
     no_worker_grace_s : float
-        How long the cluster may have no worker at all before the run stops with
-        :class:`DaskClusterError` (default 60 s: a nanny restarts a dead worker in seconds).
+        How long the cluster may have no worker at all before ``map_unordered`` raises
+        :class:`DaskClusterError` (default 60 s: a nanny restarts a dead worker in seconds); a
+        lost scheduler raises it at once.
 
     Workers check, before their first unit, that they run the same snowbench version and source
     (:func:`code_identity`) and see every dataset with the coordinator's fingerprint; otherwise
