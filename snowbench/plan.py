@@ -164,7 +164,22 @@ def data_identity(ds, n: int) -> dict:
 def _describe_exc(exc: BaseException) -> str:
     if isinstance(exc, SystemExit):
         return f"SystemExit: the filter called sys.exit({exc.code!r})"
+    if isinstance(exc, MemoryError):
+        return f"MemoryError: out of memory{f' ({exc})' if str(exc) else ''}"
+    if isinstance(exc, OSError) and "shared object" in str(exc) and _address_space_limit_kib():
+        # Loading a library (numba's llvmlite, say) needs address space: under `ulimit -v` a
+        # failed mapping is reported as a missing library; say what it most likely is.
+        return (f"{type(exc).__name__}: out of memory (likely): a shared library could not be loaded under the "
+                f"address-space limit of {_address_space_limit_kib()} KiB (ulimit -v): {exc}")
     return f"{type(exc).__name__}: {exc}"
+
+
+def _address_space_limit_kib() -> int | None:
+    """This process's address-space limit in KiB (``ulimit -v``), None when unlimited."""
+    from snowbench.executors.local import address_space_limit
+
+    limit = address_space_limit()
+    return None if limit is None else limit // 1024
 
 
 def _filter_entry(fs: FilterSpec, f: SnowFilter, scores: bool) -> dict:

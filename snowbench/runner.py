@@ -35,6 +35,7 @@ from snowbench.evaluate import SCORE_SAMPLE_PER_SCAN, ScanOutcome, finish_unit, 
 from snowbench.executors import (
     DEFAULT_TIMEOUT_S,
     Executor,
+    ExecutorLostError,
     ProcessExecutor,
     SerialExecutor,
     UnitResult,
@@ -160,11 +161,14 @@ def _run_scan(unit: WorkUnit, filt, ds, idx: int, first: bool, rec: dict, res: U
 
 # ---- coordination --------------------------------------------------------------------------
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a run; ``run_dir`` holds the finished units (resume from it)."""
+    """Ctrl-C during a run, or (``lost`` set) the executor's machinery failed
+    (:class:`~snowbench.executors.ExecutorLostError`: a Dask scheduler gone, no worker left);
+    ``run_dir`` holds the finished units (resume from it), units in flight are not recorded."""
 
-    def __init__(self, run_dir: Path, n_done: int, n_units: int) -> None:
-        super().__init__(f"interrupted: {n_done} of {n_units} work units are kept in {run_dir}")
-        self.run_dir, self.n_done, self.n_units = run_dir, n_done, n_units
+    def __init__(self, run_dir: Path, n_done: int, n_units: int, lost: str | None = None) -> None:
+        super().__init__(f"interrupted: {n_done} of {n_units} work units are kept in {run_dir}"
+                         + (f" ({lost})" if lost else ""))
+        self.run_dir, self.n_done, self.n_units, self.lost = run_dir, n_done, n_units, lost
 
 
 def run_benchmark(
@@ -197,7 +201,9 @@ def run_benchmark(
     Everything that can doom the run is checked first (:func:`snowbench.plan.preflight`); a failing scan or
     unit is recorded and the run goes on. The manifest's ``status`` is ``complete`` (every scan
     ok), ``complete_with_errors`` or ``incomplete``. Ctrl-C, and SIGTERM while this runs in the
-    main thread, raise :class:`RunInterrupted`. ``retry_failed=True`` (with ``resume``) also
+    main thread, raise :class:`RunInterrupted`, and so does an executor whose cluster fails
+    (:class:`~snowbench.executors.ExecutorLostError`, kept as ``__cause__``; ``lost`` says why):
+    finished units stay stored, units in flight are not. ``retry_failed=True`` (with ``resume``) also
     reruns the units stored with a failed scan, a ``complete_with_errors`` run's included
     (:meth:`snowbench.store.RunStore.resume`). A new run whose executor raises before any unit
     started a scan or was stored (a refusal of its workers, say) leaves no run directory behind.
@@ -320,19 +326,44 @@ def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progres
             tracker.on_scan(unit_id, scan_index)
 
     results = executor.map_unordered(run_unit, todo, on_scan=on_scan)
-    n_new = 0
+    count = {"done": n_done, "new": 0}
+    discarded = False
     try:
-        for res in tracker.wrap(results):
-            store.write_part(res)
-            n_done, n_new = n_done + 1, n_new + 1
-            if res.error:
-                log.warning("unit %s failed: %s", res.unit_id, res.error)
+        _store_results(store, tracker.wrap(results), count)
     except KeyboardInterrupt:
-        raise RunInterrupted(store.path, n_done, len(units)) from None
+        raise RunInterrupted(store.path, count["done"], len(units)) from None
+    except ExecutorLostError as exc:
+        log.info("run %s stopped: %s", store.manifest.get("run_id"), exc)
+        raise RunInterrupted(store.path, count["done"], len(units), lost=str(exc)) from exc
     except Exception:
-        if on_refusal is not None and not started and not n_new:
+        discarded = on_refusal is not None and not started and not count["new"]
+        if discarded:
             on_refusal()
         raise
     finally:
         if isinstance(results, Generator):  # an executor's generator stops its workers now, not when collected
             results.close()
+        if not discarded:  # a discarded run has no manifest left to record the executor in
+            _record_executor(store, executor)
+
+
+def _store_results(store: RunStore, results, count: dict) -> None:
+    """Write each unit's result as it arrives; ``count`` ("done", "new") says how far it got."""
+    for res in results:
+        store.write_part(res)
+        count["done"] += 1
+        count["new"] += 1
+        if res.error:
+            log.warning("unit %s failed: %s", res.unit_id, res.error)
+
+
+def _record_executor(store: RunStore, executor: Executor) -> None:
+    """The executor as it ended (Dask: the workers that ran units, retries) in the manifest's
+    entry of this session: the run's own, or its latest ``resumed_at`` entry."""
+    m = store.manifest
+    entry = m["resumed_at"][-1] if m.get("resumed_at") else m
+    entry["executor"] = executor.describe()
+    try:
+        store.write_manifest()
+    except OSError as exc:  # never hides why the run stopped; finalize writes the manifest again
+        log.warning("cannot update the manifest of %s: %s", store.path, exc)
