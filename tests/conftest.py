@@ -43,6 +43,25 @@ def _private_snowbench_history(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def faulty_env(tmp_path_factory):
+    """Environment for subprocesses in which the faulty test plugins (tests/faulty_plugin_dist)
+    are installed."""
+    import shutil
+    import subprocess
+    import sys
+
+    build = tmp_path_factory.mktemp("faulty")
+    target = build / "site"
+    shutil.copytree(Path(__file__).parent / "faulty_plugin_dist", build / "src")
+    proc = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                           "--target", str(target), str(build / "src")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(target), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return env
+
+
+@pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not (SHARED_DATA / "wads-mini").is_dir():
         pytest.skip(f"real scans not found at {SHARED_DATA} (the ../shared/data folder beside the repository)")

@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -27,7 +26,6 @@ from snowbench.runner import DatasetSpec, FilterSpec, RunError, SerialExecutor, 
 
 ROOT = Path(__file__).resolve().parents[1]
 WADS = ROOT.parent / "shared" / "data" / "wads-mini"
-FAULTY_SRC = Path(__file__).parent / "faulty_plugin_dist"
 COUNTS = ["filter_key", "scan_index", "n_points", "n_pred_snow", "n_label_snow", "tp", "fp", "fn", "tn", "ignored", "status"]
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the process tree")
 
@@ -65,20 +63,6 @@ def fail_once():
     filter_registry.register("fail_once", FailOnce)
     yield
     filter_registry.unregister("fail_once")
-
-
-@pytest.fixture(scope="module")
-def faulty_env(tmp_path_factory):
-    """Environment for subprocesses in which the faulty test plugins are installed."""
-    build = tmp_path_factory.mktemp("faulty")
-    target = build / "site"
-    shutil.copytree(FAULTY_SRC, build / "src")
-    proc = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                           "--target", str(target), str(build / "src")], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(target), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return env
 
 
 def sb(args, env=None, timeout=300) -> subprocess.CompletedProcess:

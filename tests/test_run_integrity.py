@@ -21,24 +21,9 @@ from snowbench.runner import DatasetSpec, FilterSpec, RunError, run_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 WADS = ROOT.parent / "shared" / "data" / "wads-mini"
-FAULTY_SRC = Path(__file__).parent / "faulty_plugin_dist"
 COUNTS = ["filter_key", "scan_index", "tp", "fp", "fn", "tn", "n_pred_snow", "status"]
 
 needs_wads = pytest.mark.skipif(not WADS.is_dir(), reason=f"real WADS scans not found at {WADS}")
-
-
-@pytest.fixture(scope="module")
-def faulty_env(tmp_path_factory):
-    """Environment for subprocesses in which the faulty plugin distribution is installed."""
-    build = tmp_path_factory.mktemp("faulty")
-    target = build / "site"
-    shutil.copytree(FAULTY_SRC, build / "src")
-    proc = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                           "--target", str(target), str(build / "src")], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(target), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    return env
 
 
 def sb(args, env=None, cwd=None, timeout=300, **kw) -> subprocess.CompletedProcess:
