@@ -95,11 +95,11 @@ class RandomFilter(SnowFilter):
 ZERO_INTENSITY_DEFAULTS_SEEN = (
     ("max_intensity", 0.0,
      SeenData("wads", WADS_MINI_ALL, "label_statistics", "calibrated",
-              "max_intensity=0 read off these 12 frames' label statistics (98.5 % of snow points have intensity 0, "
+              "max_intensity=0 read off the label statistics of all 12 wads-mini frames (98.5 % of snow points have intensity 0, "
               "4.0 % of the other points); not tuned by score, not held out", WADS_MINI_FINGERPRINT)),
     ("max_range_m", 10.0,
      SeenData("wads", WADS_MINI_ALL, "label_statistics", "calibrated",
-              "max_range_m=10 read off these 12 frames' label statistics (snow range median 6.6 m, 91.7 % of snow "
+              "max_range_m=10 read off the label statistics of all 12 wads-mini frames (snow range median 6.6 m, 91.7 % of snow "
               "within 10 m); a round number, not tuned by score, not held out", WADS_MINI_FINGERPRINT)),
 )
 
