@@ -313,10 +313,16 @@ def seed_filters(filters: Iterable[FilterSpec], seed: int | None) -> list[Filter
 def extra_seen(seen_data: dict, fentries: list) -> dict[str, list[SeenData]]:
     """``seen_data`` (keyed by FilterSpec or filter key) by the run's filter keys."""
     by_spec = {fs: fkey for fs, fkey in fentries}
+    # The run's seed is added to the specs of filters that take one (seed_filters), so a spec
+    # named without its seed (a sweep's candidate) stands for the same spec with the run's seed.
+    unseeded: dict[FilterSpec, str | None] = {}
+    for fs, fkey in fentries:
+        bare = FilterSpec(fs.name, tuple(kv for kv in fs.params if kv[0] != "seed"))
+        unseeded[bare] = None if bare in unseeded else fkey  # two seeds of one spec: ambiguous
     keys = set(by_spec.values())
     out: dict[str, list[SeenData]] = {}
     for k, recs in seen_data.items():
-        fkey = by_spec.get(k) if isinstance(k, FilterSpec) else k
+        fkey = (by_spec.get(k) or unseeded.get(k)) if isinstance(k, FilterSpec) else k
         if fkey not in keys:
             raise RunError(f"seen_data names a filter that is not in this run: {k}")
         out.setdefault(fkey, []).extend(r if isinstance(r, SeenData) else SeenData.from_dict(r) for r in recs)

@@ -195,3 +195,23 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path, capsys)
     assert sa["chosen"] == sb["chosen"] and sa["status"] == "complete"
     assert main(["sweep", "--resume", str(tmp_path / "a"), "--grid", "dror.k=1"]) == 2
     assert "--resume continues a sweep as stored" in capsys.readouterr().err
+
+
+@needs_wads
+@pytest.mark.data
+@pytest.mark.slow
+def test_sweep_of_a_seeded_filter_marks_its_tuning_rows(tmp_path, capsys):
+    # the run adds its seed to a filter that takes one, so the candidate's spec in the tuning
+    # record (no seed) must still name the run's seeded spec
+    out = tmp_path / "sweep"
+    code = main(["sweep", "random", "--dataset", "wads", "--data-root", str(WADS), "--tune-split", "train",
+                 "--eval-split", "val", "--grid", "random.snow_probability=0.1,0.2", "--max-scans", "1",
+                 "--executor", "serial", "--out", str(out), "--quiet", "--no-history"])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    spec = json.loads((out / "sweep.json").read_text())
+    assert set(_summary_markers(out / "tune").values()) == {"†"}
+    man = json.loads((out / "eval" / "manifest.json").read_text())
+    fentry = man["filters"][spec["chosen"]["filter_key"]]
+    assert fentry["params"]["seed"] is not None
+    assert any(s["role"] == "tuned" for s in fentry["seen_data"])
