@@ -15,9 +15,10 @@ alike), for 1 and 2 torch threads, in one process. Jobs:
   reference path (``backend="torch-reference"``: the trained modules unchanged);
 - LIORNet with ``backend="torch-bf16"`` (numerically different; bound in the README);
 - the exported backends (:mod:`snowbench.nn.backends`), network alone and end to end:
-  ``backend="onnxruntime"`` for both filters, ``backend="openvino"`` for LIORNet, each where
-  its runtime is installed (``snowbench[onnx]``, ``snowbench[openvino]``); the first run exports
-  the networks to ONNX (cached by weights digest, not timed);
+  ``backend="onnxruntime"`` for both filters, ``backend="openvino"`` and
+  ``backend="openvino-int8"`` for LIORNet, each where its runtime is installed
+  (``snowbench[onnx]``, ``snowbench[openvino]``, both for int8); the first run exports the
+  networks to ONNX and quantises LIORNet's (cached by weights digest, not timed);
 - ``range-image projection alone``: :func:`snowbench.projection.project_scan` (ring, column,
   nearest-wins winners), the part the 8 ms goal of docs/learned-speed.md is set for.
 
@@ -176,7 +177,8 @@ def _exported_filters() -> dict:
     from snowbench.registry import filters
 
     out = {}
-    for name, backend in (("lisnownet", "onnxruntime"), ("liornet", "onnxruntime"), ("liornet", "openvino")):
+    for name, backend in (("lisnownet", "onnxruntime"), ("liornet", "onnxruntime"), ("liornet", "openvino"),
+                          ("liornet", "openvino-int8")):
         f = filters.create(name, backend=backend)
         try:
             f.prepare()
@@ -341,6 +343,7 @@ def main(argv=None) -> int:
                                                       "published LiSnowNet forward (1, 2, 64, 2048)"),
         "LIORNet onnxruntime / ROR": ("LIORNet end to end, onnxruntime", "Open3D ROR (ror filter)"),
         "LIORNet openvino / ROR": ("LIORNet end to end, openvino", "Open3D ROR (ror filter)"),
+        "LIORNet openvino-int8 / ROR": ("LIORNet end to end, openvino-int8", "Open3D ROR (ror filter)"),
         "LiSnowNet reference / optimised": ("LiSnowNet end to end, reference path", "LiSnowNet end to end"),
         "LIORNet reference / optimised": ("LIORNet end to end, reference path", "LIORNet end to end"),
     }

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from liornet.model import BACKENDS, load_model  # re-exported (public names)
+from liornet.model import BACKENDS, EXPORTED, load_model  # BACKENDS, load_model: re-exported (public names)
 from snowbench.base import FilterCard, FilterParamError, SnowFilter
 from snowbench.errors import ConfigError
 from snowbench.provenance import cpu_isa, native_bf16
@@ -126,7 +126,11 @@ class LIORNetFilter(SnowFilter):
         ``"onnxruntime"`` or ``"openvino"`` (the float32 inference copy exported to ONNX at
         ``prepare()`` and run by ONNX Runtime or OpenVINO on the CPU; optional extras
         ``snowbench[onnx]`` / ``snowbench[openvino]``; scores agree with ``"torch"`` to rounding,
-        see :mod:`snowbench.nn.backends` and ``docs/learned-speed.md``). See
+        see :mod:`snowbench.nn.backends` and ``docs/learned-speed.md``), or ``"openvino-int8"``
+        (that export quantised to int8 at ``prepare()``, activation ranges calibrated on 8
+        unlabelled ``synthetic-default`` scans, run by OpenVINO; needs both extras;
+        numerically different from float32: a few points near the threshold change their
+        decision, bound and accuracy row in ``docs/learned-speed.md``). See
         :mod:`liornet.inference`.
     """
 
@@ -203,8 +207,8 @@ class LIORNetFilter(SnowFilter):
             raise FilterParamError(f"liornet: width must be >= 16 columns, got {self.width!r}")
 
     def _check_exported_backend(self) -> None:
-        """onnxruntime / openvino: the runtime installed (else MissingDependencyError), device cpu."""
-        if self.backend in ("onnxruntime", "openvino"):
+        """onnxruntime / openvino / openvino-int8: the runtime installed (else MissingDependencyError), device cpu."""
+        if self.backend in EXPORTED:
             from snowbench.nn.backends import check_backend  # (snowbench.nn imports torch)
 
             check_backend(self.backend, self.device, "liornet")
@@ -226,17 +230,27 @@ class LIORNetFilter(SnowFilter):
         net, ckpt = load_model(self.weights_path())
         self.net_ = net.to(self.device)
         self.infer_net_ = None if self.backend == "torch-reference" else inference_network(self.net_)
-        if self.backend in ("onnxruntime", "openvino"):  # the inference copy exported (snowbench.nn.backends)
-            from snowbench.nn import backends
-            from snowbench.threads import resolve_threads
-
-            self.infer_net_ = backends.exported_network(self.backend, backends.liornet_probability(self.infer_net_),
-                                                        backends.example_image(4), "liornet", self.weights_path(),
-                                                        resolve_threads(self.threads))
+        if self.backend in EXPORTED:  # the inference copy exported (snowbench.nn.backends)
+            self.infer_net_ = self._exported(self.infer_net_)
         self.loaded_from_ = self.weights_path()
         self.loaded_key_ = key
         self.checkpoint_extra_ = ckpt.extra
         self.checkpoint_seen_ = ckpt.seen_data()
+
+    def _exported(self, infer_net):
+        """The exported (and for ``"openvino-int8"`` quantised) inference copy, compiled."""
+        import functools
+
+        from liornet.inference import calibration_images, calibration_tag
+        from snowbench.nn import backends
+        from snowbench.threads import resolve_threads
+
+        kw = dict(width=self.width, reflectivity=self.reflectivity, collision=self.collision,
+                  collision_tol_log=float(self.collision_tol_log), max_passes=int(self.max_passes))
+        return backends.exported_network(self.backend, backends.liornet_probability(infer_net), backends.example_image(4),
+                                         "liornet", self.weights_path(), resolve_threads(self.threads),
+                                         calibration=functools.partial(calibration_images, **kw),
+                                         calibration_tag=calibration_tag(**kw))
 
     def seen_data(self) -> tuple:
         """Records of the defaults in use, plus the loaded checkpoint's ``provenance["seen"]``

@@ -29,6 +29,12 @@ Backends (the filter's ``backend`` parameter):
 - ``"onnxruntime"``, ``"openvino"``: the inference copy exported to ONNX and run by that
   runtime in float32 (:mod:`snowbench.nn.backends`; ``net`` is then the
   :class:`~snowbench.nn.backends.ExportedNet`).
+- ``"openvino-int8"``: that export quantised to int8 (static, QDQ,
+  :func:`snowbench.nn.backends.quantize_onnx`) with activation ranges calibrated on the pass
+  images of the first :data:`INT8_CALIBRATION_SCANS` scans of ``synthetic-default`` (the
+  shipped weights' own training scans, labels stripped; :func:`calibration_images`), run by
+  OpenVINO. Numerically different from float32: its own accuracy row and bound
+  (``docs/learned-speed.md``).
 """
 
 from __future__ import annotations
@@ -46,7 +52,10 @@ from liornet.networks import ResidualBlock
 from snowbench.nn.backends import EXPORTED_BACKENDS
 
 __all__ = ["BACKENDS", "inference_network", "build_pass_images", "predict_points", "predict_points_reference",
-           "forward_probabilities"]
+           "forward_probabilities", "calibration_images", "calibration_tag", "INT8_CALIBRATION_SCANS"]
+
+#: ``backend="openvino-int8"`` calibrates on the pass images of this many ``synthetic-default`` scans (0, 1, ...).
+INT8_CALIBRATION_SCANS = 8
 
 
 class FusedResidualBlock(nn.Module):
@@ -122,6 +131,32 @@ def build_pass_images(scan, *, width=None, reflectivity: str = "auto", collision
         members = members[later]
         proj = project_subset(proj0, scan.xyz, members)
     return np.stack(images), passes  # (P, 4, H, W)
+
+
+def calibration_images(n_scans: int = INT8_CALIBRATION_SCANS, **image_kw):
+    """The int8 calibration inputs: for each of the first ``n_scans`` ``synthetic-default``
+    scans (labels stripped), its pass images (P, 4, H, W) as :func:`build_pass_images` builds
+    them with ``image_kw`` (the filter's width, reflectivity and collision settings)."""
+    import snowbench
+    from snowbench.nn.training import strip_labels
+
+    ds = snowbench.create_dataset("synthetic-default")
+    for i in range(int(n_scans)):
+        yield build_pass_images(strip_labels(ds.load(i)), **image_kw)[0]
+
+
+def calibration_tag(n_scans: int = INT8_CALIBRATION_SCANS, **image_kw) -> str:
+    """A file-name tag of :func:`calibration_images` ``(n_scans, **image_kw)``: the dataset, the
+    scan count and a digest of the image settings and of the generator's version and seeded
+    set (which fix the scans' bytes, so no scan is generated or read to compute it)."""
+    import hashlib
+    import json
+
+    from snowbench.datasets import synthetic
+
+    spec = json.dumps({"set": [synthetic.DEFAULT_VERSION, synthetic.GENERATOR_VERSION, synthetic.DEFAULT_SET],
+                       "kw": image_kw}, sort_keys=True, default=str)
+    return f"synthetic-default{int(n_scans)}-{hashlib.sha256(spec.encode()).hexdigest()[:8]}"
 
 
 def forward_probabilities(net: nn.Module, images: np.ndarray, device: str = "cpu", backend: str = "torch") -> np.ndarray:

@@ -6,12 +6,14 @@ other. torch is imported inside the functions: ``import liornet.model`` stays li
 
 from __future__ import annotations
 
-__all__ = ["ARCH_VERSION", "BACKENDS", "make_arch", "LIORNetModule", "load_model"]
+__all__ = ["ARCH_VERSION", "BACKENDS", "EXPORTED", "make_arch", "LIORNetModule", "load_model"]
 
 ARCH_VERSION = 1  # bumped when the architecture record or the module layout changes
 
 #: Inference backends (:mod:`liornet.inference`); the first is the default.
-BACKENDS = ("torch", "torch-reference", "torch-bf16", "onnxruntime", "openvino")  # the last two: snowbench.nn.backends
+BACKENDS = ("torch", "torch-reference", "torch-bf16", "onnxruntime", "openvino", "openvino-int8")
+#: The backends run from an ONNX export (:mod:`snowbench.nn.backends`), the last of them int8.
+EXPORTED = ("onnxruntime", "openvino", "openvino-int8")
 
 
 def make_arch(backbone: str, base_channels: int, deep_supervision: bool) -> dict:

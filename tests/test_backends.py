@@ -76,14 +76,17 @@ def test_export_is_cached_by_weights_digest_and_has_dynamic_shapes(backend, tmp_
     np.testing.assert_allclose(copy(x.numpy(), threads=1), want, atol=1e-5)
 
 
-@pytest.mark.parametrize("name,backend", [("liornet", "onnxruntime"), ("liornet", "openvino"), ("lisnownet", "onnxruntime")])
-def test_missing_runtime_is_a_one_line_error_naming_the_extra(monkeypatch, name, backend):
+@pytest.mark.parametrize("name,backend,missing", [("liornet", "onnxruntime", "onnxruntime"), ("liornet", "openvino", "openvino"),
+                                                  ("lisnownet", "onnxruntime", "onnxruntime"),
+                                                  ("liornet", "openvino-int8", "openvino"),
+                                                  ("liornet", "openvino-int8", "onnxruntime")])  # int8: its quantiser
+def test_missing_runtime_is_a_one_line_error_naming_the_extra(monkeypatch, name, backend, missing):
     import importlib
 
     real = importlib.import_module
 
     def fake(mod, *a, **k):
-        if mod == backends.EXPORTED_BACKENDS[backend][0]:
+        if mod == missing:
             raise ImportError(f"No module named {mod!r}")
         return real(mod, *a, **k)
 
@@ -91,7 +94,7 @@ def test_missing_runtime_is_a_one_line_error_naming_the_extra(monkeypatch, name,
     f = _make(name, backend=backend)
     with pytest.raises(MissingDependencyError, match=rf"snowbench\[{backends.EXPORTED_BACKENDS[backend][1]}\]") as e:
         f.validate_params()
-    assert "\n" not in str(e.value) and backend in str(e.value)
+    assert "\n" not in str(e.value) and backend in str(e.value) and repr(missing) in str(e.value)
 
 
 def test_exported_backends_refuse_a_gpu():
@@ -101,6 +104,8 @@ def test_exported_backends_refuse_a_gpu():
         _make("liornet", backend="onnxruntime", device="cuda").validate_params()
     with pytest.raises(FilterParamError, match="CPU only"):
         _make("lisnownet", backend="onnxruntime", device="cuda").validate_params()
+    with pytest.raises(FilterParamError, match="CPU only"):
+        _make("liornet", backend="openvino-int8", device="cuda").validate_params()
 
 
 def _make(name, **kw):
@@ -148,3 +153,75 @@ def test_masks_match_the_torch_path_on_wads_mini(wads_scans, name, backend):
 
         want = forward_probabilities(ref.infer_net_, x)
     np.testing.assert_allclose(exported(x, threads=1), want, atol=1e-4, rtol=0)  # random inputs: larger values
+
+
+@pytest.mark.skipif(not (_installed("openvino-int8") and _installed("onnxruntime")), reason="needs snowbench[onnx,openvino]")
+@pytest.mark.slow
+def test_int8_quantisation_is_cached_by_tag_and_close_to_float(tmp_path, monkeypatch):
+    monkeypatch.setenv("SNOWBENCH_CACHE", str(tmp_path))
+    mod = _Tiny(circular=False).eval()
+    src = backends.export_onnx(mod, torch.rand(2, 2, 8, 16), "tiny", "ab" * 32)
+    g = np.random.default_rng(0)
+    batches = [g.uniform(-1, 1, (2, 2, 8, 16)).astype(np.float32) for _ in range(4)]
+    calls = []
+
+    def calibration():
+        calls.append(1)
+        return iter(batches)
+
+    q = backends.quantize_onnx(src, calibration, "t1")
+    assert q.parent == src.parent and q.name.startswith(src.stem) and "-int8-q1-t1-" in q.name and len(calls) == 1
+    assert backends.quantize_onnx(src, calibration, "t1") == q and len(calls) == 1  # cached: not calibrated again
+    assert backends.quantize_onnx(src, calibration, "t2") != q and len(calls) == 2  # other calibration: another file
+    import onnx
+
+    ops = {n.op_type for n in onnx.load(str(q)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops  # QDQ around the convolution
+    x = batches[0]
+    with torch.no_grad():
+        want = mod(torch.from_numpy(x)).numpy()
+    got = backends.ExportedNet("openvino-int8", q)(x, threads=1)
+    # 8-bit activations and weights: errors of a few quantisation steps of the ranges, not float rounding
+    err, scale = np.abs(got - want), np.abs(want).max()
+    assert 1e-4 * scale < err.max() < 0.1 * scale and err.mean() < 0.02 * scale, (err.max(), err.mean(), scale)
+
+
+def _pooled_f1(masks, scans) -> float:
+    tp = fp = fn = 0
+    for m, s in zip(masks, scans, strict=True):
+        scored, snow = s.label >= 0, s.label == 1
+        tp += int((m & snow & scored).sum())
+        fp += int((m & ~snow & scored).sum())
+        fn += int((~m & snow & scored).sum())
+    return 2 * tp / (2 * tp + fp + fn)
+
+
+# backend="openvino-int8" against the float32 default on the wads-mini validation frames: pooled F1
+# within 0.003 (the condition for an int8 backend); decisions differ only at points whose float32
+# score lies within INT8_NEAR of the threshold, at most INT8_MAX_FLIPS of a frame's points
+# (measured: 27 to 53 per frame of 121,699 to 125,191, all within 0.201 of the threshold).
+INT8_NEAR = 0.25
+INT8_MAX_FLIPS = 1e-3
+
+
+@pytest.mark.data
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.skipif(not (_installed("openvino-int8") and _installed("onnxruntime")), reason="needs snowbench[onnx,openvino]")
+def test_int8_keeps_pooled_f1_on_wads_mini_val(wads_root):
+    import snowbench
+
+    ds = snowbench.create_dataset("wads", root=str(wads_root), split="val")
+    scans = [ds.load(i) for i in range(len(ds))]
+    assert [s.source_id.rsplit("/", 1)[-1] for s in scans] == ["042231", "042232", "042233", "042234"]
+    ref, q = _make("liornet"), _make("liornet", backend="openvino-int8")
+    q.prepare()
+    assert "-int8-q1-synthetic-default8-" in q.infer_net_.onnx_path.name
+    ref_out = [ref.predict_with_score(s) for s in scans]
+    q_out = [q.predict_with_score(s) for s in scans]
+    for (rm, rs), (m, _) in zip(ref_out, q_out, strict=True):
+        flips = m != rm
+        assert flips.mean() <= INT8_MAX_FLIPS
+        assert_masks_agree_off_threshold(m, rm, rs, ref.threshold, INT8_NEAR)
+    f_ref, f_q = _pooled_f1([m for m, _ in ref_out], scans), _pooled_f1([m for m, _ in q_out], scans)
+    assert abs(f_q - f_ref) <= 0.003, (f_q, f_ref)

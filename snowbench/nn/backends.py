@@ -41,11 +41,17 @@ import numpy as np
 
 from snowbench.errors import ConfigError, MissingDependencyError
 
-__all__ = ["check_backend", "EXPORTED_BACKENDS", "EXPORT_FORMAT", "ExportedNet", "export_dir", "file_digest", "require_backend",
+__all__ = ["check_backend", "EXPORTED_BACKENDS", "EXPORT_FORMAT", "QUANT_FORMAT", "quantize_onnx", "ExportedNet", "export_dir",
+           "file_digest", "require_backend",
            "export_onnx", "exported_network", "lisnownet_residual", "liornet_probability", "example_image"]
 
 #: backend name -> (runtime module, extra that installs it)
-EXPORTED_BACKENDS = {"onnxruntime": ("onnxruntime", "onnx"), "openvino": ("openvino", "openvino")}
+EXPORTED_BACKENDS = {"onnxruntime": ("onnxruntime", "onnx"), "openvino": ("openvino", "openvino"),
+                     "openvino-int8": ("openvino", "onnx,openvino")}
+#: int8 backends -> the extra modules they need at ``prepare()`` (ONNX Runtime's quantisation tool)
+_QUANTISER_MODULES = {"openvino-int8": ("onnxruntime",)}
+#: Bumped when the quantisation recipe (:func:`quantize_onnx`) changes, so old files are not reused.
+QUANT_FORMAT = "int8-q1"
 #: Bumped when the export (wrappers, opset, dynamic axes) changes, so old files are not reused.
 EXPORT_FORMAT = "onnx-v2"
 _OPSET = 18
@@ -69,7 +75,7 @@ def require_backend(backend: str, who: str) -> None:
     """Raise :class:`MissingDependencyError` (one line naming the extra) when ``backend``'s
     runtime or the ONNX exporter's libraries are not installed."""
     runtime, extra = EXPORTED_BACKENDS[backend]
-    for mod in (runtime, *_EXPORTER_MODULES):
+    for mod in (runtime, *_EXPORTER_MODULES, *_QUANTISER_MODULES.get(backend, ())):
         try:
             importlib.import_module(mod)
         except ImportError:
@@ -120,6 +126,55 @@ def export_onnx(module, example, name: str, weights_digest: str) -> Path:
     return path
 
 
+def quantize_onnx(float_path: Path, calibration, calibration_tag: str) -> Path:
+    """The int8 copy of the float32 ONNX file ``float_path``, cached beside it.
+
+    Static post-training quantisation with ONNX Runtime's tool
+    (``onnxruntime.quantization.quantize_static``): QDQ format (QuantizeLinear /
+    DequantizeLinear pairs around every convolution, which OpenVINO executes as int8),
+    convolution weights int8 symmetric per output channel, activations uint8 with ranges from
+    the minimum and maximum seen on the calibration inputs (``CalibrationMethod.MinMax``),
+    after ``quant_pre_process`` (shape inference and ONNX Runtime's graph optimisation).
+
+    ``calibration`` is a callable returning an iterable of float32 arrays (B, C, H, W), the
+    network's inputs on unlabelled scans; it is called only when the file is not cached.
+    ``calibration_tag`` names those inputs in the file name
+    (``<float file>-int8-q1-<tag>-ort<version>.onnx``): other calibration data, another
+    recipe (:data:`QUANT_FORMAT`) or another ONNX Runtime quantise again.
+    """
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    float_path = Path(float_path)
+    path = float_path.with_name(f"{float_path.stem}-{QUANT_FORMAT}-{calibration_tag}-ort{ort.__version__}.onnx")
+    if path.is_file():
+        return path
+
+    class _Reader(CalibrationDataReader):
+        def __init__(self):
+            self._it = iter(calibration())
+
+        def get_next(self):
+            x = next(self._it, None)
+            return None if x is None else {"x": np.ascontiguousarray(x, dtype=np.float32)}
+
+    pre = path.with_name(f".{path.stem}.{os.getpid()}.pre.onnx")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            quant_pre_process(str(float_path), str(pre), skip_symbolic_shape=True)
+            quantize_static(str(pre), str(tmp), _Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            calibrate_method=CalibrationMethod.MinMax)
+        os.replace(tmp, path)  # atomic, as export_onnx
+    finally:
+        for leftover in (pre, tmp):
+            leftover.unlink(missing_ok=True)
+    return path
+
+
 class ExportedNet:
     """An exported network run by ONNX Runtime or OpenVINO: ``net(x)`` maps a float32 array
     (B, C, H, W) to the network's output as float32 numpy, on ``threads`` CPU threads (default:
@@ -160,10 +215,17 @@ class ExportedNet:
         return f"{self.backend} {getattr(mod, '__version__', '?')}"
 
 
-def exported_network(backend: str, module, example, name: str, weights_path, threads: int | None = None) -> ExportedNet:
-    """Export ``module`` (cached, :func:`export_onnx`) and compile it for ``backend`` on
-    ``threads`` threads (the session a filter's first scan would otherwise build)."""
-    net = ExportedNet(backend, export_onnx(module, example, name, file_digest(weights_path)))
+def exported_network(backend: str, module, example, name: str, weights_path, threads: int | None = None, *,
+                     calibration=None, calibration_tag: str | None = None) -> ExportedNet:
+    """Export ``module`` (cached, :func:`export_onnx`), for an int8 backend quantise it
+    (cached, :func:`quantize_onnx` with ``calibration`` and ``calibration_tag``), and compile it
+    for ``backend`` on ``threads`` threads (the session a filter's first scan would otherwise build)."""
+    path = export_onnx(module, example, name, file_digest(weights_path))
+    if backend in _QUANTISER_MODULES:
+        if calibration is None or not calibration_tag:
+            raise ConfigError(f"backend {backend!r} needs calibration inputs and their tag")
+        path = quantize_onnx(path, calibration, calibration_tag)
+    net = ExportedNet(backend, path)
     if threads is not None:
         net.session(threads)
     return net
