@@ -71,6 +71,8 @@ def test_export_is_cached_by_weights_digest_and_has_dynamic_shapes(backend, tmp_
         got = net(x.numpy(), threads=1)
         assert got.shape == want.shape
         np.testing.assert_allclose(got, want, atol=1e-5)
+    if backend != "onnxruntime":  # OpenVINO's compiled network was cached on disk
+        assert any(backends.ov_cache_dir().iterdir())
     copy = pickle.loads(pickle.dumps(net))  # sessions are not pickled; the copy compiles its own
     assert copy._sessions == {} and copy.onnx_path == path
     np.testing.assert_allclose(copy(x.numpy(), threads=1), want, atol=1e-5)

@@ -11,21 +11,28 @@ runtime instead of torch:
   intra-op threads, one inter-op thread);
 - OpenVINO (``openvino``, the ``CPU`` device reading the same ONNX file, latency hint,
   ``INFERENCE_PRECISION_HINT="f32"`` so that CPUs with bfloat16 units still compute in float32,
-  ``threads`` inference threads).
+  ``threads`` inference threads, compiled networks cached on disk: :func:`ov_cache_dir`);
+- ``openvino-int8``: that ONNX file quantised to int8 (:func:`quantize_onnx`, static, QDQ)
+  and run by OpenVINO as above (OpenVINO runs the convolutions between quantise / dequantise
+  pairs with its int8 kernels; the rest stays float32).
 
-Both compute in float32 from the same weights as the torch path; they order the arithmetic
-differently (other convolution kernels), so scores agree to rounding, not bit for bit
-(``tests/test_backends.py`` bounds the difference on the wads-mini frames and compares the
-masks). Speed figures and the CPU they were measured on: ``docs/learned-speed.md``.
+The float backends compute in float32 from the same weights as the torch path; they order the
+arithmetic differently (other convolution kernels), so scores agree to rounding, not bit for
+bit (``tests/test_backends.py`` bounds the difference on the wads-mini frames and compares the
+masks). The int8 backend is numerically different (8-bit weights and activations): its bound
+is on decisions and pooled F1, not on scores (same file). Speed figures and the CPU they were
+measured on: ``docs/learned-speed.md``.
 
 Export cache: ``$SNOWBENCH_CACHE/exports-v1/`` (beside the scan cache, same base directory,
 see :mod:`snowbench.cache`), one ``.onnx`` file per network and weights: the name holds the
 SHA-256 of the weights file, the network kind, the torch version and :data:`EXPORT_FORMAT`, so
 other weights or another torch export again. Exporting takes tens of seconds (once per
-machine); a file that is already there is used as it is.
+machine); a file that is already there is used as it is. The int8 file sits beside its float
+file (:func:`quantize_onnx` gives its name).
 
 The runtimes are optional: ``pip install 'snowbench[onnx]'`` (ONNX Runtime plus the exporter's
-``onnx`` and ``onnxscript``) or ``'snowbench[openvino]'``. Without them, choosing the backend
+``onnx`` and ``onnxscript``) or ``'snowbench[openvino]'``; ``openvino-int8`` needs both
+(``'snowbench[onnx,openvino]'``: ONNX Runtime's quantisation tool writes the int8 file). Without them, choosing the backend
 raises :class:`~snowbench.errors.MissingDependencyError` naming the extra.
 """
 
@@ -42,7 +49,7 @@ import numpy as np
 from snowbench.errors import ConfigError, MissingDependencyError
 
 __all__ = ["check_backend", "EXPORTED_BACKENDS", "EXPORT_FORMAT", "QUANT_FORMAT", "quantize_onnx", "ExportedNet", "export_dir",
-           "file_digest", "require_backend",
+           "file_digest", "require_backend", "ov_cache_dir",
            "export_onnx", "exported_network", "lisnownet_residual", "liornet_probability", "example_image"]
 
 #: backend name -> (runtime module, extra that installs it)
@@ -287,5 +294,14 @@ def _ort_session(path: Path, threads: int):
 def _ov_model(path: Path, threads: int):
     import openvino as ov
 
-    cfg = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
+    # CACHE_DIR: OpenVINO keeps the compiled network there and loads it in the next process
+    # (0.08-0.11 s instead of 0.4-0.7 s on the 2-core AVX2 EPYC; the same outputs bit for bit)
+    cfg = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
+           "CACHE_DIR": str(ov_cache_dir())}
     return ov.Core().compile_model(str(path), "CPU", cfg)
+
+
+def ov_cache_dir() -> Path:
+    """``$SNOWBENCH_CACHE/exports-v1/openvino-cache``: OpenVINO's compiled-model cache
+    (``CACHE_DIR``; OpenVINO names its files by the network and the device settings)."""
+    return export_dir() / "openvino-cache"
