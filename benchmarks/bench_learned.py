@@ -256,6 +256,66 @@ def lior_blocks(scan, rounds: int, threads: int) -> dict:
     return out
 
 
+# ---- OpenVINO runtime settings for LIORNet's network ---------------------------------------
+def _ov_compile_seconds(path, cfg: dict) -> float:
+    import openvino as ov
+
+    t0 = time.perf_counter()
+    ov.Core().compile_model(str(path), "CPU", cfg)
+    return time.perf_counter() - t0
+
+
+def ov_settings(scan, rounds: int, threads: int) -> dict:
+    """LIORNet's network (both pass images) under OpenVINO settings, float32 and int8 files of
+    the filters' own backends, interleaved rounds, median ms; and compile seconds in a fresh
+    ``ov.Core`` without and with ``CACHE_DIR`` (cold: an empty folder, warm: the same again)."""
+    import tempfile
+
+    import openvino as ov
+
+    from liornet.filter import LIORNetFilter
+    from liornet.inference import build_pass_images
+
+    images = np.ascontiguousarray(build_pass_images(scan)[0], dtype=np.float32)
+    base = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
+    variants = {"as the backend (pinning default)": (base, False), "CPU pinning off": ({**base, "ENABLE_CPU_PINNING": False}, False),
+                "CPU pinning on": ({**base, "ENABLE_CPU_PINNING": True}, False), "two batch-1 calls": (base, True),
+                "1 thread": ({**base, "INFERENCE_NUM_THREADS": 1}, False)}
+    jobs, compile_s = {}, {}
+    for backend in ("openvino", "openvino-int8"):
+        f = LIORNetFilter(backend=backend, threads=threads)
+        f.prepare()
+        path = f.infer_net_.onnx_path
+        with tempfile.TemporaryDirectory() as d:
+            compile_s[backend] = {"no cache": _ov_compile_seconds(path, base),
+                                  "cache cold": _ov_compile_seconds(path, {**base, "CACHE_DIR": d}),
+                                  "cache warm": _ov_compile_seconds(path, {**base, "CACHE_DIR": d})}
+        for name, (cfg, split) in variants.items():
+            req = ov.Core().compile_model(str(path), "CPU", cfg).create_infer_request()
+            if split:
+                jobs[f"{backend}, {name}"] = lambda req=req: [req.infer({0: images[i:i + 1]})[0].copy() for i in range(len(images))]
+            else:
+                jobs[f"{backend}, {name}"] = lambda req=req: req.infer({0: images})[0]
+    times = {k: [] for k in jobs}
+    for fn in jobs.values():  # warm-up
+        fn()
+    for _ in range(rounds):
+        for k, fn in jobs.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": {k: statistics.median(v) for k, v in times.items()}, "compile_s": compile_s}
+
+
+def _print_ov_settings(res: dict, threads: int) -> None:
+    print(f"\n| LIORNet network under OpenVINO settings ({threads} threads unless named) | ms |\n|---|---|")
+    for k, v in res["median_ms"].items():
+        print(f"| {k} | {v:.1f} |")
+    print("\n| OpenVINO compile (fresh Core) | no cache s | CACHE_DIR cold s | CACHE_DIR warm s |\n|---|---|---|---|")
+    for k, v in res["compile_s"].items():
+        print(f"| {k} | {v['no cache']:.2f} | {v['cache cold']:.2f} | {v['cache warm']:.2f} |")
+
+
 # ---- oversubscription: separate processes -------------------------------------------------
 def worker(name: str, scans: int, threads: int | None) -> None:
     from snowbench.registry import filters
@@ -300,6 +360,37 @@ def oversubscription(name: str, scans: int, repeats: int) -> dict:
     return {k: statistics.median(v) for k, v in res.items()} | {"threads": thr}
 
 
+RATIOS = {
+    "LiSnowNet / published forward": ("LiSnowNet end to end", "published LiSnowNet forward (1, 2, 64, 2048)"),
+    "LiSnowNet / ROR": ("LiSnowNet end to end", "Open3D ROR (ror filter)"),
+    "LIORNet / ROR": ("LIORNet end to end", "Open3D ROR (ror filter)"),
+    "LIORNet bf16 / ROR": ("LIORNet end to end, bf16", "Open3D ROR (ror filter)"),
+    "LiSnowNet onnxruntime / published forward": ("LiSnowNet end to end, onnxruntime",
+                                                  "published LiSnowNet forward (1, 2, 64, 2048)"),
+    "LIORNet onnxruntime / ROR": ("LIORNet end to end, onnxruntime", "Open3D ROR (ror filter)"),
+    "LIORNet openvino / ROR": ("LIORNet end to end, openvino", "Open3D ROR (ror filter)"),
+    "LIORNet openvino-int8 / ROR": ("LIORNet end to end, openvino-int8", "Open3D ROR (ror filter)"),
+    "LiSnowNet reference / optimised": ("LiSnowNet end to end, reference path", "LiSnowNet end to end"),
+    "LIORNet reference / optimised": ("LIORNet end to end, reference path", "LIORNet end to end"),
+}
+
+
+def _print_stage_table(med: dict, jobs: list, ths: list) -> dict:
+    """Print the per-job medians and the :data:`RATIOS` rows; return the ratios."""
+    print("\n| job | " + " | ".join(f"{t} thread{'s' if t > 1 else ''} ms" for t in ths) + " |")
+    print("|---|" + "---|" * len(ths))
+    for k in jobs:
+        print(f"| {k} | " + " | ".join(f"{med[f'{k} @{t}']:.1f}" for t in ths) + " |")
+    out_ratios = {}
+    for name, (a, b) in RATIOS.items():
+        if f"{a} @{ths[0]}" not in med:
+            continue
+        vals = [med[f"{a} @{t}"] / med[f"{b} @{t}"] for t in ths]
+        out_ratios[name] = vals
+        print(f"| ratio {name} | " + " | ".join(f"{v:.2f}x" for v in vals) + " |")
+    return out_ratios
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=7)
@@ -308,6 +399,8 @@ def main(argv=None) -> int:
     ap.add_argument("--over-repeats", type=int, default=2)
     ap.add_argument("--no-over", action="store_true", help="skip the oversubscription rows")
     ap.add_argument("--blocks", action="store_true", help="also time LIORNet's network per U-Net++ block (last thread count)")
+    ap.add_argument("--ov-settings", action="store_true",
+                    help="also time LIORNet's network under OpenVINO settings and compile with/without CACHE_DIR (last thread count)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--scans", type=int, default=5, help=argparse.SUPPRESS)
@@ -330,30 +423,7 @@ def main(argv=None) -> int:
     m = measure(args.rounds, args.threads, scan)
     med = m["median_ms"]
     ths = args.threads
-    print("\n| job | " + " | ".join(f"{t} thread{'s' if t > 1 else ''} ms" for t in ths) + " |")
-    print("|---|" + "---|" * len(ths))
-    for k in m["jobs"]:
-        print(f"| {k} | " + " | ".join(f"{med[f'{k} @{t}']:.1f}" for t in ths) + " |")
-    ratios = {
-        "LiSnowNet / published forward": ("LiSnowNet end to end", "published LiSnowNet forward (1, 2, 64, 2048)"),
-        "LiSnowNet / ROR": ("LiSnowNet end to end", "Open3D ROR (ror filter)"),
-        "LIORNet / ROR": ("LIORNet end to end", "Open3D ROR (ror filter)"),
-        "LIORNet bf16 / ROR": ("LIORNet end to end, bf16", "Open3D ROR (ror filter)"),
-        "LiSnowNet onnxruntime / published forward": ("LiSnowNet end to end, onnxruntime",
-                                                      "published LiSnowNet forward (1, 2, 64, 2048)"),
-        "LIORNet onnxruntime / ROR": ("LIORNet end to end, onnxruntime", "Open3D ROR (ror filter)"),
-        "LIORNet openvino / ROR": ("LIORNet end to end, openvino", "Open3D ROR (ror filter)"),
-        "LIORNet openvino-int8 / ROR": ("LIORNet end to end, openvino-int8", "Open3D ROR (ror filter)"),
-        "LiSnowNet reference / optimised": ("LiSnowNet end to end, reference path", "LiSnowNet end to end"),
-        "LIORNet reference / optimised": ("LIORNet end to end, reference path", "LIORNet end to end"),
-    }
-    out_ratios = {}
-    for name, (a, b) in ratios.items():
-        if f"{a} @{ths[0]}" not in med:
-            continue
-        vals = [med[f"{a} @{t}"] / med[f"{b} @{t}"] for t in ths]
-        out_ratios[name] = vals
-        print(f"| ratio {name} | " + " | ".join(f"{v:.2f}x" for v in vals) + " |")
+    out_ratios = _print_stage_table(med, m["jobs"], ths)
     over = {}
     if not args.no_over:
         print("\n| oversubscription (separate processes, end to end per scan) | alone | two at once, thread policy | "
@@ -370,11 +440,15 @@ def main(argv=None) -> int:
         print(f"\n| LIORNet torch network per block, {ths[-1]} threads | ms | share |\n|---|---|---|")
         for k, v in blocks.items():
             print(f"| {k} | {v:.1f} | {v / blocks['whole network']:.0%} |")
+    settings = ov_settings(scan, args.rounds, ths[-1]) if args.ov_settings else {}
+    if settings:
+        _print_ov_settings(settings, ths[-1])
     load_after = _uptime()
     print(f"\n# load after: {load_after}")
     if args.json:
         Path(args.json).write_text(json.dumps({"median_ms": med, "ratios": out_ratios, "oversubscription": over,
                                                "load_before": load_before, "load_after": load_after, "machine": mi, "lior_blocks": blocks,
+                                               "ov_settings": settings,
                                                "points": len(scan), "rounds": args.rounds}, indent=2))
     return 0
 
