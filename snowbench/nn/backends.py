@@ -134,7 +134,8 @@ def export_onnx(module, example, name: str, weights_digest: str) -> Path:
 
 
 def quantize_onnx(float_path: Path, calibration, calibration_tag: str) -> Path:
-    """The int8 copy of the float32 ONNX file ``float_path``, cached beside it.
+    """The int8 copy of the float32 ONNX file ``float_path``, cached beside it
+    (the tool and runtime facts used: docs/sources.md#onnx-runtime-and-openvino).
 
     Static post-training quantisation with ONNX Runtime's tool
     (``onnxruntime.quantization.quantize_static``): QDQ format (QuantizeLinear /
