@@ -227,3 +227,18 @@ def test_int8_keeps_pooled_f1_on_wads_mini_val(wads_root):
         assert_masks_agree_off_threshold(m, rm, rs, ref.threshold, INT8_NEAR)
     f_ref, f_q = _pooled_f1([m for m, _ in ref_out], scans), _pooled_f1([m for m, _ in q_out], scans)
     assert abs(f_q - f_ref) <= 0.003, (f_q, f_ref)
+
+
+def test_int8_calibration_tag_changes_with_the_images_it_names(monkeypatch):
+    from snowbench.datasets import synthetic
+
+    from liornet.inference import INT8_CALIBRATION_SCANS, calibration_tag
+
+    kw = dict(width=None, reflectivity="auto", collision="second_pass", collision_tol_log=0.05, max_passes=2)
+    tag = calibration_tag(**kw)
+    assert tag == calibration_tag(**kw) and tag.startswith(f"synthetic-default{INT8_CALIBRATION_SCANS}-")
+    assert calibration_tag(**{**kw, "width": 1024}) != tag
+    assert calibration_tag(**{**kw, "max_passes": 1}) != tag
+    assert calibration_tag(4, **kw) != tag
+    monkeypatch.setattr(synthetic, "DEFAULT_SET", {**synthetic.DEFAULT_SET, "seed": synthetic.DEFAULT_SET["seed"] + 1})
+    assert calibration_tag(**kw) != tag  # other synthetic scans: another int8 file
