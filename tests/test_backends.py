@@ -198,10 +198,10 @@ def _pooled_f1(masks, scans) -> float:
     return 2 * tp / (2 * tp + fp + fn)
 
 
-# backend="openvino-int8" against the float32 default on the wads-mini validation frames: pooled F1
-# within 0.003 (the condition for an int8 backend); decisions differ only at points whose float32
-# score lies within INT8_NEAR of the threshold, at most INT8_MAX_FLIPS of a frame's points
-# (measured: 27 to 53 per frame of 121,699 to 125,191, all within 0.201 of the threshold).
+# backend="openvino-int8" against the float32 default: pooled F1 on the wads-mini validation frames
+# within 0.003 (the condition for an int8 backend); on all 12 frames, decisions differ only at
+# points whose float32 score lies within INT8_NEAR of the threshold, at most INT8_MAX_FLIPS of a frame's
+# points (measured: 27 to 53 per frame of 121,699 to 125,191, all within 0.201 of the threshold).
 INT8_NEAR = 0.25
 INT8_MAX_FLIPS = 1e-3
 
@@ -210,22 +210,23 @@ INT8_MAX_FLIPS = 1e-3
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 @pytest.mark.skipif(not (_installed("openvino-int8") and _installed("onnxruntime")), reason="needs snowbench[onnx,openvino]")
-def test_int8_keeps_pooled_f1_on_wads_mini_val(wads_root):
-    import snowbench
+def test_int8_keeps_pooled_f1_on_wads_mini_val(wads_scans):
+    from snowbench.seen import WADS_MINI_VAL
 
-    ds = snowbench.create_dataset("wads", root=str(wads_root), split="val")
-    scans = [ds.load(i) for i in range(len(ds))]
-    assert [s.source_id.rsplit("/", 1)[-1] for s in scans] == ["042231", "042232", "042233", "042234"]
+    assert len(wads_scans) == 12
     ref, q = _make("liornet"), _make("liornet", backend="openvino-int8")
     q.prepare()
     assert "-int8-q1-synthetic-default8-" in q.infer_net_.onnx_path.name
-    ref_out = [ref.predict_with_score(s) for s in scans]
-    q_out = [q.predict_with_score(s) for s in scans]
+    ref_out = [ref.predict_with_score(s) for s in wads_scans]
+    q_out = [q.predict_with_score(s) for s in wads_scans]
     for (rm, rs), (m, _) in zip(ref_out, q_out, strict=True):
-        flips = m != rm
-        assert flips.mean() <= INT8_MAX_FLIPS
+        assert (m != rm).mean() <= INT8_MAX_FLIPS
         assert_masks_agree_off_threshold(m, rm, rs, ref.threshold, INT8_NEAR)
-    f_ref, f_q = _pooled_f1([m for m, _ in ref_out], scans), _pooled_f1([m for m, _ in q_out], scans)
+    val = [i for i, s in enumerate(wads_scans) if s.source_id.split("/", 1)[1] in WADS_MINI_VAL]
+    assert len(val) == 4
+    scans = [wads_scans[i] for i in val]
+    f_ref = _pooled_f1([ref_out[i][0] for i in val], scans)
+    f_q = _pooled_f1([q_out[i][0] for i in val], scans)
     assert abs(f_q - f_ref) <= 0.003, (f_q, f_ref)
 
 
