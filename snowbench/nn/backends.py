@@ -32,8 +32,9 @@ file (:func:`quantize_onnx` gives its name).
 
 The runtimes are optional: ``pip install 'snowbench[onnx]'`` (ONNX Runtime plus the exporter's
 ``onnx`` and ``onnxscript``) or ``'snowbench[openvino]'``; ``openvino-int8`` needs both
-(``'snowbench[onnx,openvino]'``: ONNX Runtime's quantisation tool writes the int8 file). Without them, choosing the backend
-raises :class:`~snowbench.errors.MissingDependencyError` naming the extra.
+(``'snowbench[onnx,openvino]'``: ONNX Runtime's quantisation tool writes the int8 file).
+Without them, choosing the backend raises :class:`~snowbench.errors.MissingDependencyError`
+naming the extra.
 """
 
 from __future__ import annotations
