@@ -8,7 +8,9 @@ end = kNN (9 nearest, with indices) + features + forward + decision + score
 round also times outdet's stages one by one (kNN with indices; features; forward at the
 filter's 2 threads; decision + score) and, single-threaded, each layer of the forward pass
 (gathers, matrix products, BatchNorm/activation, head) in wall and thread CPU time; the
-per-layer replica of :func:`snowbench_outdet.fast.logits` is checked to give the same logits.
+per-layer replica of :func:`snowbench_outdet.fast.margins` is checked to give the same margins.
+Beside each job's wall time it prints the process CPU time (all threads) and the ratio of CPU
+times outdet / ROR: the work each does, which moves less with the machine's load.
 Threads: ``OMP_NUM_THREADS`` (set it to 2 for the README figure; the filter runs with
 ``threads=2``). With ``--against REV``, a third job in the same rounds runs the same steps with
 ``plugins/snowbench-outdet/snowbench_outdet/fast.py`` and ``filters/_gridknn.py`` as they are
@@ -34,12 +36,12 @@ sys.path.insert(0, str(HERE))
 
 FRAME = "042231"
 LAYERS = ("conv1 gather", "conv1 addmm", "BN1 + LeakyReLU", "conv2 + skip gather", "conv2 + BN2 + skip addmm",
-          "LeakyReLU", "fc addmm (transposed)")
+          "LeakyReLU", "head addmm (1 channel)")
 
 
 def layer_times(w, x, d, ind, acc):
-    """fast.logits' single-thread path, layer by layer; adds (wall ms, CPU ms) per layer to acc;
-    returns the logits."""
+    """fast.margins' single-thread path, layer by layer; adds (wall ms, CPU ms) per layer to acc;
+    returns the margins (logit 1 - logit 0)."""
     import numpy as np
     import torch
     import torch.nn.functional as fn
@@ -50,8 +52,8 @@ def layer_times(w, x, d, ind, acc):
     h1 = np.empty((n, c), np.float32)
     h1t = torch.from_numpy(h1)
     g1, g2 = np.empty((step, w.w1flat.shape[0]), np.float32), np.empty((step, w.w2skip.shape[0]), np.float32)
-    a, out_t = torch.empty((step, c)), torch.empty((w.bfc.shape[0], n))
-    wfc_t, bfc_col = t["wfc"].t().contiguous(), t["bfc"][:, None]
+    a, out_t = torch.empty((step, c)), torch.empty((1, n))
+    w_head, b_col = t["wmargin"], t["bmargin"][:, None]
     clock = [time.perf_counter(), time.thread_time()]
 
     def lap(name):
@@ -72,8 +74,8 @@ def layer_times(w, x, d, ind, acc):
             fast._gather(h1, x, ind, i0, i1, g2), lap("conv2 + skip gather")
             torch.addmm(t["t2"], torch.from_numpy(g2)[:i1 - i0], t["w2skip"], out=ai), lap("conv2 + BN2 + skip addmm")
             fn.leaky_relu_(ai, 0.2), lap("LeakyReLU")
-            torch.addmm(bfc_col, wfc_t, ai.t(), out=out_t[:, i0:i1]), lap("fc addmm (transposed)")
-    return out_t.numpy().T
+            torch.addmm(b_col, w_head, ai.t(), out=out_t[:, i0:i1]), lap("head addmm (1 channel)")
+    return out_t.numpy()[0]
 
 
 def load_at(rev: str, path: str, tmp: str):
@@ -105,6 +107,9 @@ def outdet_at(rev: str, net, tmp: str):
         d, ind = grid.grid_knn_sqdist(scan.xyz, 9, return_index=True)
         np.sqrt(d, out=d)
         x = fast.features(scan.xyz, scan.intensity_as("raw255"), d, MEAN, STD)
+        if hasattr(fast, "margins"):  # the one-channel head
+            z = fast.margins(w, x, d, ind, threads=2)
+            return z > 0, (1.0 / (1.0 + np.exp(-z.astype(np.float64)))).astype(np.float32)
         lg = fast.logits(w, x, d, ind, threads=2)
         z = (lg[:, 1] - lg[:, 0]).astype(np.float64)
         return lg[:, 1] > lg[:, 0], (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
@@ -120,33 +125,34 @@ def run_rounds(jobs, scan, rounds):
     from snowbench.neighbors import knn_self
 
     times = {k: [] for k in jobs}
+    cpu = {k: [] for k in jobs}  # process CPU time, all threads
     stages = {k: [] for k in ("kNN (9, with indices)", "features", "forward (2 threads)", "decision + score")}
     layers = {k: [] for k in LAYERS}
     w = jobs["outdet"].eval_weights_
     xyz, inten = scan.xyz, scan.intensity_as("raw255")
     for _ in range(rounds):
         for name, f in jobs.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             f(scan) if callable(f) else f.predict_with_score(scan) if f.has_score else f.predict_snow(scan)
             times[name].append(1e3 * (time.perf_counter() - t))
+            cpu[name].append(1e3 * (time.process_time() - c))
         t0 = time.perf_counter()
         d, ind = knn_self(xyz, 9, return_index=True)
         t1 = time.perf_counter()
         x = fast.features(xyz, inten, d, MEAN, STD)
         t2 = time.perf_counter()
-        lg = fast.logits(w, x, d, ind, threads=2)
+        z = fast.margins(w, x, d, ind, threads=2)
         t3 = time.perf_counter()
-        z = (lg[:, 1] - lg[:, 0]).astype(np.float64)
-        _ = lg[:, 1] > lg[:, 0], (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+        _ = z > 0, (1.0 / (1.0 + np.exp(-z.astype(np.float64)))).astype(np.float32)
         t4 = time.perf_counter()
         for k, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
             stages[k].append(1e3 * dt)
         acc = {k: [0.0, 0.0] for k in LAYERS}
-        if not np.array_equal(layer_times(w, x, d, ind, acc), lg):
-            raise SystemExit("bench_outdet: the per-layer replica's logits differ from fast.logits'")
+        if not np.array_equal(layer_times(w, x, d, ind, acc), z):
+            raise SystemExit("bench_outdet: the per-layer replica's margins differ from fast.margins'")
         for k, v in acc.items():
             layers[k].append(v)
-    return times, stages, layers
+    return times, cpu, stages, layers
 
 
 def main() -> int:
@@ -173,14 +179,14 @@ def main() -> int:
 
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
     print("load before:", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
-    times, stages, layers = run_rounds(jobs, scan, args.rounds)
+    times, cpu_times, stages, layers = run_rounds(jobs, scan, args.rounds)
     print("load after: ", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
     med = {k: statistics.median(v) for k, v in times.items()}
     ratios = [a / b for a, b in zip(times["outdet"], times["Open3D ROR"], strict=True)]
     print(f"CPU {cpu}; frame 36/{FRAME}, {len(scan)} points (de-duplicated), {args.rounds} rounds, numba threads "
-          f"{numba.get_num_threads()} ({numba.threading_layer()}), median ms:")
+          f"{numba.get_num_threads()} ({numba.threading_layer()}), median ms (wall; process CPU time, all threads):")
     for k, v in med.items():
-        print(f"  {k:<24} {v:8.1f}   (range {min(times[k]):.1f}-{max(times[k]):.1f})")
+        print(f"  {k:<24} {v:8.1f}   (range {min(times[k]):.1f}-{max(times[k]):.1f}); CPU {statistics.median(cpu_times[k]):.1f}")
     print("  outdet stages, timed one by one in the same rounds:")
     for k, v in stages.items():
         print(f"    {k:<22} {statistics.median(v):8.1f}")
@@ -191,6 +197,9 @@ def main() -> int:
         print(f"    {k:<26} {wall:8.1f} {cpu_ms:8.1f} {100 * cpu_ms / net_cpu:5.0f} %")
     print(f"  ratio outdet / ROR: {statistics.median(ratios):.2f} (per-round median; range {min(ratios):.2f}-{max(ratios):.2f}; "
           f"ratio of medians {med['outdet'] / med['Open3D ROR']:.2f})")
+    cpu_r = [a / b for a, b in zip(cpu_times["outdet"], cpu_times["Open3D ROR"], strict=True)]
+    print(f"  ratio of CPU times outdet / ROR: {statistics.median(cpu_r):.2f} (per-round median; range "
+          f"{min(cpu_r):.2f}-{max(cpu_r):.2f})")
     print(f"  ratio kNN alone / ROR: {statistics.median(stages['kNN (9, with indices)']) / med['Open3D ROR']:.2f}")
     for k in times:
         if k.startswith("outdet at "):

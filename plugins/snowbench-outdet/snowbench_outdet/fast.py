@@ -35,7 +35,7 @@ from contextlib import contextmanager
 import numpy as np
 from numba import njit
 
-__all__ = ["EvalWeights", "features", "logits", "torch_threads"]
+__all__ = ["EvalWeights", "features", "logits", "margins", "torch_threads"]
 
 
 @contextmanager
@@ -143,6 +143,10 @@ class EvalWeights:
         self.w2skip = np.ascontiguousarray(np.concatenate([self.w2flat * self.s2[None, :], self.wds]))
         self.wfc = np.ascontiguousarray(a(net.fc.weight).T)  # (32, 2)
         self.bfc = a(net.fc.bias)
+        # the decision head: the class-1 logit minus the class-0 logit as one output channel
+        # (argmax of 2 classes = the sign of that difference; float32 weights, rounded once)
+        self.wmargin = np.ascontiguousarray((self.wfc[:, 1] - self.wfc[:, 0])[None, :])  # (1, 32)
+        self.bmargin = self.bfc[1:] - self.bfc[:1]  # (1,)
 
 
 def _bn(bn, a):
@@ -157,6 +161,23 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
     chunk, then conv2 and the head); the numba kernels and torch release the GIL, and torch's
     own intra-op threads are set to 1 meanwhile, so one pool of ``threads`` threads does all
     the work (no second OpenMP pool spinning against it)."""
+    return _forward(w, x, dist, ind, threads, w.wfc.T, w.bfc).T
+
+
+def margins(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, threads: int = 1) -> np.ndarray:
+    """(N,) float32 class-1 logit minus class-0 logit, the filter's decision (``> 0``: snow)
+    and score (its logistic function), from the same inputs as :func:`logits`.
+
+    The head is one output channel, ``(w_1 - w_0) . h + (b_1 - b_0)``, instead of two logits
+    subtracted: the same number up to float32 rounding (the sign, and so the decision, was the
+    same at every point of the 12 wads-mini frames with both published checkpoints; the plugin
+    README, "Speed", gives the check)."""
+    return _forward(w, x, dist, ind, threads, w.wmargin, w.bmargin)[0]
+
+
+def _forward(w: EvalWeights, x, dist, ind, threads, w_head: np.ndarray, b_head: np.ndarray) -> np.ndarray:
+    """The network on chunks of points (see :func:`logits`), its head ``w_head`` (R, C) and
+    ``b_head`` (R,); returns the (R, N) float32 head outputs."""
     import itertools
     from concurrent.futures import ThreadPoolExecutor
 
@@ -171,8 +192,9 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
     t = {k: torch.from_numpy(v) for k, v in vars(w).items()}
     h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
     h1t = torch.from_numpy(h1)
-    out_t = torch.empty((w.bfc.shape[0], n), dtype=torch.float32)  # (2, N): the logits, transposed
-    wfc_t, bfc_col = t["wfc"].t().contiguous(), t["bfc"][:, None]  # (2, C), (2, 1)
+    out_t = torch.empty((w_head.shape[0], n), dtype=torch.float32)  # (R, N): the head's outputs, transposed
+    w_head_t = torch.from_numpy(np.ascontiguousarray(w_head, dtype=np.float32))  # (R, C)
+    b_col = torch.from_numpy(np.ascontiguousarray(b_head, dtype=np.float32))[:, None]  # (R, 1)
 
     def conv1(chunks):
         g = np.empty((m, w.w1flat.shape[0]), dtype=np.float32)  # (chunk, K * 5) distances and input rows
@@ -194,9 +216,9 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
             ai = a[:i1 - i0]
             torch.addmm(t["t2"], gt[:i1 - i0], t["w2skip"], out=ai)  # conv2 * BN2 scale + skip, + BN2 shift
             fn.leaky_relu_(ai, 0.2)
-            # dropout is identity in eval; fc as (2, C) @ (C, chunk): a wide product (the
+            # dropout is identity in eval; the head as (R, C) @ (C, chunk): a wide product (the
             # (chunk, C) @ (C, 2) one took ~4x longer), the same sums in another rounding
-            torch.addmm(bfc_col, wfc_t, ai.t(), out=out_t[:, i0:i1])
+            torch.addmm(b_col, w_head_t, ai.t(), out=out_t[:, i0:i1])
 
     with torch_threads(1):
         if threads == 1:
@@ -207,7 +229,7 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
                 for stage in (conv1, conv2):
                     nxt = itertools.count()
                     list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
-    return out_t.numpy().T
+    return out_t.numpy()
 
 
 def _take(counter, n_items):

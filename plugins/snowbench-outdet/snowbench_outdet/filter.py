@@ -161,10 +161,9 @@ class OutDet(SnowFilter):
         self.prepare()
         n_threads = resolve_threads(self.threads)
         x, dist, ind = features(scan.xyz, scan.intensity_as("raw255"))
-        logits = fast.logits(self.eval_weights_, x, dist, ind, threads=n_threads)  # (N, 2) float32
-        z = (logits[:, 1] - logits[:, 0]).astype(np.float64)
-        prob = 1.0 / (1.0 + np.exp(-z))  # softmax probability of class 1
-        return logits[:, 1] > logits[:, 0], prob.astype(np.float32)
+        z = fast.margins(self.eval_weights_, x, dist, ind, threads=n_threads)  # (N,) float32 logit 1 - logit 0
+        prob = 1.0 / (1.0 + np.exp(-z.astype(np.float64)))  # softmax probability of class 1
+        return z > 0, prob.astype(np.float32)
 
 
 def _sha256(path: Path) -> str:

@@ -32,7 +32,7 @@ def test_pooled_counts_are_the_official_evaluations(outdet_wads_root):
 
 @pytest.mark.torch
 def test_fast_forward_equals_the_reference_modules(monkeypatch):
-    """The filter's forward (fast.logits, 1 and 2 threads) against the torch modules (eval mode) on a toy scan."""
+    """The filter's forward (fast.logits and fast.margins, 1 and 2 threads) against the torch modules (eval mode) on a toy scan."""
     from snowbench_outdet import fast
     from snowbench_outdet.filter import features
 
@@ -48,6 +48,8 @@ def test_fast_forward_equals_the_reference_modules(monkeypatch):
     assert len(x) > 3 * 97
     for threads in (1, 2):
         np.testing.assert_allclose(fast.logits(f.eval_weights_, x, d, i, threads=threads), ref, rtol=1e-5, atol=1e-4)
+        # the one-channel decision head: logit 1 - logit 0 of the reference modules
+        np.testing.assert_allclose(fast.margins(f.eval_weights_, x, d, i, threads=threads), ref[:, 1] - ref[:, 0], rtol=1e-5, atol=1e-4)
     assert np.array_equal(f.predict_snow(s), ref[:, 1] > ref[:, 0])
 
 
