@@ -5,8 +5,9 @@ both alike); figures are medians over rounds, and the ratio outdet / ROR is the 
 compare across machines (the median of the per-round ratios, with their range). outdet end to
 end = kNN (9 nearest, with indices) + features + forward + decision + score
 (``predict_with_score``, what runs time); ROR = the ``ror`` filter with its defaults. Each
-round also times outdet's stages one by one (kNN with indices; features; forward at the
-filter's 2 threads; decision + score) and, single-threaded, each layer of the forward pass
+round also times outdet's stages one by one, as the filter runs them (kNN with indices, rows
+in the grid's order; features; forward at the filter's 2 threads; decision + score, mapped
+back to the scan's order) and, single-threaded, each layer of the forward pass
 (gathers, matrix products, BatchNorm/activation, head) in wall and thread CPU time; the
 per-layer replica of :func:`snowbench_outdet.fast.margins` is checked to give the same margins.
 Beside each job's wall time it prints the process CPU time (all threads) and the ratio of CPU
@@ -126,7 +127,7 @@ def run_rounds(jobs, scan, rounds):
 
     times = {k: [] for k in jobs}
     cpu = {k: [] for k in jobs}  # process CPU time, all threads
-    stages = {k: [] for k in ("kNN (9, with indices)", "features", "forward (2 threads)", "decision + score")}
+    stages = {k: [] for k in ("kNN (9, with indices, grid order)", "features", "forward (2 threads)", "decision + score")}
     layers = {k: [] for k in LAYERS}
     w = jobs["outdet"].eval_weights_
     xyz, inten = scan.xyz, scan.intensity_as("raw255")
@@ -137,18 +138,20 @@ def run_rounds(jobs, scan, rounds):
             times[name].append(1e3 * (time.perf_counter() - t))
             cpu[name].append(1e3 * (time.process_time() - c))
         t0 = time.perf_counter()
-        d, ind = knn_self(xyz, 9, return_index=True)
+        d, ind, order = knn_self(xyz, 9, return_index=True, grid_order=True)
         t1 = time.perf_counter()
-        x = fast.features(xyz, inten, d, MEAN, STD)
+        x = fast.features(np.take(xyz, order, axis=0), np.take(inten, order), d, MEAN, STD)
         t2 = time.perf_counter()
-        z = fast.margins(w, x, d, ind, threads=2)
+        z_rows = fast.margins(w, x, d, ind, threads=2)
         t3 = time.perf_counter()
+        z = np.empty_like(z_rows)
+        z[order] = z_rows
         _ = z > 0, (1.0 / (1.0 + np.exp(-z.astype(np.float64)))).astype(np.float32)
         t4 = time.perf_counter()
         for k, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
             stages[k].append(1e3 * dt)
         acc = {k: [0.0, 0.0] for k in LAYERS}
-        if not np.array_equal(layer_times(w, x, d, ind, acc), z):
+        if not np.array_equal(layer_times(w, x, d, ind, acc), z_rows):
             raise SystemExit("bench_outdet: the per-layer replica's margins differ from fast.margins'")
         for k, v in acc.items():
             layers[k].append(v)
@@ -200,7 +203,7 @@ def main() -> int:
     cpu_r = [a / b for a, b in zip(cpu_times["outdet"], cpu_times["Open3D ROR"], strict=True)]
     print(f"  ratio of CPU times outdet / ROR: {statistics.median(cpu_r):.2f} (per-round median; range "
           f"{min(cpu_r):.2f}-{max(cpu_r):.2f})")
-    print(f"  ratio kNN alone / ROR: {statistics.median(stages['kNN (9, with indices)']) / med['Open3D ROR']:.2f}")
+    print(f"  ratio kNN alone / ROR: {statistics.median(stages['kNN (9, with indices, grid order)']) / med['Open3D ROR']:.2f}")
     for k in times:
         if k.startswith("outdet at "):
             r = [a / b for a, b in zip(times[k], times["Open3D ROR"], strict=True)]

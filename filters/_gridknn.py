@@ -363,15 +363,18 @@ def _query(hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _store(i, best, best_i, k, sent, with_index, out, out_idx):
+def _store(i, best, best_i, k, sent, with_index, out, out_idx, inv):
     """Row i of out (and out_idx): the slots, sentinels left after a whole-cloud or bounded
-    search as inf (index -1: no such neighbour)."""
+    search as inf (index -1: no such neighbour); indices through ``inv`` when it is not empty
+    (original index -> row of the grid order)."""
     for j in range(k):
         if _empty_slot(best, best_i, j, sent, with_index):
             best[j] = np.float32(np.inf)
         out[i, j] = best[j]
-        if with_index:
-            out_idx[i, j] = best_i[j] if best[j] < np.float32(np.inf) else -1
+        if with_index and best[j] < np.float32(np.inf):
+            out_idx[i, j] = best_i[j] if inv.shape[0] == 0 else inv[best_i[j]]
+        elif with_index:
+            out_idx[i, j] = -1
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -390,7 +393,8 @@ def _next_rho(kth, rho, log_typ, first, h0):
 
 @njit(cache=True, nogil=True, inline="always")
 def _query_geometry(pts, i, geo):
-    """(query tuple, tol, distance to the farthest bounding-box corner) of point i."""
+    """(query tuple, tol, distance to the farthest bounding-box corner) of point i of ``pts``
+    (the level-0 sorted copy: the same float32 coordinates, read in query order)."""
     ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1 = geo
     qa = np.float64(pts[i, ax_a])
     qb = np.float64(pts[i, ax_b])
@@ -408,7 +412,7 @@ def _query_geometry(pts, i, geo):
 
 @njit(parallel=True, cache=True, nogil=True)
 def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, col_off, start_all,
-               sorted_all, sorted_c_all, order_all, pending, bound2, cell_factor, n_threads, out, with_index, out_idx):
+               sorted_all, sorted_c_all, order_all, pending, bound2, cell_factor, n_threads, out, with_index, out_idx, inv):
     """out[i, :] = the k smallest squared distances from point i to the cloud (inf if missing);
     with ``with_index``, out_idx[i, :] = their original indices (-1 if missing), ties in
     distance ordered by index (:func:`_scan_idx`).
@@ -425,17 +429,19 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
     column side is >= cell_factor·rho (few columns per box).
     Queries are handed to threads in blocks of BLOCK sorted points, round-robin (load balance).
     ``bound2`` >= 0: never search beyond the bound (the caller sets entries beyond it to inf).
+    ``inv`` empty: row i of the outputs is point i; else (the inverse of the level-0 order)
+    row s is the s-th point of the level-0 order and indices are rows of that order.
     """
     box = (bound2, np.inf if bound2 < 0.0 else math.sqrt(bound2), cell_factor)
     geo = (ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1)
     for t in prange(n_threads):
         _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
-                      a0, b0, box, pending, with_index, out, out_idx)
+                      a0, b0, box, pending, with_index, out, out_idx, inv)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
-                  a0, b0, box, pending, with_index, out, out_idx):
+                  a0, b0, box, pending, with_index, out, out_idx, inv):
     """Thread t's share of :func:`_query_all`: blocks t, t + n_threads, ... of BLOCK sorted points.
     Inlined into the parallel loop: as a separate (called) function the same queries took
     12-36 % longer. Helpers return flat tuples of scalars: numba's parfor array analysis fails
@@ -443,6 +449,8 @@ def _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, s
     n = pts.shape[0]
     n_blocks = (n + BLOCK - 1) // BLOCK
     order0 = order_all[0]
+    sp0 = sorted_all[0]  # the points in query order (sequential reads)
+    grid_rows = inv.shape[0] > 0
     best = np.empty(k, dtype=np.float32)  # a query's k slots
     best_i = np.empty(k, dtype=np.int32)  # and their indices
     cd = np.empty(RUN, dtype=np.float32)  # a run's candidate distances (_scan)
@@ -455,11 +463,11 @@ def _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, s
             i = order0[s_i]
             if not pending[i]:
                 continue
-            qx, qy, qz, qa, qb, qc, tol, far = _query_geometry(pts, i, geo)
+            qx, qy, qz, qa, qb, qc, tol, far = _query_geometry(sp0, s_i, geo)
             q = (qx, qy, qz, qa, qb, qc)
             sent, rho = _query(hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
                                a0, b0, q, min(rho, box[1]), tol, far, box, best, best_i, k, cd, cp, with_index)
-            _store(i, best, best_i, k, sent, with_index, out, out_idx)
+            _store(s_i if grid_rows else i, best, best_i, k, sent, with_index, out, out_idx, inv)
             rho, log_typ, first = _next_rho(np.float64(best[k - 1]), rho, log_typ, first, hs[0])
 
 
@@ -503,7 +511,7 @@ def _levels(lo: np.ndarray, hi: np.ndarray, cell_m: float):
 
 def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None = None,
                     cell_m: float = DEFAULT_CELL_M, cell_factor: float = DEFAULT_CELL_FACTOR, *,
-                    return_index: bool = False):
+                    return_index: bool = False, grid_order: bool = False):
     """Squared float32 distances (N, k) from every point of ``xyz`` to its k nearest points.
 
     The point itself is included (column 0, distance 0, unless an exact duplicate of lower
@@ -513,6 +521,12 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     (level-0 column side, metres) changes the speed only. With ``return_index``, also the
     (N, k) int64 indices of those neighbours (``-1`` where missing), each row ordered by
     (squared distance, index): equal distances go to the lower index.
+
+    With ``grid_order``, the rows come in the search's own order and the (N,) int64 ``order``
+    comes last: row r is point ``order[r]``, and indices are rows of that order (point
+    ``order[index]``); the neighbours and their ranks are the same (ties still go to the lower
+    index of ``xyz``). The search then reads and writes memory in sequence (a consumer that
+    works in that order and maps its results back once saves the scattered accesses).
     """
     pts = np.ascontiguousarray(np.asarray(xyz)[:, :3], dtype=np.float32)  # (N, 3) float32
     n = len(pts)
@@ -521,7 +535,8 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
         raise ConfigError(f"grid kNN: k must be >= 1, got {k}")
     if n == 0:
         empty = np.zeros((0, k), dtype=np.float32)
-        return (empty, np.zeros((0, k), dtype=np.int64)) if return_index else empty
+        res = (empty, np.zeros((0, k), dtype=np.int64)) if return_index else (empty,)
+        return res + (np.zeros(0, dtype=np.int64),) if grid_order else res if return_index else empty
     if not (cell_m > 0 and math.isfinite(cell_m)):
         raise ConfigError(f"grid kNN: cell_m must be a finite number > 0, got {cell_m!r}")
     lo3, hi3, finite = _bbox(pts)  # (3,), (3,) float64
@@ -548,12 +563,16 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     c0, c1 = float(lo3[ax_c]), float(hi3[ax_c])
     pending = np.ones(n, dtype=np.bool_)  # (N,) every query (the kernel skips settled ones)
     out_idx = np.empty((n, k) if return_index else (0, k), dtype=np.int64)  # (N, k) original indices
+    inv = np.empty(n if grid_order else 0, dtype=np.int32)  # (N,) row of each point in the grid order
+    if grid_order:
+        inv[order_all[0]] = np.arange(n, dtype=np.int32)
     _query_all(pts, k, ax_a, ax_b, ax_c, a0, float(hi3[ax_a]), b0, float(hi3[ax_b]), c0, c1,
                hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all, pending,
-               bound2, float(cell_factor), n_threads, out, bool(return_index), out_idx)
+               bound2, float(cell_factor), n_threads, out, bool(return_index), out_idx, inv)
     if distance_upper_bound is not None:
         beyond = out >= thr
         out[beyond] = np.inf
         if return_index:
             out_idx[beyond] = -1
-    return (out, out_idx) if return_index else out
+    res = (out, out_idx) if return_index else (out,)
+    return res + (order_all[0].astype(np.int64),) if grid_order else res if return_index else out

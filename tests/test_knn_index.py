@@ -103,3 +103,33 @@ def test_backends_agree_on_a_larger_cloud_with_clusters():
     ref_d, ref_i = brute(cloud[:1500], 9)  # the dense cluster alone, brute force
     c = knn_self(cloud[:1500], 9, return_index=True, sqr_dists=True, backend="numba")
     assert np.array_equal(c[0], ref_d) and np.array_equal(c[1], ref_i)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("bound", [None, 0.5])
+def test_grid_order_rows_are_the_same_neighbours_in_another_order(backend, bound):
+    """grid_order=True: row r is point order[r], indices are rows; mapped back through order,
+    distances, neighbours and ranks (ties by original index) equal brute force."""
+    rng = np.random.default_rng(7)
+    smooth = (rng.random((500, 3)) * np.array([9.0, 4.0, 1.0])).astype(np.float32)
+    for cloud in (smooth, lattice(300, 3)):
+        ref_d, ref_i = brute(cloud, 9, bound)
+        d, i, order = knn_self(cloud, 9, return_index=True, sqr_dists=True, backend=backend, grid_order=True,
+                               distance_upper_bound=bound)
+        assert order.dtype == np.int64 and np.array_equal(np.sort(order), np.arange(len(cloud)))
+        assert np.array_equal(d, ref_d[order])
+        found = i >= 0
+        assert np.array_equal(found, ref_i[order] >= 0)
+        assert np.array_equal(order[i[found]], ref_i[order][found])
+        d2, order2 = knn_self(cloud, 9, backend=backend, grid_order=True, distance_upper_bound=bound)  # metres, no index
+        assert np.array_equal(order2, order) and np.array_equal(d2, np.sqrt(ref_d[order]))
+    d, i, order = knn_self(np.zeros((0, 3), np.float32), 9, return_index=True, backend=backend, grid_order=True)
+    assert d.shape == i.shape == (0, 9) and order.shape == (0,)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba not installed")
+def test_grid_order_of_the_numba_backend_is_the_grid_not_the_input():
+    rng = np.random.default_rng(1)
+    cloud = (rng.random((3000, 3)) * np.array([80.0, 40.0, 2.0])).astype(np.float32)
+    _, order = knn_self(cloud, 5, backend="numba", grid_order=True)
+    assert not np.array_equal(order, np.arange(len(cloud)))  # a real reordering, checked above to be exact

@@ -57,12 +57,19 @@ def published_seen_data(name: str) -> tuple[SeenData, ...]:
             SeenData("wads", (), "labels", "selected", f"{src}: validation sequences", sequences=OFFICIAL_VALID_SEQUENCES))
 
 
-def features(xyz: np.ndarray, intensity_raw255: np.ndarray, k: int = 9):
+def features(xyz: np.ndarray, intensity_raw255: np.ndarray, k: int = 9, *, grid_order: bool = False):
     """Network inputs of one cloud: (x (N, 4) float32 normalised, dist + 1 (N, k) float32,
-    ind (N, k) int64), as the official dataset class computes them."""
+    ind (N, k) int64), as the official dataset class computes them.
+
+    With ``grid_order``, the rows come in the kNN's grid order and ``order`` (N,) int64 comes
+    last: row r is point ``order[r]``, ``ind`` holds rows (:func:`snowbench.neighbors.knn_self`);
+    the network gives each point the same result in either order."""
     from snowbench.neighbors import knn_self
 
-    dist, ind = knn_self(xyz, k, return_index=True)  # (N, k) float32 metres, (N, k) int64
+    res = knn_self(xyz, k, return_index=True, grid_order=grid_order)  # (N, k) float32 metres, (N, k) int64
+    dist, ind = res[0], res[1]
+    if grid_order:
+        xyz, intensity_raw255 = np.take(xyz, res[2], axis=0), np.take(intensity_raw255, res[2])
     if len(xyz) < k:  # fewer points than neighbours: repeat the farthest one found (never in WADS)
         last = np.maximum((ind >= 0).sum(1) - 1, 0)
         rows = np.arange(len(xyz))
@@ -73,7 +80,7 @@ def features(xyz: np.ndarray, intensity_raw255: np.ndarray, k: int = 9):
 
     dist = np.ascontiguousarray(dist, dtype=np.float32)
     x = fast.features(xyz, intensity_raw255, dist, MEAN, STD)  # float64 arithmetic, as the official code
-    return x, dist, ind
+    return (x, dist, ind, res[2]) if grid_order else (x, dist, ind)
 
 
 class OutDet(SnowFilter):
@@ -160,8 +167,10 @@ class OutDet(SnowFilter):
 
         self.prepare()
         n_threads = resolve_threads(self.threads)
-        x, dist, ind = features(scan.xyz, scan.intensity_as("raw255"))
-        z = fast.margins(self.eval_weights_, x, dist, ind, threads=n_threads)  # (N,) float32 logit 1 - logit 0
+        # in the kNN's grid order (neighbours near in memory), mapped back to the scan's order once
+        x, dist, ind, order = features(scan.xyz, scan.intensity_as("raw255"), grid_order=True)
+        z = np.empty(len(order), dtype=np.float32)
+        z[order] = fast.margins(self.eval_weights_, x, dist, ind, threads=n_threads)  # logit 1 - logit 0
         prob = 1.0 / (1.0 + np.exp(-z.astype(np.float64)))  # softmax probability of class 1
         return z > 0, prob.astype(np.float32)
 
