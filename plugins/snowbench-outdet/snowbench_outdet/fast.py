@@ -29,6 +29,7 @@ disk); the filter imports this module on use.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -179,7 +180,6 @@ def _forward(w: EvalWeights, x, dist, ind, threads, w_head: np.ndarray, b_head: 
     """The network on chunks of points (see :func:`logits`), its head ``w_head`` (R, C) and
     ``b_head`` (R,); returns the (R, N) float32 head outputs."""
     import itertools
-    from concurrent.futures import ThreadPoolExecutor
 
     import torch
     import torch.nn.functional as fn
@@ -190,14 +190,14 @@ def _forward(w: EvalWeights, x, dist, ind, threads, w_head: np.ndarray, b_head: 
     threads = max(1, min(int(threads), n_chunks))
     m = min(n, CHUNK)
     t = {k: torch.from_numpy(v) for k, v in vars(w).items()}
-    h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
+    h1 = _scratch("h1", n, c)  # (N, C) conv1 features of every point
     h1t = torch.from_numpy(h1)
     out_t = torch.empty((w_head.shape[0], n), dtype=torch.float32)  # (R, N): the head's outputs, transposed
     w_head_t = torch.from_numpy(np.ascontiguousarray(w_head, dtype=np.float32))  # (R, C)
     b_col = torch.from_numpy(np.ascontiguousarray(b_head, dtype=np.float32))[:, None]  # (R, 1)
 
     def conv1(chunks):
-        g = np.empty((m, w.w1flat.shape[0]), dtype=np.float32)  # (chunk, K * 5) distances and input rows
+        g = _scratch("g1", m, w.w1flat.shape[0])  # (chunk, K * 5) distances and input rows
         gt = torch.from_numpy(g)
         for ci in chunks:
             i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
@@ -207,8 +207,8 @@ def _forward(w: EvalWeights, x, dist, ind, threads, w_head: np.ndarray, b_head: 
             _bn_lrelu(h1[i0:i1], w.s1, w.t1)  # BN1, LeakyReLU
 
     def conv2(chunks):
-        g = np.empty((m, w.w2skip.shape[0]), dtype=np.float32)  # (chunk, K * C + 4) neighbour rows, inputs
-        a = torch.empty((m, c), dtype=torch.float32)  # (chunk, C) conv2 sums
+        g = _scratch("g2", m, w.w2skip.shape[0])  # (chunk, K * C + 4) neighbour rows, inputs
+        a = torch.from_numpy(_scratch("a2", m, c))  # (chunk, C) conv2 sums
         gt = torch.from_numpy(g)
         for ci in chunks:
             i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
@@ -225,11 +225,41 @@ def _forward(w: EvalWeights, x, dist, ind, threads, w_head: np.ndarray, b_head: 
             conv1(range(n_chunks))
             conv2(range(n_chunks))
         else:
-            with ThreadPoolExecutor(threads) as pool:
-                for stage in (conv1, conv2):
-                    nxt = itertools.count()
-                    list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
+            pool = _pool(threads)
+            for stage in (conv1, conv2):
+                nxt = itertools.count()
+                list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
     return out_t.numpy()
+
+
+_LOCAL = threading.local()  # per-thread scratch arrays (:func:`_scratch`)
+_POOL = {"pool": None, "pid": None, "n": 0}
+_POOL_LOCK = threading.Lock()
+
+
+def _scratch(name: str, rows: int, cols: int) -> np.ndarray:
+    """This thread's (rows, cols) float32 scratch array ``name``, kept for the next call: a new
+    array's pages are faulted in again on every frame (~3,600 page faults and ~10 ms of system
+    time per WADS frame were measured with fresh buffers)."""
+    bufs = _LOCAL.__dict__.setdefault("bufs", {})
+    b = bufs.get(name)
+    if b is None or b.shape[0] < rows or b.shape[1] != cols:
+        b = bufs[name] = np.empty((rows, cols), dtype=np.float32)
+    return b[:rows]
+
+
+def _pool(n: int):
+    """A thread pool of ``n`` threads kept between calls (so are its threads' scratch arrays);
+    made again for another ``n`` or in a forked child (whose copy has no threads)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    with _POOL_LOCK:
+        if _POOL["pool"] is None or _POOL["pid"] != os.getpid() or _POOL["n"] != n:
+            if _POOL["pool"] is not None and _POOL["pid"] == os.getpid():
+                _POOL["pool"].shutdown(wait=False)
+            _POOL.update(pool=ThreadPoolExecutor(n, thread_name_prefix="outdet-forward"), pid=os.getpid(), n=n)
+        return _POOL["pool"]
 
 
 def _take(counter, n_items):

@@ -103,3 +103,31 @@ def test_describe_lists_every_parameter():
     text = describe("outdet")
     for p in ("weights", "threads"):
         assert p in text
+
+
+@pytest.mark.torch
+def test_forward_thread_pool_and_scratch_survive_a_fork_and_other_sizes():
+    """fast.py keeps its thread pool and per-thread scratch arrays between calls: a forked child
+    (whose copy of the pool has no threads) and a smaller cloud after a larger one still give
+    the reference result."""
+    import multiprocessing
+
+    from snowbench_outdet import fast
+    from snowbench_outdet.filter import features
+
+    f = snowbench.create_filter("outdet")
+    f.prepare()
+    s = snowbench.create_dataset("toy").load(0)
+    x, d, i = features(s.xyz, s.intensity_as("raw255"))
+    ref = fast.margins(f.eval_weights_, x, d, i, threads=2)  # the parent's pool and scratch exist now
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=lambda: queue.put(fast.margins(f.eval_weights_, x, d, i, threads=2)))
+    child.start()
+    got = queue.get(timeout=120)
+    child.join(60)
+    assert child.exitcode == 0 and np.array_equal(got, ref)
+    x2, d2, i2 = features(s.xyz[:500], s.intensity_as("raw255")[:500])  # a smaller cloud: views of the kept arrays
+    with torch.no_grad():
+        want = f.net_(torch.from_numpy(x2), torch.from_numpy(d2), torch.from_numpy(i2)).numpy()
+    np.testing.assert_allclose(fast.margins(f.eval_weights_, x2, d2, i2, threads=2), want[:, 1] - want[:, 0], rtol=1e-5, atol=1e-4)
