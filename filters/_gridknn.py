@@ -47,6 +47,7 @@ first-call times in docs/fast-knn.md); this module imports numba at the top, so 
 from __future__ import annotations
 
 import math
+import threading
 
 import numba
 import numpy as np
@@ -490,6 +491,25 @@ def _bbox(pts):
     return lo, hi, finite
 
 
+_LOCAL = threading.local()  # per-thread index arrays kept between calls (:func:`_scratch`)
+#: Largest index array (bytes) kept between calls; bigger ones are made anew each time.
+SCRATCH_MAX_BYTES = 64 << 20
+
+
+def _scratch(name: str, shape: tuple, dtype) -> np.ndarray:
+    """This thread's array ``name`` of ``shape`` (contents undefined): a view of a buffer kept
+    for the next call. New arrays' pages are faulted in again on every call: ~8 ms of system
+    time per WADS frame for the index arrays (sorted copies, orders, column starts)."""
+    size = math.prod(shape)
+    if size * np.dtype(dtype).itemsize > SCRATCH_MAX_BYTES:
+        return np.empty(shape, dtype=dtype)
+    bufs = _LOCAL.__dict__.setdefault("bufs", {})
+    b = bufs.get(name)
+    if b is None or b.size < size or b.dtype != dtype:
+        b = bufs[name] = np.empty(max(size, 1), dtype=dtype)
+    return b[:size].reshape(shape)
+
+
 def _levels(lo: np.ndarray, hi: np.ndarray, cell_m: float):
     """Grid axes, origin and per-level column sides and counts, from the bounding box."""
     ext = hi - lo
@@ -545,10 +565,10 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     ax_a, ax_b, ax_c, a0, b0, hs, nas, nbs = _levels(lo3, hi3, cell_m)
     n_levels = len(hs)
     col_off = np.concatenate([[0], np.cumsum(nas * nbs)]).astype(np.int64)  # (L+1,)
-    start_all = np.empty(int(col_off[-1]) + n_levels, dtype=np.int32)  # level l: ncol_l + 1
-    order_all = np.empty((n_levels, n), dtype=np.int32)  # (L, N) original index per slot
-    sorted_all = np.empty((n_levels, n, 3), dtype=np.float32)  # (L, N, 3) points per slot
-    sorted_c_all = np.empty((n_levels, n), dtype=np.float32)  # (L, N) third coordinate
+    start_all = _scratch("start", (int(col_off[-1]) + n_levels,), np.int32)  # level l: ncol_l + 1
+    order_all = _scratch("order", (n_levels, n), np.int32)  # (L, N) original index per slot
+    sorted_all = _scratch("sorted", (n_levels, n, 3), np.float32)  # (L, N, 3) points per slot
+    sorted_c_all = _scratch("sorted_c", (n_levels, n), np.float32)  # (L, N) third coordinate
     n_threads = numba.get_num_threads()
     zperm = np.argsort(pts[:, ax_c]).astype(np.int32)  # (N,) ascending third axis (SIMD sort)
     _build_all(pts, zperm, ax_a, ax_b, ax_c, a0, b0, hs, nas, nbs, col_off, start_all, order_all,
@@ -561,9 +581,10 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
         bound2 = float(thr) * (1.0 + 1e-5) + 1e-12  # settle a little beyond the threshold
     out = np.empty((n, k), dtype=np.float32)  # (N, k) float32, squared
     c0, c1 = float(lo3[ax_c]), float(hi3[ax_c])
-    pending = np.ones(n, dtype=np.bool_)  # (N,) every query (the kernel skips settled ones)
+    pending = _scratch("pending", (n,), np.bool_)  # (N,) every query (the kernel skips settled ones)
+    pending[:] = True
     out_idx = np.empty((n, k) if return_index else (0, k), dtype=np.int64)  # (N, k) original indices
-    inv = np.empty(n if grid_order else 0, dtype=np.int32)  # (N,) row of each point in the grid order
+    inv = _scratch("inv", (n if grid_order else 0,), np.int32)  # (N,) row of each point in the grid order
     if grid_order:
         inv[order_all[0]] = np.arange(n, dtype=np.int32)
     _query_all(pts, k, ax_a, ax_b, ax_c, a0, float(hi3[ax_a]), b0, float(hi3[ax_b]), c0, c1,

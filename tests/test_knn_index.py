@@ -133,3 +133,25 @@ def test_grid_order_of_the_numba_backend_is_the_grid_not_the_input():
     cloud = (rng.random((3000, 3)) * np.array([80.0, 40.0, 2.0])).astype(np.float32)
     _, order = knn_self(cloud, 5, backend="numba", grid_order=True)
     assert not np.array_equal(order, np.arange(len(cloud)))  # a real reordering, checked above to be exact
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba not installed")
+def test_kept_index_arrays_are_per_thread_and_any_size():
+    """The numba search keeps its index arrays between calls, one set per thread: calls from two
+    threads at once, on clouds of other sizes in turn, each equal brute force."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(11)
+    clouds = [(rng.random((n, 3)) * np.array([7.0, 5.0, 1.0])).astype(np.float32) for n in (700, 60, 450, 5, 700)]
+    refs = [brute(c, 9) for c in clouds]
+
+    def run(j):
+        return [knn_self(clouds[(j + r) % len(clouds)], 9, return_index=True, sqr_dists=True, backend="numba")
+                for r in range(len(clouds))]
+
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(run, range(2)))
+    for j, res in enumerate(results):
+        for r, (d, i) in enumerate(res):
+            ref_d, ref_i = refs[(j + r) % len(clouds)]
+            assert np.array_equal(d, ref_d) and np.array_equal(i, ref_i)
