@@ -14,12 +14,17 @@ per WADS frame, is never built):
   neighbours' conv1 rows and the point's 4 inputs into a reused (chunk, 292) buffer;
   ``torch.addmm`` multiplies it by one (292, 32) matrix, conv2's weight times BatchNorm's
   scale over the skip projection's weight, and adds BatchNorm's shift; LeakyReLU; the linear
-  layer as a (2, 32) @ (32, chunk) product.
+  layer as a (2, 32) @ (32, chunk) product (:func:`logits`), or, for the filter's decision,
+  as one output channel, logit 1 minus logit 0, a (1, 32) @ (32, chunk) product
+  (:func:`margins`).
 
 The numba kernels are serial and, like torch's operations, release the GIL; :func:`logits`
-runs the chunks on a pool of Python threads with torch's intra-op threads set to 1 (numba's
-parallel loops and torch's threads are two OpenMP pools that, on a loaded 2-core machine,
-spin against each other: several times slower).
+and :func:`margins` run the chunks on a pool of Python threads with torch's intra-op threads
+set to 1 (numba's parallel loops and torch's threads are two OpenMP pools that, on a loaded
+2-core machine, spin against each other: several times slower). The pool and each thread's
+buffers are kept between calls. The rows may come in any order (the filter passes them in
+the kNN's grid order, :func:`snowbench.neighbors.knn_self` with ``grid_order``): each point's
+result depends only on its own row and its neighbours' rows.
 
 Float32 throughout; sums run in another order than the reference modules', so logits agree
 to rounding. :func:`features` computes the inputs in one numba pass with the float64

@@ -12,7 +12,9 @@ sporsho/3D_OutDet (commit 49c1a1a) compute it:
    (:data:`MEAN`, :data:`STD`; intensity on WADS's raw 0..255 scale);
 4. the network (:mod:`snowbench_outdet.model`; evaluated on the CPU by
    :mod:`snowbench_outdet.fast`), argmax of two logits, class 1 = snow (WADS label 110; a tie
-   goes to class 0, as ``torch.argmax``). The score is the softmax probability of class 1.
+   goes to class 0, as ``torch.argmax``), computed as the sign of logit 1 minus logit 0 (one
+   output channel, :func:`snowbench_outdet.fast.margins`). The score is the softmax
+   probability of class 1, the logistic function of that difference.
 
 The official evaluation scores de-duplicated WADS files (``dataset/remove_duplicate.py``:
 ``np.unique`` over x, y, z, intensity and label); snowbench's ``wads`` dataset de-duplicates
