@@ -137,19 +137,19 @@ def run_rounds(jobs, scan, rounds):
             f(scan) if callable(f) else f.predict_with_score(scan) if f.has_score else f.predict_snow(scan)
             times[name].append(1e3 * (time.perf_counter() - t))
             cpu[name].append(1e3 * (time.process_time() - c))
-        t0 = time.perf_counter()
+        t0 = time.perf_counter(), time.process_time()
         d, ind, order = knn_self(xyz, 9, return_index=True, grid_order=True)
-        t1 = time.perf_counter()
+        t1 = time.perf_counter(), time.process_time()
         x = fast.features(np.take(xyz, order, axis=0), np.take(inten, order), d, MEAN, STD)
-        t2 = time.perf_counter()
+        t2 = time.perf_counter(), time.process_time()
         z_rows = fast.margins(w, x, d, ind, threads=2)
-        t3 = time.perf_counter()
+        t3 = time.perf_counter(), time.process_time()
         z = np.empty_like(z_rows)
         z[order] = z_rows
         _ = z > 0, (1.0 / (1.0 + np.exp(-z.astype(np.float64)))).astype(np.float32)
-        t4 = time.perf_counter()
-        for k, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
-            stages[k].append(1e3 * dt)
+        t4 = time.perf_counter(), time.process_time()
+        for k, (a, b) in zip(stages, ((t0, t1), (t1, t2), (t2, t3), (t3, t4)), strict=True):
+            stages[k].append((1e3 * (b[0] - a[0]), 1e3 * (b[1] - a[1])))  # (wall ms, process CPU ms)
         acc = {k: [0.0, 0.0] for k in LAYERS}
         if not np.array_equal(layer_times(w, x, d, ind, acc), z_rows):
             raise SystemExit("bench_outdet: the per-layer replica's margins differ from fast.margins'")
@@ -190,9 +190,9 @@ def main() -> int:
           f"{numba.get_num_threads()} ({numba.threading_layer()}), median ms (wall; process CPU time, all threads):")
     for k, v in med.items():
         print(f"  {k:<24} {v:8.1f}   (range {min(times[k]):.1f}-{max(times[k]):.1f}); CPU {statistics.median(cpu_times[k]):.1f}")
-    print("  outdet stages, timed one by one in the same rounds:")
+    print("  outdet stages, timed one by one in the same rounds (wall ms; process CPU ms):")
     for k, v in stages.items():
-        print(f"    {k:<22} {statistics.median(v):8.1f}")
+        print(f"    {k:<34} {statistics.median(a for a, _ in v):8.1f}; CPU {statistics.median(c for _, c in v):.1f}")
     net_cpu = sum(statistics.median(v[1] for v in layers[k]) for k in LAYERS)
     print("  forward pass layer by layer, 1 thread (wall ms, thread CPU ms, share of CPU):")
     for k in LAYERS:
@@ -203,7 +203,9 @@ def main() -> int:
     cpu_r = [a / b for a, b in zip(cpu_times["outdet"], cpu_times["Open3D ROR"], strict=True)]
     print(f"  ratio of CPU times outdet / ROR: {statistics.median(cpu_r):.2f} (per-round median; range "
           f"{min(cpu_r):.2f}-{max(cpu_r):.2f})")
-    print(f"  ratio kNN alone / ROR: {statistics.median(stages['kNN (9, with indices, grid order)']) / med['Open3D ROR']:.2f}")
+    knn = stages["kNN (9, with indices, grid order)"]
+    print(f"  ratio kNN alone / ROR: {statistics.median(a for a, _ in knn) / med['Open3D ROR']:.2f}; of CPU times "
+          f"{statistics.median(c for _, c in knn) / statistics.median(cpu_times['Open3D ROR']):.2f}")
     for k in times:
         if k.startswith("outdet at "):
             r = [a / b for a, b in zip(times[k], times["Open3D ROR"], strict=True)]
