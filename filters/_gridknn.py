@@ -28,6 +28,10 @@ Structure
   inserted), and a column's window is scanned in runs of :data:`RUN` points: distances first,
   the ones below the current k-th kept without a branch, then inserted. The insertion test's
   mispredicted branches, not the distances, were most of the scan's time.
+- Queries run in level-0 column order and read their coordinates from the level-0 sorted
+  copy; with ``grid_order`` the output rows (and indices) are in that order too, so memory is
+  read and written in sequence. The index arrays are per-thread buffers kept between calls
+  (:func:`_scratch`).
 
 Exactness: stopping needs the k-th squared float32 distance below the bound² times (1 − 1e-5),
 with the bound shrunk by 1e-9 × the coordinates' magnitude, which covers float32 distance
