@@ -20,11 +20,15 @@ at git revision REV (the before/after of a speed change, with its ratio to ROR).
 Usage (from the repository root)::
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_outdet.py --rounds 9 [--against main]
+
+``OMP_WAIT_POLICY=PASSIVE`` in the environment makes idle OpenMP workers (numba's kNN threads)
+sleep instead of spinning after a parallel region; the header says which policy ran.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -187,7 +191,8 @@ def main() -> int:
     med = {k: statistics.median(v) for k, v in times.items()}
     ratios = [a / b for a, b in zip(times["outdet"], times["Open3D ROR"], strict=True)]
     print(f"CPU {cpu}; frame 36/{FRAME}, {len(scan)} points (de-duplicated), {args.rounds} rounds, numba threads "
-          f"{numba.get_num_threads()} ({numba.threading_layer()}), median ms (wall; process CPU time, all threads):")
+          f"{numba.get_num_threads()} ({numba.threading_layer()}), OMP_WAIT_POLICY "
+          f"{os.environ.get('OMP_WAIT_POLICY', 'unset')}, median ms (wall; process CPU time, all threads):")
     for k, v in med.items():
         print(f"  {k:<24} {v:8.1f}   (range {min(times[k]):.1f}-{max(times[k]):.1f}); CPU {statistics.median(cpu_times[k]):.1f}")
     print("  outdet stages, timed one by one in the same rounds (wall ms; process CPU ms):")
