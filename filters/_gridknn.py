@@ -29,8 +29,8 @@ Structure
   the ones below the current k-th kept without a branch, then inserted. The insertion test's
   mispredicted branches, not the distances, were most of the scan's time.
 - Queries run in level-0 column order and read their coordinates from the level-0 sorted
-  copy; with ``grid_order`` the output rows (and indices) are in that order too, so memory is
-  read and written in sequence. The index arrays are per-thread buffers kept between calls
+  copy; with ``grid_order`` the output rows (and indices) are in that order too, so the query
+  points are read and the rows written in sequence. The index arrays are per-thread buffers kept between calls
   (:func:`_scratch`).
 
 Exactness: stopping needs the k-th squared float32 distance below the bound² times (1 − 1e-5),
@@ -549,8 +549,8 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     With ``grid_order``, the rows come in the search's own order and the (N,) int64 ``order``
     comes last: row r is point ``order[r]``, and indices are rows of that order (point
     ``order[index]``); the neighbours and their ranks are the same (ties still go to the lower
-    index of ``xyz``). The search then reads and writes memory in sequence (a consumer that
-    works in that order and maps its results back once saves the scattered accesses).
+    index of ``xyz``). The search then writes its rows in sequence (a consumer that works in
+    that order and maps its results back once saves the scattered accesses).
     """
     pts = np.ascontiguousarray(np.asarray(xyz)[:, :3], dtype=np.float32)  # (N, 3) float32
     n = len(pts)

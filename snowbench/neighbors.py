@@ -41,9 +41,9 @@ def knn_self(xyz, k: int, *, return_index: bool = False, distance_upper_bound: f
         Return the rows in the search's own order, with that order: row ``r`` is point
         ``order[r]`` and the indices are rows of that order (the neighbour of row ``r`` is point
         ``order[index[r, j]]``). Neighbours, distances and ranks (ties in original index order)
-        are unchanged. With numba the order is the grid's (spatially local, and the search reads
-        and writes memory in sequence: faster for a consumer that works in that order and maps
-        its results back once); with pykdtree it is ``arange(N)``.
+        are unchanged. With numba the order is the grid's (spatially local, and the search writes
+        its rows in sequence: faster for a consumer that works in that order and maps its
+        results back once); with pykdtree it is ``arange(N)``.
 
     Returns
     -------
