@@ -28,6 +28,10 @@ Structure
   inserted), and a column's window is scanned in runs of :data:`RUN` points: distances first,
   the ones below the current k-th kept without a branch, then inserted. The insertion test's
   mispredicted branches, not the distances, were most of the scan's time.
+- Queries run in level-0 column order and read their coordinates from the level-0 sorted
+  copy; with ``grid_order`` the output rows (and indices) are in that order too, so the query
+  points are read and the rows written in sequence. The index arrays are per-thread buffers kept between calls
+  (:func:`_scratch`).
 
 Exactness: stopping needs the k-th squared float32 distance below the bound² times (1 − 1e-5),
 with the bound shrunk by 1e-9 × the coordinates' magnitude, which covers float32 distance
@@ -47,6 +51,7 @@ first-call times in docs/fast-knn.md); this module imports numba at the top, so 
 from __future__ import annotations
 
 import math
+import threading
 
 import numba
 import numpy as np
@@ -363,15 +368,18 @@ def _query(hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _store(i, best, best_i, k, sent, with_index, out, out_idx):
+def _store(i, best, best_i, k, sent, with_index, out, out_idx, inv):
     """Row i of out (and out_idx): the slots, sentinels left after a whole-cloud or bounded
-    search as inf (index -1: no such neighbour)."""
+    search as inf (index -1: no such neighbour); indices through ``inv`` when it is not empty
+    (original index -> row of the grid order)."""
     for j in range(k):
         if _empty_slot(best, best_i, j, sent, with_index):
             best[j] = np.float32(np.inf)
         out[i, j] = best[j]
-        if with_index:
-            out_idx[i, j] = best_i[j] if best[j] < np.float32(np.inf) else -1
+        if with_index and best[j] < np.float32(np.inf):
+            out_idx[i, j] = best_i[j] if inv.shape[0] == 0 else inv[best_i[j]]
+        elif with_index:
+            out_idx[i, j] = -1
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -390,7 +398,8 @@ def _next_rho(kth, rho, log_typ, first, h0):
 
 @njit(cache=True, nogil=True, inline="always")
 def _query_geometry(pts, i, geo):
-    """(query tuple, tol, distance to the farthest bounding-box corner) of point i."""
+    """(query tuple, tol, distance to the farthest bounding-box corner) of point i of ``pts``
+    (the level-0 sorted copy: the same float32 coordinates, read in query order)."""
     ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1 = geo
     qa = np.float64(pts[i, ax_a])
     qb = np.float64(pts[i, ax_b])
@@ -408,7 +417,7 @@ def _query_geometry(pts, i, geo):
 
 @njit(parallel=True, cache=True, nogil=True)
 def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, col_off, start_all,
-               sorted_all, sorted_c_all, order_all, pending, bound2, cell_factor, n_threads, out, with_index, out_idx):
+               sorted_all, sorted_c_all, order_all, pending, bound2, cell_factor, n_threads, out, with_index, out_idx, inv):
     """out[i, :] = the k smallest squared distances from point i to the cloud (inf if missing);
     with ``with_index``, out_idx[i, :] = their original indices (-1 if missing), ties in
     distance ordered by index (:func:`_scan_idx`).
@@ -425,17 +434,19 @@ def _query_all(pts, k, ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1, hs, nas, nbs, c
     column side is >= cell_factor·rho (few columns per box).
     Queries are handed to threads in blocks of BLOCK sorted points, round-robin (load balance).
     ``bound2`` >= 0: never search beyond the bound (the caller sets entries beyond it to inf).
+    ``inv`` empty: row i of the outputs is point i; else (the inverse of the level-0 order)
+    row s is the s-th point of the level-0 order and indices are rows of that order.
     """
     box = (bound2, np.inf if bound2 < 0.0 else math.sqrt(bound2), cell_factor)
     geo = (ax_a, ax_b, ax_c, a0, a1, b0, b1, c0, c1)
     for t in prange(n_threads):
         _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
-                      a0, b0, box, pending, with_index, out, out_idx)
+                      a0, b0, box, pending, with_index, out, out_idx, inv)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
-                  a0, b0, box, pending, with_index, out, out_idx):
+                  a0, b0, box, pending, with_index, out, out_idx, inv):
     """Thread t's share of :func:`_query_all`: blocks t, t + n_threads, ... of BLOCK sorted points.
     Inlined into the parallel loop: as a separate (called) function the same queries took
     12-36 % longer. Helpers return flat tuples of scalars: numba's parfor array analysis fails
@@ -443,6 +454,8 @@ def _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, s
     n = pts.shape[0]
     n_blocks = (n + BLOCK - 1) // BLOCK
     order0 = order_all[0]
+    sp0 = sorted_all[0]  # the points in query order (sequential reads)
+    grid_rows = inv.shape[0] > 0
     best = np.empty(k, dtype=np.float32)  # a query's k slots
     best_i = np.empty(k, dtype=np.int32)  # and their indices
     cd = np.empty(RUN, dtype=np.float32)  # a run's candidate distances (_scan)
@@ -455,11 +468,11 @@ def _query_thread(t, n_threads, pts, k, geo, hs, nas, nbs, col_off, start_all, s
             i = order0[s_i]
             if not pending[i]:
                 continue
-            qx, qy, qz, qa, qb, qc, tol, far = _query_geometry(pts, i, geo)
+            qx, qy, qz, qa, qb, qc, tol, far = _query_geometry(sp0, s_i, geo)
             q = (qx, qy, qz, qa, qb, qc)
             sent, rho = _query(hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all,
                                a0, b0, q, min(rho, box[1]), tol, far, box, best, best_i, k, cd, cp, with_index)
-            _store(i, best, best_i, k, sent, with_index, out, out_idx)
+            _store(s_i if grid_rows else i, best, best_i, k, sent, with_index, out, out_idx, inv)
             rho, log_typ, first = _next_rho(np.float64(best[k - 1]), rho, log_typ, first, hs[0])
 
 
@@ -480,6 +493,25 @@ def _bbox(pts):
             lo[d] = min(lo[d], v)
             hi[d] = max(hi[d], v)
     return lo, hi, finite
+
+
+_LOCAL = threading.local()  # per-thread index arrays kept between calls (:func:`_scratch`)
+#: Largest index array (bytes) kept between calls; bigger ones are made anew each time.
+SCRATCH_MAX_BYTES = 64 << 20
+
+
+def _scratch(name: str, shape: tuple, dtype) -> np.ndarray:
+    """This thread's array ``name`` of ``shape`` (contents undefined): a view of a buffer kept
+    for the next call. New arrays' pages are faulted in again on every call: ~8 ms of system
+    time per WADS frame for the index arrays (sorted copies, orders, column starts)."""
+    size = math.prod(shape)
+    if size * np.dtype(dtype).itemsize > SCRATCH_MAX_BYTES:
+        return np.empty(shape, dtype=dtype)
+    bufs = _LOCAL.__dict__.setdefault("bufs", {})
+    b = bufs.get(name)
+    if b is None or b.size < size or b.dtype != dtype:
+        b = bufs[name] = np.empty(max(size, 1), dtype=dtype)
+    return b[:size].reshape(shape)
 
 
 def _levels(lo: np.ndarray, hi: np.ndarray, cell_m: float):
@@ -503,7 +535,7 @@ def _levels(lo: np.ndarray, hi: np.ndarray, cell_m: float):
 
 def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None = None,
                     cell_m: float = DEFAULT_CELL_M, cell_factor: float = DEFAULT_CELL_FACTOR, *,
-                    return_index: bool = False):
+                    return_index: bool = False, grid_order: bool = False):
     """Squared float32 distances (N, k) from every point of ``xyz`` to its k nearest points.
 
     The point itself is included (column 0, distance 0, unless an exact duplicate of lower
@@ -513,6 +545,12 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     (level-0 column side, metres) changes the speed only. With ``return_index``, also the
     (N, k) int64 indices of those neighbours (``-1`` where missing), each row ordered by
     (squared distance, index): equal distances go to the lower index.
+
+    With ``grid_order``, the rows come in the search's own order and the (N,) int64 ``order``
+    comes last: row r is point ``order[r]``, and indices are rows of that order (point
+    ``order[index]``); the neighbours and their ranks are the same (ties still go to the lower
+    index of ``xyz``). The search then writes its rows in sequence (a consumer that works in
+    that order and maps its results back once saves the scattered accesses).
     """
     pts = np.ascontiguousarray(np.asarray(xyz)[:, :3], dtype=np.float32)  # (N, 3) float32
     n = len(pts)
@@ -521,7 +559,8 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
         raise ConfigError(f"grid kNN: k must be >= 1, got {k}")
     if n == 0:
         empty = np.zeros((0, k), dtype=np.float32)
-        return (empty, np.zeros((0, k), dtype=np.int64)) if return_index else empty
+        res = (empty, np.zeros((0, k), dtype=np.int64)) if return_index else (empty,)
+        return res + (np.zeros(0, dtype=np.int64),) if grid_order else res if return_index else empty
     if not (cell_m > 0 and math.isfinite(cell_m)):
         raise ConfigError(f"grid kNN: cell_m must be a finite number > 0, got {cell_m!r}")
     lo3, hi3, finite = _bbox(pts)  # (3,), (3,) float64
@@ -530,10 +569,10 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
     ax_a, ax_b, ax_c, a0, b0, hs, nas, nbs = _levels(lo3, hi3, cell_m)
     n_levels = len(hs)
     col_off = np.concatenate([[0], np.cumsum(nas * nbs)]).astype(np.int64)  # (L+1,)
-    start_all = np.empty(int(col_off[-1]) + n_levels, dtype=np.int32)  # level l: ncol_l + 1
-    order_all = np.empty((n_levels, n), dtype=np.int32)  # (L, N) original index per slot
-    sorted_all = np.empty((n_levels, n, 3), dtype=np.float32)  # (L, N, 3) points per slot
-    sorted_c_all = np.empty((n_levels, n), dtype=np.float32)  # (L, N) third coordinate
+    start_all = _scratch("start", (int(col_off[-1]) + n_levels,), np.int32)  # level l: ncol_l + 1
+    order_all = _scratch("order", (n_levels, n), np.int32)  # (L, N) original index per slot
+    sorted_all = _scratch("sorted", (n_levels, n, 3), np.float32)  # (L, N, 3) points per slot
+    sorted_c_all = _scratch("sorted_c", (n_levels, n), np.float32)  # (L, N) third coordinate
     n_threads = numba.get_num_threads()
     zperm = np.argsort(pts[:, ax_c]).astype(np.int32)  # (N,) ascending third axis (SIMD sort)
     _build_all(pts, zperm, ax_a, ax_b, ax_c, a0, b0, hs, nas, nbs, col_off, start_all, order_all,
@@ -546,14 +585,19 @@ def grid_knn_sqdist(xyz: np.ndarray, k: int, distance_upper_bound: float | None 
         bound2 = float(thr) * (1.0 + 1e-5) + 1e-12  # settle a little beyond the threshold
     out = np.empty((n, k), dtype=np.float32)  # (N, k) float32, squared
     c0, c1 = float(lo3[ax_c]), float(hi3[ax_c])
-    pending = np.ones(n, dtype=np.bool_)  # (N,) every query (the kernel skips settled ones)
+    pending = _scratch("pending", (n,), np.bool_)  # (N,) every query (the kernel skips settled ones)
+    pending[:] = True
     out_idx = np.empty((n, k) if return_index else (0, k), dtype=np.int64)  # (N, k) original indices
+    inv = _scratch("inv", (n if grid_order else 0,), np.int32)  # (N,) row of each point in the grid order
+    if grid_order:
+        inv[order_all[0]] = np.arange(n, dtype=np.int32)
     _query_all(pts, k, ax_a, ax_b, ax_c, a0, float(hi3[ax_a]), b0, float(hi3[ax_b]), c0, c1,
                hs, nas, nbs, col_off, start_all, sorted_all, sorted_c_all, order_all, pending,
-               bound2, float(cell_factor), n_threads, out, bool(return_index), out_idx)
+               bound2, float(cell_factor), n_threads, out, bool(return_index), out_idx, inv)
     if distance_upper_bound is not None:
         beyond = out >= thr
         out[beyond] = np.inf
         if return_index:
             out_idx[beyond] = -1
-    return (out, out_idx) if return_index else out
+    res = (out, out_idx) if return_index else (out,)
+    return res + (order_all[0].astype(np.int64),) if grid_order else res if return_index else out

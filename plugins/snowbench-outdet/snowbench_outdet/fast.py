@@ -14,12 +14,17 @@ per WADS frame, is never built):
   neighbours' conv1 rows and the point's 4 inputs into a reused (chunk, 292) buffer;
   ``torch.addmm`` multiplies it by one (292, 32) matrix, conv2's weight times BatchNorm's
   scale over the skip projection's weight, and adds BatchNorm's shift; LeakyReLU; the linear
-  layer as a (2, 32) @ (32, chunk) product.
+  layer as a (2, 32) @ (32, chunk) product (:func:`logits`), or, for the filter's decision,
+  as one output channel, logit 1 minus logit 0, a (1, 32) @ (32, chunk) product
+  (:func:`margins`).
 
 The numba kernels are serial and, like torch's operations, release the GIL; :func:`logits`
-runs the chunks on a pool of Python threads with torch's intra-op threads set to 1 (numba's
-parallel loops and torch's threads are two OpenMP pools that, on a loaded 2-core machine,
-spin against each other: several times slower).
+and :func:`margins` run the chunks on a pool of Python threads with torch's intra-op threads
+set to 1 (numba's parallel loops and torch's threads are two OpenMP pools that, on a loaded
+2-core machine, spin against each other: several times slower). The pool and each thread's
+buffers are kept between calls. The rows may come in any order (the filter passes them in
+the kNN's grid order, :func:`snowbench.neighbors.knn_self` with ``grid_order``): each point's
+result depends only on its own row and its neighbours' rows.
 
 Float32 throughout; sums run in another order than the reference modules', so logits agree
 to rounding. :func:`features` computes the inputs in one numba pass with the float64
@@ -29,13 +34,14 @@ disk); the filter imports this module on use.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
 from numba import njit
 
-__all__ = ["EvalWeights", "features", "logits", "torch_threads"]
+__all__ = ["EvalWeights", "features", "logits", "margins", "torch_threads"]
 
 
 @contextmanager
@@ -143,6 +149,10 @@ class EvalWeights:
         self.w2skip = np.ascontiguousarray(np.concatenate([self.w2flat * self.s2[None, :], self.wds]))
         self.wfc = np.ascontiguousarray(a(net.fc.weight).T)  # (32, 2)
         self.bfc = a(net.fc.bias)
+        # the decision head: the class-1 logit minus the class-0 logit as one output channel
+        # (argmax of 2 classes = the sign of that difference; float32 weights, rounded once)
+        self.wmargin = np.ascontiguousarray((self.wfc[:, 1] - self.wfc[:, 0])[None, :])  # (1, 32)
+        self.bmargin = self.bfc[1:] - self.bfc[:1]  # (1,)
 
 
 def _bn(bn, a):
@@ -157,8 +167,24 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
     chunk, then conv2 and the head); the numba kernels and torch release the GIL, and torch's
     own intra-op threads are set to 1 meanwhile, so one pool of ``threads`` threads does all
     the work (no second OpenMP pool spinning against it)."""
+    return _forward(w, x, dist, ind, threads, w.wfc.T, w.bfc).T
+
+
+def margins(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, threads: int = 1) -> np.ndarray:
+    """(N,) float32 class-1 logit minus class-0 logit, the filter's decision (``> 0``: snow)
+    and score (its logistic function), from the same inputs as :func:`logits`.
+
+    The head is one output channel, ``(w_1 - w_0) . h + (b_1 - b_0)``, instead of two logits
+    subtracted: the same number up to float32 rounding (the sign, and so the decision, was the
+    same at every point of the 12 wads-mini frames with both published checkpoints; the plugin
+    README, "Speed", gives the check)."""
+    return _forward(w, x, dist, ind, threads, w.wmargin, w.bmargin)[0]
+
+
+def _forward(w: EvalWeights, x, dist, ind, threads, w_head: np.ndarray, b_head: np.ndarray) -> np.ndarray:
+    """The network on chunks of points (see :func:`logits`), its head ``w_head`` (R, C) and
+    ``b_head`` (R,); returns the (R, N) float32 head outputs."""
     import itertools
-    from concurrent.futures import ThreadPoolExecutor
 
     import torch
     import torch.nn.functional as fn
@@ -169,13 +195,14 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
     threads = max(1, min(int(threads), n_chunks))
     m = min(n, CHUNK)
     t = {k: torch.from_numpy(v) for k, v in vars(w).items()}
-    h1 = np.empty((n, c), dtype=np.float32)  # (N, C) conv1 features of every point
+    h1 = _scratch("h1", n, c)  # (N, C) conv1 features of every point
     h1t = torch.from_numpy(h1)
-    out_t = torch.empty((w.bfc.shape[0], n), dtype=torch.float32)  # (2, N): the logits, transposed
-    wfc_t, bfc_col = t["wfc"].t().contiguous(), t["bfc"][:, None]  # (2, C), (2, 1)
+    out_t = torch.empty((w_head.shape[0], n), dtype=torch.float32)  # (R, N): the head's outputs, transposed
+    w_head_t = torch.from_numpy(np.ascontiguousarray(w_head, dtype=np.float32))  # (R, C)
+    b_col = torch.from_numpy(np.ascontiguousarray(b_head, dtype=np.float32))[:, None]  # (R, 1)
 
     def conv1(chunks):
-        g = np.empty((m, w.w1flat.shape[0]), dtype=np.float32)  # (chunk, K * 5) distances and input rows
+        g = _scratch("g1", m, w.w1flat.shape[0])  # (chunk, K * 5) distances and input rows
         gt = torch.from_numpy(g)
         for ci in chunks:
             i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
@@ -185,8 +212,8 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
             _bn_lrelu(h1[i0:i1], w.s1, w.t1)  # BN1, LeakyReLU
 
     def conv2(chunks):
-        g = np.empty((m, w.w2skip.shape[0]), dtype=np.float32)  # (chunk, K * C + 4) neighbour rows, inputs
-        a = torch.empty((m, c), dtype=torch.float32)  # (chunk, C) conv2 sums
+        g = _scratch("g2", m, w.w2skip.shape[0])  # (chunk, K * C + 4) neighbour rows, inputs
+        a = torch.from_numpy(_scratch("a2", m, c))  # (chunk, C) conv2 sums
         gt = torch.from_numpy(g)
         for ci in chunks:
             i0, i1 = ci * CHUNK, min(n, (ci + 1) * CHUNK)
@@ -194,20 +221,50 @@ def logits(w: EvalWeights, x: np.ndarray, dist: np.ndarray, ind: np.ndarray, thr
             ai = a[:i1 - i0]
             torch.addmm(t["t2"], gt[:i1 - i0], t["w2skip"], out=ai)  # conv2 * BN2 scale + skip, + BN2 shift
             fn.leaky_relu_(ai, 0.2)
-            # dropout is identity in eval; fc as (2, C) @ (C, chunk): a wide product (the
+            # dropout is identity in eval; the head as (R, C) @ (C, chunk): a wide product (the
             # (chunk, C) @ (C, 2) one took ~4x longer), the same sums in another rounding
-            torch.addmm(bfc_col, wfc_t, ai.t(), out=out_t[:, i0:i1])
+            torch.addmm(b_col, w_head_t, ai.t(), out=out_t[:, i0:i1])
 
     with torch_threads(1):
         if threads == 1:
             conv1(range(n_chunks))
             conv2(range(n_chunks))
         else:
-            with ThreadPoolExecutor(threads) as pool:
-                for stage in (conv1, conv2):
-                    nxt = itertools.count()
-                    list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
-    return out_t.numpy().T
+            pool = _pool(threads)
+            for stage in (conv1, conv2):
+                nxt = itertools.count()
+                list(pool.map(lambda _, stage=stage, nxt=nxt: stage(_take(nxt, n_chunks)), range(threads)))
+    return out_t.numpy()
+
+
+_LOCAL = threading.local()  # per-thread scratch arrays (:func:`_scratch`)
+_POOL = {"pool": None, "pid": None, "n": 0}
+_POOL_LOCK = threading.Lock()
+
+
+def _scratch(name: str, rows: int, cols: int) -> np.ndarray:
+    """This thread's (rows, cols) float32 scratch array ``name``, kept for the next call: a new
+    array's pages are faulted in again on every frame (~3,600 page faults and ~10 ms of system
+    time per WADS frame were measured with fresh buffers)."""
+    bufs = _LOCAL.__dict__.setdefault("bufs", {})
+    b = bufs.get(name)
+    if b is None or b.shape[0] < rows or b.shape[1] != cols:
+        b = bufs[name] = np.empty((rows, cols), dtype=np.float32)
+    return b[:rows]
+
+
+def _pool(n: int):
+    """A thread pool of ``n`` threads kept between calls (so are its threads' scratch arrays);
+    made again for another ``n`` or in a forked child (whose copy has no threads)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    with _POOL_LOCK:
+        if _POOL["pool"] is None or _POOL["pid"] != os.getpid() or _POOL["n"] != n:
+            if _POOL["pool"] is not None and _POOL["pid"] == os.getpid():
+                _POOL["pool"].shutdown(wait=False)
+            _POOL.update(pool=ThreadPoolExecutor(n, thread_name_prefix="outdet-forward"), pid=os.getpid(), n=n)
+        return _POOL["pool"]
 
 
 def _take(counter, n_items):
