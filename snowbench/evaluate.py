@@ -5,7 +5,7 @@ filter's mask and score, the dataset protocol's scored view and the scan's recor
 entry of :data:`MEASURES`, in order. A measure writes into the scan's record (``record``), into
 the unit's :class:`~snowbench.executors.UnitResult` (range-bin rows, kept arrays) or into the
 unit's ``state`` (a dict per unit), and may have a ``finish`` step run once at the end of the
-unit (the score sample is concatenated there). A new per-scan measure is one :class:`Measure`
+unit (the score sample is handed to the unit's result there). A new per-scan measure is one :class:`Measure`
 entry (:func:`register_measure`); where its output is stored is the store's business
 (:mod:`snowbench.store`): record fields need a column in
 :data:`~snowbench.results.RECORD_COLUMNS`, unit-level outputs a field of ``UnitResult``.
@@ -17,7 +17,6 @@ counts of :func:`snowbench.metrics.confusion_counts` on the whole view and on ea
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -25,14 +24,14 @@ from typing import Any
 
 import numpy as np
 
+from snowbench.columnar import SCORE_SAMPLE_TOTAL, bottom_k, point_keys
 from snowbench.errors import ConfigError, InputError
 from snowbench.results import RANGE_BINS
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW
 
 __all__ = ["ScanOutcome", "Measure", "MEASURES", "register_measure", "measure_scan", "finish_unit",
-           "binned_counts", "range_bin_rows", "SCORE_SAMPLE_PER_SCAN"]
+           "binned_counts", "range_bin_rows", "SCORE_SAMPLE_TOTAL"]
 
-SCORE_SAMPLE_PER_SCAN = 20000  # points per scan kept (uniformly at random) for PR curves
 
 # Upper edges of the first bins; the last bin is [40, inf): a point at inf or NaN range, or at a
 # negative one, is in no bin (it still counts in the scan's totals).
@@ -157,24 +156,30 @@ def _kept_arrays(o: ScanOutcome, res, state: dict) -> None:
 
 
 def _score_sample(o: ScanOutcome, res, state: dict) -> None:
+    """Keep the scan's scored points with the smallest keys (:mod:`snowbench.columnar`): the
+    unit's sample never holds more than SCORE_SAMPLE_TOTAL points."""
     view = o.view
     if view.score is None or view.label is None:
         return
     label = view.label
     scored = np.flatnonzero(label >= 0)
-    take = scored
-    if scored.size > SCORE_SAMPLE_PER_SCAN:
-        g = np.random.default_rng(zlib.crc32(f"{o.unit.filter_key}/{o.scan.source_id}".encode()))
-        take = np.sort(g.choice(scored, SCORE_SAMPLE_PER_SCAN, replace=False))
-    state.setdefault("score_sample", []).append(
-        {"score": view.score[take], "label": label[take], "scan_index": np.full(take.size, o.index, np.int32),
-         "weight": np.full(take.size, scored.size / max(take.size, 1), np.float32)})
+    state["n_scored"] = state.get("n_scored", 0) + int(scored.size)
+    keys = point_keys(o.unit.filter_key, o.scan.source_id, scored.size)
+    held = state.get("score_sample")
+    if held is not None and len(held["key"]) >= SCORE_SAMPLE_TOTAL:  # only keys below the k-th can enter
+        below = keys < held["key"].max()
+        scored, keys = scored[below], keys[below]
+    if held is not None and not scored.size:
+        return
+    chunk = {"score": view.score[scored], "label": label[scored], "scan_index": np.full(scored.size, o.index, np.int32),
+             "key": keys}
+    state["score_sample"] = bottom_k([held, chunk] if held is not None else [chunk])
 
 
 def _finish_score_sample(res, state: dict) -> None:
-    samples = state.get("score_sample")
-    if samples:
-        res.score_sample = {k: np.concatenate([s[k] for s in samples]) for k in samples[0]}
+    sample = state.get("score_sample")
+    if sample is not None:
+        res.score_sample = {**sample, "n_scored": np.int64(state["n_scored"])}
 
 
 #: The per-scan measures, run in this order after every timed call.

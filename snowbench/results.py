@@ -8,7 +8,8 @@ derived from them, as in ann-benchmarks)::
     range_bins.csv       the same counts split by 3-D range bin
     summary.csv          pooled and per-frame metrics, ms and Hz (derived from records.csv)
     arrays/...           xyz/label of the first K scans and each filter's mask/score on them
-    scores/...           sampled per-point scores and labels of thresholdable filters (PR curves)
+    scores/...           a bottom-k sample of per-point scores and labels per thresholdable filter
+                         and dataset, as Parquet (PR curves; snowbench.columnar)
     parts/...            per-work-unit results written as units finish (resume; snowbench.store)
 
 Every file is written atomically (temporary file in the same folder, then ``os.replace``), so
@@ -303,7 +304,7 @@ def _json_default(o):
 
 # ---- derived tables -----------------------------------------------------------------------
 def _counts_rows(df) -> list[M.Counts]:
-    return [M.Counts(*(int(r[c]) for c in COUNT_COLUMNS)) for _, r in df[COUNT_COLUMNS].iterrows()]
+    return [M.Counts(*(int(v) for v in row)) for row in df[COUNT_COLUMNS].to_numpy()]
 
 
 def _is_f(m: str) -> bool:
@@ -429,12 +430,21 @@ class RunResult:
         return mask, score
 
     def score_sample(self, dataset_key: str, filter_key: str) -> dict | None:
-        """Scores of a uniform random sample of scored points (up to 20,000 per scan) of a
-        thresholdable filter, for PR curves: ``score`` (M,) float32, ``label`` (M,) int8,
-        ``scan_index`` (M,) int32 and ``weight`` (M,) float32 (points each sample stands for),
-        so weighted counts above a threshold estimate the full-scan counts without bias.
+        """Scores of a uniform random sample of the scored points of a thresholdable filter, for
+        PR curves: ``score`` (M,) float32, ``label`` (M,) int8, ``scan_index`` (M,) int32 and
+        ``weight`` (M,) float32 (points each sample stands for), so weighted counts above a
+        threshold estimate the counts on all scored points without bias. Runs of this version
+        store a bottom-k sample of at most :data:`~snowbench.columnar.SCORE_SAMPLE_TOTAL`
+        points per (filter, dataset) as ``scores/<dataset>/<filter>.parquet``; runs of older
+        versions, up to 20,000 points per scan as ``.npz``, which is read the same way.
         None for filters without scores or unlabelled datasets."""
-        p = self.path / "scores" / dataset_key / f"{filter_key}.npz"
+        base = self.path / "scores" / dataset_key / filter_key
+        if base.with_suffix(".parquet").exists():
+            from snowbench.columnar import read_parquet
+
+            df = read_parquet(base.with_suffix(".parquet"))
+            return {c: df[c].to_numpy() for c in df.columns}
+        p = base.with_suffix(".npz")
         if not p.exists():
             return None
         with np.load(p) as z:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from snowbench.base import check_outputs
 from snowbench.cache import use_cache
-from snowbench.evaluate import SCORE_SAMPLE_PER_SCAN, ScanOutcome, finish_unit, measure_scan
+from snowbench.evaluate import SCORE_SAMPLE_TOTAL, ScanOutcome, finish_unit, measure_scan
 from snowbench.executors import (
     DEFAULT_TIMEOUT_S,
     Executor,
@@ -65,7 +65,7 @@ __all__ = [
     "FilterSpec", "DatasetSpec", "WorkUnit", "UnitResult", "Executor", "SerialExecutor",
     "ProcessExecutor", "run_benchmark", "run_unit", "RunError", "RunLockedError", "RunInterrupted",
     "make_executor", "preflight", "read_invocation", "seed_filters", "DEFAULT_TIMEOUT_S",
-    "plan_units", "INVOCATION_KEYS", "SCORE_SAMPLE_PER_SCAN",
+    "plan_units", "INVOCATION_KEYS", "SCORE_SAMPLE_TOTAL",
 ]
 
 log = logging.getLogger("snowbench.runner")

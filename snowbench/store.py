@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from snowbench.columnar import merge_bottom_k, sample_manifest_entry, write_parquet
 from snowbench.plan import INVOCATION_KEYS, DatasetSpec, FilterSpec, RunError, WorkUnit, _short_hash
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.results import (
@@ -43,6 +44,7 @@ from snowbench.results import (
     RunLock,
     RunLockLostError,
     RunResult,
+    atomic_path,
     atomic_save_npz,
     atomic_write_text,
     fsync_file,
@@ -185,6 +187,48 @@ def failed_unit_records(unit: WorkUnit, manifest: dict, error: str) -> list[dict
                    sequence=unit.sequence, status="error", error=f"unit failed: {error}")
         out.append(rec)
     return out
+
+
+def _load_npz(path: Path) -> dict:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _merged_sample(paths: list[Path]):
+    """(DataFrame of score, label, scan_index, weight; method) of the score-sample parts
+    ``paths`` of one (dataset, filter). Parts written by this version hold a bottom-k sample
+    with keys and ``n_scored``; a part of an older snowbench (a resumed run) holds a per-scan
+    sample with weights, and then the samples are concatenated, each point weighted by the
+    points it stands for."""
+    import pandas as pd
+
+    keyed = []
+    for p in paths:
+        with np.load(p) as z:
+            keyed.append("key" in z.files)
+    if all(keyed):
+        n_scored = 0
+
+        def samples():
+            nonlocal n_scored
+            for p in paths:
+                part = _load_npz(p)
+                n_scored += int(part.pop("n_scored"))
+                yield part
+
+        merged = merge_bottom_k(samples())
+        n = len(merged["key"])
+        weight = np.full(n, n_scored / max(n, 1), np.float32)
+        cols = {"score": merged["score"], "label": merged["label"], "scan_index": merged["scan_index"], "weight": weight}
+        return pd.DataFrame(cols), "bottom-k"
+    frames = []
+    for p in paths:
+        part = _load_npz(p)
+        if "key" in part:
+            n = len(part["key"])
+            part["weight"] = np.full(n, int(part["n_scored"]) / max(n, 1), np.float32)
+        frames.append(pd.DataFrame({c: part[c] for c in ("score", "label", "scan_index", "weight")}))
+    return pd.concat(frames, ignore_index=True), "per-scan"
 
 
 class RunStore:
@@ -393,19 +437,23 @@ class RunStore:
         return rec_df
 
     def _write_score_samples(self, units: list[WorkUnit]) -> None:
-        """Score samples per (dataset, filter), for PR curves."""
+        """Score samples per (dataset, filter), for PR curves: the units' bottom-k samples merged
+        one part at a time (:func:`snowbench.columnar.merge_bottom_k`), so memory holds two
+        samples at most, written as ``scores/<dataset>/<filter>.parquet``."""
         groups: dict[tuple[str, str], list[Path]] = {}
-        for u in units:
+        for u in units:  # plan order: the merged sample does not depend on the order units finished in
             p = self.path / "parts" / "scores" / f"{u.unit_id}.npz"
             if p.exists():
                 groups.setdefault((u.dataset_key, u.filter_key), []).append(p)
+        methods = set()
         for (dkey, fkey), paths in groups.items():
-            chunks = []
-            for p in paths:
-                with np.load(p) as z:
-                    chunks.append({k: z[k] for k in z.files})
-            atomic_save_npz(self.path / "scores" / dkey / f"{fkey}.npz",
-                            **{k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]})
+            frame, method = _merged_sample(paths)
+            methods.add(method)
+            with atomic_path(self.path / "scores" / dkey / f"{fkey}.parquet") as tmp:
+                write_parquet(tmp, frame)
+        self.manifest["score_sample"] = sample_manifest_entry()
+        if "per-scan" in methods:  # a resumed run with parts of an older snowbench
+            self.manifest["score_sample"]["method"] = "bottom-k, with per-scan samples of parts written by an older snowbench"
 
     def _sync_arrays(self, parts: dict) -> None:
         """The kept arrays were written without an fsync (write_part): sync them once, here."""

@@ -17,7 +17,6 @@ from snowbench.metrics import metrics_in
 from snowbench.report.stats import (
     DEFAULT_RESAMPLES,
     DEFAULT_SEED,
-    bootstrap_indices,
     bootstrap_metric,
 )
 
@@ -124,7 +123,7 @@ class Comparison:
                     lo.append(math.nan)
                     hi.append(math.nan)
                     continue
-                ci = bootstrap_metric(m, c, level=level, idx=bootstrap_indices(len(c), n_resamples, seed))
+                ci = bootstrap_metric(m, c, level=level, n_resamples=n_resamples, seed=seed)
                 lo.append(ci.lo)
                 hi.append(ci.hi)
             summ[f"{m}_ci_lo"] = lo

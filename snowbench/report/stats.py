@@ -29,6 +29,7 @@ from snowbench.metrics import metric_from_counts  # re-exported: the vectorised 
 __all__ = [
     "metric_from_counts",
     "bootstrap_indices",
+    "iter_bootstrap_indices",
     "bootstrap_metric",
     "paired_difference",
     "CI",
@@ -99,13 +100,33 @@ def _counts(c) -> tuple[np.ndarray, ...]:
     return tp, fp, fn, tn
 
 
-def _resampled(name: str, counts, idx: np.ndarray) -> tuple[float, np.ndarray]:
+#: Resamples drawn and summed at a time: memory stays about CHUNK x n_scans x 8 bytes, not
+#: n_resamples x n_scans (32 MB per array at 2,000 resamples of 2,000 scans).
+CHUNK = 128
+
+
+def iter_bootstrap_indices(n_scans: int, n_resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED,
+                           chunk: int = CHUNK):
+    """The rows of :func:`bootstrap_indices`, ``chunk`` rows at a time (the same generator,
+    drawn in pieces: the concatenated chunks equal ``bootstrap_indices(n_scans, n_resamples, seed)``)."""
+    if n_scans < 1:
+        raise InputError("bootstrap needs at least one scan")
+    rng = np.random.default_rng([int(seed), int(n_scans), int(n_resamples)])
+    for start in range(0, int(n_resamples), chunk):
+        yield rng.integers(0, n_scans, size=(min(chunk, int(n_resamples) - start), int(n_scans)))
+
+
+def _resampled(name: str, counts, idx) -> tuple[float, np.ndarray]:
+    """(metric on all scans, metric per resample); ``idx`` is an (B, S) index array or an
+    iterable of row chunks of one (:func:`iter_bootstrap_indices`)."""
     tp, fp, fn, tn = _counts(counts)
     point = float(metric_from_counts(name, tp.sum(), fp.sum(), fn.sum(), None if tn is None else tn.sum()))
-    # (B, S) gather then sum over scans -> (B,) pooled counts per resample.
-    vals = metric_from_counts(name, tp[idx].sum(1), fp[idx].sum(1), fn[idx].sum(1),
-                              None if tn is None else tn[idx].sum(1))
-    return point, vals
+    chunks = [idx] if isinstance(idx, np.ndarray) else idx
+    vals = []
+    for ix in chunks:  # (b, S) gather then sum over scans -> (b,) pooled counts per resample
+        vals.append(metric_from_counts(name, tp[ix].sum(1), fp[ix].sum(1), fn[ix].sum(1),
+                                       None if tn is None else tn[ix].sum(1)))
+    return point, np.concatenate(vals) if vals else np.empty(0)
 
 
 def bootstrap_metric(
@@ -119,13 +140,11 @@ def bootstrap_metric(
     if not 0 < level < 1:
         raise ConfigError(f"confidence level must be in (0, 1), got {level}")
     n = len(np.asarray(counts["tp"]))
-    if idx is None:
-        idx = bootstrap_indices(n, n_resamples, seed)
-    point, vals = _resampled(name, counts, idx)
+    point, vals = _resampled(name, counts, iter_bootstrap_indices(n, n_resamples, seed) if idx is None else idx)
     ok = vals[~np.isnan(vals)]
     a = (1 - level) / 2
     lo, hi = (np.quantile(ok, [a, 1 - a]) if ok.size else (math.nan, math.nan))
-    return CI(name, point, float(lo), float(hi), level, int(idx.shape[0]), int(ok.size), n)
+    return CI(name, point, float(lo), float(hi), level, int(vals.shape[0]), int(ok.size), n)
 
 
 def paired_difference(
@@ -137,9 +156,8 @@ def paired_difference(
     na, nb = len(np.asarray(counts_a["tp"])), len(np.asarray(counts_b["tp"]))
     if na != nb:
         raise InputError(f"paired bootstrap needs the same scans for both filters ({na} vs {nb} scans)")
-    idx = bootstrap_indices(na, n_resamples, seed)
-    pa, va = _resampled(name, counts_a, idx)
-    pb, vb = _resampled(name, counts_b, idx)
+    pa, va = _resampled(name, counts_a, iter_bootstrap_indices(na, n_resamples, seed))
+    pb, vb = _resampled(name, counts_b, iter_bootstrap_indices(na, n_resamples, seed))
     d = va - vb
     ok = ~np.isnan(d)
     a = (1 - level) / 2
