@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from snowbench import columnar as _columnar
 from snowbench.columnar import SCORE_SAMPLE_TOTAL, bottom_k, point_keys
 from snowbench.errors import ConfigError, InputError
 from snowbench.results import RANGE_BINS
@@ -166,14 +167,15 @@ def _score_sample(o: ScanOutcome, res, state: dict) -> None:
     state["n_scored"] = state.get("n_scored", 0) + int(scored.size)
     keys = point_keys(o.unit.filter_key, o.scan.source_id, scored.size)
     held = state.get("score_sample")
-    if held is not None and len(held["key"]) >= SCORE_SAMPLE_TOTAL:  # only keys below the k-th can enter
+    k = _columnar.SCORE_SAMPLE_TOTAL  # read at call time (a test may set a smaller total)
+    if held is not None and len(held["key"]) >= k:  # only keys below the k-th can enter
         below = keys < held["key"].max()
         scored, keys = scored[below], keys[below]
     if held is not None and not scored.size:
         return
     chunk = {"score": view.score[scored], "label": label[scored], "scan_index": np.full(scored.size, o.index, np.int32),
              "key": keys}
-    state["score_sample"] = bottom_k([held, chunk] if held is not None else [chunk])
+    state["score_sample"] = bottom_k([held, chunk] if held is not None else [chunk], k)
 
 
 def _finish_score_sample(res, state: dict) -> None:

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from snowbench import columnar
 from snowbench.columnar import merge_bottom_k, sample_manifest_entry, write_parquet
 from snowbench.plan import INVOCATION_KEYS, DatasetSpec, FilterSpec, RunError, WorkUnit, _short_hash
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
@@ -216,7 +217,7 @@ def _merged_sample(paths: list[Path]):
                 n_scored += int(part.pop("n_scored"))
                 yield part
 
-        merged = merge_bottom_k(samples())
+        merged = merge_bottom_k(samples(), columnar.SCORE_SAMPLE_TOTAL)
         n = len(merged["key"])
         weight = np.full(n, n_scored / max(n, 1), np.float32)
         cols = {"score": merged["score"], "label": merged["label"], "scan_index": merged["scan_index"], "weight": weight}
