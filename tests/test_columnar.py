@@ -262,3 +262,16 @@ def test_resume_with_a_part_of_the_old_format_keeps_its_per_scan_sample(tmp_path
     rec = load_run(out).records
     n_scored = rec[(rec.filter_key == fk)]["n_points"].sum()  # synthetic: every point is labelled 0 or 1
     assert s["weight"].sum() == pytest.approx(n_scored, rel=1e-5)
+
+
+RESULT_RUNS = sorted(p.parent for p in (V1.parent.parent / "results").glob("*/*/manifest.json"))
+
+
+@pytest.mark.parametrize("run_dir", RESULT_RUNS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_stored_runs_of_the_repository_read_back_to_their_own_summary_bytes(run_dir):
+    """results/baselines/* and results/examples/* are real run directories of older versions."""
+    assert load_run(run_dir).summary().to_csv(index=False) == (run_dir / "summary.csv").read_text()
+
+
+def test_the_repository_holds_stored_runs_to_check():
+    assert len(RESULT_RUNS) >= 4

@@ -82,10 +82,14 @@ def test_local_cluster_reproduces_the_serial_run_exactly(tmp_path, monkeypatch):
     pd.testing.assert_frame_equal(bins(serial), bins(dask))
     import numpy as np
 
-    for p in (serial / "scores").rglob("*.npz"):
-        with np.load(p) as x, np.load(dask / p.relative_to(serial)) as y:
-            for k in x.files:
-                assert np.array_equal(np.sort(x[k]), np.sort(y[k])), (p, k)
+    from snowbench.columnar import read_parquet
+
+    samples = list((serial / "scores").rglob("*.parquet"))
+    assert samples
+    for p in samples:
+        x, y = read_parquet(p), read_parquet(dask / p.relative_to(serial))
+        for k in x.columns:
+            assert np.array_equal(x[k].to_numpy(), y[k].to_numpy()), (p, k)
     # every record says where it ran: two Dask workers of this machine
     assert b["worker"].str.startswith("tcp://").all() and b["machine_id"].nunique() == 1
     man = json.loads((dask / "manifest.json").read_text())
