@@ -190,6 +190,15 @@ def failed_unit_records(unit: WorkUnit, manifest: dict, error: str) -> list[dict
     return out
 
 
+def range_bins_frame(frames: list):
+    """The range-bin table of the parts' tables ``frames`` (one per part, in unit order): the
+    same table as one DataFrame of all the parts' rows (columns in order of first appearance,
+    a count missing from some rows, as in an unlabelled dataset's, NaN there)."""
+    import pandas as pd
+
+    return pd.concat(frames, ignore_index=True, sort=False)
+
+
 def _load_npz(path: Path) -> dict:
     with np.load(path) as z:
         return {k: z[k] for k in z.files}
@@ -399,18 +408,19 @@ class RunStore:
     def finalize(self, units: list[WorkUnit]) -> dict:
         """Write the run's tables from its parts and its final status; remove the parts when
         every unit is stored and none failed (a ``complete_with_errors`` run keeps them for
-        ``--retry-failed``). Returns the manifest."""
+        ``--retry-failed``). Parts are read one at a time: their range-bin rows become a small
+        table each before the next part is read (:func:`range_bins_frame`). Returns the manifest."""
         self.check_writer()
-        parts = {p["unit_id"]: p for p in self.iter_parts()}
-        rec_df = self._write_records(units, parts)
+        index: dict[str, dict] = {}  # unit id -> {"error", "files"} of every stored part
+        rec_df = self._write_records(units, index)
         self._write_score_samples(units)
-        self._sync_arrays(parts)
+        self._sync_arrays(index)
         import pandas as pd
 
         summary = summarize(rec_df, in_sample=self.manifest.get("in_sample", {})) if len(rec_df) else pd.DataFrame()
         atomic_write_text(self.path / "summary.csv", summary.to_csv(index=False))
-        complete = all(u.unit_id in parts for u in units)
-        failed = {u.unit_id: parts[u.unit_id]["error"] for u in units if parts.get(u.unit_id, {}).get("error")}
+        complete = all(u.unit_id in index for u in units)
+        failed = {u.unit_id: index[u.unit_id]["error"] for u in units if index.get(u.unit_id, {}).get("error")}
         self._close_manifest(rec_df, failed, complete)
         if self.manifest["status"] == "complete":
             # Every part is now in records.csv / range_bins.csv / scores/: the resume area is
@@ -419,22 +429,29 @@ class RunStore:
             shutil.rmtree(self.path / "parts", ignore_errors=True)
         return self.manifest
 
-    def _write_records(self, units: list[WorkUnit], parts: dict):
+    def _write_records(self, units: list[WorkUnit], index: dict):
+        """records.csv and range_bins.csv from the parts (read one at a time, in unit order);
+        fills ``index`` with each stored part's error and files."""
         import pandas as pd
 
+        by_id = {u.unit_id: u for u in units}
         records, bins = [], []
-        for u in units:
-            part = parts.get(u.unit_id)
-            if part is None:
+        for part in self.iter_parts():
+            index[part["unit_id"]] = {"error": part.get("error"), "files": part.get("files") or {}}
+            u = by_id.get(part["unit_id"])
+            if u is None:
                 continue
             if part.get("error"):
                 records.extend(failed_unit_records(u, self.manifest, part["error"]))
             records.extend(part["records"])
-            bins.extend(part["range_bins"])
+            if part["range_bins"]:
+                bins.append((part["unit_id"], pd.DataFrame(part["range_bins"])))
         rec_df = pd.DataFrame(records, columns=RECORD_COLUMNS).sort_values(["filter_key", "dataset_key", "scan_index"])
         atomic_write_text(self.path / "records.csv", records_csv_text(rec_df))
         if bins:
-            atomic_write_text(self.path / "range_bins.csv", pd.DataFrame(bins).to_csv(index=False))
+            order = {u.unit_id: i for i, u in enumerate(units)}
+            bins.sort(key=lambda b: order[b[0]])
+            atomic_write_text(self.path / "range_bins.csv", range_bins_frame([f for _, f in bins]).to_csv(index=False))
         return rec_df
 
     def _write_score_samples(self, units: list[WorkUnit]) -> None:
@@ -456,9 +473,9 @@ class RunStore:
         if "per-scan" in methods:  # a resumed run with parts of an older snowbench
             self.manifest["score_sample"]["method"] = "bottom-k, with per-scan samples of parts written by an older snowbench"
 
-    def _sync_arrays(self, parts: dict) -> None:
+    def _sync_arrays(self, index: dict) -> None:
         """The kept arrays were written without an fsync (write_part): sync them once, here."""
-        for rel in sorted({r for p in parts.values() for r in (p.get("files") or {}) if r.startswith("arrays/")}):
+        for rel in sorted({r for p in index.values() for r in p["files"] if r.startswith("arrays/")}):
             try:
                 fsync_file(self.path / rel)
             except OSError as exc:
