@@ -38,6 +38,13 @@ def test_weights_undo_subsampling():
         assert p_u[np.searchsorted(r_u, rec)] - ref > 0.1
 
 
+def test_pr_curve_of_a_sample_without_scored_points_is_empty():
+    p, r = pr_curve_from_samples(np.array([0.2, 0.9], np.float32), np.array([-1, -1], np.int8))
+    assert p.size == 0 and r.size == 0
+    p, r = pr_curve_from_samples(np.empty(0, np.float32), np.empty(0, np.int8), np.empty(0, np.float32))
+    assert p.size == 0 and r.size == 0
+
+
 def test_pareto_front_matches_brute_force():
     rng = np.random.default_rng(3)
     for _ in range(50):

@@ -277,12 +277,15 @@ def bev_plot(xyz, label, masks: dict, path, extent_m: float = 40.0, title="", ma
 
 def pr_curve_from_samples(score, label, weight=None):
     """(precision, recall) arrays over all thresholds from per-point score samples
-    (label 1 = snow, 0 = not, <0 ignored), weights undo the runner's subsampling."""
+    (label 1 = snow, 0 = not, <0 ignored), weights undo the runner's subsampling; two empty
+    arrays when no point is scored."""
     score = np.asarray(score, np.float64)
     label = np.asarray(label)
     w = np.ones_like(score) if weight is None else np.asarray(weight, np.float64)
     keep = label >= 0
     score, label, w = score[keep], label[keep], w[keep]
+    if not score.size:  # no scored point (every one ignored): no curve
+        return np.empty(0), np.empty(0)
     order = np.argsort(-score, kind="stable")
     s, pos, wt = score[order], (label[order] == 1), w[order]
     tp = np.cumsum(wt * pos)
