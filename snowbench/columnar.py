@@ -65,9 +65,11 @@ def bottom_k(chunks: list[dict], k: int = SCORE_SAMPLE_TOTAL) -> dict:
     n = len(cat["key"])
     if n <= k:
         return cat
-    # the k smallest keys (a set, when keys are distinct), then back in the incoming order
-    keep = np.sort(np.argpartition(cat["key"], k - 1)[:k])
-    return {name: a[keep] for name, a in cat.items()}
+    # the k smallest keys, in the incoming order: every key up to the k-th smallest value ...
+    keep = np.flatnonzero(cat["key"] <= np.partition(cat["key"], k - 1)[k - 1])
+    if keep.size > k:  # ... unless keys tie at the k-th value: then exactly k of them
+        keep = np.sort(np.argpartition(cat["key"], k - 1)[:k])
+    return {name: a.take(keep) for name, a in cat.items()}
 
 
 def merge_bottom_k(samples, k: int = SCORE_SAMPLE_TOTAL) -> dict:

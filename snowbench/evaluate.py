@@ -5,7 +5,7 @@ filter's mask and score, the dataset protocol's scored view and the scan's recor
 entry of :data:`MEASURES`, in order. A measure writes into the scan's record (``record``), into
 the unit's :class:`~snowbench.executors.UnitResult` (range-bin rows, kept arrays) or into the
 unit's ``state`` (a dict per unit), and may have a ``finish`` step run once at the end of the
-unit (the score sample is handed to the unit's result there). A new per-scan measure is one :class:`Measure`
+unit (the score sample is cut to its final size there). A new per-scan measure is one :class:`Measure`
 entry (:func:`register_measure`); where its output is stored is the store's business
 (:mod:`snowbench.store`): record fields need a column in
 :data:`~snowbench.results.RECORD_COLUMNS`, unit-level outputs a field of ``UnitResult``.
@@ -157,8 +157,10 @@ def _kept_arrays(o: ScanOutcome, res, state: dict) -> None:
 
 
 def _score_sample(o: ScanOutcome, res, state: dict) -> None:
-    """Keep the scan's scored points with the smallest keys (:mod:`snowbench.columnar`): the
-    unit's sample never holds more than SCORE_SAMPLE_TOTAL points."""
+    """Add the scan's scored points whose keys (:mod:`snowbench.columnar`) are below the unit's
+    threshold to its candidates; when more than twice SCORE_SAMPLE_TOTAL are held, keep the
+    SCORE_SAMPLE_TOTAL smallest and make the largest of them the threshold. A point of the final
+    sample is never dropped (its key is below every threshold), so the unit's sample is exact."""
     view = o.view
     if view.score is None or view.label is None:
         return
@@ -166,22 +168,25 @@ def _score_sample(o: ScanOutcome, res, state: dict) -> None:
     scored = np.flatnonzero(label >= 0)
     state["n_scored"] = state.get("n_scored", 0) + int(scored.size)
     keys = point_keys(o.unit.filter_key, o.scan.source_id, scored.size)
-    held = state.get("score_sample")
-    k = _columnar.SCORE_SAMPLE_TOTAL  # read at call time (a test may set a smaller total)
-    if held is not None and len(held["key"]) >= k:  # only keys below the k-th can enter
-        below = keys < held["key"].max()
+    chunks = state.setdefault("score_sample", [])
+    threshold = state.get("score_threshold", np.inf)
+    if threshold < np.inf:
+        below = keys < threshold
         scored, keys = scored[below], keys[below]
-    if held is not None and not scored.size:
-        return
-    chunk = {"score": view.score[scored], "label": label[scored], "scan_index": np.full(scored.size, o.index, np.int32),
-             "key": keys}
-    state["score_sample"] = bottom_k([held, chunk] if held is not None else [chunk], k)
+    chunks.append({"score": view.score[scored], "label": label[scored],
+                   "scan_index": np.full(scored.size, o.index, np.int32), "key": keys})
+    state["n_held"] = state.get("n_held", 0) + int(scored.size)
+    k = _columnar.SCORE_SAMPLE_TOTAL  # read at call time (a test may set a smaller total)
+    if state["n_held"] > 2 * k:
+        kept = bottom_k(chunks, k)
+        chunks[:] = [kept]
+        state["n_held"], state["score_threshold"] = k, float(kept["key"].max())
 
 
 def _finish_score_sample(res, state: dict) -> None:
-    sample = state.get("score_sample")
-    if sample is not None:
-        res.score_sample = {**sample, "n_scored": np.int64(state["n_scored"])}
+    chunks = state.get("score_sample")
+    if chunks is not None:
+        res.score_sample = {**bottom_k(chunks, _columnar.SCORE_SAMPLE_TOTAL), "n_scored": np.int64(state["n_scored"])}
 
 
 #: The per-scan measures, run in this order after every timed call.
