@@ -125,3 +125,17 @@ def test_paired_difference_covers_true_gap_and_is_tighter_than_unpaired():
 def test_nan_counts_are_rejected():
     with pytest.raises(ValueError, match="NaN"):
         bootstrap_metric("f1", {"tp": [1.0, np.nan], "fp": [0, 0], "fn": [0, 0]})
+
+
+def test_resamples_drawn_in_chunks_are_the_indices_drawn_at_once():
+    from snowbench.report.stats import iter_bootstrap_indices
+
+    for n, b in [(1, 5), (7, 300), (300, 129), (13, 128)]:
+        chunks = list(iter_bootstrap_indices(n, b, seed=3))
+        assert all(len(c) <= 128 for c in chunks)
+        assert np.array_equal(np.concatenate(chunks), bootstrap_indices(n, b, seed=3)), (n, b)
+    g = np.random.default_rng(0)
+    c = {"tp": g.integers(0, 50, 40), "fp": g.integers(0, 50, 40), "fn": g.integers(0, 50, 40)}
+    a = bootstrap_metric("f1", c, n_resamples=300, seed=2)
+    b = bootstrap_metric("f1", c, idx=bootstrap_indices(40, 300, 2))
+    assert (a.value, a.lo, a.hi, a.n_defined, a.n_resamples) == (b.value, b.lo, b.hi, b.n_defined, b.n_resamples)
