@@ -5,14 +5,15 @@ read by DuckDB (no pyarrow needed).
 [0, 1), from a generator seeded by ``(SCORE_SAMPLE_SEED, crc32(filter_key/scan_id))``; the
 sample of a (filter config, dataset) is the :data:`SCORE_SAMPLE_TOTAL` points with the smallest
 keys. Keeping the k smallest of i.i.d. uniform keys is a uniform random sample without
-replacement of size k (a bottom-k or priority sample: Cohen and Kaplan, "Summarizing data
-using bottom-k sketches", PODC 2007). The k smallest of a union are the k smallest of the
-k smallest of each part, so a unit keeps at most k points while it runs (:func:`bottom_k`
-after each scan), and the store merges the units' samples in any order into the same sample
-(:func:`merge_bottom_k`): memory is bounded by k, not by the number of scans, and the sample
+replacement of size k (a bottom-k sample: Cohen and Kaplan, "Summarizing data using bottom-k
+sketches", PODC 2007). The k smallest of a union are the k smallest of the k smallest of each
+part, so a unit holds at most 2k candidates between scans (:func:`bottom_k` whenever it holds
+more; :mod:`snowbench.evaluate`), and the store merges the units' samples, in any order, into
+the same set of points (:func:`merge_bottom_k`; the store merges in plan order, so the rows come
+in the same order too): memory is bounded by k, not by the number of scans, and the sample
 depends only on the seed and the scans, not on the executor. Each kept point stands for
-``n_scored / k`` points (``weight``), so weighted counts above a threshold estimate the counts
-on all scored points.
+``n_scored / n_kept`` points (``weight``), so weighted counts above a threshold estimate the
+counts on all scored points.
 
 DuckDB is imported here only inside the functions that need it, so ``import snowbench`` does
 not load it.
