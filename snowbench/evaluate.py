@@ -5,7 +5,7 @@ filter's mask and score, the dataset protocol's scored view and the scan's recor
 entry of :data:`MEASURES`, in order. A measure writes into the scan's record (``record``), into
 the unit's :class:`~snowbench.executors.UnitResult` (range-bin rows, kept arrays) or into the
 unit's ``state`` (a dict per unit), and may have a ``finish`` step run once at the end of the
-unit (the score sample is concatenated there). A new per-scan measure is one :class:`Measure`
+unit (the score sample is cut to its final size there). A new per-scan measure is one :class:`Measure`
 entry (:func:`register_measure`); where its output is stored is the store's business
 (:mod:`snowbench.store`): record fields need a column in
 :data:`~snowbench.results.RECORD_COLUMNS`, unit-level outputs a field of ``UnitResult``.
@@ -17,7 +17,6 @@ counts of :func:`snowbench.metrics.confusion_counts` on the whole view and on ea
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -25,14 +24,15 @@ from typing import Any
 
 import numpy as np
 
+from snowbench import columnar as _columnar
+from snowbench.columnar import SCORE_SAMPLE_TOTAL, bottom_k, point_keys
 from snowbench.errors import ConfigError, InputError
 from snowbench.results import RANGE_BINS
 from snowbench.scan import IGNORED, NOT_SNOW, SNOW
 
 __all__ = ["ScanOutcome", "Measure", "MEASURES", "register_measure", "measure_scan", "finish_unit",
-           "binned_counts", "range_bin_rows", "SCORE_SAMPLE_PER_SCAN"]
+           "binned_counts", "range_bin_rows", "SCORE_SAMPLE_TOTAL"]
 
-SCORE_SAMPLE_PER_SCAN = 20000  # points per scan kept (uniformly at random) for PR curves
 
 # Upper edges of the first bins; the last bin is [40, inf): a point at inf or NaN range, or at a
 # negative one, is in no bin (it still counts in the scan's totals).
@@ -157,24 +157,36 @@ def _kept_arrays(o: ScanOutcome, res, state: dict) -> None:
 
 
 def _score_sample(o: ScanOutcome, res, state: dict) -> None:
+    """Add the scan's scored points whose keys (:mod:`snowbench.columnar`) are below the unit's
+    threshold to its candidates; when more than twice SCORE_SAMPLE_TOTAL are held, keep the
+    SCORE_SAMPLE_TOTAL smallest and make the largest of them the threshold. A point of the final
+    sample is never dropped (its key is below every threshold), so the unit's sample is exact."""
     view = o.view
     if view.score is None or view.label is None:
         return
     label = view.label
     scored = np.flatnonzero(label >= 0)
-    take = scored
-    if scored.size > SCORE_SAMPLE_PER_SCAN:
-        g = np.random.default_rng(zlib.crc32(f"{o.unit.filter_key}/{o.scan.source_id}".encode()))
-        take = np.sort(g.choice(scored, SCORE_SAMPLE_PER_SCAN, replace=False))
-    state.setdefault("score_sample", []).append(
-        {"score": view.score[take], "label": label[take], "scan_index": np.full(take.size, o.index, np.int32),
-         "weight": np.full(take.size, scored.size / max(take.size, 1), np.float32)})
+    state["n_scored"] = state.get("n_scored", 0) + int(scored.size)
+    keys = point_keys(o.unit.filter_key, o.scan.source_id, scored.size)
+    chunks = state.setdefault("score_sample", [])
+    threshold = state.get("score_threshold", np.inf)
+    if threshold < np.inf:
+        below = keys < threshold
+        scored, keys = scored[below], keys[below]
+    chunks.append({"score": view.score[scored], "label": label[scored],
+                   "scan_index": np.full(scored.size, o.index, np.int32), "key": keys})
+    state["n_held"] = state.get("n_held", 0) + int(scored.size)
+    k = _columnar.SCORE_SAMPLE_TOTAL  # read at call time (a test may set a smaller total)
+    if state["n_held"] > 2 * k:
+        kept = bottom_k(chunks, k)
+        chunks[:] = [kept]
+        state["n_held"], state["score_threshold"] = k, float(kept["key"].max())
 
 
 def _finish_score_sample(res, state: dict) -> None:
-    samples = state.get("score_sample")
-    if samples:
-        res.score_sample = {k: np.concatenate([s[k] for s in samples]) for k in samples[0]}
+    chunks = state.get("score_sample")
+    if chunks is not None:
+        res.score_sample = {**bottom_k(chunks, _columnar.SCORE_SAMPLE_TOTAL), "n_scored": np.int64(state["n_scored"])}
 
 
 #: The per-scan measures, run in this order after every timed call.

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from snowbench import columnar
+from snowbench.columnar import merge_bottom_k, sample_manifest_entry, write_parquet
 from snowbench.plan import INVOCATION_KEYS, DatasetSpec, FilterSpec, RunError, WorkUnit, _short_hash
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.results import (
@@ -43,6 +45,7 @@ from snowbench.results import (
     RunLock,
     RunLockLostError,
     RunResult,
+    atomic_path,
     atomic_save_npz,
     atomic_write_text,
     fsync_file,
@@ -185,6 +188,57 @@ def failed_unit_records(unit: WorkUnit, manifest: dict, error: str) -> list[dict
                    sequence=unit.sequence, status="error", error=f"unit failed: {error}")
         out.append(rec)
     return out
+
+
+def range_bins_frame(frames: list):
+    """The range-bin table of the parts' tables ``frames`` (one per part, in unit order): the
+    same table as one DataFrame of all the parts' rows (columns in order of first appearance,
+    a count missing from some rows, as in an unlabelled dataset's, NaN there)."""
+    import pandas as pd
+
+    return pd.concat(frames, ignore_index=True, sort=False)
+
+
+def _load_npz(path: Path) -> dict:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _merged_sample(paths: list[Path]):
+    """(DataFrame of score, label, scan_index, weight; method) of the score-sample parts
+    ``paths`` of one (dataset, filter). Parts written by this version hold a bottom-k sample
+    with keys and ``n_scored``; a part of an older snowbench (a resumed run) holds a per-scan
+    sample with weights, and then the samples are concatenated, each point weighted by the
+    points it stands for."""
+    import pandas as pd
+
+    keyed = []
+    for p in paths:
+        with np.load(p) as z:
+            keyed.append("key" in z.files)
+    if all(keyed):
+        n_scored = 0
+
+        def samples():
+            nonlocal n_scored
+            for p in paths:
+                part = _load_npz(p)
+                n_scored += int(part.pop("n_scored"))
+                yield part
+
+        merged = merge_bottom_k(samples(), columnar.SCORE_SAMPLE_TOTAL)
+        n = len(merged["key"])
+        weight = np.full(n, n_scored / max(n, 1), np.float32)
+        cols = {"score": merged["score"], "label": merged["label"], "scan_index": merged["scan_index"], "weight": weight}
+        return pd.DataFrame(cols), "bottom-k"
+    frames = []
+    for p in paths:
+        part = _load_npz(p)
+        if "key" in part:
+            n = len(part["key"])
+            part["weight"] = np.full(n, int(part["n_scored"]) / max(n, 1), np.float32)
+        frames.append(pd.DataFrame({c: part[c] for c in ("score", "label", "scan_index", "weight")}))
+    return pd.concat(frames, ignore_index=True), "per-scan"
 
 
 class RunStore:
@@ -354,18 +408,19 @@ class RunStore:
     def finalize(self, units: list[WorkUnit]) -> dict:
         """Write the run's tables from its parts and its final status; remove the parts when
         every unit is stored and none failed (a ``complete_with_errors`` run keeps them for
-        ``--retry-failed``). Returns the manifest."""
+        ``--retry-failed``). Parts are read one at a time: their range-bin rows become a small
+        table each before the next part is read (:func:`range_bins_frame`). Returns the manifest."""
         self.check_writer()
-        parts = {p["unit_id"]: p for p in self.iter_parts()}
-        rec_df = self._write_records(units, parts)
+        index: dict[str, dict] = {}  # unit id -> {"error", "files"} of every stored part
+        rec_df = self._write_records(units, index)
         self._write_score_samples(units)
-        self._sync_arrays(parts)
+        self._sync_arrays(index)
         import pandas as pd
 
         summary = summarize(rec_df, in_sample=self.manifest.get("in_sample", {})) if len(rec_df) else pd.DataFrame()
         atomic_write_text(self.path / "summary.csv", summary.to_csv(index=False))
-        complete = all(u.unit_id in parts for u in units)
-        failed = {u.unit_id: parts[u.unit_id]["error"] for u in units if parts.get(u.unit_id, {}).get("error")}
+        complete = all(u.unit_id in index for u in units)
+        failed = {u.unit_id: index[u.unit_id]["error"] for u in units if index.get(u.unit_id, {}).get("error")}
         self._close_manifest(rec_df, failed, complete)
         if self.manifest["status"] == "complete":
             # Every part is now in records.csv / range_bins.csv / scores/: the resume area is
@@ -374,42 +429,53 @@ class RunStore:
             shutil.rmtree(self.path / "parts", ignore_errors=True)
         return self.manifest
 
-    def _write_records(self, units: list[WorkUnit], parts: dict):
+    def _write_records(self, units: list[WorkUnit], index: dict):
+        """records.csv and range_bins.csv from the parts (read one at a time, in unit order);
+        fills ``index`` with each stored part's error and files."""
         import pandas as pd
 
+        by_id = {u.unit_id: u for u in units}
         records, bins = [], []
-        for u in units:
-            part = parts.get(u.unit_id)
-            if part is None:
+        for part in self.iter_parts():
+            index[part["unit_id"]] = {"error": part.get("error"), "files": part.get("files") or {}}
+            u = by_id.get(part["unit_id"])
+            if u is None:
                 continue
             if part.get("error"):
                 records.extend(failed_unit_records(u, self.manifest, part["error"]))
             records.extend(part["records"])
-            bins.extend(part["range_bins"])
+            if part["range_bins"]:
+                bins.append((part["unit_id"], pd.DataFrame(part["range_bins"])))
         rec_df = pd.DataFrame(records, columns=RECORD_COLUMNS).sort_values(["filter_key", "dataset_key", "scan_index"])
         atomic_write_text(self.path / "records.csv", records_csv_text(rec_df))
         if bins:
-            atomic_write_text(self.path / "range_bins.csv", pd.DataFrame(bins).to_csv(index=False))
+            order = {u.unit_id: i for i, u in enumerate(units)}
+            bins.sort(key=lambda b: order[b[0]])
+            atomic_write_text(self.path / "range_bins.csv", range_bins_frame([f for _, f in bins]).to_csv(index=False))
         return rec_df
 
     def _write_score_samples(self, units: list[WorkUnit]) -> None:
-        """Score samples per (dataset, filter), for PR curves."""
+        """Score samples per (dataset, filter), for PR curves: the units' bottom-k samples merged
+        one part at a time (:func:`snowbench.columnar.merge_bottom_k`), so memory holds two
+        samples at most, written as ``scores/<dataset>/<filter>.parquet``."""
         groups: dict[tuple[str, str], list[Path]] = {}
-        for u in units:
+        for u in units:  # plan order: the merged sample does not depend on the order units finished in
             p = self.path / "parts" / "scores" / f"{u.unit_id}.npz"
             if p.exists():
                 groups.setdefault((u.dataset_key, u.filter_key), []).append(p)
+        methods = set()
         for (dkey, fkey), paths in groups.items():
-            chunks = []
-            for p in paths:
-                with np.load(p) as z:
-                    chunks.append({k: z[k] for k in z.files})
-            atomic_save_npz(self.path / "scores" / dkey / f"{fkey}.npz",
-                            **{k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]})
+            frame, method = _merged_sample(paths)
+            methods.add(method)
+            with atomic_path(self.path / "scores" / dkey / f"{fkey}.parquet") as tmp:
+                write_parquet(tmp, frame)
+        self.manifest["score_sample"] = sample_manifest_entry()
+        if "per-scan" in methods:  # a resumed run with parts of an older snowbench
+            self.manifest["score_sample"]["method"] = "bottom-k, with per-scan samples of parts written by an older snowbench"
 
-    def _sync_arrays(self, parts: dict) -> None:
+    def _sync_arrays(self, index: dict) -> None:
         """The kept arrays were written without an fsync (write_part): sync them once, here."""
-        for rel in sorted({r for p in parts.values() for r in (p.get("files") or {}) if r.startswith("arrays/")}):
+        for rel in sorted({r for p in index.values() for r in p["files"] if r.startswith("arrays/")}):
             try:
                 fsync_file(self.path / rel)
             except OSError as exc:
