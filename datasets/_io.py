@@ -16,6 +16,7 @@ import numpy as np
 
 from snowbench.dataset import DatasetError
 from snowbench.errors import InputError
+from snowbench.scan import index_dtype
 
 __all__ = [
     "read_bin",
@@ -113,12 +114,13 @@ def read_label(path, n_points: int) -> np.ndarray:
 def dedup_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact duplicate removal with ``np.unique(points, axis=0)`` semantics.
 
-    Returns ``(unique, raw_index, raw_inverse)``, identical to
+    Returns ``(unique, raw_index, raw_inverse)``, equal in value to
     ``np.unique(points, axis=0, return_index=True, return_inverse=True)``: ``unique`` (M, C)
     the lexicographically sorted distinct rows (the order the published evaluations use),
-    ``raw_index`` (M,) int64 the first raw row of each, ``raw_inverse`` (N,) int64 the unique row
-    of every raw row. Rows compare as numbers, as in ``np.unique``: ``-0.0`` equals ``0.0`` (the
-    kept row is the first raw copy, sign included). Input must be NaN-free (``read_bin``
+    ``raw_index`` (M,) the first raw row of each, ``raw_inverse`` (N,) the unique row of every
+    raw row. The two index maps have the dtype :func:`snowbench.scan.index_dtype` ``(N)``: int32
+    for up to 2**31 rows (``np.unique`` gives int64). Rows compare as numbers, as in
+    ``np.unique``: ``-0.0`` equals ``0.0`` (the kept row is the first raw copy, sign included). Input must be NaN-free (``read_bin``
     rejects NaN); a NaN is a ValueError here.
 
     float32 rows of up to 4 columns and fewer than 2**20 rows (the point files) take
@@ -132,7 +134,7 @@ def dedup_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
         raise InputError(f"dedup_points: points must have shape (N, C), got {points.shape}")
     n = points.shape[0]
     if n == 0:
-        return points.copy(), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return points.copy(), np.zeros(0, index_dtype(0)), np.zeros(0, index_dtype(0))
     if points.dtype.kind == "f" and np.isnan(points).any():
         raise InputError("dedup_points: points hold NaN (np.unique's order is undefined for NaN rows)")
     if points.dtype == np.float32 and points.shape[1] <= 4 and n < (1 << 20):
@@ -211,8 +213,9 @@ def _dedup_from_order(points: np.ndarray, order: np.ndarray):
     new = np.empty(n, dtype=bool)  # (N,) True where a sorted row starts a new distinct value
     new[0] = True
     np.any(srt[1:] != srt[:-1], axis=1, out=new[1:])
-    raw_index = order[new].astype(np.int64)
-    raw_inverse = np.empty(n, dtype=np.int64)
+    dt = index_dtype(n)
+    raw_index = order[new].astype(dt)
+    raw_inverse = np.empty(n, dtype=dt)
     raw_inverse[order] = np.cumsum(new) - 1
     return srt[new], raw_index, raw_inverse
 
@@ -314,7 +317,7 @@ def build_scan(raw: np.ndarray, *, dedup: bool, profile, intensity_scale: str, s
     if dedup:
         pts, raw_index, raw_inverse = dedup_points(raw)
     else:
-        pts, raw_index = raw, np.arange(n_raw, dtype=np.int64)
+        pts, raw_index = raw, np.arange(n_raw, dtype=index_dtype(n_raw))
         raw_inverse = raw_index
     meta = dict(meta or {})
     meta.update(n_raw_points=int(n_raw), n_duplicates=int(n_raw - pts.shape[0]),

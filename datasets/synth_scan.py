@@ -17,7 +17,7 @@ import numpy as np
 
 from snowbench.dataset import DatasetError
 from snowbench.results import atomic_path, atomic_write_text
-from snowbench.scan import NOT_SNOW, SNOW, Scan
+from snowbench.scan import NOT_SNOW, SNOW, Scan, index_dtype
 from snowbench.sensors import WADS64
 
 from ._io import dedup_points, read_bin, read_label
@@ -44,7 +44,7 @@ def _make_scan(points, semantic, ring, profile, source_id, dedup, meta) -> Scan:
     if dedup:
         pts, raw_index, raw_inverse = dedup_points(points)
     else:
-        pts, raw_index = points, np.arange(n_raw, dtype=np.int64)
+        pts, raw_index = points, np.arange(n_raw, dtype=index_dtype(n_raw))
         raw_inverse = raw_index
     sem = semantic[raw_index]
     meta = dict(meta)

@@ -16,7 +16,14 @@ relabelling, sensor profile, ...); and a hash of the loader code (the dataset la
 so editing a reader invalidates its entries.
 
 Entry: a folder ``<key[:2]>/<key>/`` with one ``.npy`` per array and ``entry.json`` (the key's
-inputs, every array's dtype, shape and CRC-32, the scalar metadata). Written into a temporary
+inputs, every array's dtype, shape and CRC-32, the scalar metadata). Arrays are stored in the
+smallest dtype that holds them exactly (:func:`_narrowed`: integers in the narrowest integer
+type their range fits, whole-number floats such as WADS's 0..255 intensities as integers) and
+cast back to their own dtype on read, so a hit equals a fresh build bit for bit, dtypes
+included; the coordinates and the index maps (int32, :func:`snowbench.scan.index_dtype`) are
+stored as they are and memory-mapped. A WADS frame's entry is about 3.5 MB (5.8 MB with int64
+index maps and no narrowing; docs/scale.md). Entries of an older entry version (``_ENTRY_VERSION``
+is in the key) are never read again; the size bound removes them as the cache fills. Written into a temporary
 folder and renamed into place, so concurrent writers of one key never mix files (the loser of
 the race discards its copy). On read every array's dtype, shape and CRC-32 and the recorded
 source fingerprint are checked; an entry that fails is removed and rebuilt, never trusted.
@@ -54,9 +61,16 @@ __all__ = ["cache_root", "cache_enabled", "use_cache", "cache_max_bytes", "cache
 log = logging.getLogger("snowbench.cache")
 
 CACHE_FORMAT = "scans-v1"
+# 2: arrays narrowed to their smallest exact dtype (entry.json "as": the dtype to restore) and the
+# index maps int32. Part of every key, so entries written by version 1 (int64 maps) are not hit.
+_ENTRY_VERSION = 2
 DEFAULT_MAX_BYTES = 4 << 30
 STALE_TEMP_S = 3600  # temporary folders older than this (a killed writer's) are removed on eviction
 _SCAN_FIELDS = ("xyz", "intensity", "reflectivity", "ring", "label")
+# Stored as they are (memory-mapped on a hit): the coordinates and the index maps.
+_AS_IS = ("xyz", "meta.raw_index", "meta.raw_inverse")
+# Integer types a stored array may be narrowed to, smallest first.
+_NARROW_INTS = tuple(np.dtype(t) for t in ("u1", "i1", "u2", "i2", "u4", "i4"))
 # Modules whose code shapes a loaded scan; their bytes are part of every key.
 _CODE_MODULES = ("snowbench.scan", "snowbench.sensors", "snowbench.datasets._io")
 
@@ -147,7 +161,7 @@ def _jsonable(obj):
 
 
 def scan_key(kind: str, sources: list[list], protocol: dict, code_modules: tuple[str, ...] = ()) -> str:
-    blob = json.dumps({"format": CACHE_FORMAT, "kind": kind, "sources": sources, "protocol": _jsonable(protocol),
+    blob = json.dumps({"format": CACHE_FORMAT, "entry": _ENTRY_VERSION, "kind": kind, "sources": sources, "protocol": _jsonable(protocol),
                        "code": _code_hash(tuple(_CODE_MODULES) + tuple(code_modules))},
                       sort_keys=True, default=repr)
     return hashlib.sha256(blob.encode()).hexdigest()
@@ -179,6 +193,25 @@ def _split_scan(scan) -> tuple[dict[str, np.ndarray], dict] | None:
     return arrays, info
 
 
+def _narrowed(a: np.ndarray) -> np.ndarray | None:
+    """``a`` in the smallest integer dtype that holds every value exactly (cast back, it equals
+    ``a`` bit for bit), or None when no smaller one does. Integers: the narrowest type of their
+    range. Floats: only whole, finite numbers without ``-0.0`` (which an integer cannot keep)."""
+    if a.size == 0 or a.dtype.kind not in "iuf":
+        return None
+    if a.dtype.kind == "f":
+        if not (np.isfinite(a).all() and (np.rint(a) == a).all()) or (np.signbit(a) & (a == 0)).any():
+            return None
+    lo, hi = a.min(), a.max()
+    for t in _NARROW_INTS:
+        if t.itemsize >= a.dtype.itemsize:
+            return None
+        info = np.iinfo(t)
+        if info.min <= lo and hi <= info.max:
+            return a.astype(t)
+    return None
+
+
 def _crc(a: np.ndarray) -> int:
     return zlib.crc32(memoryview(np.ascontiguousarray(a)).cast("B"))
 
@@ -191,8 +224,12 @@ def _write_entry(final: Path, key: str, sources: list[list], arrays: dict, info:
         listing = {}
         for i, (name, a) in enumerate(arrays.items()):
             fname = f"{i}.npy"
-            np.save(tmp / fname, a, allow_pickle=False)
-            listing[name] = {"file": fname, "dtype": a.dtype.str, "shape": list(a.shape), "crc32": _crc(a)}
+            small = None if name in _AS_IS else _narrowed(a)
+            stored = a if small is None else small
+            np.save(tmp / fname, stored, allow_pickle=False)
+            listing[name] = {"file": fname, "dtype": stored.dtype.str, "shape": list(a.shape), "crc32": _crc(stored)}
+            if small is not None:
+                listing[name]["as"] = a.dtype.str
         entry = {"key": key, "sources": sources, "arrays": listing, **info}
         (tmp / "entry.json").write_text(json.dumps(entry, sort_keys=True))
         try:
@@ -223,6 +260,9 @@ def _read_entry(final: Path, key: str, sources: list[list]) -> tuple[dict, dict]
                 raise _Corrupt(f"array {name}: dtype/shape {a.dtype.str} {a.shape} != recorded {spec['dtype']} {spec['shape']}")
             if _crc(a) != spec["crc32"]:
                 raise _Corrupt(f"array {name}: CRC-32 mismatch")
+            if "as" in spec:  # stored narrowed: back to its own dtype, read-only like a mapped array
+                a = a.astype(spec["as"])
+                a.flags.writeable = False
             arrays[name] = a
     except _Corrupt:
         raise

@@ -14,7 +14,7 @@ import numpy as np
 from snowbench.errors import ConfigError, InputError, SnowbenchError
 from snowbench.sensors import INTENSITY_SCALES, SensorProfile
 
-__all__ = ["Scan", "SNOW", "NOT_SNOW", "IGNORED", "ScanError"]
+__all__ = ["Scan", "SNOW", "NOT_SNOW", "IGNORED", "ScanError", "index_dtype"]
 
 # Ground-truth encoding of Scan.label (int8).
 SNOW = 1
@@ -24,6 +24,19 @@ IGNORED = -1
 
 class ScanError(SnowbenchError, ValueError):
     """A scan's arrays are malformed (shape, dtype, non-finite values, mismatched lengths)."""
+
+
+_INT32_MAX = np.iinfo(np.int32).max
+
+
+def index_dtype(n: int) -> np.dtype:
+    """The dtype of the index maps of a scan of ``n`` raw points (``meta["raw_index"]`` and
+    ``meta["raw_inverse"]``): int32 while every index ``0..n-1`` fits (``n <= 2**31``), else int64.
+
+    The smallest signed type that holds a point index of any real scan; NumPy indexes with an
+    int32 array exactly as with an ``np.intp`` one, and the scan cache stores half the bytes.
+    """
+    return np.dtype(np.int32) if int(n) - 1 <= _INT32_MAX else np.dtype(np.int64)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:

@@ -251,3 +251,79 @@ def test_no_cache_flag_reads_sources_and_counts_are_identical(cache_dir, wads_ro
     s_off = pd.read_csv(tmp_path / "off" / "summary.csv").drop(columns=["ms_median", "ms_p95", "hz"])
     s_hit = pd.read_csv(tmp_path / "hit" / "summary.csv").drop(columns=["ms_median", "ms_p95", "hz"])
     pd.testing.assert_frame_equal(s_off, s_hit)
+
+
+def _assert_bit_identical(a, b):
+    """Every array of two scans has the same dtype, shape and bytes; the scalars are equal."""
+    assert (a.source_id, a.intensity_scale, a.profile) == (b.source_id, b.intensity_scale, b.profile)
+    arrays_a = {f: getattr(a, f) for f in cache._SCAN_FIELDS} | {f"meta.{k}": v for k, v in a.meta.items() if isinstance(v, np.ndarray)}
+    arrays_b = {f: getattr(b, f) for f in cache._SCAN_FIELDS} | {f"meta.{k}": v for k, v in b.meta.items() if isinstance(v, np.ndarray)}
+    assert arrays_a.keys() == arrays_b.keys()
+    for name, x in arrays_a.items():
+        y = arrays_b[name]
+        assert (x is None) == (y is None), name
+        if x is not None:
+            assert x.dtype == y.dtype and x.shape == y.shape, name
+            assert np.ascontiguousarray(x).tobytes() == np.ascontiguousarray(y).tobytes(), name
+    assert {k: v for k, v in a.meta.items() if not isinstance(v, np.ndarray)} == \
+        {k: v for k, v in b.meta.items() if not isinstance(v, np.ndarray)}
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_every_wads_mini_hit_is_bit_identical_to_the_uncached_read_with_int32_maps(cache_dir, wads_root):
+    ds = WADSDataset(root=wads_root)
+    assert len(ds) == 12
+    for i in range(len(ds)):
+        ds.load(i)                      # miss: built and written
+        hit = ds.load(i)
+        fresh = ds._load_uncached(i)    # the reader without the cache
+        _assert_bit_identical(hit, fresh)
+        inv, idx = hit.meta["raw_inverse"], hit.meta["raw_index"]
+        assert inv.dtype == idx.dtype == np.int32 and isinstance(inv, np.memmap)
+        # the maps index as np.unique's int64 ones do: raw rows from kept points and back
+        raw = np.fromfile(Path(ds.paths(i)[0]), dtype=np.float32).reshape(-1, 4)
+        u, ridx, rinv = np.unique(raw, axis=0, return_index=True, return_inverse=True)
+        assert np.array_equal(idx, ridx) and np.array_equal(inv, rinv.reshape(-1))
+        assert np.array_equal(hit.xyz, raw[idx, :3]) and np.array_equal(hit.xyz[inv], raw[:, :3])
+    sizes = [sum(f.stat().st_size for f in e.iterdir()) for e in _entries(cache_dir)]
+    assert len(sizes) == 12 and max(sizes) <= 3_600_000  # was 5.8 MB with int64 maps, unnarrowed
+
+
+def test_entries_store_narrow_dtypes_and_restore_their_own(cache_dir, wads_root):
+    ds = WADSDataset(root=wads_root, frames="042223")
+    first = ds.load(0)
+    (entry,) = _entries(cache_dir)
+    listing = json.loads((entry / "entry.json").read_text())["arrays"]
+    stored = {name: np.load(entry / spec["file"]) for name, spec in listing.items()}
+    assert stored["meta.raw_index"].dtype == stored["meta.raw_inverse"].dtype == np.int32
+    assert stored["xyz"].dtype == np.float32
+    # WADS intensities are whole numbers 0..255: one byte each, cast back to float32 on read
+    assert stored["intensity"].dtype == np.uint8 and listing["intensity"]["as"] == "<f4"
+    assert np.array_equal(stored["intensity"].astype(np.float32), first.intensity)
+    hit = ds.load(0)
+    assert hit.intensity.dtype == np.float32 and not hit.meta["raw_label"].flags.writeable
+    _assert_bit_identical(hit, first)
+
+
+@pytest.mark.parametrize("values, dtype, narrow", [
+    ([0, 255], np.int64, np.uint8), ([-1, 127], np.int32, np.int8), ([0, 256], np.uint32, np.uint16),
+    ([-40000, 5], np.int64, np.int32), ([0, 2**40], np.int64, None), ([1, 2], np.uint8, None),
+    ([0.0, 17.0, 255.0], np.float32, np.uint8), ([-3.0, 300.0], np.float64, np.int16),
+    ([0.5, 1.0], np.float32, None), ([-0.0, 1.0], np.float32, None), ([np.nan, 1.0], np.float32, None),
+    ([np.inf, 1.0], np.float32, None), ([0.0, 70000.0], np.float32, None)])
+def test_narrowed_is_exact_or_none(values, dtype, narrow):
+    a = np.array(values, dtype=dtype)
+    got = cache._narrowed(a)
+    if narrow is None:
+        assert got is None
+    else:
+        assert got.dtype == narrow and got.astype(dtype).tobytes() == a.tobytes()
+
+
+def test_an_older_entry_version_is_not_hit(cache_dir, wads_root, monkeypatch):
+    with monkeypatch.context() as m:
+        m.setattr(cache, "_ENTRY_VERSION", 1)
+        WADSDataset(root=wads_root, frames="042223").load(0)
+    scan = WADSDataset(root=wads_root, frames="042223").load(0)
+    assert len(_entries(cache_dir)) == 2 and scan.meta["raw_inverse"].dtype == np.int32

@@ -23,7 +23,8 @@ def _assert_same_as_np_unique(pts):
         assert g.shape == w.shape and np.array_equal(g, w), name
     # Same bits too: which copy of -0.0 / 0.0 is kept is part of "identical".
     assert np.array_equal(np.signbit(got[0]), np.signbit(want[0]))
-    assert got[1].dtype == np.int64 and got[2].dtype == np.int64
+    # The index maps are int32 (snowbench.scan.index_dtype) where np.unique gives int64.
+    assert got[1].dtype == np.int32 and got[2].dtype == np.int32
     return got
 
 
@@ -75,7 +76,7 @@ def test_dedup_ties_all_duplicates_and_empty():
     u, idx, inv = _assert_same_as_np_unique(same)
     assert u.shape == (1, 4) and idx.tolist() == [0] and not inv.any()
     u, idx, inv = dedup_points(np.zeros((0, 4), np.float32))
-    assert u.shape == (0, 4) and idx.shape == (0,) and inv.shape == (0,) and idx.dtype == np.int64
+    assert u.shape == (0, 4) and idx.shape == (0,) and inv.shape == (0,) and idx.dtype == inv.dtype == np.int32
 
 
 def test_dedup_fallback_dtypes_and_widths_equal_np_unique():
@@ -103,6 +104,14 @@ def test_dedup_rank_keys_falls_back_when_the_key_would_overflow(monkeypatch):
 def test_dedup_rejects_nan():
     with pytest.raises(ValueError, match="NaN"):
         dedup_points(np.array([[0, 1, np.nan, 2]], np.float32))
+
+
+def test_index_dtype_is_int32_while_every_index_fits():
+    from snowbench.scan import index_dtype
+
+    top = int(np.iinfo(np.int32).max)  # the largest index an int32 holds; n points have indices 0..n-1
+    assert index_dtype(0) == index_dtype(1) == index_dtype(top + 1) == np.int32
+    assert index_dtype(top + 2) == np.int64
 
 
 @pytest.mark.slow
