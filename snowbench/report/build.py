@@ -471,8 +471,10 @@ def _pr_curve_figure(doc, comp, dkey, summ, title, fig_dir, slug) -> list[Path]:
 
 
 def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, n_resamples: int = DEFAULT_RESAMPLES,
-                 seed: int = 0, html: bool = True, bev_scan=None, quiet=None, runs_dir=None) -> dict:
-    """Write the report; returns {"markdown", "html", "dir", "figures", "tables"} paths."""
+                 seed: int = 0, html: bool = True, bev_scan=None, quiet=None, runs_dir=None, history=None,
+                 history_reference=None) -> dict:
+    """Write the report; returns {"markdown", "html", "dir", "figures", "tables"} paths. ``history``:
+    a run-history file for the History section (None: none; snowbench.report.history_section)."""
 
     if beta <= 0:
         raise ReportError(f"beta must be positive, got {beta}")
@@ -497,6 +499,10 @@ def build_report(run_refs, out=None, *, beta: float = 1.0, level: float = 0.95, 
             _dataset_section(doc, comp, dkey, titles, steps, figures, tables, fig_dir, tab_dir, fb, beta, level,
                              n_resamples, seed, bev_scan)
             steps.finish_item()
+    if history is not None:
+        from snowbench.report.history_section import history_section
+
+        figures += history_section(doc, comp, dkeys, history, fig_dir, titles, reference=history_reference)
     md = out / "report.md"
     atomic_write_text(md, doc.markdown(out))
     res = {"dir": out, "markdown": md, "figures": figures, "tables": tables, "html": None}
@@ -522,6 +528,11 @@ def report_main(argv=None) -> int:
     ap.add_argument("--no-html", action="store_true", help="skip the HTML report")
     ap.add_argument("--runs-dir", default=None, help="where run ids are looked up (default results/runs)")
     ap.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    ap.add_argument("--history", metavar="PATH", help="run history for the History section (default: $SNOWBENCH_HISTORY, "
+                                                      "else RUNS_DIR/history.duckdb; skipped when absent)")
+    ap.add_argument("--no-history", action="store_true", help="no History section")
+    ap.add_argument("--history-reference", metavar="FILTER", help="latency ratio of the History section to this filter "
+                                                                  "(default: the report's first filter)")
     args = ap.parse_args(argv)
     if not 0 < args.level < 1:
         ap.error(f"--level must be in (0, 1), got {args.level}")
@@ -530,10 +541,14 @@ def report_main(argv=None) -> int:
     if not 30 <= args.dpi <= 600:
         ap.error(f"--dpi must be in 30..600, got {args.dpi}")
     plots.DPI = args.dpi
+    from snowbench.history.store import default_history_path  # as `snowbench history` finds it
+
+    history = None if args.no_history else default_history_path(args.runs_dir or "results/runs", args.history)
     try:
         res = build_report(args.runs, args.out, beta=args.beta, level=args.level, n_resamples=args.resamples,
                            seed=args.seed, html=not args.no_html, bev_scan=args.bev_scan,
-                           quiet=True if args.quiet else None, runs_dir=args.runs_dir)
+                           quiet=True if args.quiet else None, runs_dir=args.runs_dir, history=history,
+                           history_reference=args.history_reference)
     except ReportError as exc:
         print(f"snowbench report: error: {exc}", file=sys.stderr)
         return 2
