@@ -4,6 +4,7 @@ hundreds and thousands of synthetic scans, and the size of the run directory.
     nice .venv/bin/python benchmarks/bench_store.py --scans 200,2000 --filters dror,dsor,lior \\
         --workdir /tmp/bench-store [--json out.json] [--python OTHER_CHECKOUT/.venv/bin/python]
     nice .venv/bin/python benchmarks/bench_store.py --quick      # 20 scans, one filter: a smoke run
+    nice .venv/bin/python benchmarks/bench_store.py --prepare --scans 2000 --workdir /tmp/bench-store  # scans only
 
 For every N of ``--scans``:
 
@@ -195,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="worker processes of `snowbench run` (default 2)")
     ap.add_argument("--json", default=None, help="also write the rows as JSON to this file")
     ap.add_argument("--quick", action="store_true", help="20 scans, dror only: a smoke run of the whole path")
+    ap.add_argument("--prepare", action="store_true", help="only write the scans of --scans into the workdir, then exit")
     args = ap.parse_args(argv)
     scans = [20] if args.quick else _list(args.scans, int)
     filters = ["dror"] if args.quick else _list(args.filters)
@@ -209,6 +211,12 @@ def main(argv: list[str] | None = None) -> int:
     env = dict(os.environ)
     env["SNOWBENCH_HISTORY"] = str(workdir / "history-unused.duckdb")  # no run is recorded (--no-history); nothing to find
     env.setdefault("SNOWBENCH_PROGRESS_S", "3600")
+    if args.prepare:
+        for n in scans:
+            data, n_scans, secs = synth_data(args.python, workdir / f"synth-{n}", n, rates, env)
+            how = f"written in {secs:.0f} s" if secs else "already there"
+            print(f"{data}: {n_scans} scans ({how})")
+        return 0
     label = args.label or git_commit(args.python)
     rows = []
     for n in scans:
