@@ -101,7 +101,7 @@ def test_one_run_only_is_a_note_and_a_corrupt_history_a_warning(tmp_path, capsys
     hist = tmp_path / "h.duckdb"
     record_run(a, hist)
     md = build_report([a], tmp_path / "one", n_resamples=50, quiet=True, history=hist)["markdown"].read_text()
-    assert "## History" not in md and "no filter of this report has two recorded runs" in md
+    assert "## History" not in md and "no filter of this report has two recorded runs on a labelled dataset" in md
     bad = tmp_path / "bad.duckdb"
     bad.write_bytes(b"not a database" * 100)
     capsys.readouterr()

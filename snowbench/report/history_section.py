@@ -8,7 +8,7 @@ metric (F1 by default) and the median latency as a ratio to a reference filter's
 in the same run (absolute times are comparable only on one machine). A table (the newest
 ``max_rows`` runs of each configuration) and a PNG (every run, :func:`snowbench.history.plot.plot_trend`)
 per dataset. With no history file: nothing; with a file that holds no configuration of the
-report in two runs: one line saying so. A history that cannot be read (corrupt, newer schema,
+report's labelled datasets in two runs: one line saying so. A history that cannot be read (corrupt, newer schema,
 locked too long) is a warning on stderr and no section; the report is built all the same.
 """
 
@@ -110,7 +110,7 @@ def history_section(doc, comp, dkeys, history, fig_dir, titles=None, reference: 
     if trends is None:
         return []
     if not trends:
-        doc.p(f"Run history `{path}`: no filter of this report has two recorded runs on its dataset yet.")
+        doc.p(f"Run history `{path}`: no filter of this report has two recorded runs on a labelled dataset yet.")
         return []
     doc.h(2, "History")
     doc.p(f"From the run history `{path}`: every recorded run of this report's configurations "
