@@ -22,11 +22,12 @@ type their range fits, whole-number floats such as WADS's 0..255 intensities as 
 cast back to their own dtype on read, so a hit equals a fresh build bit for bit, dtypes
 included; the coordinates and the index maps (int32, :func:`snowbench.scan.index_dtype`) are
 stored as they are and memory-mapped. A WADS frame's entry is about 3.5 MB (5.8 MB with int64
-index maps and no narrowing; docs/scale.md). Entries of an older entry version (``_ENTRY_VERSION``
-is in the key) are never read again; the size bound removes them as the cache fills. Written into a temporary
-folder and renamed into place, so concurrent writers of one key never mix files (the loser of
-the race discards its copy). On read every array's dtype, shape and CRC-32 and the recorded
-source fingerprint are checked; an entry that fails is removed and rebuilt, never trusted.
+index maps and no narrowing; docs/scale.md). Entries of an older entry version
+(``_ENTRY_VERSION`` is in the key) are never read again; the size bound removes them as the
+cache fills. Written into a temporary folder and renamed into place, so concurrent writers of
+one key never mix files (the loser of the race discards its copy). On read every array's dtype,
+shape and CRC-32 and the recorded source fingerprint are checked; an entry that fails is
+removed and rebuilt, never trusted.
 
 Size bound: ``SNOWBENCH_CACHE_SIZE`` (bytes, or with a K/M/G suffix; default 4G); after each
 write the least recently used entries (by the time of their last hit) are removed until the
