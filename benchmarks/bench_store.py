@@ -123,6 +123,7 @@ def synth_data(python: str, root: Path, n: int, rates: tuple[float, ...], env: d
         shutil.rmtree(root)
     args = ["synth", "--out", str(root), "--scans", str(per_rate), "--snowfall-mmh", *map(str, rates), "--seed", "0"]
     res = measured(python, args, env)
+    root.mkdir(parents=True, exist_ok=True)
     stamp.write_text(json.dumps(want))
     return root, per_rate * len(rates), res["wall_s"]
 
@@ -208,19 +209,24 @@ def main(argv: list[str] | None = None) -> int:
     if workdir == REPO or REPO in workdir.parents:
         ap.error(f"--workdir {workdir} is inside the repository; choose a folder outside it (e.g. /tmp/bench-store)")
     workdir.mkdir(parents=True, exist_ok=True)
+    python = os.path.abspath(args.python) if os.sep in args.python else args.python  # a bare name: found on PATH
+    json_out = Path(args.json).resolve() if args.json else None
+    # Every command runs in the workdir: `python -c` puts its folder first on sys.path, so a
+    # snowbench package in the caller's folder (a checkout) would shadow the one --python has.
+    os.chdir(workdir)
     env = dict(os.environ)
     env["SNOWBENCH_HISTORY"] = str(workdir / "history-unused.duckdb")  # no run is recorded (--no-history); nothing to find
     env.setdefault("SNOWBENCH_PROGRESS_S", "3600")
     if args.prepare:
         for n in scans:
-            data, n_scans, secs = synth_data(args.python, workdir / f"synth-{n}", n, rates, env)
+            data, n_scans, secs = synth_data(python, workdir / f"synth-{n}", n, rates, env)
             how = f"written in {secs:.0f} s" if secs else "already there"
             print(f"{data}: {n_scans} scans ({how})")
         return 0
-    label = args.label or git_commit(args.python)
+    label = args.label or git_commit(python)
     rows = []
     for n in scans:
-        row = bench_one(args.python, workdir, label, n, filters, rates, args.jobs, env)
+        row = bench_one(python, workdir, label, n, filters, rates, args.jobs, env)
         rows.append(row)
         print(f"# {label} {row['scans']} scans done (synth {row['synth_s']:.0f} s, run {row['run_s']:.0f} s)", file=sys.stderr, flush=True)
     load = os.getloadavg()
@@ -231,8 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(rows))
     for line in scaling(rows):
         print(line)
-    if args.json:
-        Path(args.json).write_text(json.dumps({"cpu": cpu_name(), "cores": os.cpu_count(), "load": load, "rows": rows}, indent=1))
+    if json_out:
+        json_out.write_text(json.dumps({"cpu": cpu_name(), "cores": os.cpu_count(), "load": load, "rows": rows}, indent=1))
     return 0
 
 

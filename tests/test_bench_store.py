@@ -5,6 +5,7 @@ are asserted; the figures themselves go in docs/scale.md."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -42,3 +43,19 @@ def test_workdir_inside_the_repository_is_refused():
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "inside the repository" in proc.stderr
     assert not (REPO / "tmp-bench").exists()
+
+
+def test_commands_import_the_snowbench_of_python_not_of_the_callers_folder(tmp_path):
+    """`python -c` puts its working folder first on sys.path: started from a checkout, the
+    checkout's snowbench would be measured instead of the one ``--python`` has installed."""
+    fake = tmp_path / "site"
+    (fake / "snowbench").mkdir(parents=True)
+    (fake / "snowbench" / "__init__.py").write_text("")
+    (fake / "snowbench" / "cli.py").write_text("def main(argv):\n    return 0\n")  # every command "succeeds"
+    out = tmp_path / "rows.json"
+    env = {**os.environ, "PYTHONPATH": str(fake)}
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--scans", "1", "--filters", "dror", "--workdir", str(tmp_path / "w"),
+                           "--json", str(out)], cwd=REPO, env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    assert Path(row["snowbench"]) == fake / "snowbench" / "__init__.py"  # not REPO / "snowbench"
