@@ -172,6 +172,11 @@ def scaling(rows: list[dict]) -> list[str]:
     return out
 
 
+def write_json(path: Path, rows: list[dict]) -> None:
+    """The rows so far, with the CPU and the load average when written."""
+    path.write_text(json.dumps({"cpu": cpu_name(), "cores": os.cpu_count(), "load": os.getloadavg(), "rows": rows}, indent=1))
+
+
 def git_commit(python: str) -> str:
     """The commit of the checkout whose snowbench ``python`` imports (short hash, "+dirty" when modified)."""
     try:
@@ -228,7 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     for n in scans:
         row = bench_one(python, workdir, label, n, filters, rates, args.jobs, env)
         rows.append(row)
-        print(f"# {label} {row['scans']} scans done (synth {row['synth_s']:.0f} s, run {row['run_s']:.0f} s)", file=sys.stderr, flush=True)
+        # each row as soon as it is measured: a long series stopped half-way keeps its first rows
+        print(f"# {markdown([row]).splitlines()[-1]}  (load {os.getloadavg()[0]:.1f})", file=sys.stderr, flush=True)
+        if json_out:
+            write_json(json_out, rows)
     load = os.getloadavg()
     print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; load average {load[0]:.1f}; python {platform.python_version()}; "
           f"snowbench {rows[0]['snowbench']}")
@@ -237,8 +245,6 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(rows))
     for line in scaling(rows):
         print(line)
-    if json_out:
-        json_out.write_text(json.dumps({"cpu": cpu_name(), "cores": os.cpu_count(), "load": load, "rows": rows}, indent=1))
     return 0
 
 
