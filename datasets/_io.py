@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import os
 import stat
+import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -121,10 +122,13 @@ def dedup_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     kept row is the first raw copy, sign included). Input must be NaN-free (``read_bin``
     rejects NaN); a NaN is a ValueError here.
 
-    float32 rows of up to 4 columns and fewer than 2**20 rows (the point files) take
-    :func:`_dedup_rank_keys`, 3-5x faster than ``np.unique`` on a WADS frame on the 2-core
-    development machine; anything else takes :func:`_dedup_lexsort`. ``benchmarks/bench_runner.py``
-    times np.unique, the lexsort and this path side by side; tests/test_datasets_io.py checks the
+    float32 rows of up to 4 columns (the point files) take :func:`_dedup_word_sort` (one stable
+    sort of a 64-bit key of the first two columns, the few rows that tie on it sorted again by
+    the last two), about 2x faster than :func:`_dedup_rank_keys` (which takes over, below
+    2**20 rows, where more than :data:`WORD_SORT_MAX_TIES` such ties would be re-sorted) and
+    6-10x faster than ``np.unique`` on a WADS frame on the 2-core development machine; anything
+    else takes :func:`_dedup_lexsort`. ``benchmarks/bench_runner.py`` times np.unique, the
+    lexsort, the rank keys and this path side by side; tests/test_datasets_io.py checks the
     equality with ``np.unique`` on real frames.
     """
     points = np.asarray(points)
@@ -135,11 +139,54 @@ def dedup_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
         return points.copy(), np.zeros(0, np.int64), np.zeros(0, np.int64)
     if points.dtype.kind == "f" and np.isnan(points).any():
         raise InputError("dedup_points: points hold NaN (np.unique's order is undefined for NaN rows)")
-    if points.dtype == np.float32 and points.shape[1] <= 4 and n < (1 << 20):
-        order = _dedup_rank_keys(points)
-    else:
-        order = _dedup_lexsort(points)
+    small_f32 = points.dtype == np.float32 and points.shape[1] <= 4
+    if small_f32:
+        found = _dedup_word_sort(points)
+        if found is not None:
+            return _dedup_from_order(points, *found)
+    order = _dedup_rank_keys(points) if small_f32 and n < (1 << 20) else _dedup_lexsort(points)
     return _dedup_from_order(points, order)
+
+
+#: At most this many ties on the first word are re-sorted by :func:`_dedup_word_sort` (a loop
+#: over their runs); beyond it :func:`dedup_points` takes the rank keys. A WADS frame has 1-4.
+WORD_SORT_MAX_TIES = 1024
+
+
+def _dedup_word_sort(points: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(order, new) of float32 (N, C<=4) points, or None beyond :data:`WORD_SORT_MAX_TIES`.
+
+    ``order`` (N,) is the stable lexicographic row order and ``new`` (N,) bool marks the
+    sorted rows that start a new distinct row. A stable sort by the first word (columns 0-1,
+    :func:`_sortable_words`) orders the rows by those columns and, among rows equal there, by
+    row number; only runs of equal first words whose second words (columns 2-3) differ are
+    then sorted again, stably, by the second word. Rows are equal exactly when both words are.
+    """
+    n = points.shape[0]
+    words = _sortable_words(points)
+    order = np.argsort(words[0], kind="stable")
+    w0 = words[0][order]
+    new = np.empty(n, dtype=bool)
+    new[0] = True
+    np.not_equal(w0[1:], w0[:-1], out=new[1:])
+    if len(words) == 1:
+        return order, new
+    w1 = words[1][order]
+    diff = w1[1:] != w1[:-1]
+    ties = np.flatnonzero(diff & ~new[1:])  # sorted rows j, j + 1 equal in word 0, not in word 1
+    if ties.size > WORD_SORT_MAX_TIES:
+        return None
+    if ties.size:
+        starts = np.flatnonzero(new)
+        ends = np.append(starts[1:], n)
+        for r in np.unique(np.searchsorted(starts, ties, side="right") - 1).tolist():
+            a, b = starts[r], ends[r]
+            p = np.argsort(w1[a:b], kind="stable")  # the run's rows are in row order: ties keep it
+            order[a:b] = order[a:b][p]
+            w1[a:b] = w1[a:b][p]
+        np.not_equal(w1[1:], w1[:-1], out=diff)
+    new[1:] |= diff
+    return order, new
 
 
 def _dedup_lexsort(points: np.ndarray) -> np.ndarray:
@@ -151,16 +198,23 @@ def _sortable_words(points: np.ndarray) -> list[np.ndarray]:
     """float32 (N, C<=4) -> up to two (N,) uint64 words whose unsigned order is the rows' order.
 
     Each float maps to a uint32 with the same order (sign bit flipped for positives, all bits
-    for negatives); adding 0.0 first folds -0.0 into +0.0 so that equal numbers get equal keys.
-    Two columns pack into one word, the earlier column in the high half.
+    for negatives: the XOR mask is the sign spread by an arithmetic shift, with the top bit
+    set); adding 0.0 first folds -0.0 into +0.0 so that equal numbers get equal keys. Two
+    columns pack into one word, the earlier column in the high half (on a little-endian machine
+    by writing the pair low half first and viewing it as one uint64).
     """
+    n, c_count = points.shape
     bits = (points + np.float32(0.0)).view(np.uint32)  # (N, C) uint32
-    keys = bits ^ np.where(bits >> np.uint32(31), np.uint32(0xFFFFFFFF), np.uint32(0x80000000))
-    keys = keys.astype(np.uint64)
+    keys = bits ^ ((bits.view(np.int32) >> np.int32(31)).view(np.uint32) | np.uint32(0x80000000))
     words = []
-    for c in range(0, keys.shape[1], 2):
-        w = keys[:, c] << np.uint64(32)
-        if c + 1 < keys.shape[1]:
+    for c in range(0, c_count, 2):
+        if c + 1 < c_count and sys.byteorder == "little":
+            pair = np.empty((n, 2), dtype=np.uint32)
+            pair[:, 0], pair[:, 1] = keys[:, c + 1], keys[:, c]
+            words.append(pair.view(np.uint64).reshape(n))
+            continue
+        w = keys[:, c].astype(np.uint64) << np.uint64(32)
+        if c + 1 < c_count:
             w |= keys[:, c + 1]
         words.append(w)
     return words
@@ -205,16 +259,19 @@ def _dedup_rank_keys(points: np.ndarray) -> np.ndarray:
     return (key & np.uint64((1 << bits) - 1)).astype(np.int64)
 
 
-def _dedup_from_order(points: np.ndarray, order: np.ndarray):
+def _dedup_from_order(points: np.ndarray, order: np.ndarray, new: np.ndarray | None = None):
+    """(unique, raw_index, raw_inverse) from the stable row order; ``new`` (N,) bool, True where
+    a sorted row starts a new distinct value, is computed from the rows when not given."""
     n = points.shape[0]
-    srt = points[order]  # (N, C) rows in sorted order
-    new = np.empty(n, dtype=bool)  # (N,) True where a sorted row starts a new distinct value
-    new[0] = True
-    np.any(srt[1:] != srt[:-1], axis=1, out=new[1:])
+    if new is None:
+        srt = points[order]  # (N, C) rows in sorted order
+        new = np.empty(n, dtype=bool)
+        new[0] = True
+        np.any(srt[1:] != srt[:-1], axis=1, out=new[1:])
     raw_index = order[new].astype(np.int64)
     raw_inverse = np.empty(n, dtype=np.int64)
     raw_inverse[order] = np.cumsum(new) - 1
-    return srt[new], raw_index, raw_inverse
+    return points[raw_index], raw_index, raw_inverse
 
 
 def files_fingerprint(paths: Iterable[Path], root: Path) -> str:

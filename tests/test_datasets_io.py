@@ -100,6 +100,39 @@ def test_dedup_rank_keys_falls_back_when_the_key_would_overflow(monkeypatch):
     assert calls
 
 
+def test_dedup_word_sort_resorts_first_word_ties_and_gives_up_beyond_its_limit():
+    rng = np.random.default_rng(6)
+    pts = rng.random((4000, 4)).astype(np.float32)
+    pts[1000:1100] = pts[:100]                      # exact duplicates
+    pts[2000:2040, :2] = pts[3000:3040, :2]         # equal x, y; z and intensity differ
+    pts[2040:2050, :3] = pts[3040:3050, :3]         # equal x, y, z; intensity differs
+    pts[3500:3520] = pts[3520:3540] * np.float32(-0.0) + pts[3520:3540]  # -0.0 + x == x: duplicates
+    found = _io._dedup_word_sort(pts)
+    assert found is not None  # 50 ties on the first word: re-sorted, not handed on
+    order, new = found
+    ridx = np.unique(pts, axis=0, return_index=True)[1]
+    assert np.array_equal(order, np.lexsort(pts.T[::-1])) and np.array_equal(order[new], ridx)
+    _assert_same_as_np_unique(pts)
+    many = pts.copy()
+    many[:, 1] = 0.0
+    many[:, 0] = np.round(many[:, 0] * 20)          # 21 values of x: thousands of ties on word 0
+    assert _io._dedup_word_sort(many) is None
+    _assert_same_as_np_unique(many)                 # the rank keys take over
+    for width in (1, 2, 3):                         # one word (1-2 columns) or a half second word
+        _assert_same_as_np_unique(np.ascontiguousarray(pts[:, :width]))
+        _assert_same_as_np_unique(np.ascontiguousarray(many[:, :width]))
+
+
+def test_sortable_words_order_equals_the_numbers_order():
+    vals = np.array([-np.inf, -3e38, -1.5, -1e-45, -0.0, 0.0, 1e-45, 2.0, 3e38, np.inf], np.float32)
+    pts = np.stack(np.meshgrid(vals, vals[::-1], indexing="ij"), axis=-1).reshape(-1, 2)
+    (w,) = _io._sortable_words(pts)
+    rank = np.searchsorted(vals, pts, side="left")  # -0.0 and 0.0 both at the index of -0.0
+    want = rank[:, 0] * len(vals) + rank[:, 1]
+    assert np.array_equal(np.argsort(w, kind="stable"), np.argsort(want, kind="stable"))
+    assert w[4 * len(vals)] == w[5 * len(vals)]  # -0.0 and 0.0 in column 0: equal keys
+
+
 def test_dedup_rejects_nan():
     with pytest.raises(ValueError, match="NaN"):
         dedup_points(np.array([[0, 1, np.nan, 2]], np.float32))
