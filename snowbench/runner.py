@@ -23,6 +23,7 @@ timings that you will publish use ``jobs=1`` (the default): parallel units share
 from __future__ import annotations
 
 import contextlib
+import importlib
 import logging
 import os
 import sys
@@ -301,11 +302,26 @@ def _run(fspecs, dspecs, settings: dict, *, runs_dir, run_dir, resume, executor,
         units = plan_units(plan.filters, plan.datasets, max_scans=settings["max_scans"],
                            keep_arrays=settings["keep_arrays"], warmup=settings["warmup"], scores=settings["scores"],
                            run_id=run_id, cache=cache, filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta)
+        _import_while_workers_start(executor)
         # A new run refused before any unit started leaves nothing behind.
         _execute(store, executor, units, progress,
                  on_refusal=None if resume else (lambda: store.discard_if_empty(remove_dir=not existed)))
         store.finalize(units)
     return path
+
+
+#: Modules the coordinator needs only once the units have run (the tables of ``store.finalize``).
+AFTER_RUN_MODULES = ("pandas",)
+
+
+def _import_while_workers_start(executor: Executor) -> None:
+    """Import :data:`AFTER_RUN_MODULES` now when the executor's workers are separate processes
+    (``isolated``): they are still starting (``executor.start`` in pre-flight), so the import
+    (about 0.5 s of CPU time for pandas on the loaded 2-core development machine) overlaps their
+    start-up instead of following the last unit. In-process executors import them when needed."""
+    if getattr(executor, "isolated", False):
+        for name in AFTER_RUN_MODULES:
+            importlib.import_module(name)
 
 
 def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progress, on_refusal=None) -> None:

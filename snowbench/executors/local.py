@@ -137,7 +137,7 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
         except (EOFError, OSError):
             return  # the coordinator is gone
         if unit is None:
-            return
+            _exit_now(conn)
 
         def on_scan(idx, _uid=unit.unit_id):
             conn.send(("scan", _uid, int(idx)))
@@ -152,6 +152,20 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
             conn.send(("error", unit.unit_id, f"{type(exc).__name__}: {exc}"))
             continue
         conn.send(("done", unit.unit_id, res))
+
+
+def _exit_now(conn) -> None:
+    """End the worker at once when the coordinator says so: flush what it printed, close the
+    pipe, then ``os._exit(0)``. A worker holds nothing else to save (results went through the
+    pipe, scan-cache entries and numba's cache files are complete on disk when written), and
+    the interpreter's orderly teardown of numpy, numba and LLVM took 0.2-0.6 s of CPU time on
+    the 2-core development machine while the coordinator was finishing the run."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    with contextlib.suppress(OSError):
+        conn.close()
+    os._exit(0)
 
 
 def _out_of_memory(exc: BaseException | None = None) -> str:
@@ -177,17 +191,25 @@ class _Worker:
         self.unit, self.scan, self.since = unit, None, time.monotonic()
         self.conn.send(unit)
 
-    def stop(self, grace_s: float = 2.0) -> None:
+    def request_stop(self) -> None:
+        """Tell the worker to end (it exits at once, :func:`_exit_now`); :meth:`reap` waits for it."""
         if self.proc.is_alive():
             try:
                 self.conn.send(None)
             except (OSError, ValueError):
                 pass
-            self.proc.join(grace_s)
+
+    def reap(self, grace_s: float = 2.0) -> None:
+        """Wait up to ``grace_s`` for the worker to end after :meth:`request_stop`, then kill it."""
+        self.proc.join(grace_s)
         if self.proc.is_alive():
             self.proc.kill()
             self.proc.join(grace_s)
         self.conn.close()
+
+    def stop(self, grace_s: float = 2.0) -> None:
+        self.request_stop()
+        self.reap(grace_s)
 
     def kill(self) -> None:
         if self.proc.is_alive():
@@ -220,6 +242,7 @@ class ProcessExecutor(Executor):
         self.jobs = int(jobs)
         self.timeout_s = None if timeout_s is None else float(timeout_s)
         self._ready: list[_Worker] = []  # started by start(), not yet used
+        self._ending: list[_Worker] = []  # told to end by map_unordered, reaped by shutdown()
 
     def start(self, fn, preload=()) -> None:
         """Spawn the workers now: their start-up (interpreter, imports) overlaps the
@@ -230,8 +253,11 @@ class ProcessExecutor(Executor):
 
     def shutdown(self) -> None:
         ready, self._ready = self._ready, []
+        ending, self._ending = self._ending, []
         for w in ready:
-            w.stop()
+            w.request_stop()
+        for w in ending + ready:
+            w.reap()
 
     @staticmethod
     def _where(w: _Worker) -> str:
@@ -297,8 +323,9 @@ class ProcessExecutor(Executor):
         finally:
             for w in busy:
                 w.kill()
-            for w in idle:
-                w.stop()
+            for w in idle:  # they end while the coordinator stores the run; shutdown() reaps them
+                w.request_stop()
+            self._ending.extend(idle)
 
     def _why_dead(self, w: _Worker) -> str:
         code = w.proc.exitcode

@@ -1,0 +1,69 @@
+"""The process executor's workers end at once when told to, and are reaped by ``shutdown``."""
+
+from __future__ import annotations
+
+import pytest
+
+from snowbench.executors.local import ProcessExecutor
+from snowbench.plan import plan_units, preflight
+from snowbench.runner import DatasetSpec, FilterSpec, run_unit
+
+
+def _units(n_scans: int = 2):
+    plan = preflight([FilterSpec.of("none"), FilterSpec.of("all")], [DatasetSpec.of("toy", n_scans=n_scans)], max_scans=None)
+    return plan_units(plan.filters, plan.datasets, max_scans=None, keep_arrays=0, warmup=0, scores=False, run_id="t",
+                      filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta)
+
+
+@pytest.mark.slow
+def test_workers_are_told_to_end_after_the_last_result_and_reaped_by_shutdown():
+    ex = ProcessExecutor(jobs=1)
+    units = _units()
+    results = list(ex.map_unordered(run_unit, units))
+    assert sorted(r.unit_id for r in results) == sorted(u.unit_id for u in units)
+    assert all(not r.error for r in results)
+    ending = list(ex._ending)
+    assert len(ending) == 1  # the one worker ran both units, then was told to end
+    ex.shutdown()
+    assert ex._ending == [] and ex._ready == []
+    for w in ending:
+        assert not w.proc.is_alive() and w.proc.exitcode == 0
+    ex.shutdown()  # idempotent
+
+
+@pytest.mark.slow
+def test_a_started_worker_that_ran_nothing_is_stopped_by_shutdown():
+    ex = ProcessExecutor(jobs=1)
+    ex.start(run_unit)
+    (w,) = ex._ready
+    ex.shutdown()
+    assert not w.proc.is_alive() and w.proc.exitcode == 0
+
+
+def _write_then_exit(conn) -> None:
+    import sys
+
+    from snowbench.executors.local import _exit_now
+
+    sys.stdout.write("unflushed-stdout")  # no newline: still in the buffer
+    sys.stderr.write("unflushed-stderr")
+    _exit_now(conn)
+    raise AssertionError("not reached")
+
+
+@pytest.mark.slow
+def test_a_worker_ending_at_once_still_flushes_what_it_printed(capfd, monkeypatch):
+    import multiprocessing
+
+    monkeypatch.delenv("PYTHONUNBUFFERED", raising=False)  # buffered streams, as in a terminal-less run
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_write_then_exit, args=(child,))
+    proc.start()
+    child.close()
+    proc.join(60)
+    out, err = capfd.readouterr()
+    assert proc.exitcode == 0
+    assert "unflushed-stdout" in out and "unflushed-stderr" in err
+    with pytest.raises(EOFError):
+        parent.recv()  # the worker closed its end of the pipe
