@@ -429,6 +429,13 @@ def apply_label_map(semantic: np.ndarray, cfg: dict) -> np.ndarray:
     """(N,) raw semantic ids -> (N,) int8 ground truth through ``cfg['learning_map']``."""
     lm = {int(k): int(v) for k, v in (cfg.get("learning_map") or {}).items()}
     default = int(cfg.get("learning_map_default", 0))
+    semantic = np.asarray(semantic)
+    if semantic.dtype in (np.uint8, np.uint16):  # the readers' semantic ids: a lookup table, no sort
+        lut = np.full(int(semantic.max()) + 1 if semantic.size else 0, default, dtype=np.int8)
+        for k, v in lm.items():
+            if 0 <= k < lut.size:
+                lut[k] = v
+        return lut[semantic]
     ids, inv = np.unique(semantic, return_inverse=True)
     table = np.array([lm.get(int(i), default) for i in ids], dtype=np.int8)
     return table[inv.reshape(-1)]

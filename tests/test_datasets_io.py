@@ -158,6 +158,23 @@ def test_label_map_default_and_mask():
     assert apply_label_map(sem, cfg).tolist() == [-1, 1, 0, 0, 1, 0]
 
 
+def _label_map_by_dict(sem, cfg):
+    lm = {int(k): int(v) for k, v in cfg["learning_map"].items()}
+    return np.array([lm.get(int(i), cfg.get("learning_map_default", 0)) for i in sem], np.int8)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.uint32, np.int64])
+def test_label_map_lookup_table_equals_a_dict_lookup(dtype):
+    rng = np.random.default_rng(7)
+    top = 255 if dtype == np.uint8 else 70000 if dtype != np.uint16 else 65535
+    sem = rng.integers(0, top, 5000).astype(dtype)
+    sem[:50] = 110
+    cfg = {"learning_map": {110: 1, 111: 0, 0: -1, 200: -1, 65535: 1, 70000: 1, -3: 1}, "learning_map_default": 0}
+    got = apply_label_map(sem, cfg)
+    assert got.dtype == np.int8 and np.array_equal(got, _label_map_by_dict(sem, cfg))
+    assert apply_label_map(sem[:0], cfg).shape == (0,) and apply_label_map(sem[:0], cfg).dtype == np.int8
+
+
 def test_frame_parsing():
     items = [("36", "042223"), ("36", "042224"), ("37", "042223"), ("37", "x1")]
     assert parse_frames(None) is None
