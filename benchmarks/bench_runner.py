@@ -2,6 +2,9 @@
 issue 16, side by side in one process (ratios; the machine's load hits both alike).
 
     nice .venv/bin/python benchmarks/bench_runner.py [--repeats 3] [--filters 1,5,12] [--datasets wads,synthetic-default]
+    .venv/bin/python benchmarks/bench_runner.py --bound [--rounds 3] [--no-stages]
+
+``--bound`` checks issue 24's run-overhead goal on the CLI itself, see :func:`bound_main`.
 
 Variants, run back to back for every (dataset, filter set):
 
@@ -16,7 +19,7 @@ process, not per run; ``snowbench run`` adds them, see the README). Per stage, t
 in: scan load (read, ring, cache; de-dup excluded), de-dup, the timed call (sum of
 ``latency_ms``), the untimed score pass, counts (confusion counts and range bins), storage (unit
 parts and the final tables). ``other`` is the rest (warm-up calls, Scan checks, bookkeeping).
-Also times the three de-dup paths on one WADS frame. Counts of every variant are checked equal.
+Also times the four de-dup paths on one WADS frame. Counts of every variant are checked equal.
 """
 
 from __future__ import annotations
@@ -147,7 +150,8 @@ def bench_dedup(repeats: int) -> list[str]:
     pts = _io.read_bin(WADS / "sequences" / "36" / "velodyne" / "042223.bin")
     cases = {"np.unique(axis=0) (before)": lambda: np_unique_dedup(pts),
              "lexsort of 4 columns (main at 8de950f)": lambda: _io._dedup_from_order(pts, _io._dedup_lexsort(pts)),
-             "dedup_points: 64-bit rank keys (after)": lambda: _io.dedup_points(pts)}
+             "64-bit rank keys (dedup_points of issue 16)": lambda: _io._dedup_from_order(pts, _io._dedup_rank_keys(pts)),
+             "dedup_points: stable sort of the first word (issue 24)": lambda: _io.dedup_points(pts)}
     t = {k: [] for k in cases}
     for _ in range(max(repeats, 5)):
         for k, f in cases.items():
@@ -161,7 +165,157 @@ def bench_dedup(repeats: int) -> list[str]:
     return lines
 
 
+BOUND_FILTERS = "dror,dsor,lior,dlior,ddior"
+
+
+def _cli_argv(out: Path) -> list[str]:
+    return ["run", "--filters", BOUND_FILTERS, "--dataset", "wads", "--data-root", str(WADS), "--quiet", "--out", str(out)]
+
+
+def _timed_sum_s(run_dir: Path) -> float:
+    """The sum of ``latency_ms`` of a run's records.csv, in seconds (every row must be ok)."""
+    import csv
+
+    with open(run_dir / "records.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    bad = [r["error"] for r in rows if r["status"] != "ok"]
+    if bad or len(rows) != 60:
+        raise SystemExit(f"bench_runner: the run in {run_dir} has {len(rows)} records, {len(bad)} failed: {bad[:2]}")
+    return sum(float(r["latency_ms"]) for r in rows) / 1e3
+
+
+def _counts_of(run_dir: Path) -> list[tuple]:
+    import csv
+
+    with open(run_dir / "records.csv", newline="") as fh:
+        return sorted(tuple(r[c] for c in COUNTS) for r in csv.DictReader(fh))
+
+
+def _one_cli_run(tmp: Path, tag: str, history: Path | None, trace: Path | None = None) -> tuple[float, float, Path]:
+    """One ``snowbench run`` (a new process) with a new, empty scan cache: (wall s, timed s, run dir)."""
+    import subprocess
+
+    cache, out = tmp / f"cache-{tag}", tmp / f"run-{tag}"
+    cache.mkdir()
+    env = dict(os.environ, SNOWBENCH_CACHE=str(cache))
+    env.pop("SNOWBENCH_NO_CACHE", None)
+    if history is not None:
+        env["SNOWBENCH_HISTORY"] = str(history)
+    if trace is not None:
+        env["SB_TRACE"] = str(trace)
+        cmd = [sys.executable, str(REPO / "benchmarks" / "_runner_trace.py")]
+    else:
+        cmd = [str(Path(sys.executable).with_name("snowbench"))]
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd + _cli_argv(out), env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall = time.monotonic() - t0
+    if proc.returncode:
+        raise SystemExit(f"bench_runner: snowbench run exited {proc.returncode}: {proc.stderr.strip()[-2000:]}")
+    if trace is not None:
+        with open(trace, "a") as fh:
+            fh.write(f"0\tbench\tprocess: launch to exit\t{t0:.6f}\t{t0 + wall:.6f}\n")
+    return wall, _timed_sum_s(out), out
+
+
+def _stage_table(trace: Path) -> list[str]:
+    """Per process and stage: calls, summed seconds, first start and last end after the launch."""
+    rows = [line.rstrip("\n").split("\t") for line in open(trace) if line.strip()]
+    t0 = min(float(r[3]) for r in rows if r[1] == "bench")
+    agg: dict = {}
+    for _pid, role, stage, a, b in rows:
+        k = (role, stage)
+        n, tot, lo, hi = agg.get(k, (0, 0.0, float("inf"), 0.0))
+        agg[k] = (n + 1, tot + float(b) - float(a), min(lo, float(a) - t0), max(hi, float(b) - t0))
+    lines = ["| process | stage | calls | seconds (sum) | from s | to s |", "|---|---|---|---|---|---|"]
+    for (role, stage), (n, tot, lo, hi) in sorted(agg.items(), key=lambda kv: (kv[1][2], kv[0][0])):
+        lines.append(f"| {role} | {stage} | {n} | {tot:.3f} | {lo:.3f} | {hi:.3f} |")
+    return lines
+
+
+def bound_main(rounds: int, stages: bool, history: str | None) -> int:
+    """Issue 24's bound on the CLI: ``rounds`` runs of ``snowbench run --filters
+    dror,dsor,lior,dlior,ddior --dataset wads --data-root ../shared/data/wads-mini`` back to back,
+    each a new process with a new empty scan cache (``SNOWBENCH_CACHE``) and the default
+    executor; wall = launch to exit, timed = the sum of ``latency_ms`` in ``records.csv``; the
+    bound is wall <= 1.5 x timed + 1.5 s. The history is recorded (the default): into
+    ``history`` if given, else into one new temporary file that the rounds share. Then, unless
+    ``stages`` is False, one more run under ``benchmarks/_runner_trace.py`` prints where its
+    time went (coordinator and worker). Counts must be equal in every run. Exit 1 if a round
+    missed the bound."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench-bound-"))
+    hist = Path(history) if history else tmp / "history.duckdb"
+    print(f"machine: {_cpu_name()}, {os.cpu_count()} CPUs; python {sys.version.split()[0]}")
+    print(f"command: SNOWBENCH_CACHE=<new empty dir> snowbench {' '.join(_cli_argv(Path('OUT')))}; history {hist}")
+    print("| round | wall s | timed calls s | 1.5 x timed + 1.5 s | met | wall - timed s | load avg (1 min) before, after |")
+    print("|---|---|---|---|---|---|---|", flush=True)
+    met, counts = [], None
+    for r in range(1, rounds + 1):
+        before = os.getloadavg()[0]
+        wall, timed, out = _one_cli_run(tmp, f"r{r}", hist)
+        bound = 1.5 * timed + 1.5
+        met.append(wall <= bound)
+        c = _counts_of(out)
+        if counts is not None and c != counts:
+            raise SystemExit("bench_runner: counts differ between rounds")
+        counts = c
+        print(f"| {r} | {wall:.2f} | {timed:.2f} | {bound:.2f} | {'yes' if met[-1] else 'no'} | {wall - timed:.2f} | "
+              f"{before:.2f}, {os.getloadavg()[0]:.2f} |", flush=True)
+    print(f"bound met in {sum(met)} of {rounds} rounds; counts equal across rounds: yes")
+    if stages:
+        trace = tmp / "trace.tsv"
+        wall, timed, out = _one_cli_run(tmp, "trace", hist, trace=trace)
+        if _counts_of(out) != counts:
+            raise SystemExit("bench_runner: the traced run's counts differ")
+        print(f"\nstage split of one more run under benchmarks/_runner_trace.py (wall {wall:.2f} s, timed {timed:.2f} s, "
+              f"load {os.getloadavg()[0]:.2f}); seconds after its launch:")
+        for line in _stage_table(trace):
+            print(line)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0 if all(met) else 1
+
+
+def _cpu_name() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _bound_cli() -> int:
+    bp = argparse.ArgumentParser(description="issue 24's run-overhead bound on the CLI")
+    bp.add_argument("--bound", action="store_true")
+    bp.add_argument("--rounds", type=int, default=3)
+    bp.add_argument("--no-stages", action="store_true", help="skip the traced run and its stage split")
+    bp.add_argument("--history", help="history file the runs record into (default: a new temporary one)")
+    a = bp.parse_args()
+    return bound_main(a.rounds, not a.no_stages, a.history)
+
+
+def _variant_runs(dataset: str, k: int, repeats: int, tmp: Path, syn_root: Path) -> dict:
+    """{variant: [(wall, stages)] * repeats} for the ``k``-filter set on ``dataset``; counts checked equal."""
+    filters = FILTER_SETS[k]
+    res: dict = {"before": [], "after (cold)": [], "after (warm)": []}
+    for rep in range(repeats):
+        cdir = tmp / f"cache-{dataset}-{k}-{rep}"
+        cdir.mkdir()
+        if dataset == "synthetic-default":  # the file set, not the scan cache, is shared
+            os.symlink(syn_root, cdir / syn_root.name)
+        counts = []
+        for variant in res:
+            wall, st, cnt = one_run(variant.split(" ")[0], dataset, filters, cdir, tmp / "runs")
+            res[variant].append((wall, st))
+            counts.append(cnt)
+        for c in counts[1:]:
+            assert c.equals(counts[0]), f"{dataset} {k} filters: counts differ between variants"
+    return res
+
+
 def main() -> None:
+    if "--bound" in sys.argv[1:]:
+        raise SystemExit(_bound_cli())
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=1, help="runs of every variant (medians reported)")
     ap.add_argument("--filters", default="1,5,12", help="filter-set sizes, from 1, 5, 12")
@@ -192,20 +346,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|" + "---|" * (len(STAGES) - 1) + "---|", flush=True)
     for dataset in names:
         for k in sizes:
-            filters = FILTER_SETS[k]
-            res = {"before": [], "after (cold)": [], "after (warm)": []}
-            for rep in range(args.repeats):
-                cdir = tmp / f"cache-{dataset}-{k}-{rep}"
-                cdir.mkdir()
-                if dataset == "synthetic-default":  # the file set, not the scan cache, is shared
-                    os.symlink(syn_root, cdir / syn_root.name)
-                counts = []
-                for variant in res:
-                    wall, st, cnt = one_run(variant.split(" ")[0], dataset, filters, cdir, tmp / "runs")
-                    res[variant].append((wall, st))
-                    counts.append(cnt)
-                for c in counts[1:]:
-                    assert c.equals(counts[0]), f"{dataset} {k} filters: counts differ between variants"
+            res = _variant_runs(dataset, k, args.repeats, tmp, syn_root)
             for variant, vals in res.items():
                 wall = float(np.median([w for w, _ in vals]))
                 st = {s: float(np.median([v[1][s] for v in vals])) for s in STAGES}

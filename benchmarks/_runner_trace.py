@@ -1,0 +1,142 @@
+"""``snowbench run`` with a timeline of its stages, in the coordinator and in its worker process.
+
+    SB_TRACE=FILE .venv/bin/python benchmarks/_runner_trace.py run --filters ... (any ``snowbench`` arguments)
+
+What ``benchmarks/bench_runner.py --bound`` uses for its stage split. This runs the CLI
+(``snowbench.cli.main``) in this process with timers wrapped around the functions of each
+stage, and the spawned worker process gets the same treatment: ``multiprocessing``'s spawn
+start imports this file as the worker's ``__mp_main__``, which installs the worker's timers
+before the worker unpickles its first unit. Every timer appends one line ``pid<TAB>process
+<TAB>stage<TAB>start<TAB>end`` to ``FILE`` (``time.monotonic()`` seconds: one clock for all
+processes of the machine). Nested calls of one stage count once (the outermost). Nothing of
+the run's results changes; the wrappers cost a few microseconds per call.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+T_IMPORT = time.monotonic()
+_FILE = os.environ.get("SB_TRACE")
+_DEPTH: dict[str, int] = {}
+_ROLE = "worker" if __name__ == "__mp_main__" else "coordinator"
+
+
+def emit(stage: str, t0: float, t1: float) -> None:
+    if _FILE:
+        with open(_FILE, "a") as fh:
+            fh.write(f"{os.getpid()}\t{_ROLE}\t{stage}\t{t0:.6f}\t{t1:.6f}\n")
+
+
+def wrap(obj, name: str, stage: str) -> None:
+    """Replace ``obj.name`` by a timer of stage ``stage`` around it."""
+    fn = getattr(obj, name)
+
+    def timed(*a, **k):
+        depth = _DEPTH.get(stage, 0)
+        _DEPTH[stage] = depth + 1
+        t0 = time.monotonic()
+        try:
+            return fn(*a, **k)
+        finally:
+            _DEPTH[stage] = depth
+            if depth == 0:
+                emit(stage, t0, time.monotonic())
+
+    timed.__wrapped__ = fn
+    setattr(obj, name, timed)
+
+
+def _worker_patches() -> None:
+    import multiprocessing.connection as mpc
+
+    t0 = time.monotonic()
+    import snowbench.datasets._io as io_mod
+    import snowbench.datasets.kitti as kitti
+
+    import snowbench.dataset as dataset
+    import snowbench.runner as runner
+    import snowbench.sensors as sensors
+    from snowbench.base import SnowFilter
+
+    t1 = time.monotonic()
+    emit("imports: snowbench.runner (the unit function's module)", t0, t1)
+    import numba.core.dispatcher as nd
+
+    emit("imports: numba (else imported by the first kNN call)", t1, time.monotonic())
+    wrap(runner, "run_unit", "unit (all of it)")
+    wrap(runner, "_setup", "unit set-up: build, prepare the filter and dataset")
+    wrap(dataset.Dataset, "load", "scan load (cache hit or miss)")
+    wrap(dataset.Dataset, "_load_uncached", "scan build on a cache miss (read, de-dup, ring)")
+    wrap(kitti, "read_bin", "read .bin")
+    wrap(io_mod, "dedup_points", "de-dup")
+    wrap(sensors, "ring_from_elevation", "ring assignment")
+    wrap(SnowFilter, "predict_with_score", "filter calls (warm-up and timed)")
+    wrap(runner, "timed_call", "timed calls")
+    wrap(nd.Dispatcher, "_compile_for_args", "numba: load (or compile) a kernel")
+    wrap(runner, "measure_scan", "measures (counts, range bins, kept arrays, score sample)")
+    wrap(runner, "finish_unit", "finish unit")
+    wrap(dataset.Dataset, "scored_view", "scored view")
+    send = mpc.Connection.send
+
+    def traced_send(self, obj):
+        t = time.monotonic()
+        try:
+            return send(self, obj)
+        finally:
+            kind = obj[0] if isinstance(obj, tuple) and obj else None
+            if kind == "ready":
+                emit("ready (interpreter, imports, the filters' modules)", T_IMPORT, t)
+            elif kind == "done":
+                emit("send a unit's result", t, time.monotonic())
+
+    mpc.Connection.send = traced_send
+
+
+def _coordinator_patches() -> None:
+    import snowbench.cli.commands as commands
+    import snowbench.executors.local as local
+    import snowbench.plan as plan
+    import snowbench.results as results
+    import snowbench.runner as runner
+    import snowbench.store as store
+
+    wrap(runner, "preflight", "pre-flight (all of it)")
+    wrap(plan, "_build_filters", "pre-flight: build filters")
+    wrap(local.ProcessExecutor, "start", "pre-flight: spawn the worker")
+    wrap(plan, "_build_datasets", "pre-flight: datasets, files, data identity")
+    wrap(plan, "_prepare_filters", "pre-flight: prepare filters")
+    wrap(runner, "new_manifest", "new manifest (versions, git)")
+    wrap(store.RunStore, "start", "run store: start")
+    wrap(runner, "plan_units", "plan units")
+    wrap(runner, "_execute", "execute: from the first unit sent to the last result stored")
+    wrap(store.RunStore, "write_part", "run store: write a part")
+    wrap(local._Worker, "stop", "stop the worker")
+    wrap(store.RunStore, "finalize", "run store: finalize")
+    wrap(commands, "record_history", "history: record the run")
+    wrap(results, "load_run", "load the run for its tables")
+    wrap(commands, "_summary_text", "tables (summary, text)")
+
+
+def main() -> int:
+    t0 = time.monotonic()
+    import snowbench.cli as cli
+    import snowbench.cli.commands  # noqa: F401
+    import snowbench.runner  # noqa: F401
+
+    emit("imports: snowbench.cli, snowbench.runner", t0, time.monotonic())
+    _coordinator_patches()
+    t0 = time.monotonic()
+    try:
+        return cli.main(sys.argv[1:])
+    finally:
+        emit("cli.main (all of it)", t0, time.monotonic())
+
+
+if _ROLE == "worker" and _FILE:
+    _worker_patches()
+
+if __name__ == "__main__":
+    raise SystemExit(main())
