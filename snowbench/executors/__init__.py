@@ -23,7 +23,9 @@ once per run and :meth:`Executor.start` while it checks the datasets.
 The package: :mod:`~snowbench.executors.base` (the interface, :class:`UnitResult`,
 :func:`failed_result`), :mod:`~snowbench.executors.local` (serial and process executors),
 :mod:`~snowbench.executors.dask_exec` (Dask) and :mod:`~snowbench.executors.registry`
-(:data:`EXECUTORS`, :func:`make_executor`); every public name is importable from here.
+(:data:`EXECUTORS`, :func:`make_executor`); every public name is importable from here. The
+Dask names are imported from :mod:`~snowbench.executors.dask_exec` when first asked for (it
+imports ``asyncio``, about 60 ms that a run on this machine does not need).
 """
 
 from snowbench.executors.base import (
@@ -35,20 +37,6 @@ from snowbench.executors.base import (
     UnitResult,
     describe_exit,
     failed_result,
-)
-from snowbench.executors.dask_exec import (
-    _PATH_PARAM,
-    DEFAULT_DASK_RETRIES,
-    PROGRESS_TOPIC,
-    DaskClusterError,
-    DaskExecutor,
-    DaskSchedulerUnreachable,
-    NoWorkersError,
-    WorkerMismatchError,
-    _dask_task,
-    _run_watched,
-    _worker_mismatch,
-    code_identity,
 )
 from snowbench.executors.local import ProcessExecutor, SerialExecutor
 from snowbench.executors.registry import (
@@ -64,3 +52,16 @@ __all__ = ["UnitResult", "Executor", "SerialExecutor", "ProcessExecutor", "DaskE
            "DEFAULT_TIMEOUT_S", "DEFAULT_DASK_RETRIES", "describe_exit", "code_identity", "WorkerMismatchError",
            "DaskClusterError", "ExecutorLostError", "DaskSchedulerUnreachable", "NoWorkersError", "PROGRESS_TOPIC", "failed_result",
            "_worker_mismatch", "_run_watched", "_dask_task", "_PATH_PARAM"]
+
+#: Names of :mod:`snowbench.executors.dask_exec` re-exported here, imported on first use.
+_DASK_NAMES = frozenset({"_PATH_PARAM", "DEFAULT_DASK_RETRIES", "PROGRESS_TOPIC", "DaskClusterError", "DaskExecutor",
+                         "DaskSchedulerUnreachable", "NoWorkersError", "WorkerMismatchError", "_dask_task", "_run_watched",
+                         "_worker_mismatch", "code_identity"})
+
+
+def __getattr__(name: str):
+    if name in _DASK_NAMES:
+        from snowbench.executors import dask_exec
+
+        return getattr(dask_exec, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 from snowbench.errors import ConfigError
 from snowbench.executors.base import DEFAULT_TIMEOUT_S, Executor, ExecutorConfigError
-from snowbench.executors.dask_exec import DEFAULT_DASK_RETRIES, DaskExecutor
 from snowbench.executors.local import ProcessExecutor, SerialExecutor
 
 __all__ = ["ExecutorKind", "EXECUTORS", "register_executor", "unregister_executor", "make_executor"]
@@ -52,6 +51,8 @@ def _dask(jobs: int, timeout_s: float | None, dask_scheduler=None, dask_workers=
     if int(jobs) != 1:
         raise ExecutorConfigError("jobs is for the process executor; the dask executor's processes are dask_workers",
                                   "jobs", "dask")
+    from snowbench.executors.dask_exec import DEFAULT_DASK_RETRIES, DaskExecutor  # asyncio and the rest: only for Dask
+
     return DaskExecutor(dask_scheduler, dask_workers or 2, timeout_s=timeout_s,
                         retries=DEFAULT_DASK_RETRIES if dask_retries is None else dask_retries)
 
