@@ -7,9 +7,11 @@ What ``benchmarks/bench_runner.py --bound`` uses for its stage split. This runs 
 stage, and the spawned worker process gets the same treatment: ``multiprocessing``'s spawn
 start imports this file as the worker's ``__mp_main__``, which installs the worker's timers
 before the worker unpickles its first unit. Every timer appends one line ``pid<TAB>process
-<TAB>stage<TAB>start<TAB>end`` to ``FILE`` (``time.monotonic()`` seconds: one clock for all
-processes of the machine). Nested calls of one stage count once (the outermost). Nothing of
-the run's results changes; the wrappers cost a few microseconds per call.
+<TAB>stage<TAB>start<TAB>end<TAB>cpu`` to ``FILE``: start and end in ``time.monotonic()``
+seconds (one clock for all processes of the machine), cpu the ``time.process_time()`` seconds
+the process (all its threads) spent in between, which other jobs on the machine inflate far
+less than the wall time. Nested calls of one stage count once (the outermost). Nothing of the
+run's results changes; the wrappers cost a few microseconds per call.
 """
 
 from __future__ import annotations
@@ -24,10 +26,32 @@ _DEPTH: dict[str, int] = {}
 _ROLE = "worker" if __name__ == "__mp_main__" else "coordinator"
 
 
-def emit(stage: str, t0: float, t1: float) -> None:
+def emit(stage: str, t0: float, t1: float, cpu: float = float("nan")) -> None:
     if _FILE:
         with open(_FILE, "a") as fh:
-            fh.write(f"{os.getpid()}\t{_ROLE}\t{stage}\t{t0:.6f}\t{t1:.6f}\n")
+            fh.write(f"{os.getpid()}\t{_ROLE}\t{stage}\t{t0:.6f}\t{t1:.6f}\t{cpu:.6f}\n")
+
+
+_GC = {"t": 0.0, "n": 0, "start": 0.0, "t_told": 0.0, "n_told": 0}
+
+
+def _gc_timer(phase: str, info: dict) -> None:
+    if phase == "start":
+        _GC["start"] = time.monotonic()
+    else:
+        _GC["t"] += time.monotonic() - _GC["start"]
+        _GC["n"] += 1
+
+
+def emit_gc(where: str) -> None:
+    """The cyclic garbage collector's passes since the last call, as lines of stage ``gc passes
+    WHERE`` (calls = passes, wall s = their time)."""
+    n, t = _GC["n"] - _GC["n_told"], _GC["t"] - _GC["t_told"]
+    _GC["n_told"], _GC["t_told"] = _GC["n"], _GC["t"]
+    if _FILE and n:
+        with open(_FILE, "a") as fh:
+            fh.writelines(f"{os.getpid()}\t{_ROLE}\tgc passes {where}\t0\t0\t0\n" for _ in range(n - 1))
+            fh.write(f"{os.getpid()}\t{_ROLE}\tgc passes {where}\t0\t{t:.6f}\tnan\n")
 
 
 def wrap(obj, name: str, stage: str) -> None:
@@ -37,13 +61,13 @@ def wrap(obj, name: str, stage: str) -> None:
     def timed(*a, **k):
         depth = _DEPTH.get(stage, 0)
         _DEPTH[stage] = depth + 1
-        t0 = time.monotonic()
+        t0, c0 = time.monotonic(), time.process_time()
         try:
             return fn(*a, **k)
         finally:
             _DEPTH[stage] = depth
             if depth == 0:
-                emit(stage, t0, time.monotonic())
+                emit(stage, t0, time.monotonic(), time.process_time() - c0)
 
     timed.__wrapped__ = fn
     setattr(obj, name, timed)
@@ -52,7 +76,7 @@ def wrap(obj, name: str, stage: str) -> None:
 def _worker_patches() -> None:
     import multiprocessing.connection as mpc
 
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     import snowbench.datasets._io as io_mod
     import snowbench.datasets.kitti as kitti
 
@@ -61,11 +85,11 @@ def _worker_patches() -> None:
     import snowbench.sensors as sensors
     from snowbench.base import SnowFilter
 
-    t1 = time.monotonic()
-    emit("imports: snowbench.runner (the unit function's module)", t0, t1)
+    t1, c1 = time.monotonic(), time.process_time()
+    emit("imports: snowbench.runner (the unit function's module)", t0, t1, c1 - c0)
     import numba.core.dispatcher as nd
 
-    emit("imports: numba (else imported by the first kNN call)", t1, time.monotonic())
+    emit("imports: numba (else imported by the first kNN call)", t1, time.monotonic(), time.process_time() - c1)
     wrap(runner, "run_unit", "unit (all of it)")
     wrap(runner, "_setup", "unit set-up: build, prepare the filter and dataset")
     wrap(dataset.Dataset, "load", "scan load (cache hit or miss)")
@@ -88,9 +112,10 @@ def _worker_patches() -> None:
         finally:
             kind = obj[0] if isinstance(obj, tuple) and obj else None
             if kind == "ready":
-                emit("ready (interpreter, imports, the filters' modules)", T_IMPORT, t)
+                emit("ready (interpreter, imports, the filters' modules)", T_IMPORT, t, time.process_time())
             elif kind == "done":
                 emit("send a unit's result", t, time.monotonic())
+                emit_gc("(worker, up to its last result)")
 
     mpc.Connection.send = traced_send
 
@@ -121,20 +146,25 @@ def _coordinator_patches() -> None:
 
 
 def main() -> int:
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     import snowbench.cli as cli
     import snowbench.cli.commands  # noqa: F401
     import snowbench.runner  # noqa: F401
 
-    emit("imports: snowbench.cli, snowbench.runner", t0, time.monotonic())
+    emit("imports: snowbench.cli, snowbench.runner", t0, time.monotonic(), time.process_time() - c0)
     _coordinator_patches()
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     try:
         return cli.main(sys.argv[1:])
     finally:
-        emit("cli.main (all of it)", t0, time.monotonic())
+        emit("cli.main (all of it)", t0, time.monotonic(), time.process_time() - c0)
+        emit_gc("(coordinator, during cli.main)")
 
 
+if _FILE:
+    import gc
+
+    gc.callbacks.append(_gc_timer)
 if _ROLE == "worker" and _FILE:
     _worker_patches()
 

@@ -2,7 +2,7 @@
 issue 16, side by side in one process (ratios; the machine's load hits both alike).
 
     nice .venv/bin/python benchmarks/bench_runner.py [--repeats 3] [--filters 1,5,12] [--datasets wads,synthetic-default]
-    .venv/bin/python benchmarks/bench_runner.py --bound [--rounds 3] [--no-stages]
+    .venv/bin/python benchmarks/bench_runner.py --bound [--rounds 3] [--no-stages] [--before COMMIT]
 
 ``--bound`` checks issue 24's run-overhead goal on the CLI itself, see :func:`bound_main`.
 
@@ -29,6 +29,7 @@ import contextlib
 import io
 import os
 import platform
+import resource
 import shutil
 import sys
 import tempfile
@@ -191,8 +192,10 @@ def _counts_of(run_dir: Path) -> list[tuple]:
         return sorted(tuple(r[c] for c in COUNTS) for r in csv.DictReader(fh))
 
 
-def _one_cli_run(tmp: Path, tag: str, history: Path | None, trace: Path | None = None) -> tuple[float, float, Path]:
-    """One ``snowbench run`` (a new process) with a new, empty scan cache: (wall s, timed s, run dir)."""
+def _one_cli_run(tmp: Path, tag: str, history: Path | None, trace: Path | None = None,
+                 before: Path | None = None) -> tuple[float, float, Path]:
+    """One ``snowbench run`` (a new process) with a new, empty scan cache: (wall s, timed s, run
+    dir). ``before``: a tree made by :func:`_before_tree`, put first on ``PYTHONPATH``."""
     import subprocess
 
     cache, out = tmp / f"cache-{tag}", tmp / f"run-{tag}"
@@ -201,20 +204,45 @@ def _one_cli_run(tmp: Path, tag: str, history: Path | None, trace: Path | None =
     env.pop("SNOWBENCH_NO_CACHE", None)
     if history is not None:
         env["SNOWBENCH_HISTORY"] = str(history)
+    if before is not None:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(before), env.get("PYTHONPATH", "")) if p)
     if trace is not None:
         env["SB_TRACE"] = str(trace)
         cmd = [sys.executable, str(REPO / "benchmarks" / "_runner_trace.py")]
     else:
         cmd = [str(Path(sys.executable).with_name("snowbench"))]
-    t0 = time.monotonic()
+    ru0, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic()
     proc = subprocess.run(cmd + _cli_argv(out), env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    wall = time.monotonic() - t0
+    wall, ru1 = time.monotonic() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)  # the CLI and its reaped workers
     if proc.returncode:
         raise SystemExit(f"bench_runner: snowbench run exited {proc.returncode}: {proc.stderr.strip()[-2000:]}")
     if trace is not None:
         with open(trace, "a") as fh:
-            fh.write(f"0\tbench\tprocess: launch to exit\t{t0:.6f}\t{t0 + wall:.6f}\n")
+            fh.write(f"0\tbench\tprocess: launch to exit (cpu: of the run's processes)\t{t0:.6f}\t{t0 + wall:.6f}\t{cpu:.6f}\n")
     return wall, _timed_sum_s(out), out
+
+
+def _before_tree(commit: str, tmp: Path) -> Path:
+    """The ``snowbench`` package of ``commit`` laid out for ``PYTHONPATH`` (``filters/`` and
+    ``datasets/`` inside it, as the installed package maps them), with a ``sitecustomize`` that
+    drops this checkout's editable-install finder, so that the CLI and its spawned workers
+    import that commit's code (the outdet plugin stays this checkout's)."""
+    import subprocess
+
+    src, tree = tmp / "before-src", tmp / "before"
+    src.mkdir()
+    archive = subprocess.run(["git", "archive", commit], cwd=REPO, capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(src)], input=archive, check=True)
+    tree.mkdir()
+    shutil.copytree(src / "snowbench", tree / "snowbench")
+    shutil.copytree(src / "filters", tree / "snowbench" / "filters")
+    shutil.copytree(src / "datasets", tree / "snowbench" / "datasets")
+    if (src / "liornet").is_dir():
+        shutil.copytree(src / "liornet", tree / "liornet")
+    (tree / "sitecustomize.py").write_text(
+        "import sys\nsys.meta_path[:] = [f for f in sys.meta_path if '__editable___snowbench_0_1_0' not in repr(f)]\n")
+    return tree
 
 
 def _stage_table(trace: Path) -> list[str]:
@@ -222,50 +250,67 @@ def _stage_table(trace: Path) -> list[str]:
     rows = [line.rstrip("\n").split("\t") for line in open(trace) if line.strip()]
     t0 = min(float(r[3]) for r in rows if r[1] == "bench")
     agg: dict = {}
-    for _pid, role, stage, a, b in rows:
+    for _pid, role, stage, a, b, cpu in rows:
         k = (role, stage)
-        n, tot, lo, hi = agg.get(k, (0, 0.0, float("inf"), 0.0))
-        agg[k] = (n + 1, tot + float(b) - float(a), min(lo, float(a) - t0), max(hi, float(b) - t0))
-    lines = ["| process | stage | calls | seconds (sum) | from s | to s |", "|---|---|---|---|---|---|"]
-    for (role, stage), (n, tot, lo, hi) in sorted(agg.items(), key=lambda kv: (kv[1][2], kv[0][0])):
-        lines.append(f"| {role} | {stage} | {n} | {tot:.3f} | {lo:.3f} | {hi:.3f} |")
+        n, tot, ctot, lo, hi = agg.get(k, (0, 0.0, 0.0, float("inf"), 0.0))
+        if float(a) == 0:  # a total without a time span (the gc passes)
+            agg[k] = (n + 1, tot + float(b), ctot, lo, hi)
+            continue
+        agg[k] = (n + 1, tot + float(b) - float(a), ctot + float(cpu), min(lo, float(a) - t0), max(hi, float(b) - t0))
+    lines = ["| process | stage | calls | wall s (sum) | cpu s (sum) | from s | to s |", "|---|---|---|---|---|---|---|"]
+    for (role, stage), (n, tot, ctot, lo, hi) in sorted(agg.items(), key=lambda kv: (kv[1][3], kv[0][0])):
+        span = f"{lo:.3f} | {hi:.3f}" if hi else "- | -"
+        lines.append(f"| {role} | {stage} | {n} | {tot:.3f} | {ctot:.3f} | {span} |")
     return lines
 
 
-def bound_main(rounds: int, stages: bool, history: str | None) -> int:
+def _bound_rounds(tmp: Path, hist: Path, rounds: int, before: Path | None) -> list[bool]:
+    """The rounds (each ``before`` then this code when ``before`` is given), printed as they end."""
+    variants = [("before", before), ("this code", None)] if before is not None else [("this code", None)]
+    print("| round | code | wall s | timed calls s | 1.5 x timed + 1.5 s | met | wall - timed s | load avg (1 min) before, after |")
+    print("|---|---|---|---|---|---|---|---|", flush=True)
+    met, counts = [], None
+    for r in range(1, rounds + 1):
+        for name, tree in variants:
+            load0 = os.getloadavg()[0]
+            wall, timed, out = _one_cli_run(tmp, f"r{r}-{name.replace(' ', '-')}", hist, before=tree)
+            bound = 1.5 * timed + 1.5
+            if tree is None:
+                met.append(wall <= bound)
+            c = _counts_of(out)
+            if counts is not None and c != counts:
+                raise SystemExit(f"bench_runner: counts of round {r} ({name}) differ from the first run's")
+            counts = c
+            print(f"| {r} | {name} | {wall:.2f} | {timed:.2f} | {bound:.2f} | {'yes' if wall <= bound else 'no'} | "
+                  f"{wall - timed:.2f} | {load0:.2f}, {os.getloadavg()[0]:.2f} |", flush=True)
+    return met
+
+
+def bound_main(rounds: int, stages: bool, history: str | None, before: str | None = None) -> int:
     """Issue 24's bound on the CLI: ``rounds`` runs of ``snowbench run --filters
     dror,dsor,lior,dlior,ddior --dataset wads --data-root ../shared/data/wads-mini`` back to back,
     each a new process with a new empty scan cache (``SNOWBENCH_CACHE``) and the default
     executor; wall = launch to exit, timed = the sum of ``latency_ms`` in ``records.csv``; the
     bound is wall <= 1.5 x timed + 1.5 s. The history is recorded (the default): into
-    ``history`` if given, else into one new temporary file that the rounds share. Then, unless
-    ``stages`` is False, one more run under ``benchmarks/_runner_trace.py`` prints where its
-    time went (coordinator and worker). Counts must be equal in every run. Exit 1 if a round
-    missed the bound."""
+    ``history`` if given, else into one new temporary file that the rounds share. With
+    ``before`` (a commit), each round first runs that commit's code (:func:`_before_tree`,
+    after one untimed run that fills its numba cache). Then, unless ``stages`` is False, one
+    more run under ``benchmarks/_runner_trace.py`` prints where its time went (coordinator and
+    worker). Counts must be equal in every run. Exit 1 if a round of this code missed the bound."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-bound-"))
     hist = Path(history) if history else tmp / "history.duckdb"
     print(f"machine: {_cpu_name()}, {os.cpu_count()} CPUs; python {sys.version.split()[0]}")
     print(f"command: SNOWBENCH_CACHE=<new empty dir> snowbench {' '.join(_cli_argv(Path('OUT')))}; history {hist}")
-    print("| round | wall s | timed calls s | 1.5 x timed + 1.5 s | met | wall - timed s | load avg (1 min) before, after |")
-    print("|---|---|---|---|---|---|---|", flush=True)
-    met, counts = [], None
-    for r in range(1, rounds + 1):
-        before = os.getloadavg()[0]
-        wall, timed, out = _one_cli_run(tmp, f"r{r}", hist)
-        bound = 1.5 * timed + 1.5
-        met.append(wall <= bound)
-        c = _counts_of(out)
-        if counts is not None and c != counts:
-            raise SystemExit("bench_runner: counts differ between rounds")
-        counts = c
-        print(f"| {r} | {wall:.2f} | {timed:.2f} | {bound:.2f} | {'yes' if met[-1] else 'no'} | {wall - timed:.2f} | "
-              f"{before:.2f}, {os.getloadavg()[0]:.2f} |", flush=True)
-    print(f"bound met in {sum(met)} of {rounds} rounds; counts equal across rounds: yes")
+    tree = None
+    if before:
+        tree = _before_tree(before, tmp)
+        _one_cli_run(tmp, "before-warm-up", tmp / "warm-up.duckdb", before=tree)
+        print(f"before: commit {before}, from {tree}")
+    met = _bound_rounds(tmp, hist, rounds, tree)
+    print(f"bound met in {sum(met)} of {rounds} rounds of this code; counts equal in every run: yes")
     if stages:
         trace = tmp / "trace.tsv"
         wall, timed, out = _one_cli_run(tmp, "trace", hist, trace=trace)
-        if _counts_of(out) != counts:
-            raise SystemExit("bench_runner: the traced run's counts differ")
         print(f"\nstage split of one more run under benchmarks/_runner_trace.py (wall {wall:.2f} s, timed {timed:.2f} s, "
               f"load {os.getloadavg()[0]:.2f}); seconds after its launch:")
         for line in _stage_table(trace):
@@ -290,8 +335,9 @@ def _bound_cli() -> int:
     bp.add_argument("--rounds", type=int, default=3)
     bp.add_argument("--no-stages", action="store_true", help="skip the traced run and its stage split")
     bp.add_argument("--history", help="history file the runs record into (default: a new temporary one)")
+    bp.add_argument("--before", metavar="COMMIT", help="also run this commit's code first in every round (git archive)")
     a = bp.parse_args()
-    return bound_main(a.rounds, not a.no_stages, a.history)
+    return bound_main(a.rounds, not a.no_stages, a.history, a.before)
 
 
 def _variant_runs(dataset: str, k: int, repeats: int, tmp: Path, syn_root: Path) -> dict:

@@ -60,7 +60,7 @@ from snowbench.progress import ScanProgress, tracker_for
 from snowbench.provenance import machine_info
 from snowbench.results import DEFAULT_RUNS_DIR, RECORD_COLUMNS, RunLockedError
 from snowbench.store import RunStore, new_manifest, new_run_id, read_invocation, read_manifest
-from snowbench.timing import timed_call
+from snowbench.timing import timed_call, warmup_done
 
 __all__ = [
     "FilterSpec", "DatasetSpec", "WorkUnit", "UnitResult", "Executor", "SerialExecutor",
@@ -148,6 +148,7 @@ def _run_scan(unit: WorkUnit, filt, ds, idx: int, first: bool, rec: dict, res: U
             call(scan)
         # Warm-up must not leak state into the timed pass of a stateful filter.
         filt.reset()
+        warmup_done()
     if one_call:
         (mask, score), ms = timed_call(call, scan, device=device)
     else:

@@ -12,7 +12,9 @@ import time
 
 import numpy as np
 
-__all__ = ["timed_call", "cuda_sync"]
+__all__ = ["timed_call", "cuda_sync", "on_warmup_done", "warmup_done"]
+
+_WARMUP_DONE: list = []  # one-shot callbacks of this process, run when a unit's warm-up has ended
 
 
 def cuda_sync(device: str) -> None:
@@ -27,6 +29,20 @@ def timed_call(fn, *args, device: str = "cpu"):
     out = fn(*args)
     cuda_sync(device)
     return out, (time.perf_counter() - t0) * 1e3
+
+
+def on_warmup_done(fn) -> None:
+    """Call ``fn()`` once, the next time a unit of this process ends its warm-up (before its first
+    timed call; :func:`warmup_done`). The process executor's workers use it to turn the cyclic
+    garbage collector back on (:mod:`snowbench.executors.local`)."""
+    _WARMUP_DONE.append(fn)
+
+
+def warmup_done() -> None:
+    """Run (and forget) the callbacks of :func:`on_warmup_done`; the runner calls it after the
+    untimed warm-up calls of a unit's first scan, none included."""
+    while _WARMUP_DONE:
+        _WARMUP_DONE.pop(0)()
 
 
 def median_ms(latencies_ms) -> float:

@@ -67,3 +67,39 @@ def test_a_worker_ending_at_once_still_flushes_what_it_printed(capfd, monkeypatc
     assert "unflushed-stdout" in out and "unflushed-stderr" in err
     with pytest.raises(EOFError):
         parent.recv()  # the worker closed its end of the pipe
+
+
+def _gc_probe(unit, on_scan=None):
+    import gc
+
+    from snowbench.executors.base import UnitResult
+    from snowbench.timing import warmup_done
+
+    res = UnitResult(unit.unit_id)
+    paused = not gc.isenabled()
+    warmup_done()  # what the runner calls once a unit's warm-up has ended
+    res.records.append({"paused": paused, "enabled_after_warmup": gc.isenabled(), "frozen": gc.get_freeze_count()})
+    return res
+
+
+@pytest.mark.slow
+def test_the_worker_pauses_the_collector_until_its_first_warm_up_has_ended():
+    ex = ProcessExecutor(jobs=1)
+    try:
+        results = list(ex.map_unordered(_gc_probe, _units()))
+    finally:
+        ex.shutdown()
+    assert all(not r.error for r in results) and len(results) == 2
+    first, second = (r.records[0] for r in results)
+    assert first["paused"] and first["enabled_after_warmup"] and first["frozen"] > 0
+    assert not second["paused"] and second["enabled_after_warmup"]
+
+
+def test_warmup_done_runs_each_callback_once():
+    from snowbench import timing
+
+    calls = []
+    timing.on_warmup_done(lambda: calls.append(1))
+    timing.warmup_done()
+    timing.warmup_done()
+    assert calls == [1]

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import multiprocessing
 import os
 import signal
@@ -17,6 +18,7 @@ from typing import Any
 
 from snowbench.errors import ConfigError
 from snowbench.executors.base import DEFAULT_TIMEOUT_S, WORKERS_ENV, Executor, describe_exit, failed_result
+from snowbench.timing import on_warmup_done
 
 __all__ = ["SerialExecutor", "ProcessExecutor"]
 
@@ -117,9 +119,24 @@ def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = (), parent_pid:
         os._exit(EXIT_NO_MEMORY)
 
 
+def _resume_gc() -> None:
+    """Turn the cyclic garbage collector back on after :func:`_worker_loop` paused it, once:
+    ``gc.freeze()`` first, so that no later pass walks what the worker built while starting
+    (modules, the compiled code that its first warm-up loaded)."""
+    if not gc.isenabled():
+        gc.freeze()
+        gc.enable()
+
+
 def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
     # The coordinator handles Ctrl-C (it stops the workers and keeps what finished).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Imports and the first unit's warm-up (numba's first call imports and builds its compiler
+    # state) allocate much and free little: traced on the loaded 2-core machine, the collector's
+    # passes over them took 0.25 s of a worker. It is paused until that warm-up has ended
+    # (snowbench.timing.on_warmup_done; after the first unit at the latest).
+    gc.disable()
+    on_warmup_done(_resume_gc)
     os.environ[WORKERS_ENV] = str(jobs)
     import importlib
 
@@ -151,6 +168,8 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
         except BaseException as exc:  # noqa: BLE001 - reported as the unit's failure
             conn.send(("error", unit.unit_id, f"{type(exc).__name__}: {exc}"))
             continue
+        finally:
+            _resume_gc()
         conn.send(("done", unit.unit_id, res))
 
 
