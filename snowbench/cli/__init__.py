@@ -51,6 +51,18 @@ def _method_help(command: str, registry) -> str:
     return "\n".join(lines)
 
 
+def console_main() -> int:
+    """The ``snowbench`` command (and ``python -m snowbench.cli``): :func:`main`, then
+    ``gc.freeze()``, so that the interpreter's exit does not walk every object of pandas, DuckDB
+    and the rest with the cyclic collector once more (0.3-0.4 s of a ``snowbench run`` on the
+    loaded 2-core development machine; the process ends right after, so nothing is kept)."""
+    import gc
+
+    code = main()
+    gc.freeze()
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verbose = bool(argv) and argv[0] in ("-v", "--verbose")
