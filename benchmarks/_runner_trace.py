@@ -73,6 +73,31 @@ def wrap(obj, name: str, stage: str) -> None:
     setattr(obj, name, timed)
 
 
+def _after_import(name: str, patch) -> None:
+    """Call ``patch(module)`` right after module ``name`` is first imported (it stays lazy)."""
+    import importlib.abc
+    import importlib.machinery
+
+    class Finder(importlib.abc.MetaPathFinder):
+        def find_spec(self, fullname, path, target=None):
+            if fullname != name:
+                return None
+            sys.meta_path.remove(self)
+            spec = importlib.machinery.PathFinder.find_spec(fullname, path)
+            if spec is None or spec.loader is None:
+                return spec
+            exec_module = spec.loader.exec_module
+
+            def exec_and_patch(module):
+                exec_module(module)
+                patch(module)
+
+            spec.loader.exec_module = exec_and_patch
+            return spec
+
+    sys.meta_path.insert(0, Finder())
+
+
 def _worker_patches() -> None:
     import multiprocessing.connection as mpc
 
@@ -80,16 +105,15 @@ def _worker_patches() -> None:
     import snowbench.datasets._io as io_mod
     import snowbench.datasets.kitti as kitti
 
+    import snowbench.cli  # noqa: F401 - what the console script, the real worker's __mp_main__, imports
     import snowbench.dataset as dataset
     import snowbench.runner as runner
     import snowbench.sensors as sensors
     from snowbench.base import SnowFilter
 
-    t1, c1 = time.monotonic(), time.process_time()
-    emit("imports: snowbench.runner (the unit function's module)", t0, t1, c1 - c0)
-    import numba.core.dispatcher as nd
-
-    emit("imports: numba (else imported by the first kNN call)", t1, time.monotonic(), time.process_time() - c1)
+    emit("imports: snowbench.cli, snowbench.runner (the console script, the unit function)", t0, time.monotonic(),
+         time.process_time() - c0)
+    _after_import("numba.core.dispatcher", lambda nd: wrap(nd.Dispatcher, "_compile_for_args", "numba: load (or compile) a kernel"))
     wrap(runner, "run_unit", "unit (all of it)")
     wrap(runner, "_setup", "unit set-up: build, prepare the filter and dataset")
     wrap(dataset.Dataset, "load", "scan load (cache hit or miss)")
@@ -99,7 +123,6 @@ def _worker_patches() -> None:
     wrap(sensors, "ring_from_elevation", "ring assignment")
     wrap(SnowFilter, "predict_with_score", "filter calls (warm-up and timed)")
     wrap(runner, "timed_call", "timed calls")
-    wrap(nd.Dispatcher, "_compile_for_args", "numba: load (or compile) a kernel")
     wrap(runner, "measure_scan", "measures (counts, range bins, kept arrays, score sample)")
     wrap(runner, "finish_unit", "finish unit")
     wrap(dataset.Dataset, "scored_view", "scored view")
@@ -155,7 +178,11 @@ def main() -> int:
     _coordinator_patches()
     t0, c0 = time.monotonic(), time.process_time()
     try:
-        return cli.main(sys.argv[1:])
+        code = cli.main(sys.argv[1:])
+        import gc
+
+        gc.freeze()  # as snowbench.cli.console_main does
+        return code
     finally:
         emit("cli.main (all of it)", t0, time.monotonic(), time.process_time() - c0)
         emit_gc("(coordinator, during cli.main)")

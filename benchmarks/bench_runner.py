@@ -193,9 +193,10 @@ def _counts_of(run_dir: Path) -> list[tuple]:
 
 
 def _one_cli_run(tmp: Path, tag: str, history: Path | None, trace: Path | None = None,
-                 before: Path | None = None) -> tuple[float, float, Path]:
+                 before: Path | None = None) -> tuple[float, float, Path, float]:
     """One ``snowbench run`` (a new process) with a new, empty scan cache: (wall s, timed s, run
-    dir). ``before``: a tree made by :func:`_before_tree`, put first on ``PYTHONPATH``."""
+    dir, cpu s of the run's processes). ``before``: a tree made by :func:`_before_tree`, put
+    first on ``PYTHONPATH``."""
     import subprocess
 
     cache, out = tmp / f"cache-{tag}", tmp / f"run-{tag}"
@@ -220,7 +221,7 @@ def _one_cli_run(tmp: Path, tag: str, history: Path | None, trace: Path | None =
     if trace is not None:
         with open(trace, "a") as fh:
             fh.write(f"0\tbench\tprocess: launch to exit (cpu: of the run's processes)\t{t0:.6f}\t{t0 + wall:.6f}\t{cpu:.6f}\n")
-    return wall, _timed_sum_s(out), out
+    return wall, _timed_sum_s(out), out, cpu
 
 
 def _before_tree(commit: str, tmp: Path) -> Path:
@@ -267,13 +268,13 @@ def _stage_table(trace: Path) -> list[str]:
 def _bound_rounds(tmp: Path, hist: Path, rounds: int, before: Path | None) -> list[bool]:
     """The rounds (each ``before`` then this code when ``before`` is given), printed as they end."""
     variants = [("before", before), ("this code", None)] if before is not None else [("this code", None)]
-    print("| round | code | wall s | timed calls s | 1.5 x timed + 1.5 s | met | wall - timed s | load avg (1 min) before, after |")
-    print("|---|---|---|---|---|---|---|---|", flush=True)
+    print("| round | code | wall s | timed calls s | 1.5 x timed + 1.5 s | met | wall - timed s | cpu s | load avg (1 min) before, after |")
+    print("|---|---|---|---|---|---|---|---|---|", flush=True)
     met, counts = [], None
     for r in range(1, rounds + 1):
         for name, tree in variants:
             load0 = os.getloadavg()[0]
-            wall, timed, out = _one_cli_run(tmp, f"r{r}-{name.replace(' ', '-')}", hist, before=tree)
+            wall, timed, out, cpu = _one_cli_run(tmp, f"r{r}-{name.replace(' ', '-')}", hist, before=tree)
             bound = 1.5 * timed + 1.5
             if tree is None:
                 met.append(wall <= bound)
@@ -282,7 +283,7 @@ def _bound_rounds(tmp: Path, hist: Path, rounds: int, before: Path | None) -> li
                 raise SystemExit(f"bench_runner: counts of round {r} ({name}) differ from the first run's")
             counts = c
             print(f"| {r} | {name} | {wall:.2f} | {timed:.2f} | {bound:.2f} | {'yes' if wall <= bound else 'no'} | "
-                  f"{wall - timed:.2f} | {load0:.2f}, {os.getloadavg()[0]:.2f} |", flush=True)
+                  f"{wall - timed:.2f} | {cpu:.2f} | {load0:.2f}, {os.getloadavg()[0]:.2f} |", flush=True)
     return met
 
 
@@ -310,7 +311,7 @@ def bound_main(rounds: int, stages: bool, history: str | None, before: str | Non
     print(f"bound met in {sum(met)} of {rounds} rounds of this code; counts equal in every run: yes")
     if stages:
         trace = tmp / "trace.tsv"
-        wall, timed, out = _one_cli_run(tmp, "trace", hist, trace=trace)
+        wall, timed, _, _ = _one_cli_run(tmp, "trace", hist, trace=trace)
         print(f"\nstage split of one more run under benchmarks/_runner_trace.py (wall {wall:.2f} s, timed {timed:.2f} s, "
               f"load {os.getloadavg()[0]:.2f}); seconds after its launch:")
         for line in _stage_table(trace):
