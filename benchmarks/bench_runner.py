@@ -205,15 +205,15 @@ def _one_cli_run(tmp: Path, tag: str, history: Path | None, trace: Path | None =
     env.pop("SNOWBENCH_NO_CACHE", None)
     if history is not None:
         env["SNOWBENCH_HISTORY"] = str(history)
-    if before is not None:
+    cwd, cmd = REPO, [str(Path(sys.executable).with_name("snowbench"))]
+    if before is not None:  # its own entry point (older trees have no console_main); cwd not on sys.path first
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(before), env.get("PYTHONPATH", "")) if p)
+        cwd, cmd = tmp, [sys.executable, "-c", "import sys; from snowbench.cli import main; sys.exit(main())"]
     if trace is not None:
         env["SB_TRACE"] = str(trace)
         cmd = [sys.executable, str(REPO / "benchmarks" / "_runner_trace.py")]
-    else:
-        cmd = [str(Path(sys.executable).with_name("snowbench"))]
     ru0, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic()
-    proc = subprocess.run(cmd + _cli_argv(out), env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.run(cmd + _cli_argv(out), env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     wall, ru1 = time.monotonic() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)  # the CLI and its reaped workers
     if proc.returncode:
