@@ -331,3 +331,26 @@ def test_sweep_records_its_held_out_run(tmp_path, wads_root):
     eval_id = json.loads((tmp_path / "sw" / "eval" / "manifest.json").read_text())["run_id"]
     with _db(hist) as con:
         assert [r[0] for r in con.execute("SELECT run_id FROM runs").fetchall()] == [eval_id]
+
+
+def test_summary_long_form_equals_a_melt_of_its_numeric_columns(tmp_path):
+    from snowbench.history.store import open_history
+    from snowbench.results import load_run, summarize
+
+    run = load_run(ROOT / "results" / "baselines" / "wads-mini")
+    summary = summarize(run.records, in_sample=run.manifest.get("in_sample", {}))
+    n = len(summary)
+    summary["a_text"] = "abc"                      # left out
+    summary["all_missing"] = np.nan                # kept (all NaN)
+    summary["nullable"] = pd.array([1, None] + [3] * (n - 2), dtype="Int64")
+    summary["flag"] = [True, False] * (n // 2) + [True] * (n % 2)
+    summary["numbers_as_text"] = ["1.5"] * n       # numbers in text: kept as numbers
+    keys = ["filter_key", "dataset_key"]
+    num = summary.drop(columns=keys).apply(pd.to_numeric, errors="coerce").astype("float64")
+    num = num.loc[:, num.notna().any() | summary.drop(columns=keys).isna().all()]
+    want = pd.concat([summary[keys], num], axis=1).melt(id_vars=keys, var_name="name", value_name="value")
+    with open_history(tmp_path / "h.duckdb", write=True) as h:
+        h._insert_summary("r1", summary)
+        got = h.frame("SELECT filter_key, dataset_key, name, value FROM summary WHERE run_id = 'r1'")
+    assert "a_text" not in set(got["name"]) and {"all_missing", "nullable", "flag", "numbers_as_text"} <= set(got["name"])
+    pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True), check_dtype=False)

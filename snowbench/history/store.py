@@ -262,13 +262,15 @@ class History:
 
     def _insert_configs(self, run, rid: str, records) -> None:
         filters, datasets = run.manifest.get("filters") or {}, run.manifest.get("datasets") or {}
+        rows = []
         for (fk, dk), g in records.groupby(["filter_key", "dataset_key"], sort=False):
             f, d = filters.get(fk) or {}, datasets.get(dk) or {}
-            self.con.execute(
-                "INSERT INTO configs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                [rid, fk, f.get("name") or str(g["filter"].iloc[0]), f.get("params_hash") or str(g["params_hash"].iloc[0]),
-                 _js(f.get("params") or {}), dk, d.get("name") or str(g["dataset"].iloc[0]), _js(d.get("params") or {}),
-                 d.get("fingerprint"), _js(d.get("protocol") or {}), int(len(g)), int((g["status"] != "ok").sum())])
+            rows.append([rid, fk, f.get("name") or str(g["filter"].iloc[0]), f.get("params_hash") or str(g["params_hash"].iloc[0]),
+                         _js(f.get("params") or {}), dk, d.get("name") or str(g["dataset"].iloc[0]), _js(d.get("params") or {}),
+                         d.get("fingerprint"), _js(d.get("protocol") or {}), int(len(g)), int((g["status"] != "ok").sum())])
+        if rows:  # one statement for all the run's configurations
+            self.con.execute("INSERT INTO configs VALUES " + ", ".join(["(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"] * len(rows)),
+                             [v for row in rows for v in row])
 
     def _insert_frame(self, table: str, rid: str, df, cols: list[str]) -> None:
         import pandas as pd
@@ -289,16 +291,26 @@ class History:
 
     def _insert_summary(self, rid: str, summary) -> None:
         """The summary's numeric (and boolean) columns in long form, one INSERT for all."""
+        import numpy as np
         import pandas as pd
 
         if not len(summary):
             return
-        keys = ["filter_key", "dataset_key"]
-        num = summary.drop(columns=keys).apply(pd.to_numeric, errors="coerce").astype("float64")
-        num = num.loc[:, num.notna().any() | summary.drop(columns=keys).isna().all()]  # text columns are left out
-        long = pd.concat([summary[keys], num], axis=1).melt(id_vars=keys, var_name="name", value_name="value")
-        long.insert(0, "run_id", rid)
-        self.con.register("_sb_summary", long[["run_id", "filter_key", "dataset_key", "name", "value"]])
+        names, values = [], []
+        for c in summary.columns.drop(["filter_key", "dataset_key"]):
+            col = summary[c]
+            num = col if col.dtype.kind in "biuf" else pd.to_numeric(col, errors="coerce")
+            v = num.to_numpy(dtype="float64", na_value=np.nan)
+            if np.isnan(v).all() and not col.isna().all():
+                continue  # a text column
+            names.append(c)
+            values.append(v)
+        n = len(summary)  # long form, column by column (as DataFrame.melt orders it)
+        long = pd.DataFrame({"run_id": rid, "filter_key": np.tile(summary["filter_key"].to_numpy(), len(names)),
+                             "dataset_key": np.tile(summary["dataset_key"].to_numpy(), len(names)),
+                             "name": np.repeat(np.array(names, dtype=object), n),
+                             "value": np.concatenate(values) if values else np.zeros(0)})
+        self.con.register("_sb_summary", long)
         try:
             self.con.execute("INSERT INTO summary SELECT * FROM _sb_summary")
         finally:
