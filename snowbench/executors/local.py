@@ -247,6 +247,10 @@ class ProcessExecutor(Executor):
     timeout_s : float or None
         A worker that sends no sign of progress for this long (the setup of a unit, or one scan
         with its warm-up) is killed and its unit recorded as failed. ``None``: no limit.
+
+    When ``map_unordered`` has yielded its last result its workers are told to end and end at
+    once (:func:`_exit_now`); :meth:`shutdown` waits for them (the runner calls it after the
+    run is stored).
     """
 
     kind = "process"
