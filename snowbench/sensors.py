@@ -149,11 +149,19 @@ def ring_from_elevation(xyz: np.ndarray, elevation_deg: np.ndarray) -> tuple[np.
     Returns ``(ring, residual_deg)``: ring (N,) int16 index into the ascending table and the
     absolute angular residual (N,) float64 in degrees.
     """
-    xyz = np.asarray(xyz, dtype=np.float64)  # (N, 3)
+    xyz = np.asarray(xyz)  # (N, 3)
     table = np.asarray(elevation_deg, dtype=np.float64)  # (R,) ascending
-    r = np.linalg.norm(xyz, axis=1)
+    # float64 columns; r = sqrt((x*x + y*y) + z*z), the sum np.linalg.norm(axis=1) forms, in place
+    x, y, z = (xyz[:, k].astype(np.float64) for k in range(3))
+    r = x * x
+    r += y * y
+    r += z * z
+    np.sqrt(r, out=r)
+    r[~(r > 0)] = 1.0  # np.where(r > 0, r, 1.0): zero (and NaN) ranges divide by 1
     with np.errstate(invalid="ignore", divide="ignore"):
-        elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / np.where(r > 0, r, 1.0), -1.0, 1.0)))
+        elev = np.divide(z, r, out=z)
+        np.clip(elev, -1.0, 1.0, out=elev)
+        np.degrees(np.arcsin(elev, out=elev), out=elev)
     right = np.clip(np.searchsorted(table, elev), 1, len(table) - 1) if len(table) > 1 else np.zeros(len(elev), int)
     if len(table) == 1:
         ring = np.zeros(len(elev), dtype=np.int64)

@@ -116,3 +116,42 @@ def test_get_profile_generic_hint():
     assert get_profile("wads64") is WADS64
     with pytest.raises(KeyError, match="estimate_profile"):
         get_profile("generic")
+
+
+def _ring_by_norm(xyz, table):
+    """ring_from_elevation as first written: np.linalg.norm, np.where, one expression."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    table = np.asarray(table, dtype=np.float64)
+    r = np.linalg.norm(xyz, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / np.where(r > 0, r, 1.0), -1.0, 1.0)))
+    right = np.clip(np.searchsorted(table, elev), 1, len(table) - 1)
+    left = right - 1
+    ring = np.where(np.abs(elev - table[left]) <= np.abs(elev - table[right]), left, right)
+    return ring.astype(np.int16), np.abs(elev - table[ring])
+
+
+def _same_bits(a, b):
+    return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a.view(np.uint8), b.view(np.uint8))
+
+
+def test_ring_from_elevation_bit_for_bit_as_the_norm_expression():
+    rng = np.random.default_rng(8)
+    pts = (rng.standard_normal((20000, 3)) * [30, 30, 3]).astype(np.float32)
+    pts[:5] = [[0, 0, 0], [0, 0, -1], [1e-30, 0, 1e-30], [np.inf, 0, 1], [3e38, 3e38, 3e38]]
+    pts[5:8, 2] = np.nan
+    for table in (WADS64.elevation_table(), VLP32C.elevation_table()):
+        got, want = ring_from_elevation(pts, table), _ring_by_norm(pts, table)
+        assert _same_bits(got[0], want[0]) and _same_bits(got[1], want[1])
+        got64 = ring_from_elevation(pts.astype(np.float64), table)
+        want64 = _ring_by_norm(pts.astype(np.float64), table)
+        assert _same_bits(got64[0], want64[0]) and _same_bits(got64[1], want64[1])
+
+
+@pytest.mark.data
+@needs_wads
+def test_ring_from_elevation_bit_for_bit_on_real_frames():
+    for path in WADS_BIN:
+        xyz = _read(path)[:, :3]
+        got, want = ring_from_elevation(xyz, WADS64.elevation_table()), _ring_by_norm(xyz, WADS64.elevation_table())
+        assert _same_bits(got[0], want[0]) and _same_bits(got[1], want[1]), path.name
