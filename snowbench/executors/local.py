@@ -177,8 +177,8 @@ def _exit_now(conn) -> None:
     """End the worker at once when the coordinator says so: flush what it printed, close the
     pipe, then ``os._exit(0)``. A worker holds nothing else to save (results went through the
     pipe, scan-cache entries and numba's cache files are complete on disk when written), and
-    the interpreter's orderly teardown of numpy, numba and LLVM took 0.2-0.6 s of CPU time on
-    the 2-core development machine while the coordinator was finishing the run."""
+    the coordinator waited 0.58 s for the interpreter's orderly teardown (numpy, numba, LLVM)
+    in a trace on the loaded 2-core development machine."""
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
