@@ -23,6 +23,7 @@ timings that you will publish use ``jobs=1`` (the default): parallel units share
 from __future__ import annotations
 
 import contextlib
+import importlib
 import logging
 import os
 import sys
@@ -59,7 +60,7 @@ from snowbench.progress import ScanProgress, tracker_for
 from snowbench.provenance import machine_info
 from snowbench.results import DEFAULT_RUNS_DIR, RECORD_COLUMNS, RunLockedError
 from snowbench.store import RunStore, new_manifest, new_run_id, read_invocation, read_manifest
-from snowbench.timing import timed_call
+from snowbench.timing import timed_call, warmup_done
 
 __all__ = [
     "FilterSpec", "DatasetSpec", "WorkUnit", "UnitResult", "Executor", "SerialExecutor",
@@ -147,6 +148,7 @@ def _run_scan(unit: WorkUnit, filt, ds, idx: int, first: bool, rec: dict, res: U
             call(scan)
         # Warm-up must not leak state into the timed pass of a stateful filter.
         filt.reset()
+        warmup_done()
     if one_call:
         (mask, score), ms = timed_call(call, scan, device=device)
     else:
@@ -301,11 +303,26 @@ def _run(fspecs, dspecs, settings: dict, *, runs_dir, run_dir, resume, executor,
         units = plan_units(plan.filters, plan.datasets, max_scans=settings["max_scans"],
                            keep_arrays=settings["keep_arrays"], warmup=settings["warmup"], scores=settings["scores"],
                            run_id=run_id, cache=cache, filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta)
+        _import_while_workers_start(executor)
         # A new run refused before any unit started leaves nothing behind.
         _execute(store, executor, units, progress,
                  on_refusal=None if resume else (lambda: store.discard_if_empty(remove_dir=not existed)))
         store.finalize(units)
     return path
+
+
+#: Modules the coordinator needs only once the units have run (the tables of ``store.finalize``).
+AFTER_RUN_MODULES = ("pandas",)
+
+
+def _import_while_workers_start(executor: Executor) -> None:
+    """Import :data:`AFTER_RUN_MODULES` now when the executor's workers are separate processes
+    (``isolated``): they are still starting (``executor.start`` in pre-flight), so the import
+    (about 0.5 s of CPU time for pandas on the loaded 2-core development machine) overlaps their
+    start-up instead of following the last unit. In-process executors import them when needed."""
+    if getattr(executor, "isolated", False):
+        for name in AFTER_RUN_MODULES:
+            importlib.import_module(name)
 
 
 def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progress, on_refusal=None) -> None:

@@ -101,6 +101,39 @@ def test_dedup_rank_keys_falls_back_when_the_key_would_overflow(monkeypatch):
     assert calls
 
 
+def test_dedup_word_sort_resorts_first_word_ties_and_gives_up_beyond_its_limit():
+    rng = np.random.default_rng(6)
+    pts = rng.random((4000, 4)).astype(np.float32)
+    pts[1000:1100] = pts[:100]                      # exact duplicates
+    pts[2000:2040, :2] = pts[3000:3040, :2]         # equal x, y; z and intensity differ
+    pts[2040:2050, :3] = pts[3040:3050, :3]         # equal x, y, z; intensity differs
+    pts[3500:3520] = pts[3520:3540] * np.float32(-0.0) + pts[3520:3540]  # -0.0 + x == x: duplicates
+    found = _io._dedup_word_sort(pts)
+    assert found is not None  # 50 ties on the first word: re-sorted, not handed on
+    order, new = found
+    ridx = np.unique(pts, axis=0, return_index=True)[1]
+    assert np.array_equal(order, np.lexsort(pts.T[::-1])) and np.array_equal(order[new], ridx)
+    _assert_same_as_np_unique(pts)
+    many = pts.copy()
+    many[:, 1] = 0.0
+    many[:, 0] = np.round(many[:, 0] * 20)          # 21 values of x: thousands of ties on word 0
+    assert _io._dedup_word_sort(many) is None
+    _assert_same_as_np_unique(many)                 # the rank keys take over
+    for width in (1, 2, 3):                         # one word (1-2 columns) or a half second word
+        _assert_same_as_np_unique(np.ascontiguousarray(pts[:, :width]))
+        _assert_same_as_np_unique(np.ascontiguousarray(many[:, :width]))
+
+
+def test_sortable_words_order_equals_the_numbers_order():
+    vals = np.array([-np.inf, -3e38, -1.5, -1e-45, -0.0, 0.0, 1e-45, 2.0, 3e38, np.inf], np.float32)
+    pts = np.stack(np.meshgrid(vals, vals[::-1], indexing="ij"), axis=-1).reshape(-1, 2)
+    (w,) = _io._sortable_words(pts)
+    rank = np.searchsorted(vals, pts, side="left")  # -0.0 and 0.0 both at the index of -0.0
+    want = rank[:, 0] * len(vals) + rank[:, 1]
+    assert np.array_equal(np.argsort(w, kind="stable"), np.argsort(want, kind="stable"))
+    assert w[4 * len(vals)] == w[5 * len(vals)]  # -0.0 and 0.0 in column 0: equal keys
+
+
 def test_dedup_rejects_nan():
     with pytest.raises(ValueError, match="NaN"):
         dedup_points(np.array([[0, 1, np.nan, 2]], np.float32))
@@ -132,6 +165,23 @@ def test_label_map_default_and_mask():
     sem = np.array([0, 110, 111, 40, 110, 9999], np.uint32)
     cfg = {"learning_map": {110: 1, 111: 0, 0: -1}, "learning_map_default": 0}
     assert apply_label_map(sem, cfg).tolist() == [-1, 1, 0, 0, 1, 0]
+
+
+def _label_map_by_dict(sem, cfg):
+    lm = {int(k): int(v) for k, v in cfg["learning_map"].items()}
+    return np.array([lm.get(int(i), cfg.get("learning_map_default", 0)) for i in sem], np.int8)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.uint32, np.int64])
+def test_label_map_lookup_table_equals_a_dict_lookup(dtype):
+    rng = np.random.default_rng(7)
+    top = 255 if dtype == np.uint8 else 70000 if dtype != np.uint16 else 65535
+    sem = rng.integers(0, top, 5000).astype(dtype)
+    sem[:50] = 110
+    cfg = {"learning_map": {110: 1, 111: 0, 0: -1, 200: -1, 65535: 1, 70000: 1, -3: 1}, "learning_map_default": 0}
+    got = apply_label_map(sem, cfg)
+    assert got.dtype == np.int8 and np.array_equal(got, _label_map_by_dict(sem, cfg))
+    assert apply_label_map(sem[:0], cfg).shape == (0,) and apply_label_map(sem[:0], cfg).dtype == np.int8
 
 
 def test_frame_parsing():

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import multiprocessing
 import os
 import signal
@@ -17,6 +18,7 @@ from typing import Any
 
 from snowbench.errors import ConfigError
 from snowbench.executors.base import DEFAULT_TIMEOUT_S, WORKERS_ENV, Executor, describe_exit, failed_result
+from snowbench.timing import on_warmup_done
 
 __all__ = ["SerialExecutor", "ProcessExecutor"]
 
@@ -117,9 +119,24 @@ def _worker_main(conn, fn, jobs: int, preload: tuple[str, ...] = (), parent_pid:
         os._exit(EXIT_NO_MEMORY)
 
 
+def _resume_gc() -> None:
+    """Turn the cyclic garbage collector back on after :func:`_worker_loop` paused it, once:
+    ``gc.freeze()`` first, so that no later pass walks what the worker built while starting
+    (modules, the compiled code that its first warm-up loaded)."""
+    if not gc.isenabled():
+        gc.freeze()
+        gc.enable()
+
+
 def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
     # The coordinator handles Ctrl-C (it stops the workers and keeps what finished).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Imports and the first unit's warm-up (numba's first call imports and builds its compiler
+    # state) allocate much and free little: traced on the loaded 2-core machine, the collector's
+    # passes over them took 0.25 s of a worker. It is paused until that warm-up has ended
+    # (snowbench.timing.on_warmup_done; after the first unit at the latest).
+    gc.disable()
+    on_warmup_done(_resume_gc)
     os.environ[WORKERS_ENV] = str(jobs)
     import importlib
 
@@ -137,7 +154,7 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
         except (EOFError, OSError):
             return  # the coordinator is gone
         if unit is None:
-            return
+            _exit_now(conn)
 
         def on_scan(idx, _uid=unit.unit_id):
             conn.send(("scan", _uid, int(idx)))
@@ -151,7 +168,23 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
         except BaseException as exc:  # noqa: BLE001 - reported as the unit's failure
             conn.send(("error", unit.unit_id, f"{type(exc).__name__}: {exc}"))
             continue
+        finally:
+            _resume_gc()
         conn.send(("done", unit.unit_id, res))
+
+
+def _exit_now(conn) -> None:
+    """End the worker at once when the coordinator says so: flush what it printed, close the
+    pipe, then ``os._exit(0)``. A worker holds nothing else to save (results went through the
+    pipe, scan-cache entries and numba's cache files are complete on disk when written), and
+    the coordinator waited 0.58 s for the interpreter's orderly teardown (numpy, numba, LLVM)
+    in a trace on the loaded 2-core development machine."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    with contextlib.suppress(OSError):
+        conn.close()
+    os._exit(0)
 
 
 def _out_of_memory(exc: BaseException | None = None) -> str:
@@ -177,17 +210,25 @@ class _Worker:
         self.unit, self.scan, self.since = unit, None, time.monotonic()
         self.conn.send(unit)
 
-    def stop(self, grace_s: float = 2.0) -> None:
+    def request_stop(self) -> None:
+        """Tell the worker to end (it exits at once, :func:`_exit_now`); :meth:`reap` waits for it."""
         if self.proc.is_alive():
             try:
                 self.conn.send(None)
             except (OSError, ValueError):
                 pass
-            self.proc.join(grace_s)
+
+    def reap(self, grace_s: float = 2.0) -> None:
+        """Wait up to ``grace_s`` for the worker to end after :meth:`request_stop`, then kill it."""
+        self.proc.join(grace_s)
         if self.proc.is_alive():
             self.proc.kill()
             self.proc.join(grace_s)
         self.conn.close()
+
+    def stop(self, grace_s: float = 2.0) -> None:
+        self.request_stop()
+        self.reap(grace_s)
 
     def kill(self) -> None:
         if self.proc.is_alive():
@@ -206,6 +247,10 @@ class ProcessExecutor(Executor):
     timeout_s : float or None
         A worker that sends no sign of progress for this long (the setup of a unit, or one scan
         with its warm-up) is killed and its unit recorded as failed. ``None``: no limit.
+
+    When ``map_unordered`` has yielded its last result its workers are told to end and end at
+    once (:func:`_exit_now`); :meth:`shutdown` waits for them (the runner calls it after the
+    run is stored).
     """
 
     kind = "process"
@@ -220,6 +265,7 @@ class ProcessExecutor(Executor):
         self.jobs = int(jobs)
         self.timeout_s = None if timeout_s is None else float(timeout_s)
         self._ready: list[_Worker] = []  # started by start(), not yet used
+        self._ending: list[_Worker] = []  # told to end by map_unordered, reaped by shutdown()
 
     def start(self, fn, preload=()) -> None:
         """Spawn the workers now: their start-up (interpreter, imports) overlaps the
@@ -230,8 +276,11 @@ class ProcessExecutor(Executor):
 
     def shutdown(self) -> None:
         ready, self._ready = self._ready, []
+        ending, self._ending = self._ending, []
         for w in ready:
-            w.stop()
+            w.request_stop()
+        for w in ending + ready:
+            w.reap()
 
     @staticmethod
     def _where(w: _Worker) -> str:
@@ -297,8 +346,9 @@ class ProcessExecutor(Executor):
         finally:
             for w in busy:
                 w.kill()
-            for w in idle:
-                w.stop()
+            for w in idle:  # they end while the coordinator stores the run; shutdown() reaps them
+                w.request_stop()
+            self._ending.extend(idle)
 
     def _why_dead(self, w: _Worker) -> str:
         code = w.proc.exitcode
