@@ -27,7 +27,8 @@ import zlib
 import numpy as np
 
 __all__ = ["SCORE_SAMPLE_TOTAL", "SCORE_SAMPLE_SEED", "SAMPLE_COLUMNS", "point_keys", "bottom_k", "merge_bottom_k",
-           "write_parquet", "read_parquet", "sample_manifest_entry"]
+           "write_parquet", "read_parquet", "sample_manifest_entry", "typed_frame", "copy_parquet", "parquet_schema",
+           "iter_chunks", "pandas_like_csv"]
 
 #: Points kept per (filter config, dataset) for PR curves (all of them when fewer are scored).
 SCORE_SAMPLE_TOTAL = 200_000
@@ -114,3 +115,116 @@ def read_parquet(path: str | os.PathLike, query: str = "SELECT * FROM t"):
 
 def _sql_path(path) -> str:
     return str(path).replace("'", "''")
+
+
+# ---- records and range bins as Parquet -----------------------------------------------------
+#: Rows fetched at a time when a Parquet table is streamed (CSV writing, summaries).
+CHUNK_ROWS = 8192
+
+
+def typed_frame(rows: list[dict], columns: list[str] | None, int_columns, str_columns, float_columns=()):
+    """A pandas DataFrame of the row dicts ``rows`` with stable column types, whatever the rows
+    hold: ``int_columns`` as nullable Int64 when their values are whole numbers (float64
+    otherwise), ``str_columns`` as nullable strings (an all-empty column is still a string
+    column), ``float_columns`` as float64 (empty: NaN), the rest as pandas infers them. ``columns``: the columns, in order (None: the
+    rows' keys in order of first appearance)."""
+    import pandas as pd
+
+    df = pd.DataFrame(rows, columns=columns)
+    for c in df.columns:
+        if c in int_columns:
+            col = pd.to_numeric(df[c], errors="coerce")
+            vals = col.dropna()
+            df[c] = col.astype("Int64") if (vals == vals.round()).all() else col.astype("float64")
+        elif c in float_columns:
+            df[c] = pd.to_numeric(df[c], errors="coerce").astype("float64")
+        elif c in str_columns:
+            df[c] = df[c].map(lambda v: None if v is None or (isinstance(v, float) and v != v) else str(v)).astype("string")
+    return df
+
+
+def copy_parquet(paths: list, out: str | os.PathLike, *, columns: list[str] | None = None, order_by: str | None = None) -> None:
+    """Write the rows of the Parquet files ``paths`` to ``out`` with one DuckDB ``COPY`` (a
+    streaming query: the rows are not gathered in Python). Columns matched by name (a column
+    missing from a file is NULL there; types promoted, BIGINT and DOUBLE to DOUBLE), in order
+    of first appearance unless ``columns`` names them. Rows in the order of ``paths``, then of
+    the rows in each file, unless ``order_by`` (an SQL ORDER BY list) says otherwise; ties of
+    ``order_by`` keep that order too."""
+    con = _connect()
+    try:
+        files = ", ".join(f"'{_sql_path(p)}'" for p in paths)
+        con.execute("CREATE TEMP TABLE file_order (filename VARCHAR, pos INTEGER)")
+        con.executemany("INSERT INTO file_order VALUES (?, ?)", [(str(p), i) for i, p in enumerate(paths)])
+        cols = ", ".join(f'"{c}"' for c in columns) if columns else "* EXCLUDE (filename, file_row_number)"
+        order = f"{order_by}, " if order_by else ""
+        con.execute(f"COPY (SELECT {cols} FROM read_parquet([{files}], union_by_name = true, filename = true, "
+                    f"file_row_number = true) JOIN file_order USING (filename) "
+                    f"ORDER BY {order}pos, file_row_number) TO '{_sql_path(out)}' (FORMAT parquet)")
+    finally:
+        con.close()
+
+
+def parquet_schema(path: str | os.PathLike) -> dict:
+    """{column: (DuckDB type, has NULLs)} of the Parquet file ``path`` (one streaming pass)."""
+    con = _connect()
+    try:
+        rel = con.sql(f"SELECT * FROM read_parquet('{_sql_path(path)}')")
+        names, types = rel.columns, [str(t) for t in rel.types]
+        if not names:
+            return {}
+        nulls = con.execute("SELECT " + ", ".join(f'count(*) - count("{c}")' for c in names) +
+                            f" FROM read_parquet('{_sql_path(path)}')").fetchone()
+        return {c: (t, bool(n)) for c, t, n in zip(names, types, nulls, strict=True)}
+    finally:
+        con.close()
+
+
+def iter_chunks(path: str | os.PathLike, query: str = "SELECT * FROM t", rows: int = CHUNK_ROWS):
+    """pandas DataFrames of at most ``rows`` rows each, together the result of ``query`` over
+    the Parquet file ``path`` (named ``t``; ``t_rows`` is the same with a ``file_row_number``
+    column, the row's place in the file), fetched one batch at a time. Column types are those
+    of the whole file (:func:`pandas_like_csv`), not of each batch, so every batch of a column
+    is formatted alike."""
+    schema = parquet_schema(path)
+    con = _connect()
+    try:
+        con.execute(f"CREATE VIEW t AS SELECT * FROM read_parquet('{_sql_path(path)}')")
+        con.execute(f"CREATE VIEW t_rows AS SELECT * FROM read_parquet('{_sql_path(path)}', file_row_number = true)")
+        cur = con.execute(query)
+        while True:
+            chunk = cur.fetch_df_chunk(max(1, rows // 2048))
+            if not len(chunk):
+                break
+            yield _numeric_like_whole(chunk, schema)
+    finally:
+        con.close()
+
+
+def _numeric_like_whole(df, schema: dict):
+    """Integer columns as pandas reads them from a CSV of the whole file: int64 when the file's
+    column has no NULL, float64 (NaN) otherwise; NULL strings as None."""
+    for c in df.columns:
+        typ, has_null = schema.get(c, ("", False))
+        if typ in ("BIGINT", "INTEGER", "SMALLINT", "TINYINT", "HUGEINT", "UBIGINT", "UINTEGER"):
+            df[c] = df[c].astype("float64") if has_null else df[c].astype("int64")
+        elif df[c].dtype != object and typ == "VARCHAR":
+            df[c] = df[c].astype(object)
+    return df
+
+
+def pandas_like_csv(df, str_columns=()):
+    """``df`` (a Parquet table read by :func:`iter_chunks`) with the column types and values
+    that ``pandas.read_csv`` gives for the CSV of the same table, read with
+    ``dtype={c: str for c in str_columns}``: the ``str_columns`` as strings with NaN where
+    empty; every other text column inferred as read_csv infers it (all digits: int64, and
+    so on). Both by pandas' own CSV parser, on the CSV text of that one column; the numeric
+    columns are taken from the Parquet file as they are."""
+    import io
+
+    import pandas as pd
+
+    for c in df.columns:
+        if df[c].dtype == object:
+            dtype = {c: str} if c in str_columns else None
+            df[c] = pd.read_csv(io.StringIO(df[[c]].to_csv(index=False)), dtype=dtype)[c]
+    return df

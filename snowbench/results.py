@@ -48,6 +48,7 @@ __all__ = [
     "RunLockLostError",
     "load_run",
     "summarize",
+    "summarize_parquet",
     "in_sample_columns",
     "DEFAULT_RUNS_DIR",
 ]
@@ -70,9 +71,17 @@ COUNT_COLUMNS = ["tp", "fp", "fn", "tn", "ignored"]
 INT_RECORD_COLUMNS = ["scan_index", "n_points", "n_pred_snow", "n_label_snow", *COUNT_COLUMNS]
 
 
-def records_csv_text(df) -> str:
+#: Columns of records.csv read as strings (``RunResult.records``); text columns of the Parquet file.
+STR_READ_COLUMNS = ("scan_id", "sequence", "error")
+STR_RECORD_COLUMNS = ["run_id", "filter_key", "filter", "params_hash", "dataset_key", "dataset", "scan_id", "sequence",
+                      "device", "status", "error", "host", "machine_id", "worker"]
+
+
+def records_csv_text(df, header: bool = True) -> str:
     """``records.csv`` of the records ``df``: the columns of ``INT_RECORD_COLUMNS`` as whole
-    numbers (``6128``, not pandas' ``6128.0`` for a column with an empty cell of a failed scan)."""
+    numbers (``6128``, not pandas' ``6128.0`` for a column with an empty cell of a failed scan).
+    A whole-number column is written the same whether the table comes whole or in batches
+    (``header=False`` for every batch after the first), which is how the store writes it."""
     import pandas as pd
 
     out = df.copy()
@@ -84,7 +93,7 @@ def records_csv_text(df) -> str:
         # only a column of whole numbers (and empty cells); anything else is written as it is
         if len(vals) == out[c].notna().sum() and (vals == vals.round()).all():
             out[c] = col.astype("Int64")
-    return out.to_csv(index=False)
+    return out.to_csv(index=False, header=header)
 
 
 # ---- atomic writes ------------------------------------------------------------------------
@@ -333,48 +342,85 @@ def summarize(records, metrics=None, zero_division="nan", in_sample: dict | None
     import pandas as pd
 
     metrics = M.default_metrics() if metrics is None else tuple(metrics)
-    rows = []
     ok = records[records["status"] == "ok"] if "status" in records else records
-    for (fkey, dkey), g in ok.groupby(["filter_key", "dataset_key"], sort=False):
-        labelled = bool(g["tp"].notna().all()) and len(g) > 0
-        row = {
-            "filter_key": fkey, "filter": g["filter"].iloc[0], "dataset_key": dkey, "dataset": g["dataset"].iloc[0],
-            "n_scans": int(len(g)), "labelled": labelled,
-            "n_points": int(g["n_points"].sum()),
-            "removed_fraction": M.removed_fraction(g["n_pred_snow"].sum(), g["n_points"].sum()),
-        }
-        if labelled:
-            counts = _counts_rows(g)
-            pool = M.pooled(counts, metrics, zero_division)
-            frame = M.per_frame(counts, metrics, zero_division)
-            for m in metrics:
-                row[f"{m}_pooled"] = pool[m]
-                row[_mean_col(m)] = frame[m]["mean"]
-                row[f"{m}_std"] = frame[m]["std"]
-                row[f"{m}_n_defined"] = frame[m]["n_defined"]
-            for m in metrics:
-                if _is_f(m):
-                    row[f"{m}_of_means"] = M.f_of_means(frame["precision"]["mean"], frame["recall"]["mean"], float(m[1:])) \
-                        if "precision" in frame and "recall" in frame else math.nan
-        else:
-            for m in metrics:
-                row[f"{m}_pooled"] = row[_mean_col(m)] = row[f"{m}_std"] = math.nan
-                row[f"{m}_n_defined"] = 0
-                if _is_f(m):
-                    row[f"{m}_of_means"] = math.nan
-        lat = g["latency_ms"].to_numpy(dtype=float)
-        lat = lat[np.isfinite(lat)]
-        row["ms_median"] = float(np.median(lat)) if lat.size else math.nan
-        row["ms_p95"] = float(np.percentile(lat, 95)) if lat.size else math.nan
-        row["hz"] = 1000.0 / row["ms_median"] if lat.size and row["ms_median"] > 0 else math.nan
-        # where the timed scans ran (records of runs before these columns existed: unknown)
-        ids = sorted(g["machine_id"].dropna().astype(str).unique()) if "machine_id" in g else []
-        row["machine_ids"] = ",".join(ids)
-        row["n_machines"] = len(ids)
-        if in_sample is not None:
-            row.update(in_sample_columns(in_sample, fkey, dkey))
-        rows.append(row)
+    rows = [_summary_row(fkey, dkey, g, metrics, zero_division, in_sample)
+            for (fkey, dkey), g in ok.groupby(["filter_key", "dataset_key"], sort=False)]
     return pd.DataFrame(rows)
+
+
+def summarize_parquet(path, metrics=None, zero_division="nan", in_sample: dict | None = None):
+    """:func:`summarize` of the records in the Parquet file ``path`` (a run's
+    ``records.parquet``), streamed: DuckDB returns the ``ok`` rows ordered by (filter config,
+    dataset), in batches (:func:`snowbench.columnar.iter_chunks`), and each group's row is
+    computed as soon as its last record has come, by the same code as :func:`summarize` on the
+    same values, in the same order. Memory holds one batch and one group (a filter config's
+    scans of one dataset), not the run. Groups come in the order of their first ``ok`` record in
+    the file, and a group's records in file order, as in :func:`summarize`."""
+    import pandas as pd
+
+    from snowbench.columnar import iter_chunks
+
+    metrics = M.default_metrics() if metrics is None else tuple(metrics)
+    query = ("SELECT * EXCLUDE (file_row_number, first_) FROM (SELECT *, min(file_row_number) OVER "
+             "(PARTITION BY filter_key, dataset_key) AS first_ FROM t_rows WHERE status = 'ok') ORDER BY first_, file_row_number")
+    rows, pending = [], None
+    for chunk in iter_chunks(path, query):
+        if pending is not None:
+            chunk = pd.concat([pending, chunk], ignore_index=True)
+        key = chunk["filter_key"].astype(str) + "\0" + chunk["dataset_key"].astype(str)
+        last = key.iloc[-1]
+        done, pending = chunk[key != last], chunk[key == last]
+        for (fkey, dkey), g in done.groupby(["filter_key", "dataset_key"], sort=False):
+            rows.append(_summary_row(fkey, dkey, g, metrics, zero_division, in_sample))
+    if pending is not None and len(pending):
+        fkey, dkey = pending["filter_key"].iloc[0], pending["dataset_key"].iloc[0]
+        rows.append(_summary_row(fkey, dkey, pending, metrics, zero_division, in_sample))
+    return pd.DataFrame(rows)
+
+
+def _label_columns(row: dict, g, metrics, zero_division) -> None:
+    if row["labelled"]:
+        counts = _counts_rows(g)
+        pool = M.pooled(counts, metrics, zero_division)
+        frame = M.per_frame(counts, metrics, zero_division)
+        for m in metrics:
+            row[f"{m}_pooled"] = pool[m]
+            row[_mean_col(m)] = frame[m]["mean"]
+            row[f"{m}_std"] = frame[m]["std"]
+            row[f"{m}_n_defined"] = frame[m]["n_defined"]
+        for m in metrics:
+            if _is_f(m):
+                row[f"{m}_of_means"] = M.f_of_means(frame["precision"]["mean"], frame["recall"]["mean"], float(m[1:])) \
+                    if "precision" in frame and "recall" in frame else math.nan
+    else:
+        for m in metrics:
+            row[f"{m}_pooled"] = row[_mean_col(m)] = row[f"{m}_std"] = math.nan
+            row[f"{m}_n_defined"] = 0
+            if _is_f(m):
+                row[f"{m}_of_means"] = math.nan
+
+
+def _summary_row(fkey, dkey, g, metrics, zero_division, in_sample) -> dict:
+    """The summary row of the ok records ``g`` of one (filter config, dataset)."""
+    row = {
+        "filter_key": fkey, "filter": g["filter"].iloc[0], "dataset_key": dkey, "dataset": g["dataset"].iloc[0],
+        "n_scans": int(len(g)), "labelled": bool(g["tp"].notna().all()) and len(g) > 0,
+        "n_points": int(g["n_points"].sum()),
+        "removed_fraction": M.removed_fraction(g["n_pred_snow"].sum(), g["n_points"].sum()),
+    }
+    _label_columns(row, g, metrics, zero_division)
+    lat = g["latency_ms"].to_numpy(dtype=float)
+    lat = lat[np.isfinite(lat)]
+    row["ms_median"] = float(np.median(lat)) if lat.size else math.nan
+    row["ms_p95"] = float(np.percentile(lat, 95)) if lat.size else math.nan
+    row["hz"] = 1000.0 / row["ms_median"] if lat.size and row["ms_median"] > 0 else math.nan
+    # where the timed scans ran (records of runs before these columns existed: unknown)
+    ids = sorted(g["machine_id"].dropna().astype(str).unique()) if "machine_id" in g else []
+    row["machine_ids"] = ",".join(ids)
+    row["n_machines"] = len(ids)
+    if in_sample is not None:
+        row.update(in_sample_columns(in_sample, fkey, dkey))
+    return row
 
 
 def in_sample_columns(in_sample: dict, filter_key: str, dataset_key: str) -> dict:
@@ -398,23 +444,53 @@ class RunResult:
 
     @property
     def records(self):
+        """One row per (filter config, dataset, scan): ``records.parquet`` when the run has it,
+        else ``records.csv`` (runs of older versions). The same DataFrame either way: the
+        Parquet table gets the column types ``pandas.read_csv`` gives the CSV
+        (:func:`snowbench.columnar.pandas_like_csv`)."""
         import pandas as pd
 
+        pq = self.path / "records.parquet"
+        if pq.exists():
+            return self._parquet_like_csv(pq, STR_READ_COLUMNS)
         p = self.path / "records.csv"
         if not p.exists():
             raise FileNotFoundError(f"run {self.path}: records.csv is missing (run incomplete? try `snowbench run --resume {self.path}`)")
-        return pd.read_csv(p, dtype={"scan_id": str, "sequence": str, "error": str}, keep_default_na=True)
+        return pd.read_csv(p, dtype=dict.fromkeys(STR_READ_COLUMNS, str), keep_default_na=True)
 
     @property
     def range_bins(self):
+        """The range-bin table: ``range_bins.parquet``, else ``range_bins.csv``, else empty."""
         import pandas as pd
 
+        pq = self.path / "range_bins.parquet"
+        if pq.exists():
+            return self._parquet_like_csv(pq, ())
         p = self.path / "range_bins.csv"
         return pd.read_csv(p) if p.exists() else pd.DataFrame()
 
+    @staticmethod
+    def _parquet_like_csv(path: Path, str_columns):
+        import pandas as pd
+
+        from snowbench.columnar import iter_chunks, pandas_like_csv
+
+        chunks = list(iter_chunks(path))
+        df = pd.concat(chunks, ignore_index=True) if len(chunks) > 1 else (chunks[0] if chunks else None)
+        if df is None:
+            from snowbench.columnar import parquet_schema
+
+            df = pd.DataFrame(columns=list(parquet_schema(path)))
+        return pandas_like_csv(df, str_columns)
+
     def summary(self, metrics=None, zero_division="nan"):
-        """:func:`summarize` of the records, with the manifest's in-sample columns."""
-        return summarize(self.records, metrics, zero_division, in_sample=self.manifest.get("in_sample", {}))
+        """:func:`summarize` of the records, with the manifest's in-sample columns; streamed from
+        ``records.parquet`` when the run has it (:func:`summarize_parquet`)."""
+        in_sample = self.manifest.get("in_sample", {})
+        pq = self.path / "records.parquet"
+        if pq.exists():
+            return summarize_parquet(pq, metrics, zero_division, in_sample=in_sample)
+        return summarize(self.records, metrics, zero_division, in_sample=in_sample)
 
     def arrays(self, dataset_key: str, scan_index: int) -> dict:
         p = self.path / "arrays" / dataset_key / f"{int(scan_index)}.npz"

@@ -37,11 +37,13 @@ from typing import Any
 import numpy as np
 
 from snowbench import columnar
-from snowbench.columnar import merge_bottom_k, sample_manifest_entry, write_parquet
+from snowbench.columnar import copy_parquet, merge_bottom_k, sample_manifest_entry, typed_frame, write_parquet
 from snowbench.plan import INVOCATION_KEYS, DatasetSpec, FilterSpec, RunError, WorkUnit, _short_hash
 from snowbench.provenance import git_info, machine_info, package_versions, thread_info
 from snowbench.results import (
+    INT_RECORD_COLUMNS,
     RECORD_COLUMNS,
+    STR_RECORD_COLUMNS,
     RunLock,
     RunLockLostError,
     RunResult,
@@ -51,7 +53,7 @@ from snowbench.results import (
     fsync_file,
     load_run,
     records_csv_text,
-    summarize,
+    summarize_parquet,
     write_json,
 )
 from snowbench.seen import in_sample_from_meta
@@ -188,6 +190,38 @@ def failed_unit_records(unit: WorkUnit, manifest: dict, error: str) -> list[dict
                    sequence=unit.sequence, status="error", error=f"unit failed: {error}")
         out.append(rec)
     return out
+
+
+#: Text columns of the range-bin table.
+RANGE_BIN_STR_COLUMNS = ("bin", "dataset_key", "filter_key")
+
+
+def records_frame(records: list[dict]):
+    """The records ``records`` (dicts) as a DataFrame of :data:`~snowbench.results.RECORD_COLUMNS`
+    with the types of the Parquet files: counts Int64, text columns strings, ``latency_ms`` float64."""
+    return typed_frame(records, RECORD_COLUMNS, INT_RECORD_COLUMNS, STR_RECORD_COLUMNS, float_columns=("latency_ms",))
+
+
+def range_bins_part(rows: list[dict]):
+    """One unit's range-bin rows as a DataFrame, columns in alphabetical order (the order parts
+    of earlier versions stored them in, whose JSON was written with sorted keys), counts Int64."""
+    cols = sorted({k for r in rows for k in r})
+    return typed_frame(rows, cols, [c for c in cols if c not in RANGE_BIN_STR_COLUMNS], RANGE_BIN_STR_COLUMNS)
+
+
+def write_csv_batches(parquet: Path, csv: Path, fmt) -> None:
+    """Write ``csv`` (atomically, with an fsync) from the Parquet table ``parquet``, one batch at
+    a time (:func:`snowbench.columnar.iter_chunks`): ``fmt(batch, header)`` is the text of a
+    batch, ``header`` True for the first one only. A table without rows gets its header line."""
+    import pandas as pd
+
+    with atomic_path(csv) as tmp, open(tmp, "w", encoding="utf-8", newline="") as fh:
+        first = True
+        for chunk in columnar.iter_chunks(parquet):
+            fh.write(fmt(chunk, first))
+            first = False
+        if first:
+            fh.write(fmt(pd.DataFrame(columns=list(columnar.parquet_schema(parquet))), True))
 
 
 def range_bins_frame(frames: list):
@@ -327,9 +361,10 @@ class RunStore:
     def _drop_failed_parts(self) -> list[str]:
         """Remove the parts of units that failed or have a failed scan; their unit ids."""
         failed = [p["unit_id"] for p in self.iter_parts()
-                  if p.get("error") or any(r.get("status") == "error" for r in p.get("records") or [])]
+                  if p.get("error") or p.get("n_failed_scans") or any(r.get("status") == "error" for r in p.get("records") or [])]
         for uid in failed:
-            for rel in (f"parts/{uid}.json", f"parts/scores/{uid}.npz"):
+            for rel in (f"parts/{uid}.json", f"parts/scores/{uid}.npz", f"parts/records/{uid}.parquet",
+                        f"parts/records/{uid}.failed.parquet", f"parts/range_bins/{uid}.parquet"):
                 (self.path / rel).unlink(missing_ok=True)
         return failed
 
@@ -375,9 +410,18 @@ class RunStore:
                 self._scenes[rel] = files[rel]
         if res.score_sample is not None:
             self._save(f"parts/scores/{res.unit_id}.npz", res.score_sample, files)
-        part = {"unit_id": res.unit_id, "records": res.records, "range_bins": res.range_bins, "error": res.error,
-                "files": files}
+        records = list(res.records)
+        self._write_table(f"parts/records/{res.unit_id}.parquet", records_frame(records), files)
+        if res.range_bins:
+            self._write_table(f"parts/range_bins/{res.unit_id}.parquet", range_bins_part(res.range_bins), files)
+        part = {"unit_id": res.unit_id, "error": res.error, "files": files, "n_records": len(records),
+                "n_failed_scans": sum(r.get("status") == "error" for r in records)}
         write_json(self.path / "parts" / f"{res.unit_id}.json", part, durable=False)
+
+    def _write_table(self, rel: str, frame, files: dict) -> None:
+        with atomic_path(self.path / rel, durable=False) as tmp:
+            write_parquet(tmp, frame)
+        files[rel] = (self.path / rel).stat().st_size
 
     def _intact(self, part: dict) -> bool:
         for rel, size in (part.get("files") or {}).items():
@@ -408,51 +452,76 @@ class RunStore:
     def finalize(self, units: list[WorkUnit]) -> dict:
         """Write the run's tables from its parts and its final status; remove the parts when
         every unit is stored and none failed (a ``complete_with_errors`` run keeps them for
-        ``--retry-failed``). Parts are read one at a time: their range-bin rows become a small
-        table each before the next part is read (:func:`range_bins_frame`). Returns the manifest."""
+        ``--retry-failed``). The records and range bins go from the parts' Parquet files to the
+        run's by one DuckDB query each, and the CSV files and the summary are written from those
+        in batches (:meth:`_write_records`), so memory does not grow with the scans. Returns the
+        manifest."""
         self.check_writer()
         index: dict[str, dict] = {}  # unit id -> {"error", "files"} of every stored part
-        rec_df = self._write_records(units, index)
+        self._write_records(units, index)
         self._write_score_samples(units)
         self._sync_arrays(index)
         import pandas as pd
 
-        summary = summarize(rec_df, in_sample=self.manifest.get("in_sample", {})) if len(rec_df) else pd.DataFrame()
-        atomic_write_text(self.path / "summary.csv", summary.to_csv(index=False))
+        in_sample = self.manifest.get("in_sample", {})
+        summary = summarize_parquet(self.path / "records.parquet", in_sample=in_sample)
+        atomic_write_text(self.path / "summary.csv", (summary if len(summary) else pd.DataFrame()).to_csv(index=False))
         complete = all(u.unit_id in index for u in units)
         failed = {u.unit_id: index[u.unit_id]["error"] for u in units if index.get(u.unit_id, {}).get("error")}
-        self._close_manifest(rec_df, failed, complete)
+        self._close_manifest(failed, complete)
         if self.manifest["status"] == "complete":
-            # Every part is now in records.csv / range_bins.csv / scores/: the resume area is
+            # Every part is now in records.* / range_bins.* / scores/: the resume area is
             # redundant (and the largest folder of a run). Removed only after the manifest says so.
             # A run with failed scans keeps it: --retry-failed reruns those units from it.
             shutil.rmtree(self.path / "parts", ignore_errors=True)
         return self.manifest
 
-    def _write_records(self, units: list[WorkUnit], index: dict):
-        """records.csv and range_bins.csv from the parts (read one at a time, in unit order);
-        fills ``index`` with each stored part's error and files."""
-        import pandas as pd
-
+    def _write_records(self, units: list[WorkUnit], index: dict) -> None:
+        """records.parquet / records.csv and range_bins.parquet / range_bins.csv from the parts
+        (read one at a time); fills ``index`` with each stored part's error and files. Records
+        are sorted by filter key, dataset key and scan index (ties: unit id, then the unit's
+        order); range-bin rows come in plan order, each unit's in its own order."""
         by_id = {u.unit_id: u for u in units}
-        records, bins = [], []
+        rec_files: dict[str, list[Path]] = {}
+        bin_files: dict[str, Path] = {}
         for part in self.iter_parts():
             index[part["unit_id"]] = {"error": part.get("error"), "files": part.get("files") or {}}
             u = by_id.get(part["unit_id"])
-            if u is None:
-                continue
-            if part.get("error"):
-                records.extend(failed_unit_records(u, self.manifest, part["error"]))
-            records.extend(part["records"])
-            if part["range_bins"]:
-                bins.append((part["unit_id"], pd.DataFrame(part["range_bins"])))
-        rec_df = pd.DataFrame(records, columns=RECORD_COLUMNS).sort_values(["filter_key", "dataset_key", "scan_index"])
-        atomic_write_text(self.path / "records.csv", records_csv_text(rec_df))
-        if bins:
-            order = {u.unit_id: i for i, u in enumerate(units)}
-            bins.sort(key=lambda b: order[b[0]])
-            atomic_write_text(self.path / "range_bins.csv", range_bins_frame([f for _, f in bins]).to_csv(index=False))
-        return rec_df
+            if u is not None:
+                rec_files[u.unit_id], bins = self._part_tables(part, u)
+                if bins is not None:
+                    bin_files[u.unit_id] = bins
+        rec_paths = [p for uid in sorted(rec_files) for p in rec_files[uid]]
+        if not rec_paths:  # nothing stored: an empty table with the record columns
+            rec_paths = [self.path / "parts" / "records" / "_empty.parquet"]
+            with atomic_path(rec_paths[0], durable=False) as tmp:
+                write_parquet(tmp, records_frame([]))
+        with atomic_path(self.path / "records.parquet") as tmp:
+            copy_parquet(rec_paths, tmp, columns=RECORD_COLUMNS, order_by="filter_key, dataset_key, scan_index")
+        write_csv_batches(self.path / "records.parquet", self.path / "records.csv", records_csv_text)
+        if bin_files:
+            with atomic_path(self.path / "range_bins.parquet") as tmp:
+                copy_parquet([bin_files[u.unit_id] for u in units if u.unit_id in bin_files], tmp)
+            write_csv_batches(self.path / "range_bins.parquet", self.path / "range_bins.csv",
+                              lambda df, header: df.to_csv(index=False, header=header))
+
+    def _part_tables(self, part: dict, unit: WorkUnit) -> tuple[list[Path], Path | None]:
+        """The Parquet files of one part's records (a failed unit's error records first) and
+        range-bin rows. A part of an older snowbench holds its rows in its JSON: they are
+        written to the same files here, so every part is read the same way."""
+        uid, d = unit.unit_id, self.path / "parts"
+        rec, bins = d / "records" / f"{uid}.parquet", d / "range_bins" / f"{uid}.parquet"
+        if "records" in part:  # written by an older snowbench
+            self._write_table(f"parts/records/{uid}.parquet", records_frame(part["records"]), {})
+            if part.get("range_bins"):
+                self._write_table(f"parts/range_bins/{uid}.parquet", range_bins_part(part["range_bins"]), {})
+        out = [rec]
+        if part.get("error"):
+            failed = d / "records" / f"{uid}.failed.parquet"
+            self._write_table(f"parts/records/{uid}.failed.parquet",
+                              records_frame(failed_unit_records(unit, self.manifest, part["error"])), {})
+            out.insert(0, failed)
+        return out, (bins if bins.exists() else None)
 
     def _write_score_samples(self, units: list[WorkUnit]) -> None:
         """Score samples per (dataset, filter), for PR curves: the units' bottom-k samples merged
@@ -481,9 +550,12 @@ class RunStore:
             except OSError as exc:
                 log.warning("cannot sync %s: %s", self.path / rel, exc)
 
-    def _close_manifest(self, rec_df, failed: dict, complete: bool) -> None:
+    def _close_manifest(self, failed: dict, complete: bool) -> None:
         m = self.manifest
-        n_errors = int((rec_df["status"] == "error").sum()) if len(rec_df) else 0
+        n_records, n_errors = columnar.read_parquet(
+            self.path / "records.parquet", "SELECT count(*) AS n, count(*) FILTER (WHERE status = 'error') AS e FROM t"
+        ).iloc[0].tolist()
+        n_errors = int(n_errors)
         if not complete:
             m["status"] = "incomplete"
         else:
@@ -493,5 +565,5 @@ class RunStore:
         # Thread settings again at the end: learned filters load torch (and set its threads) lazily.
         m["threads_at_end"] = thread_info(m.get("executor", {}).get("jobs"))
         m["n_errors"] = n_errors
-        m["n_scan_results"] = int(len(rec_df))
+        m["n_scan_results"] = int(n_records)
         self.write_manifest()
