@@ -155,11 +155,15 @@ def copy_parquet(paths: list, out: str | os.PathLike, *, columns: list[str] | No
         files = ", ".join(f"'{_sql_path(p)}'" for p in paths)
         con.execute("CREATE TEMP TABLE file_order (filename VARCHAR, pos INTEGER)")
         con.executemany("INSERT INTO file_order VALUES (?, ?)", [(str(p), i) for i, p in enumerate(paths)])
-        cols = ", ".join(f'"{c}"' for c in columns) if columns else "* EXCLUDE (filename, file_row_number)"
+        cols = ", ".join(f'"{c}"' for c in columns) if columns else "* EXCLUDE (filename, file_row_number, pos)"
         order = f"{order_by}, " if order_by else ""
         con.execute(f"COPY (SELECT {cols} FROM read_parquet([{files}], union_by_name = true, filename = true, "
                     f"file_row_number = true) JOIN file_order USING (filename) "
                     f"ORDER BY {order}pos, file_row_number) TO '{_sql_path(out)}' (FORMAT parquet)")
+        n_in = con.execute(f"SELECT count(*) FROM read_parquet([{files}], union_by_name = true)").fetchone()[0]
+        n_out = con.execute(f"SELECT count(*) FROM read_parquet('{_sql_path(out)}')").fetchone()[0]
+        if n_in != n_out:  # a file name DuckDB spelled differently would drop its rows from the join
+            raise RuntimeError(f"copying {len(paths)} Parquet files to {out} kept {n_out} of {n_in} rows")
     finally:
         con.close()
 
