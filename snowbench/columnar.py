@@ -183,8 +183,9 @@ def parquet_schema(path: str | os.PathLike) -> dict:
         con.close()
 
 
-def iter_chunks(path: str | os.PathLike, query: str = "SELECT * FROM t", rows: int = CHUNK_ROWS):
-    """pandas DataFrames of at most ``rows`` rows each, together the result of ``query`` over
+def iter_chunks(path: str | os.PathLike, query: str = "SELECT * FROM t", rows: int | None = None):
+    """pandas DataFrames of about ``rows`` rows each (default :data:`CHUNK_ROWS`; DuckDB returns
+    whole vectors of 2,048 rows), together the result of ``query`` over
     the Parquet file ``path`` (named ``t``; ``t_rows`` is the same with a ``file_row_number``
     column, the row's place in the file), fetched one batch at a time. Column types are those
     of the whole file (:func:`pandas_like_csv`), not of each batch, so every batch of a column
@@ -196,7 +197,7 @@ def iter_chunks(path: str | os.PathLike, query: str = "SELECT * FROM t", rows: i
         con.execute(f"CREATE VIEW t_rows AS SELECT * FROM read_parquet('{_sql_path(path)}', file_row_number = true)")
         cur = con.execute(query)
         while True:
-            chunk = cur.fetch_df_chunk(max(1, rows // 2048))
+            chunk = cur.fetch_df_chunk(max(1, (rows or CHUNK_ROWS) // 2048))
             if not len(chunk):
                 break
             yield _numeric_like_whole(chunk, schema)
