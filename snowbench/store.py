@@ -59,7 +59,7 @@ from snowbench.results import (
 from snowbench.seen import in_sample_from_meta
 
 __all__ = ["RunStore", "read_invocation", "read_manifest", "run_status", "is_finished", "new_manifest", "new_run_id", "failed_unit_records",
-           "load_run", "RunResult"]
+           "load_run", "RunResult", "tables_to_parquet"]
 
 log = logging.getLogger("snowbench.store")
 
@@ -222,6 +222,29 @@ def write_csv_batches(parquet: Path, csv: Path, fmt) -> None:
             first = False
         if first:
             fh.write(fmt(pd.DataFrame(columns=list(columnar.parquet_schema(parquet))), True))
+
+
+def tables_to_parquet(run_dir: str | os.PathLike) -> list[Path]:
+    """Write ``records.parquet`` (and ``range_bins.parquet``) beside the ``records.csv`` (and
+    ``range_bins.csv``) of a finished run of an older snowbench, with the types the store gives
+    them; the CSV files stay. Returns the files written. After this the run is read from the
+    Parquet files (:class:`~snowbench.results.RunResult`), as a run of this version is."""
+    import pandas as pd
+
+    run_dir, out = Path(run_dir), []
+    for name, to_frame in (("records", records_frame), ("range_bins", range_bins_part)):
+        csv = run_dir / f"{name}.csv"
+        if not csv.exists():
+            continue
+        text = pd.read_csv(csv, dtype=str, keep_default_na=False, na_values=[""])
+        rows = text.astype(object).where(text.notna(), None).to_dict("records")
+        frame = to_frame(rows) if rows else to_frame([dict.fromkeys(text.columns)]).iloc[:0]
+        if name == "range_bins":
+            frame = frame[list(text.columns)]  # the CSV's column order
+        with atomic_path(run_dir / f"{name}.parquet") as tmp:
+            write_parquet(tmp, frame)
+        out.append(run_dir / f"{name}.parquet")
+    return out
 
 
 def range_bins_frame(frames: list):
