@@ -345,18 +345,16 @@ def test_unwritable_output_is_one_line(tmp_path, capsys):
 def test_full_disk_during_a_run_is_one_line_and_keeps_finished_parts(tmp_path, capsys, monkeypatch):
     import errno
 
-    import snowbench.results as R
+    import snowbench.store as S
 
-    real = R.atomic_write_bytes
-    calls = {"n": 0}
+    real = S.write_csv_batches
 
-    def flaky(path, data, **kw):
-        if Path(path).name == "records.csv":
-            raise OSError(errno.ENOSPC, "No space left on device", str(path))
-        calls["n"] += 1
-        return real(path, data, **kw)
+    def flaky(parquet, csv, fmt):  # records.csv is written from records.parquet at finalize
+        if Path(csv).name == "records.csv":
+            raise OSError(errno.ENOSPC, "No space left on device", str(csv))
+        return real(parquet, csv, fmt)
 
-    monkeypatch.setattr(R, "atomic_write_bytes", flaky)
+    monkeypatch.setattr(S, "write_csv_batches", flaky)
     out = tmp_path / "out"
     rc = main(["run", "--filters", "none,all", "--dataset", "toy", "--out", str(out), "--executor", "serial", "--quiet"])
     assert rc == 1
