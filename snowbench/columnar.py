@@ -22,6 +22,7 @@ not load it.
 from __future__ import annotations
 
 import os
+import threading
 import zlib
 
 import numpy as np
@@ -83,12 +84,23 @@ def merge_bottom_k(samples, k: int = SCORE_SAMPLE_TOTAL) -> dict:
 
 
 # ---- Parquet through DuckDB ---------------------------------------------------------------
-def _connect():
-    import duckdb
+_DB: tuple | None = None  # (pid, in-memory DuckDB database) of this process
+_DB_LOCK = threading.Lock()
 
-    con = duckdb.connect(":memory:")
-    con.execute("SET threads TO 1")  # small files; a run's workers use the cores
-    return con
+
+def _connect():
+    """A new cursor (its own connection: temp views and registered frames are its own) on this
+    process's in-memory DuckDB database. Opening a database costs ~30 ms on the 2-core
+    development machine, a cursor ~5 ms, and the coordinator writes two Parquet files per unit."""
+    global _DB
+    with _DB_LOCK:
+        if _DB is None or _DB[0] != os.getpid():
+            import duckdb
+
+            db = duckdb.connect(":memory:")
+            db.execute("SET threads TO 1")  # small files; a run's workers use the cores
+            _DB = (os.getpid(), db)
+        return _DB[1].cursor()
 
 
 def write_parquet(path: str | os.PathLike, frame) -> None:
@@ -107,7 +119,7 @@ def read_parquet(path: str | os.PathLike, query: str = "SELECT * FROM t"):
     which the query names ``t``."""
     con = _connect()
     try:
-        con.execute(f"CREATE VIEW t AS SELECT * FROM read_parquet('{_sql_path(path)}')")
+        con.execute(f"CREATE TEMP VIEW t AS SELECT * FROM read_parquet('{_sql_path(path)}')")
         return con.execute(query).df()
     finally:
         con.close()
@@ -193,8 +205,8 @@ def iter_chunks(path: str | os.PathLike, query: str = "SELECT * FROM t", rows: i
     schema = parquet_schema(path)
     con = _connect()
     try:
-        con.execute(f"CREATE VIEW t AS SELECT * FROM read_parquet('{_sql_path(path)}')")
-        con.execute(f"CREATE VIEW t_rows AS SELECT * FROM read_parquet('{_sql_path(path)}', file_row_number = true)")
+        con.execute(f"CREATE TEMP VIEW t AS SELECT * FROM read_parquet('{_sql_path(path)}')")
+        con.execute(f"CREATE TEMP VIEW t_rows AS SELECT * FROM read_parquet('{_sql_path(path)}', file_row_number = true)")
         cur = con.execute(query)
         while True:
             chunk = cur.fetch_df_chunk(max(1, (rows or CHUNK_ROWS) // 2048))

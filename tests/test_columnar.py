@@ -296,3 +296,36 @@ def test_range_bins_from_per_part_tables_are_the_bytes_of_one_table_of_all_rows(
     one = pd.DataFrame([r for rows in parts for r in rows]).to_csv(index=False)
     assert S.range_bins_frame([pd.DataFrame(rows) for rows in parts]).to_csv(index=False) == one
     assert ",," in one and ".0," in one  # the unlabelled rows are empty, so the labelled counts print as floats
+
+
+def test_parquet_helpers_share_one_database_but_not_their_views(tmp_path):
+    """Every helper opens a cursor on one in-memory database per process: a file read while
+    another file is being streamed, and files written from several threads at once, are each
+    their own (temp views and registered frames belong to one cursor)."""
+    import threading
+
+    import snowbench.columnar as C
+
+    frames = {i: pd.DataFrame({"a": np.arange(5000) + 10_000 * i, "b": [f"s{i}"] * 5000}) for i in range(6)}
+    errors = []
+
+    def write(i):
+        try:
+            C.write_parquet(tmp_path / f"{i}.parquet", frames[i])
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in frames]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for i, want in frames.items():
+        got = C.read_parquet(tmp_path / f"{i}.parquet")
+        assert got["a"].tolist() == want["a"].tolist() and set(got["b"]) == {f"s{i}"}
+    outer = C.iter_chunks(tmp_path / "0.parquet", rows=2048)
+    first = next(outer)
+    inner = pd.concat(list(C.iter_chunks(tmp_path / "1.parquet", rows=2048)))  # while 0.parquet streams
+    rest = pd.concat([first, *outer])
+    assert rest["a"].tolist() == frames[0]["a"].tolist() and inner["a"].tolist() == frames[1]["a"].tolist()
