@@ -21,6 +21,13 @@ Configuration options of the paper (Table model_compare), all flags here:
   (points hidden behind a nearer point on another surface, re-projected; see
   :mod:`liornet.data`), matching what inference feeds the network.
 
+Distillation (``--teacher PATH`` or ``--teacher shipped``; not in the paper, issue 24's smaller
+student): the loss is then the binary cross-entropy between each head of the network being
+trained and the teacher's snow probability (its main head, computed once per training image
+before any crop), averaged over the valid pixels and over heads, in place of Eqs. 1-6. The
+images are the same (labels stripped, pseudo-labels computed but unused by the loss); no label
+is read here either. The teacher's own provenance is inherited: what it saw, the student saw.
+
 Decisions: one epoch = ``--crops-per-scan`` random crops (``--crop-width`` columns, default
 256 of 2048) of every training scan, ``--batch-size`` crops per step; this keeps an epoch on ~10 scans to seconds on
 a CPU. The paper trains 100 epochs on full WADS on a GPU; its batch size and crop policy are not
@@ -48,7 +55,7 @@ from snowbench.errors import ConfigError
 from snowbench.resume import add_resume_option, resume_path, resume_source
 
 __all__ = ["TrainConfig", "train", "export_weights", "train_main", "build_parser", "ARCH_VERSION", "make_arch", "LIORNetModule",
-           "training_provenance", "recipe_provenance"]
+           "training_provenance", "recipe_provenance", "teacher_record", "distillation_loss"]
 
 UW_MODES = ("none", "last20", "all")
 
@@ -56,7 +63,7 @@ UW_MODES = ("none", "last20", "all")
 # schedule, the batches, the pseudo-labels or the loss; the learning rate comes back with the
 # optimizer state); threads and the seed of the remaining epochs may change.
 RESUME_KEYS = ("backbone", "base_channels", "deep_supervision", "uw", "epochs", "crop_width", "batch_size",
-               "crops_per_scan", "lr_final_factor", "lambdas", "alpha", "beta", "gamma", "t_int", "t_range_m",
+               "crops_per_scan", "lr_final_factor", "lambdas", "alpha", "beta", "gamma", "t_int", "t_range_m", "teacher",
                "t_ground_m", "second_pass_training", "pseudo")
 
 
@@ -83,6 +90,7 @@ class TrainConfig:
     second_pass_training: bool = True
     threads: int | None = None
     pseudo: dict = field(default_factory=dict)
+    teacher: str | None = None  # distil from these LIORNet weights ("shipped": SHIPPED_WEIGHTS)
 
     def __post_init__(self) -> None:
         if self.backbone not in ("unet", "unetpp"):
@@ -193,7 +201,7 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
         dataset = scans
         scans = [dataset.load(i) for i in range(len(dataset))]
         if provenance is None:
-            provenance = training_provenance(dataset)
+            provenance = training_provenance(dataset, distilled=bool(cfg.teacher))
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     pseudo_cfg = PseudoLabelConfig.from_dict(cfg.pseudo)
@@ -202,6 +210,11 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     if samples is None:
         samples, summary = prepare_training_samples(scans, pseudo_cfg, quiet=quiet,
                                                     second_pass=cfg.second_pass_training)
+    teacher = None
+    if cfg.teacher:
+        teacher = teacher_record(cfg.teacher)
+        samples = with_teacher_probabilities(samples, teacher["path"])
+        provenance = inherit_provenance(provenance, teacher["provenance"])
     seed_everything(cfg.seed)
     arch = make_arch(cfg.backbone, cfg.base_channels, cfg.deep_supervision)
     module = LIORNetModule(arch, cfg.lambdas, cfg.alpha, cfg.beta, cfg.gamma, cfg.t_int, cfg.t_range_m, cfg.t_ground_m)
@@ -221,6 +234,10 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
 
     def step(item):
         batch, uw = item
+        if teacher is not None:
+            x, maps = _split(batch[:, :-1])
+            total = distillation_loss(module.net(x), batch[:, -1:], maps["valid"])
+            return total, {"distill": float(total.detach())}
         x, maps = _split(batch)
         total, terms = module.criterion(module.net(x), maps, use_uncertainty=uw)
         logs = dict(terms)
@@ -231,6 +248,8 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
 
     record = {"train_config": cfg.to_dict(), "pseudo_config": pseudo_cfg.to_dict(),
               "pseudo_label_counts": summary, **(extra or {})}
+    if teacher is not None:
+        record["teacher"] = {k: v for k, v in teacher.items() if k in ("name", "sha256", "arch")}
     end = cfg.epochs if stop_after_epochs is None else min(cfg.epochs, start + int(stop_after_epochs))
     history = run_epochs(model=module, optimizer=opt, scheduler=sched, epochs=end, batches=batches,
                          step=step, seed=cfg.seed, n_batches=(n * int(cfg.crops_per_scan) + bs - 1) // bs, start_epoch=start,
@@ -241,13 +260,79 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
                        out=Path(out) if out is not None else None)
 
 
-def training_provenance(dataset, scan_ids=None, name: str | None = None) -> dict:
+def teacher_record(teacher: str) -> dict:
+    """The teacher of a distillation: ``{"path", "name", "sha256", "arch", "provenance"}``;
+    ``"shipped"`` is :data:`liornet.filter.SHIPPED_WEIGHTS`. A missing or corrupt file is a
+    :class:`snowbench.nn.CheckpointError` (or FileNotFoundError) naming it, before any work."""
+    from snowbench.nn.backends import file_digest
+
+    path = shipped_weights() if teacher == "shipped" else Path(teacher)
+    if not path.is_file():
+        raise FileNotFoundError(f"--teacher {teacher}: no such weights file")
+    _, ckpt = load_model(path)
+    return {"path": str(path), "name": path.name, "sha256": file_digest(path), "arch": ckpt.arch,
+            "provenance": ckpt.provenance or {}}
+
+
+def shipped_weights() -> Path:
+    from liornet.filter import SHIPPED_WEIGHTS
+
+    return SHIPPED_WEIGHTS
+
+
+def with_teacher_probabilities(samples: list, teacher_path) -> list:
+    """Each training tensor (C, H, W) with one more channel: the teacher's snow probability
+    (sigmoid of its main head) on the whole image, computed once, so every crop of the image
+    carries the teacher's output at the same pixels."""
+    import torch
+
+    from liornet.data import IN_CHANNELS
+
+    net, _ = load_model(teacher_path)
+    out = []
+    with torch.inference_mode():
+        for t in samples:
+            p = torch.sigmoid(net(t[None, :IN_CHANNELS], main_only=True)[-1])[0]  # (1, H, W)
+            out.append(torch.cat([t, p.to(t.dtype)], dim=0))
+    return out
+
+
+def distillation_loss(outputs, teacher_prob, valid):
+    """Binary cross-entropy of every head's logits against the teacher's probability, averaged
+    over the valid pixels, then over heads."""
+    import torch
+    import torch.nn.functional as F
+
+    if isinstance(outputs, torch.Tensor):
+        outputs = [outputs]
+    losses = []
+    for o in outputs:
+        bce = F.binary_cross_entropy_with_logits(o, teacher_prob, reduction="none")
+        losses.append((bce * valid).sum() / valid.sum().clamp_min(1.0))
+    return torch.stack(losses).mean()
+
+
+def inherit_provenance(own: dict | None, teacher: dict) -> dict:
+    """``own`` plus every seen-data record of the teacher's ``provenance`` not already in it."""
+    prov = dict(own or {})
+    seen = list(prov.get("seen", []))
+    for rec in teacher.get("seen", []):
+        if rec not in seen:
+            seen.append(rec)
+    prov["seen"] = seen
+    return prov
+
+
+def training_provenance(dataset, scan_ids=None, name: str | None = None, distilled: bool = False) -> dict:
     """Provenance of weights trained on ``scan_ids`` (default: all) of ``dataset``: their
-    points, labels stripped, plus what the dataset's generator was calibrated from."""
+    points, labels stripped, plus what the dataset's generator was calibrated from.
+    ``distilled``: trained on a teacher's outputs on those points (``--teacher``), not on the
+    pseudo-labels (the teacher's own records are added by :func:`train`)."""
     from snowbench.seen import provenance_of
 
-    return provenance_of(dataset, scan_ids, read="points", role="trained", name=name,
-                         what="LIORNet weights, self-supervised on pseudo-labels (ground-truth labels stripped)")
+    what = ("LIORNet student weights, distilled from a teacher's outputs (ground-truth labels stripped)" if distilled
+            else "LIORNet weights, self-supervised on pseudo-labels (ground-truth labels stripped)")
+    return provenance_of(dataset, scan_ids, read="points", role="trained", name=name, what=what)
 
 
 def recipe_provenance(cfg: TrainConfig, provenance: dict | None) -> dict:
@@ -323,6 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train on first-pass range images only")
     p.add_argument("--pseudo-param", action="append", default=[], metavar="KEY=VALUE",
                    help="pseudo-label constant (see liornet.pseudolabels.PseudoLabelConfig), repeatable")
+    p.add_argument("--teacher", help="distil from these LIORNet weights ('shipped': the shipped weights) "
+                   "instead of training on the pseudo-label losses")
     p.add_argument("--out", default="liornet.pt", help="checkpoint path (written after every epoch)")
     add_resume_option(p)
     p.add_argument("--stop-after-epochs", type=int, help="run at most N epochs now (continue later with --resume)")
@@ -346,7 +433,7 @@ def config_from_args(args) -> tuple[TrainConfig, dict]:
             raise ConfigError(f"--config {path}: expected a mapping of options")
         data.update({k.replace("-", "_"): v for k, v in loaded.items()})
     for key in ("backbone", "base_channels", "uw", "deep_supervision", "epochs", "crop_width",
-                "batch_size", "crops_per_scan", "lr", "seed", "threads", "second_pass_training"):
+                "batch_size", "crops_per_scan", "lr", "seed", "threads", "second_pass_training", "teacher"):
         v = getattr(args, key)
         if v is not None:
             data[key] = v
@@ -396,8 +483,10 @@ def train_main(argv: list[str] | None = None) -> int:
         return 1
     try:
         cfg, ds = config_from_args(args)
+        if cfg.teacher:  # a missing or corrupt teacher is named before the scans are loaded
+            teacher_record(cfg.teacher)
         scans, dataset = load_scans(ds)
-    except (ValueError, KeyError, TypeError, ImportError) as exc:
+    except (ValueError, KeyError, TypeError, ImportError, FileNotFoundError) as exc:
         print(f"snowbench train liornet: error: {exc}", file=sys.stderr)
         return 2
     record = {"command": "snowbench train liornet " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -414,7 +503,8 @@ def train_main(argv: list[str] | None = None) -> int:
         res = train(scans, cfg, out=args.out, resume=resume_from if resume_from is not None else False,
                     quiet=args.quiet, extra=record,
                     stop_after_epochs=args.stop_after_epochs,
-                    provenance=training_provenance(dataset, dataset.scan_ids()[:len(scans)], name=ds["name"]))
+                    provenance=training_provenance(dataset, dataset.scan_ids()[:len(scans)], name=ds["name"],
+                                                   distilled=bool(cfg.teacher)))
     except (CheckpointError, ValueError) as exc:
         print(f"snowbench train liornet: error: {exc}", file=sys.stderr)
         return 2

@@ -269,3 +269,54 @@ def test_second_pass_training_image():
     chosen2 = idx[proj2.pixel_index[proj2.valid()]]  # original index of each second-image pixel
     np.testing.assert_array_equal(sec["target"][0][proj2.valid()], out["pseudo"].final[chosen2].astype(np.float32))
     assert out["pseudo"].final[len(base):].sum() == 0  # bright walls are no snow
+
+
+# ---- distillation (--teacher): issue 24's smaller student --------------------------------------
+def test_distillation_learns_the_teachers_probabilities_and_inherits_its_provenance(tmp_path, scans, tiny_ckpt):
+    """A student trained on a teacher's outputs: its loss is the cross-entropy against them (the
+    teacher's probability on every training image, computed independently here), it falls, and
+    the checkpoint records the teacher and every seen-data record of the teacher's."""
+    from liornet.data import IN_CHANNELS
+    from liornet.train import distillation_loss, prepare_training_samples, with_teacher_probabilities
+    from liornet.pseudolabels import PseudoLabelConfig
+    from snowbench.nn.backends import file_digest
+
+    samples, _ = prepare_training_samples(scans, PseudoLabelConfig())
+    with_t = with_teacher_probabilities(samples, tiny_ckpt)
+    teacher, _ = load_model(tiny_ckpt)
+    for s, t in zip(samples, with_t, strict=True):
+        assert t.shape[0] == s.shape[0] + 1 and torch.equal(t[:-1], s)
+        with torch.no_grad():
+            want = torch.sigmoid(teacher(s[None, :IN_CHANNELS])[-1])[0]  # all heads: the main one is last
+        torch.testing.assert_close(t[-1:], want, rtol=0, atol=1e-6)
+    # the loss against a hand-computed masked BCE
+    logits = torch.randn(1, 1, 4, 5)
+    target = torch.rand(1, 1, 4, 5)
+    valid = (torch.rand(1, 1, 4, 5) > 0.3).float()
+    bce = -(target * torch.log(torch.sigmoid(logits)) + (1 - target) * torch.log(1 - torch.sigmoid(logits)))
+    torch.testing.assert_close(distillation_loss([logits, logits], target, valid), (bce * valid).sum() / valid.sum())
+
+    out = tmp_path / "student.pt"
+    cfg = TrainConfig(epochs=4, backbone="unet", crops_per_scan=2, lr=3e-3, teacher=str(tiny_ckpt), **TINY)
+    own = {"seen": [{"dataset": "toy", "scan_ids": ["toy/0"], "read": "points", "role": "trained",
+                     "what": "the student's own record", "fingerprint": None}]}
+    res = train(scans, cfg, out=out, provenance=own)
+    assert res.history[-1]["distill"] < res.history[0]["distill"], [h["distill"] for h in res.history]
+    _, ck = load_model(out)
+    assert ck.arch["backbone"] == "unet"
+    assert ck.extra["teacher"] == {"name": "tiny.pt", "sha256": file_digest(tiny_ckpt), "arch": load_model(tiny_ckpt)[1].arch}
+    seen = ck.provenance["seen"]
+    assert own["seen"][0] in seen and all(r in seen for r in load_model(tiny_ckpt)[1].provenance["seen"])
+
+
+def test_distillation_cli_names_a_missing_or_corrupt_teacher(tmp_path, capsys):
+    base = ["--dataset", "toy", "--dataset-param", "n_scans=1", "--epochs", "1", "--base-channels", "4",
+            "--crop-width", "64", "--threads", "1", "--out", str(tmp_path / "s.pt"), "--quiet"]
+    assert train_main(base + ["--teacher", str(tmp_path / "nope.pt")]) == 2
+    assert "nope.pt" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage" * 20)
+    assert train_main(base + ["--teacher", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.pt" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s.pt").exists()
