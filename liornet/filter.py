@@ -45,7 +45,7 @@ from snowbench.errors import ConfigError
 from snowbench.provenance import cpu_isa, native_bf16
 from snowbench.seen import WADS_MINI_VAL, SeenData, defaults_in_use, wads_frames
 
-__all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES",
+__all__ = ["LIORNetFilter", "SHIPPED_WEIGHTS", "STUDENT_WEIGHTS", "load_model", "predict_points", "COLLISION_MODES",
            "BACKENDS", "LIORNET_DEFAULTS_SEEN"]
 
 # Inference defaults chosen while looking at wads-mini data (docs/liornet.md, "Model selection"):
@@ -64,6 +64,8 @@ LIORNET_DEFAULTS_SEEN = (
 COLLISION_MODES = ("second_pass", "pixel")
 
 SHIPPED_WEIGHTS = Path(__file__).with_name("weights") / "liornet-unetpp-synthetic.pt"
+#: A smaller network (U-Net, base width 4) distilled from SHIPPED_WEIGHTS: ``weights="student"``.
+STUDENT_WEIGHTS = Path(__file__).with_name("weights") / "liornet-unet4-distilled.pt"
 
 
 def predict_points(net, scan, *, width=None, reflectivity: str = "auto", device: str = "cpu",
@@ -87,7 +89,10 @@ class LIORNetFilter(SnowFilter):
     weights : str or None
         Checkpoint path; ``None`` = the shipped weights
         (``liornet/weights/liornet-unetpp-synthetic.pt``, trained self-supervised on
-        ``synthetic-default``, recipe in ``liornet/weights/README.md``).
+        ``synthetic-default``, recipe in ``liornet/weights/README.md``); ``"student"`` = the
+        shipped student (``liornet/weights/liornet-unet4-distilled.pt``: a U-Net of base width 4
+        distilled from those weights on the same unlabelled scans; faster, with its own
+        accuracy, ``liornet/weights/README.md``).
     threshold : float
         Snow iff probability > threshold (default 0.5, the sigmoid mask head's natural cut).
     postprocess : bool
@@ -214,7 +219,9 @@ class LIORNetFilter(SnowFilter):
             check_backend(self.backend, self.device, "liornet")
 
     def weights_path(self) -> Path:
-        return SHIPPED_WEIGHTS if self.weights is None else Path(self.weights)
+        if self.weights is None:
+            return SHIPPED_WEIGHTS
+        return STUDENT_WEIGHTS if self.weights == "student" else Path(self.weights)
 
     def prepare(self) -> None:
         """Load the weights and build the inference copy (once); raises CheckpointError with the file name on a bad file."""

@@ -46,9 +46,10 @@ def test_wheel_ships_weights_and_configs(wheel):
         "snowbench/filters/weights/lisnownet-synthetic.pt": ROOT / "filters/weights/lisnownet-synthetic.pt",
         "snowbench/filters/weights/lisnownet-wads-mini.pt": ROOT / "filters/weights/lisnownet-wads-mini.pt",
         "liornet/weights/liornet-unetpp-synthetic.pt": ROOT / "liornet/weights/liornet-unetpp-synthetic.pt",
+        "liornet/weights/liornet-unet4-distilled.pt": ROOT / "liornet/weights/liornet-unet4-distilled.pt",
     }
     shipped.update({f"snowbench/datasets/configs/{p.name}": p for p in (ROOT / "datasets/configs").glob("*.yaml")})
-    assert len(shipped) >= 6
+    assert len(shipped) >= 7
     missing = sorted(k for k in shipped if k not in names)
     assert not missing, missing
     zf = zipfile.ZipFile(path)

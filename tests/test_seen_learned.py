@@ -166,3 +166,57 @@ def test_shipped_lisnownet_wads_mini_weights_record_training_and_validation_fram
     assert list(by_role["trained"].scan_ids) == [f"36/0422{k}" for k in range(23, 31)]
     for role in ("validated", "selected", "calibrated"):
         assert by_role[role].read == "labels" and list(by_role[role].scan_ids) == [f"36/0422{k}" for k in range(31, 35)]
+
+
+def test_shipped_student_is_distilled_from_the_shipped_weights_and_inherits_their_provenance():
+    """liornet/weights/liornet-unet4-distilled.pt (weights="student"): a U-Net of base width 4
+    whose record names the shipped teacher by its file digest, trained on the 24
+    synthetic-default scans, and carrying every seen-data record of the teacher, so its rows
+    are marked as the teacher's are."""
+    from liornet.filter import SHIPPED_WEIGHTS, STUDENT_WEIGHTS, LIORNetFilter
+    from snowbench.nn.backends import file_digest
+    from snowbench.nn.checkpoint import load_checkpoint
+
+    teacher, student = load_checkpoint(SHIPPED_WEIGHTS), load_checkpoint(STUDENT_WEIGHTS)
+    assert (student.arch["backbone"], student.arch["base_channels"]) == ("unet", 4)
+    assert student.extra["teacher"]["sha256"] == file_digest(SHIPPED_WEIGHTS)
+    assert student.extra["train_config"]["teacher"] == "shipped"
+    assert all(r in student.provenance["seen"] for r in teacher.provenance["seen"])
+    trained = [r for r in student.seen_data() if r.role == "trained"]
+    assert {(r.dataset, tuple(r.scan_ids)) for r in trained} == {("synthetic-default", tuple(SYNTH_IDS))}
+    assert any("distilled" in r.what for r in trained)
+    f = LIORNetFilter(weights="student")
+    assert f.weights_path() == STUDENT_WEIGHTS
+    f.prepare()
+    t = snowbench.create_filter("liornet")
+    t.prepare()
+    for ids in (WADS_MINI_VAL, WADS_MINI_TRAIN):
+        assert in_sample(f.seen_data(), "wads", ids).marker == in_sample(t.seen_data(), "wads", ids).marker
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_shipped_student_follows_its_teacher_on_the_val_frames(wads_root):
+    """The student's masks on the 4 wads-mini val frames against the teacher's, and both
+    against the labels (counts by numpy here): the student agrees with the teacher on at least
+    98.5 % of the points (98.98 % measured over all 12 frames, liornet/weights/README.md) and
+    keeps pooled F1 within 0.04 of the teacher's (0.9318 against 0.9574 measured)."""
+    from liornet.filter import LIORNetFilter
+
+    ds = snowbench.create_dataset("wads", root=str(wads_root), split="val")
+    t, s = LIORNetFilter(), LIORNetFilter(weights="student")
+    agree = n = 0
+    counts = {"t": np.zeros(3, int), "s": np.zeros(3, int)}
+    for i in range(len(ds)):
+        scan = ds.load(i)
+        mt, ms = t.predict_snow(scan), s.predict_snow(scan)
+        agree, n = agree + int(np.sum(mt == ms)), n + len(mt)
+        keep, y = scan.label >= 0, scan.label == 1
+        for k, m in (("t", mt), ("s", ms)):
+            counts[k] += [np.sum(m & y & keep), np.sum(m & ~y & keep), np.sum(~m & y & keep)]
+
+    def f1(c):
+        return 2 * c[0] / (2 * c[0] + c[1] + c[2])
+
+    assert agree / n >= 0.985, agree / n
+    assert f1(counts["t"]) - f1(counts["s"]) <= 0.04, (f1(counts["t"]), f1(counts["s"]))
