@@ -12,7 +12,7 @@ the run path wrote it. Tables (schema version :data:`SCHEMA_VERSION`):
 ``configs``            one row per filter configuration x dataset in a run: filter key, name,
                        params (JSON) and params hash, dataset key, name, params, fingerprint,
                        protocol (JSON), scans, failed scans
-``records``            the run's records.csv (one row per filter x dataset x scan)
+``records``            the run's records (RunResult.records: one row per filter x dataset x scan)
 ``summary``            the run's summary in long form: (run, filter, dataset, column, value)
 
 Concurrency: every connection first takes an OS lock on ``<file>.lock`` (``fcntl.flock``:
