@@ -19,6 +19,9 @@ alike), for 1 and 2 torch threads, in one process. Jobs:
   ``backend="openvino-int8"`` for LIORNet, each where its runtime is installed
   (``snowbench[onnx]``, ``snowbench[openvino]``, both for int8); the first run exports the
   networks to ONNX and quantises LIORNet's (cached by weights digest, not timed);
+- LIORNet's distilled student (``weights="student"``: a U-Net of base width 4, its own accuracy
+  in liornet/weights/README.md), network and end to end with ``backend="torch"``, and end to end
+  with ``backend="openvino"`` where OpenVINO is installed;
 - ``range-image projection alone``: :func:`snowbench.projection.project_scan` (ring, column,
   nearest-wins winners), the part the 8 ms goal of docs/learned-speed.md is set for.
 
@@ -97,9 +100,10 @@ def _jobs(scan):
     # The bf16 network is the float32 inference copy under autocast, so it is timed on lior's.
     bf16_native = native_bf16()
     lior_bf16 = LIORNetFilter(backend="torch-bf16") if bf16_native else None
+    student = LIORNetFilter(weights="student")  # the distilled U-Net of base width 4
     ror = filters.create("ror")
     exported = _exported_filters()  # (filter name, backend) -> prepared filter
-    learned = tuple(f for f in (lsn, lsn_ref, lior, lior_ref, lior_bf16, *exported.values()) if f is not None)
+    learned = tuple(f for f in (lsn, lsn_ref, lior, lior_ref, lior_bf16, student, *exported.values()) if f is not None)
     for f in learned:
         f.prepare()
     res = residual_image(lsn.infer_model_, img_lsn)
@@ -152,6 +156,8 @@ def _jobs(scan):
     }
     if bf16_native:
         jobs["LIORNet end to end, bf16"] = lambda: lior_bf16.predict_with_score(scan)
+    jobs["LIORNet student: network (both images, one batch)"] = lambda: forward_probabilities(student.infer_net_, images)
+    jobs["LIORNet student end to end"] = lambda: student.predict_with_score(scan)
     jobs["range-image projection alone (project_scan)"] = lambda: project_scan(scan)
     jobs.update(_exported_jobs(exported, scan, img_lsn, images))
     return jobs, learned, len(passes)
@@ -165,6 +171,8 @@ def _exported_jobs(exported: dict, scan, img_lsn, images) -> dict:
         if name == "lisnownet":
             jobs[f"LiSnowNet: network, {backend}"] = lambda f=f: f.infer_model_(img_lsn[None])
             jobs[f"LiSnowNet end to end, {backend}"] = lambda f=f: f.predict_with_score(scan)
+        elif name == "liornet-student":
+            jobs[f"LIORNet student end to end, {backend}"] = lambda f=f: f.predict_with_score(scan)
         else:
             jobs[f"LIORNet: network, {backend}"] = lambda f=f: forward_probabilities(f.infer_net_, images, backend=f.backend)
             jobs[f"LIORNet end to end, {backend}"] = lambda f=f: f.predict_with_score(scan)
@@ -178,8 +186,9 @@ def _exported_filters() -> dict:
 
     out = {}
     for name, backend in (("lisnownet", "onnxruntime"), ("liornet", "onnxruntime"), ("liornet", "openvino"),
-                          ("liornet", "openvino-int8")):
-        f = filters.create(name, backend=backend)
+                          ("liornet", "openvino-int8"), ("liornet-student", "openvino")):
+        f = (filters.create("liornet", backend=backend, weights="student") if name == "liornet-student"
+             else filters.create(name, backend=backend))
         try:
             f.prepare()
         except MissingDependencyError as exc:
@@ -370,6 +379,8 @@ RATIOS = {
     "LIORNet onnxruntime / ROR": ("LIORNet end to end, onnxruntime", "Open3D ROR (ror filter)"),
     "LIORNet openvino / ROR": ("LIORNet end to end, openvino", "Open3D ROR (ror filter)"),
     "LIORNet openvino-int8 / ROR": ("LIORNet end to end, openvino-int8", "Open3D ROR (ror filter)"),
+    "LIORNet student / ROR": ("LIORNet student end to end", "Open3D ROR (ror filter)"),
+    "LIORNet student openvino / ROR": ("LIORNet student end to end, openvino", "Open3D ROR (ror filter)"),
     "LiSnowNet reference / optimised": ("LiSnowNet end to end, reference path", "LiSnowNet end to end"),
     "LIORNet reference / optimised": ("LIORNet end to end, reference path", "LIORNet end to end"),
 }

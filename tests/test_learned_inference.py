@@ -100,10 +100,11 @@ def _lisnownet(**kw):
 
 @pytest.mark.data
 @pytest.mark.slow
-def test_liornet_masks_equal_the_reference_path_on_wads(wads_scan, count_forwards):
+@pytest.mark.parametrize("weights", [None, "student"])  # the default weights, the distilled student
+def test_liornet_masks_equal_the_reference_path_on_wads(wads_scan, count_forwards, weights):
     from liornet.filter import predict_points
 
-    fast = _liornet()
+    fast = _liornet(weights=weights)
     mask, score = fast.predict_with_score(wads_scan)
     assert count_forwards == [2]
     # Reference computed here from the trained network as loaded, one projection and forward per pass.
@@ -113,7 +114,7 @@ def test_liornet_masks_equal_the_reference_path_on_wads(wads_scan, count_forward
     ref_score = np.where(keep, prob, 0.0).astype(np.float32)
     np.testing.assert_allclose(score, ref_score, atol=SCORE_ATOL)
     assert_masks_agree_off_threshold(mask, ref_score > 0.5, ref_score, 0.5, SCORE_ATOL)
-    ref = _liornet(backend="torch-reference")
+    ref = _liornet(backend="torch-reference", weights=weights)
     assert_masks_agree_off_threshold(ref.predict_snow(wads_scan), mask, ref_score, 0.5, SCORE_ATOL)
 
 
