@@ -277,8 +277,8 @@ def test_distillation_learns_the_teachers_probabilities_and_inherits_its_provena
     teacher's probability on every training image, computed independently here), it falls, and
     the checkpoint records the teacher and every seen-data record of the teacher's."""
     from liornet.data import IN_CHANNELS
-    from liornet.train import distillation_loss, prepare_training_samples, with_teacher_probabilities
     from liornet.pseudolabels import PseudoLabelConfig
+    from liornet.train import distillation_loss, prepare_training_samples, with_teacher_probabilities
     from snowbench.nn.backends import file_digest
 
     samples, _ = prepare_training_samples(scans, PseudoLabelConfig())
