@@ -21,6 +21,7 @@ not load it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import zlib
@@ -95,14 +96,65 @@ def _connect():
     global _DB
     with _DB_LOCK:
         if _DB is None or _DB[0] != os.getpid():
-            import duckdb
+            with duckdb_memory(loading=True):
+                _fewer_malloc_arenas_under_a_limit()
+                import duckdb
 
-            db = duckdb.connect(":memory:")
-            db.execute("SET threads TO 1")  # small files; a run's workers use the cores
+                db = duckdb.connect(":memory:", config={"threads": 1})  # small files; a run's workers use the cores
             _DB = (os.getpid(), db)
         return _DB[1].cursor()
 
 
+def _fewer_malloc_arenas_under_a_limit() -> None:
+    """Under an address-space limit (``ulimit -v``), one glibc malloc arena for the threads
+    started from here on. DuckDB starts its own threads when a database opens, and each new
+    thread's arena reserves 64 MB of address space: 873 MB of virtual size after opening one,
+    against 350 MB with one arena (numpy and pandas loaded; measured on Linux x86-64)."""
+    from snowbench.executors.local import address_space_limit
+
+    if address_space_limit() is None:
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").mallopt(-8, 1)  # M_ARENA_MAX = -8 in glibc's malloc.h
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        pass
+
+
+@contextlib.contextmanager
+def duckdb_memory(loading: bool = False):
+    """DuckDB's own out-of-memory error, and (``loading``: around the import and the opening of
+    a database) its library failing to load under an address-space limit, as
+    :class:`MemoryError` (the CLI says "out of memory" and exits 1): the environment, not a bug."""
+    try:
+        yield
+    except (ImportError, OSError) as exc:
+        from snowbench.executors.local import address_space_limit
+
+        limit = address_space_limit()
+        if not loading or limit is None:
+            raise
+        raise MemoryError(f"DuckDB could not be loaded under the address-space limit of {limit // 1024} KiB "
+                          f"(ulimit -v): {exc}") from exc
+    except Exception as exc:
+        if type(exc).__name__ != "OutOfMemoryException":  # duckdb.OutOfMemoryException
+            raise
+        raise MemoryError(f"DuckDB: {str(exc).splitlines()[0]}") from exc
+
+
+def _memory_errors(fn):
+    """:func:`duckdb_memory` around a whole helper."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with duckdb_memory():
+            return fn(*args, **kwargs)
+    return wrapper
+
+
+@_memory_errors
 def write_parquet(path: str | os.PathLike, frame) -> None:
     """Write the pandas DataFrame ``frame`` to ``path`` as Parquet (callers that need the file
     to appear atomically pass a temporary path: :func:`snowbench.results.atomic_path`)."""
@@ -114,6 +166,7 @@ def write_parquet(path: str | os.PathLike, frame) -> None:
         con.close()
 
 
+@_memory_errors
 def read_parquet(path: str | os.PathLike, query: str = "SELECT * FROM t"):
     """A pandas DataFrame of ``query`` over the Parquet file(s) ``path`` (a glob is fine),
     which the query names ``t``."""
@@ -155,6 +208,7 @@ def typed_frame(rows: list[dict], columns: list[str] | None, int_columns, str_co
     return df
 
 
+@_memory_errors
 def copy_parquet(paths: list, out: str | os.PathLike, *, columns: list[str] | None = None, order_by: str | None = None) -> None:
     """Write the rows of the Parquet files ``paths`` to ``out`` with one DuckDB ``COPY`` (a
     streaming query: the rows are not gathered in Python). Columns matched by name (a column
@@ -180,6 +234,7 @@ def copy_parquet(paths: list, out: str | os.PathLike, *, columns: list[str] | No
         con.close()
 
 
+@_memory_errors
 def parquet_schema(path: str | os.PathLike) -> dict:
     """{column: (DuckDB type, has NULLs)} of the Parquet file ``path`` (one streaming pass)."""
     con = _connect()
@@ -202,6 +257,11 @@ def iter_chunks(path: str | os.PathLike, query: str = "SELECT * FROM t", rows: i
     column, the row's place in the file), fetched one batch at a time. Column types are those
     of the whole file (:func:`pandas_like_csv`), not of each batch, so every batch of a column
     is formatted alike."""
+    with duckdb_memory():
+        yield from _iter_chunks(path, query, rows)
+
+
+def _iter_chunks(path, query: str, rows: int | None):
     schema = parquet_schema(path)
     con = _connect()
     try:

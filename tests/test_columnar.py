@@ -329,3 +329,30 @@ def test_parquet_helpers_share_one_database_but_not_their_views(tmp_path):
     inner = pd.concat(list(C.iter_chunks(tmp_path / "1.parquet", rows=2048)))  # while 0.parquet streams
     rest = pd.concat([first, *outer])
     assert rest["a"].tolist() == frames[0]["a"].tolist() and inner["a"].tolist() == frames[1]["a"].tolist()
+
+
+def test_duckdb_out_of_memory_is_a_memory_error(monkeypatch):
+    """DuckDB's OutOfMemoryException, and its library failing to load under `ulimit -v`, reach
+    the CLI as MemoryError ("out of memory", exit 1); other errors pass unchanged."""
+    import duckdb
+
+    import snowbench.columnar as C
+    import snowbench.executors.local as L
+
+    with pytest.raises(MemoryError, match="DuckDB: Out of Memory Error"):
+        with C.duckdb_memory():
+            raise duckdb.OutOfMemoryException("Out of Memory Error: Allocation failure\nmore")
+    with pytest.raises(duckdb.IOException):
+        with C.duckdb_memory():
+            raise duckdb.IOException("disk")
+    monkeypatch.setattr(L, "address_space_limit", lambda: 300_000 * 1024)
+    with pytest.raises(MemoryError, match="300000 KiB"):
+        with C.duckdb_memory(loading=True):
+            raise ImportError("libduckdb.so: cannot map")
+    with pytest.raises(OSError):  # not while loading: a disk error stays a disk error
+        with C.duckdb_memory():
+            raise OSError(28, "No space left on device")
+    monkeypatch.setattr(L, "address_space_limit", lambda: None)
+    with pytest.raises(ImportError):
+        with C.duckdb_memory(loading=True):
+            raise ImportError("no duckdb")

@@ -323,6 +323,7 @@ def test_import_snowbench_does_not_import_dask():
 
 def test_tables_flag_timings_from_mixed_machines(tmp_path):
     from snowbench.results import load_run
+    from snowbench.store import tables_to_parquet
     from snowbench.tables import format_summary
 
     out = run_benchmark([FilterSpec.of("dror"), FilterSpec.of("none")], [DatasetSpec.of("toy", n_scans=2)],
@@ -332,6 +333,7 @@ def test_tables_flag_timings_from_mixed_machines(tmp_path):
     rec = run.records
     rec.loc[rec["filter"] == "none", "machine_id"] = "othermachine"  # as if a second machine timed it
     rec.to_csv(out / "records.csv", index=False)
+    tables_to_parquet(out)  # the run reads records.parquet: rewrite it from the edited CSV
     s = load_run(out).summary()
     assert sorted(s["n_machines"]) == [1, 1]
     assert "! timings from 2 machines" in format_summary(s) and "othermachine" in format_summary(s)

@@ -24,7 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("snowbench", "datasets", "filters", "liornet", "plugins")
 BUILTINS = {"ValueError", "ImportError", "ModuleNotFoundError", "KeyError", "LookupError", "RuntimeError"}
 #: (path relative to the repository, exception type) -> why a bare builtin is right there.
-ALLOWED: dict[tuple[str, str], str] = {}
+ALLOWED: dict[tuple[str, str], str] = {
+    ("snowbench/columnar.py", "RuntimeError"): "copy_parquet's check that the merge kept every row: a broken "
+                                               "invariant is a bug (internal error, exit 70), not bad input",
+}
 
 
 def _bare_raises(root: Path = ROOT, packages=PACKAGES) -> list[tuple[str, int, str]]:
