@@ -22,6 +22,7 @@ not load it.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 import zlib
@@ -145,7 +146,6 @@ def duckdb_memory(loading: bool = False):
 
 def _memory_errors(fn):
     """:func:`duckdb_memory` around a whole helper."""
-    import functools
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):

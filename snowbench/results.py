@@ -4,9 +4,10 @@ Layout of ``results/runs/<run-id>/`` (raw per-scan outcomes are stored; every ta
 derived from them, as in ann-benchmarks)::
 
     manifest.json        provenance: git, versions, machine, threads, filters, datasets, seed
-    records.csv          one row per (filter config, dataset, scan): confusion counts, latency
-    range_bins.csv       the same counts split by 3-D range bin
-    summary.csv          pooled and per-frame metrics, ms and Hz (derived from records.csv)
+    records.parquet      one row per (filter config, dataset, scan): confusion counts, latency
+    records.csv          the same table as CSV (runs of older versions: this file only)
+    range_bins.*         the same counts split by 3-D range bin (Parquet and CSV)
+    summary.csv          pooled and per-frame metrics, ms and Hz (derived from the records)
     arrays/...           xyz/label of the first K scans and each filter's mask/score on them
     scores/...           a bottom-k sample of per-point scores and labels per thresholdable filter
                          and dataset, as Parquet (PR curves; snowbench.columnar)

@@ -247,15 +247,6 @@ def tables_to_parquet(run_dir: str | os.PathLike) -> list[Path]:
     return out
 
 
-def range_bins_frame(frames: list):
-    """The range-bin table of the parts' tables ``frames`` (one per part, in unit order): the
-    same table as one DataFrame of all the parts' rows (columns in order of first appearance,
-    a count missing from some rows, as in an unlabelled dataset's, NaN there)."""
-    import pandas as pd
-
-    return pd.concat(frames, ignore_index=True, sort=False)
-
-
 def _load_npz(path: Path) -> dict:
     with np.load(path) as z:
         return {k: z[k] for k in z.files}

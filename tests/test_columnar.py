@@ -277,27 +277,6 @@ def test_the_repository_holds_stored_runs_to_check():
     assert len(RESULT_RUNS) >= 4
 
 
-def test_range_bins_from_per_part_tables_are_the_bytes_of_one_table_of_all_rows():
-    """finalize turns each part's range-bin rows into a table before reading the next part; the
-    CSV must be the one a single DataFrame of every row gives (the store before this change)."""
-    from snowbench.evaluate import binned_counts, range_bin_rows
-
-    g = np.random.default_rng(5)
-    parts = []
-    for p, labelled in enumerate([True, False, True, False, False, True]):  # mixed, as with two datasets
-        rows = []
-        for i in range(3):
-            n = int(g.integers(0, 50))
-            bc = binned_counts(g.random(n) < 0.3, (g.random(n) < 0.2).astype(np.int8) if labelled else None, g.random(n) * 60)
-            for r in range_bin_rows(bc):
-                r.update(filter_key=f"f{p % 2}", dataset_key="d1" if labelled else "d2", scan_index=3 * p + i)
-                rows.append(r)
-        parts.append(rows)
-    one = pd.DataFrame([r for rows in parts for r in rows]).to_csv(index=False)
-    assert S.range_bins_frame([pd.DataFrame(rows) for rows in parts]).to_csv(index=False) == one
-    assert ",," in one and ".0," in one  # the unlabelled rows are empty, so the labelled counts print as floats
-
-
 def test_parquet_helpers_share_one_database_but_not_their_views(tmp_path):
     """Every helper opens a cursor on one in-memory database per process: a file read while
     another file is being streamed, and files written from several threads at once, are each
