@@ -213,7 +213,7 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
     teacher = None
     if cfg.teacher:
         teacher = teacher_record(cfg.teacher)
-        samples = with_teacher_probabilities(samples, teacher["path"])
+        samples = with_teacher_probabilities(samples, teacher["net"])
         provenance = inherit_provenance(provenance, teacher["provenance"])
     seed_everything(cfg.seed)
     arch = make_arch(cfg.backbone, cfg.base_channels, cfg.deep_supervision)
@@ -261,34 +261,29 @@ def train(scans=None, cfg: TrainConfig | None = None, *, samples=None, out=None,
 
 
 def teacher_record(teacher: str) -> dict:
-    """The teacher of a distillation: ``{"path", "name", "sha256", "arch", "provenance"}``;
-    ``"shipped"`` is :data:`liornet.filter.SHIPPED_WEIGHTS`. A missing or corrupt file is a
+    """The teacher of a distillation: ``{"path", "name", "sha256", "arch", "provenance", "net"}``
+    (``net``: the loaded network, eval mode); ``"shipped"`` is
+    :data:`liornet.filter.SHIPPED_WEIGHTS`. A missing or corrupt file is a
     :class:`snowbench.nn.CheckpointError` (or FileNotFoundError) naming it, before any work."""
+    from liornet.filter import SHIPPED_WEIGHTS
     from snowbench.nn.backends import file_digest
 
-    path = shipped_weights() if teacher == "shipped" else Path(teacher)
+    path = SHIPPED_WEIGHTS if teacher == "shipped" else Path(teacher)
     if not path.is_file():
         raise FileNotFoundError(f"--teacher {teacher}: no such weights file")
-    _, ckpt = load_model(path)
+    net, ckpt = load_model(path)
     return {"path": str(path), "name": path.name, "sha256": file_digest(path), "arch": ckpt.arch,
-            "provenance": ckpt.provenance or {}}
+            "provenance": ckpt.provenance or {}, "net": net}
 
 
-def shipped_weights() -> Path:
-    from liornet.filter import SHIPPED_WEIGHTS
-
-    return SHIPPED_WEIGHTS
-
-
-def with_teacher_probabilities(samples: list, teacher_path) -> list:
-    """Each training tensor (C, H, W) with one more channel: the teacher's snow probability
-    (sigmoid of its main head) on the whole image, computed once, so every crop of the image
-    carries the teacher's output at the same pixels."""
+def with_teacher_probabilities(samples: list, net) -> list:
+    """Each training tensor (C, H, W) with one more channel: the snow probability of the teacher
+    network ``net`` (sigmoid of its main head) on the whole image, computed once, so every crop
+    of the image carries the teacher's output at the same pixels."""
     import torch
 
     from liornet.data import IN_CHANNELS
 
-    net, _ = load_model(teacher_path)
     out = []
     with torch.inference_mode():
         for t in samples:
@@ -312,11 +307,12 @@ def distillation_loss(outputs, teacher_prob, valid):
     return torch.stack(losses).mean()
 
 
-def inherit_provenance(own: dict | None, teacher: dict) -> dict:
-    """``own`` plus every seen-data record of the teacher's ``provenance`` not already in it."""
+def inherit_provenance(own: dict | None, other: dict) -> dict:
+    """``own`` plus every seen-data record of the provenance ``other`` (a teacher's, a recipe's)
+    not already in it."""
     prov = dict(own or {})
     seen = list(prov.get("seen", []))
-    for rec in teacher.get("seen", []):
+    for rec in other.get("seen", []):
         if rec not in seen:
             seen.append(rec)
     prov["seen"] = seen
@@ -339,16 +335,10 @@ def recipe_provenance(cfg: TrainConfig, provenance: dict | None) -> dict:
     """``provenance`` plus the record of a recipe default chosen on wads-mini validation labels."""
     from snowbench.seen import WADS_MINI_VAL, SeenData
 
-    prov = dict(provenance or {})
-    seen = list(prov.get("seen", []))
-    if cfg.second_pass_training:
-        rec = SeenData("wads", WADS_MINI_VAL, "labels", "selected",
-                       "second_pass_training=True recipe, chosen after two seeds' false positives on these "
-                       "validation frames were traced to collided points").to_dict()
-        if rec not in seen:
-            seen.append(rec)
-    prov["seen"] = seen
-    return prov
+    recs = [SeenData("wads", WADS_MINI_VAL, "labels", "selected",
+                     "second_pass_training=True recipe, chosen after two seeds' false positives on these "
+                     "validation frames were traced to collided points").to_dict()] if cfg.second_pass_training else []
+    return inherit_provenance(provenance, {"seen": recs})
 
 
 def shipped_provenance() -> dict:

@@ -282,8 +282,8 @@ def test_distillation_learns_the_teachers_probabilities_and_inherits_its_provena
     from snowbench.nn.backends import file_digest
 
     samples, _ = prepare_training_samples(scans, PseudoLabelConfig())
-    with_t = with_teacher_probabilities(samples, tiny_ckpt)
     teacher, _ = load_model(tiny_ckpt)
+    with_t = with_teacher_probabilities(samples, teacher)
     for s, t in zip(samples, with_t, strict=True):
         assert t.shape[0] == s.shape[0] + 1 and torch.equal(t[:-1], s)
         with torch.no_grad():
