@@ -9,7 +9,9 @@ the last in point order, keeping the current winner of each pixel:
   same float64 operations, in the same order, as :func:`snowbench.sensors.ring_from_elevation`;
   ties between two entries go to the lower one, elevations beyond the table to its end ring);
 - column: ``floor((1 - 0.5 * (atan2(y, x) / pi + 1)) * W) mod W`` in float64, as
-  :func:`snowbench.projection.azimuth_column`;
+  :func:`snowbench.projection.azimuth_column`; a polynomial atan2 on SIMD lanes first, the
+  exact formula only where a point lies within 1e-4 columns of a column edge (2.2 of 5.0 ms
+  per WADS frame on that machine);
 - winner of a pixel: a later point replaces the current one only when its range is strictly
   smaller, so equal ranges keep the lower index, which is what the stable sort gave. The ranges
   are computed by numpy beforehand (:func:`snowbench.projection.point_ranges`, the einsum the
@@ -84,13 +86,70 @@ def rows_kernel(xyz, table, height):
     return row
 
 
+# atan(t) on [0, 1] as the odd polynomial of Abramowitz & Stegun 4.4.49; its largest error on a
+# dense grid of [0, 1] is 3.8e-8 rad (tests/test_projection_fast.py checks < _ATAN_ERROR).
+_ATAN = (0.9999993329, -0.3332985605, 0.1994653599, -0.1390853351,
+         0.0964200441, -0.0559098861, 0.0218612288, -0.0040540580)
+_A1, _A3, _A5, _A7, _A9, _A11, _A13, _A15 = _ATAN
+_ATAN_ERROR = 5e-8  # rad, the bound the margin below is set for
+#: Distance, in columns, from a column edge within which the polynomial's column is not trusted
+#: and :func:`_column` decides: _ATAN_ERROR is 5e-8 * W / (2 pi) columns (1.6e-5 at W = 2048);
+#: the exact formula's own float64 rounding is ~1e-12 columns.
+_EDGE = 1e-4
+#: The widest image the margin covers (5e-8 * 12,000 / (2 pi) = 9.5e-5 columns < _EDGE).
+_POLYNOMIAL_MAX_WIDTH = 12_000
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"arcp", "contract"})
+def _columns_polynomial(xyz, width, col, near):
+    """col[i] = the column of point i from a polynomial atan2 (branch-free, so the loop runs on
+    SIMD lanes), and near[i] = 1 where that column cannot be trusted: within :data:`_EDGE` of a
+    column edge, x = y = 0, or NaN. Only multiplication by a reciprocal and fused multiply-adds
+    are allowed beyond IEEE arithmetic ("arcp", "contract": no NaN or infinity assumptions);
+    they move the result by a few ulp, far inside the error bound."""
+    w = np.float64(width)
+    inv_pi = 1.0 / math.pi
+    for i in range(xyz.shape[0]):
+        x = np.float64(xyz[i, 0])
+        y = np.float64(xyz[i, 1])
+        ax = abs(x)
+        ay = abs(y)
+        hi = max(ax, ay)
+        t = min(ax, ay) / hi  # in [0, 1]; NaN at x = y = 0 (flagged below)
+        t2 = t * t
+        a = t * (_A1 + t2 * (_A3 + t2 * (_A5 + t2 * (_A7 + t2 * (_A9 + t2 * (_A11 + t2 * (_A13 + t2 * _A15)))))))
+        a = (0.5 * math.pi - a) if ay > ax else a  # atan2's octant folding
+        a = (math.pi - a) if x < 0 else a
+        a = -a if y < 0 else a
+        p = (1.0 - 0.5 * (a * inv_pi + 1.0)) * w
+        f = math.floor(p)
+        frac = p - f
+        ok = (frac > _EDGE) & (frac < 1.0 - _EDGE) & (hi > 0)
+        c = np.int32(f if ok else 0.0)  # int32: AVX2 has no packed float64 -> int64 conversion
+        c = c + width if c < 0 else c
+        c = c - width if c >= width else c
+        col[i] = c
+        near[i] = not ok
+
+
 @njit(cache=True, nogil=True)
 def columns_kernel(xyz, width):
-    """Column of every point (:func:`snowbench.projection.azimuth_column`)."""
+    """Column of every point (:func:`snowbench.projection.azimuth_column`, the float64 formula
+    with ``atan2``), in two passes: :func:`_columns_polynomial` for every point, then the exact
+    formula for the few points it flags (~2e-4 of a WADS frame). The polynomial's error (< 5e-8
+    rad) is below the flagged margin for widths up to :data:`_POLYNOMIAL_MAX_WIDTH` (wider
+    images take the exact formula for every point), so every other point's column is the
+    exact one."""
     n = xyz.shape[0]
     col = np.empty(n, np.int32)
+    near = np.empty(n, np.uint8)
+    if width <= _POLYNOMIAL_MAX_WIDTH:
+        _columns_polynomial(xyz, np.int32(width), col, near)
+    else:  # columns too narrow for the polynomial's margin: the exact formula everywhere
+        near[:] = 1
     for i in range(n):
-        col[i] = _column(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), width)
+        if near[i]:
+            col[i] = _column(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), width)
     return col
 
 

@@ -124,3 +124,36 @@ def test_subset_index_out_of_range_is_an_index_error():
         project_subset(proj, np.ones((3, 3)), [0, 3])
     _same(project_subset(proj, np.ones((3, 3)), [-1, 0]),
           ref.project_subset(proj.row, proj.col, np.ones((3, 3)), [2, 0], proj.height, proj.width))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("width", [1, 7, 16, 1800, 2048, 4096, 12_000, 12_001, 40_000])
+def test_columns_on_edges_and_axes_match_atan2(width, dtype):
+    # The column kernel's polynomial atan2 hands points within 1e-4 columns of an edge to the
+    # exact formula: points on every column edge (and 1 ulp around it), on the axes, at signed
+    # zeros and at the origin must land where numpy's float64 atan2 puts them.
+    from snowbench.projection import azimuth_column
+
+    rng = np.random.default_rng(width)
+    edges = math.pi * (1.0 - 2.0 * np.arange(min(width, 4096) + 1) / width)  # atan2 of each column edge
+    a = np.concatenate([edges, np.nextafter(edges, 10), np.nextafter(edges, -10), rng.uniform(-math.pi, math.pi, 200_000)])
+    r = rng.choice([1e-3, 1.0, 37.5, 150.0], a.size)
+    xyz = np.column_stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)])
+    axes = np.array([[0.0, 0.0, 0], [-0.0, 0.0, 0], [0.0, -0.0, 0], [-0.0, -0.0, 0], [1, 0, 0], [-1, 0, 0], [-1, -0.0, 0],
+                     [0, 1, 0], [0, -1, 0], [1, 1, 0], [-1, 1, 0], [1, -1, 0], [-1, -1, 0], [1e-30, -1e-30, 0]])
+    xyz = np.concatenate([xyz, axes]).astype(dtype)
+    proj = project_points(xyz, TABLES[1], width, ring=np.zeros(len(xyz), np.int64))
+    np.testing.assert_array_equal(proj.col, azimuth_column(xyz, width))
+
+
+def test_atan_polynomial_error_is_within_the_bound_the_margin_assumes():
+    from snowbench import _projection_kernels as k
+
+    t = np.linspace(0.0, 1.0, 4_000_001)  # step 2.5e-7: the error moves < 1e-13 rad between nodes
+    t2 = t * t
+    poly = np.zeros_like(t)
+    for c in k._ATAN[::-1]:
+        poly = poly * t2 + c
+    err = np.abs(t * poly - np.arctan(t)).max()
+    assert 3e-8 < err < k._ATAN_ERROR  # 3.8e-8: the coefficients are those of the docstring
+    assert k._ATAN_ERROR * k._POLYNOMIAL_MAX_WIDTH / (2 * math.pi) < k._EDGE
