@@ -3,8 +3,18 @@
 Reading a WADS frame is cheap; de-duplicating it and assigning rings is not, and a run loads
 every scan once per filter (one work unit per filter x sequence). The dataset layer therefore
 stores each loaded :class:`~snowbench.scan.Scan` once, as uncompressed ``.npy`` files that later
-units and later runs memory-map. Units still build their own Scan objects (per-filter
-isolation): they share the files, never memory.
+units and later runs memory-map. Every load returns a new Scan object (per-filter isolation:
+its arrays are read-only, its ``meta`` dict its own).
+
+Within one run, a process also keeps the scans it loaded in memory (:func:`remember_scans`,
+which the runner opens around each unit with the run's id), so that the run's later units in
+that process skip the entry's reads and CRC checks (about 10 ms a WADS frame): up to
+``SNOWBENCH_SCAN_MEMORY`` bytes (K/M/G suffix; default 256M, ``0`` turns it off, and it is off
+under an address-space limit unless set), the first scans loaded kept, none evicted (a unit
+walks its scans in order, so evicting the oldest would miss every time once the run's scans
+do not fit). Those units get new Scan objects over the same read-only arrays, whose owning
+arrays are made read-only too. A block with another run's id forgets the scans first, and
+:func:`forget_scans` frees them.
 
 Where: ``$SNOWBENCH_CACHE/scans-v1/`` (default ``$XDG_CACHE_HOME/snowbench`` or
 ``~/.cache/snowbench``). Delete that folder to clear the cache.
@@ -39,6 +49,7 @@ scans are then built from the sources on every load, exactly as without this mod
 from __future__ import annotations
 
 import contextlib
+import copy
 import functools
 import hashlib
 import json
@@ -57,7 +68,7 @@ import numpy as np
 from snowbench.errors import ConfigError
 
 __all__ = ["cache_root", "cache_enabled", "use_cache", "cache_max_bytes", "cached_scan", "scan_key", "source_fingerprint",
-           "clear_cache", "CACHE_FORMAT"]
+           "clear_cache", "remember_scans", "forget_scans", "scan_memory_bytes", "CACHE_FORMAT"]
 
 log = logging.getLogger("snowbench.cache")
 
@@ -110,16 +121,98 @@ def cache_enabled() -> bool:
 
 def cache_max_bytes() -> int:
     """The size bound from ``SNOWBENCH_CACHE_SIZE`` (``"500M"``, ``"4G"``, bytes); default 4 GiB."""
-    text = os.environ.get("SNOWBENCH_CACHE_SIZE", "").strip().upper()
+    return _size_from_env("SNOWBENCH_CACHE_SIZE", DEFAULT_MAX_BYTES, "4G")
+
+
+def _size_from_env(var: str, default: int, example: str) -> int:
+    text = os.environ.get(var, "").strip().upper()
     if not text:
-        return DEFAULT_MAX_BYTES
+        return default
     mult = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
     try:
-        if text[-1] in mult:
-            return int(float(text[:-1]) * mult[text[-1]])
-        return int(float(text))
+        value = int(float(text[:-1]) * mult[text[-1]]) if text[-1] in mult else int(float(text))
     except ValueError:
-        raise ConfigError(f"SNOWBENCH_CACHE_SIZE={text!r} is not a size; use bytes or a K/M/G suffix, e.g. 4G") from None
+        raise ConfigError(f"{var}={text!r} is not a size; use bytes or a K/M/G suffix, e.g. {example}") from None
+    if value < 0:
+        raise ConfigError(f"{var}={text!r} is negative; use bytes or a K/M/G suffix, e.g. {example}")
+    return value
+
+
+DEFAULT_SCAN_MEMORY = 256 << 20
+# The run's scans this process keeps (remember_scans): scope = the run id, scans = {key: Scan}.
+_MEMORY: dict = {"scope": None, "scans": {}, "bytes": 0}
+_MEMORY_SCOPE: list[str] = []  # the scopes of the remember_scans() blocks this process is inside
+
+
+def scan_memory_bytes() -> int:
+    """The in-memory budget from ``SNOWBENCH_SCAN_MEMORY`` (bytes, or a K/M/G suffix): default
+    256 MiB, but 0 (off) under an address-space limit (``ulimit -v``) when the variable is unset."""
+    if not os.environ.get("SNOWBENCH_SCAN_MEMORY", "").strip():
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if soft != resource.RLIM_INFINITY:
+            return 0
+    return _size_from_env("SNOWBENCH_SCAN_MEMORY", DEFAULT_SCAN_MEMORY, "256M")
+
+
+@contextlib.contextmanager
+def remember_scans(scope: str):
+    """Inside this block, :func:`cached_scan` keeps the scans it returns in this process's memory
+    (up to :func:`scan_memory_bytes`) and serves later loads of the same key from there, in this
+    block and in later blocks of the same ``scope`` (the runner's: the run id). Entering with
+    another scope forgets what an earlier scope kept; an empty scope keeps nothing."""
+    if _MEMORY["scope"] != scope:
+        forget_scans()
+        _MEMORY["scope"] = scope
+    _MEMORY_SCOPE.append(scope)
+    try:
+        yield
+    finally:
+        _MEMORY_SCOPE.pop()
+
+
+def forget_scans() -> None:
+    """Free the scans :func:`remember_scans` kept."""
+    _MEMORY.update(scope=None, scans={}, bytes=0)
+
+
+def _remembered(key: str):
+    """A new Scan over the arrays kept for ``key``, or None."""
+    if not _MEMORY_SCOPE or not _MEMORY_SCOPE[-1]:
+        return None
+    kept = _MEMORY["scans"].get(key)
+    if kept is None:
+        return None
+    scan = copy.copy(kept)  # the Scan's fields only (it caches nothing), with a meta dict of its own
+    object.__setattr__(scan, "meta", dict(kept.meta))
+    return scan
+
+
+def _remember(key: str, scan) -> None:
+    """Keep ``scan`` for ``key`` when a remember_scans() block is open and the budget has room."""
+    if not _MEMORY_SCOPE or not _MEMORY_SCOPE[-1] or key in _MEMORY["scans"]:
+        return
+    arrays = [getattr(scan, f) for f in _SCAN_FIELDS] + list(scan.meta.values())
+    arrays = [a for a in arrays if isinstance(a, np.ndarray)]
+    size = sum(a.nbytes for a in arrays)
+    if _MEMORY["bytes"] + size > scan_memory_bytes():
+        return
+    for a in arrays:
+        _seal(a)
+    kept = copy.copy(scan)  # its own meta dict: what the caller does to scan.meta stays out
+    object.__setattr__(kept, "meta", dict(scan.meta))
+    _MEMORY["scans"][key] = kept
+    _MEMORY["bytes"] += size
+
+
+def _seal(a: np.ndarray) -> None:
+    """Make ``a`` and the arrays it views read-only, so that no view of them can be made
+    writeable again (a view of a writeable array can be)."""
+    while isinstance(a, np.ndarray):
+        if a.flags.writeable:
+            a.flags.writeable = False
+        a = a.base
 
 
 @functools.cache
@@ -365,6 +458,9 @@ def cached_scan(kind: str, sources: Iterable[os.PathLike], protocol: dict, build
     except OSError:
         return build()  # a missing source: the reader raises its own error naming the file
     key = scan_key(kind, srcs, protocol, tuple(code_modules))
+    kept = _remembered(key)
+    if kept is not None:
+        return kept
     root = cache_root()
     final = root / key[:2] / key
     try:
@@ -379,12 +475,15 @@ def cached_scan(kind: str, sources: Iterable[os.PathLike], protocol: dict, build
         meta = dict(entry["meta"])
         for k in entry["meta_arrays"]:
             meta[k] = arrays[f"meta.{k}"]
-        return Scan(**{f: arrays.get(f) for f in _SCAN_FIELDS}, intensity_scale=entry["intensity_scale"],
+        scan = Scan(**{f: arrays.get(f) for f in _SCAN_FIELDS}, intensity_scale=entry["intensity_scale"],
                     profile=profile, source_id=entry["source_id"], meta=meta)
+        _remember(key, scan)
+        return scan
     scan = build()
     parts = _split_scan(scan)
     if parts is None:
         return scan
+    _remember(key, scan)
     try:
         if _write_entry(final, key, srcs, *parts):
             evict(root, keep=final)

@@ -31,7 +31,7 @@ from collections.abc import Callable, Generator, Iterable
 from pathlib import Path
 
 from snowbench.base import check_outputs
-from snowbench.cache import use_cache
+from snowbench.cache import forget_scans, remember_scans, scan_memory_bytes, use_cache
 from snowbench.evaluate import SCORE_SAMPLE_TOTAL, ScanOutcome, finish_unit, measure_scan
 from snowbench.executors import (
     DEFAULT_TIMEOUT_S,
@@ -94,7 +94,7 @@ def run_unit(unit: WorkUnit, on_scan: Callable[[int], None] | None = None) -> Un
     that stdout holds the tables alone. Each scan's outcome goes through the measures of
     :mod:`snowbench.evaluate`.
     """
-    with use_cache(unit.cache), contextlib.redirect_stdout(sys.stderr):
+    with use_cache(unit.cache), remember_scans(unit.run_id), contextlib.redirect_stdout(sys.stderr):
         return _run_unit(unit, on_scan)
 
 
@@ -221,10 +221,12 @@ def run_benchmark(
     ``seed``: every filter whose class takes a ``seed`` parameter and whose spec sets none is
     built with this seed (:func:`seed_filters`); ``None`` leaves the filters' own default seeds
     (the manifest then records 0). ``cache=False`` builds every scan from its sources, in this
-    process and in every unit (:func:`snowbench.cache.use_cache`).
+    process and in every unit (:func:`snowbench.cache.use_cache`); with the cache on, each process
+    keeps the run's decoded scans in memory for its later units (:func:`snowbench.cache.remember_scans`).
     """
     executor = executor or SerialExecutor()
     check_settings(max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, seed=seed)
+    scan_memory_bytes()  # a bad SNOWBENCH_SCAN_MEMORY is a ConfigError now, not an error per scan
     fspecs = seed_filters(filters, seed)
     dspecs = list(datasets)
     settings = dict(max_scans=max_scans, keep_arrays=keep_arrays, warmup=warmup, scores=bool(scores),
@@ -236,6 +238,7 @@ def run_benchmark(
                         retry_failed=retry_failed)
     finally:
         executor.shutdown()
+        forget_scans()  # the scans the run's units kept in this process (serial executor)
 
 
 @contextlib.contextmanager

@@ -327,3 +327,87 @@ def test_an_older_entry_version_is_not_hit(cache_dir, wads_root, monkeypatch):
         WADSDataset(root=wads_root, frames="042223").load(0)
     scan = WADSDataset(root=wads_root, frames="042223").load(0)
     assert len(_entries(cache_dir)) == 2 and scan.meta["raw_inverse"].dtype == np.int32
+
+
+# ---- the in-memory layer of one run (remember_scans) -------------------------------------
+def test_remembered_scans_skip_the_entry_and_share_sealed_arrays(cache_dir, wads_root, monkeypatch):
+    monkeypatch.delenv("SNOWBENCH_SCAN_MEMORY", raising=False)
+    ds = WADSDataset(root=wads_root, frames=["042223", "042224"])
+    with cache.remember_scans("run-a"):
+        first = [ds.load(i) for i in range(2)]  # misses: built, written and kept
+    first[0].meta["note"] = "changed by a filter"
+    reads = []
+    real_read = cache._read_entry
+    monkeypatch.setattr(cache, "_read_entry", lambda *a: reads.append(a) or real_read(*a))
+    with cache.remember_scans("run-a"):  # a later unit of the same run
+        again = [ds.load(i) for i in range(2)]
+    assert reads == []  # no entry.json, no CRC: served from memory
+    for a, b in zip(first, again, strict=True):
+        assert a is not b and np.shares_memory(a.xyz, b.xyz)
+        _assert_bit_identical(b, _uncached(WADSDataset(root=wads_root, frames=a.source_id.split("/")[-1]), 0))
+    assert "note" not in again[0].meta  # each load has its own meta dict
+    view = again[0].xyz.view()
+    with pytest.raises(ValueError):
+        view.flags.writeable = True  # the owning array is read-only too
+    with cache.remember_scans("run-b"):  # another run forgets run-a's scans
+        ds.load(0)
+    assert len(reads) == 1
+    with cache.remember_scans(""):  # no scope (units built by hand): nothing kept, nothing served
+        ds.load(0)
+        ds.load(0)
+    assert len(reads) == 3
+    ds.load(1)  # outside any block: the disk entry, as before
+    assert len(reads) == 4
+    cache.forget_scans()
+
+
+def test_scan_memory_budget_keeps_the_first_scans_and_is_off_under_a_limit(cache_dir, wads_root, monkeypatch):
+    ds = WADSDataset(root=wads_root, frames=["042223", "042224"])
+    one = ds.load(0)
+    size = sum(a.nbytes for a in [one.xyz, one.intensity, one.ring, one.label, *one.meta.values()]
+               if isinstance(a, np.ndarray))
+    monkeypatch.setenv("SNOWBENCH_SCAN_MEMORY", str(int(1.5 * size)))  # room for one of the two
+    with cache.remember_scans("run-c"):
+        ds.load(0), ds.load(1)
+        assert list(cache._MEMORY["scans"]) and len(cache._MEMORY["scans"]) == 1
+        assert cache._MEMORY["bytes"] == size
+    monkeypatch.setenv("SNOWBENCH_SCAN_MEMORY", "0")
+    with cache.remember_scans("run-d"):
+        ds.load(0)
+        assert not cache._MEMORY["scans"]
+    monkeypatch.delenv("SNOWBENCH_SCAN_MEMORY")
+    assert cache.scan_memory_bytes() == cache.DEFAULT_SCAN_MEMORY
+    import resource
+
+    monkeypatch.setattr(resource, "getrlimit", lambda what: (1 << 32, resource.RLIM_INFINITY))
+    assert cache.scan_memory_bytes() == 0  # unset under ulimit -v: off
+    monkeypatch.setenv("SNOWBENCH_SCAN_MEMORY", "64M")
+    assert cache.scan_memory_bytes() == 64 << 20
+    for bad in ("lots", "-1"):
+        monkeypatch.setenv("SNOWBENCH_SCAN_MEMORY", bad)
+        with pytest.raises(ValueError, match="SNOWBENCH_SCAN_MEMORY"):
+            cache.scan_memory_bytes()
+    cache.forget_scans()
+
+
+def test_a_run_reads_each_entry_once_per_process_and_counts_are_unchanged(cache_dir, wads_root, tmp_path, monkeypatch):
+    from snowbench.executors import SerialExecutor
+    from snowbench.runner import DatasetSpec, FilterSpec, run_benchmark
+
+    monkeypatch.delenv("SNOWBENCH_SCAN_MEMORY", raising=False)
+    specs = [FilterSpec.of("dror"), FilterSpec.of("dsor"), FilterSpec.of("zero_intensity")]
+    data = [DatasetSpec.of("wads", root=str(wads_root), frames=["042223", "042224"])]
+    ref = run_benchmark(specs, data, run_dir=tmp_path / "ref", executor=SerialExecutor(), keep_arrays=0, cache=False)
+    reads, builds = [], []
+    real_read, real_build = cache._read_entry, WADSDataset._load_uncached
+    monkeypatch.setattr(cache, "_read_entry", lambda *a: reads.append(a) or real_read(*a))
+    monkeypatch.setattr(WADSDataset, "_load_uncached", lambda self, i: builds.append(i) or real_build(self, i))
+    run = run_benchmark(specs, data, run_dir=tmp_path / "mem", executor=SerialExecutor(), keep_arrays=0)
+    assert sorted(builds) == [0, 1] and len(reads) == 2  # each scan once: a miss (entry looked up), then memory
+    assert not cache._MEMORY["scans"]  # forgotten when the run ended
+    cols = ["filter_key", "scan_index", "n_points", "tp", "fp", "fn", "tn", "status"]
+    pd.testing.assert_frame_equal(pd.read_csv(ref / "records.csv")[cols], pd.read_csv(run / "records.csv")[cols])
+    monkeypatch.setenv("SNOWBENCH_SCAN_MEMORY", "lots")
+    with pytest.raises(ValueError, match="SNOWBENCH_SCAN_MEMORY"):
+        run_benchmark(specs, data, run_dir=tmp_path / "bad", executor=SerialExecutor())
+    assert not (tmp_path / "bad").exists()
