@@ -58,17 +58,19 @@ def cmd_list(args) -> int:
 
 def cmd_run(args) -> int:
     from snowbench.results import load_run
-    from snowbench.runner import RunInterrupted, run_benchmark
+    from snowbench.runner import RunInterrupted, run_benchmark, run_unit
 
     if args.resume and args.out:
         raise CLIError("give either --out (a new run) or --resume RUN_DIR (continue one), not both")
     if getattr(args, "retry_failed", False) and not args.resume:
         raise CLIError("--retry-failed needs --resume RUN_DIR (the run whose failed units to rerun)")
     _table_options(args)  # a bad --metrics is named before any work
-    inv = _resolved_invocation(args)
     executor = _executor(args)
     try:
         with executor:
+            if executor.kind == "process":  # its workers start while the run is resolved (pre-flight adds the filters' modules)
+                executor.start(run_unit)
+            inv = _resolved_invocation(args)
             path = run_benchmark(
                 inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,
                 resume=bool(args.resume), executor=executor, max_scans=inv["max_scans"],

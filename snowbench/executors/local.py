@@ -138,15 +138,8 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
     gc.disable()
     on_warmup_done(_resume_gc)
     os.environ[WORKERS_ENV] = str(jobs)
-    import importlib
-
-    for mod in preload:  # the filters' modules, imported while the coordinator runs pre-flight
-        try:
-            importlib.import_module(mod)
-        except MemoryError:
-            raise
-        except Exception:  # noqa: BLE001 - the unit itself will report the import error
-            pass
+    _preload(preload)
+    _warm_numba()
     conn.send(("ready", None, os.getpid()))
     while True:
         try:
@@ -155,6 +148,9 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
             return  # the coordinator is gone
         if unit is None:
             _exit_now(conn)
+        if isinstance(unit, tuple) and unit[:1] == (PRELOAD,):  # modules named after the spawn
+            _preload(unit[1])
+            continue
 
         def on_scan(idx, _uid=unit.unit_id):
             conn.send(("scan", _uid, int(idx)))
@@ -171,6 +167,41 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
         finally:
             _resume_gc()
         conn.send(("done", unit.unit_id, res))
+
+
+PRELOAD = "preload"  # the message (PRELOAD, modules): import these modules before the next unit
+
+
+def _preload(modules) -> None:
+    """Import the filters' modules (while the coordinator still runs pre-flight); an import
+    error is left to the unit, which reports it."""
+    import importlib
+
+    for mod in modules:
+        try:
+            importlib.import_module(mod)
+        except MemoryError:
+            raise
+        except Exception:  # noqa: BLE001 - the unit itself will report the import error
+            pass
+
+
+def _warm_numba() -> None:
+    """numba's one-time start-up (:mod:`snowbench._numba_warm`), unless an address-space limit
+    is set (there numba may fail to load; the unit that needs it reports that) or numba is not
+    installed."""
+    if address_space_limit() is not None:
+        return
+    try:
+        from snowbench._numba_warm import warm_numba
+    except ImportError:
+        return
+    try:
+        warm_numba()
+    except MemoryError:
+        raise
+    except Exception:  # noqa: BLE001 - a unit that needs numba reports its own failure
+        pass
 
 
 def _exit_now(conn) -> None:
@@ -196,6 +227,7 @@ def _out_of_memory(exc: BaseException | None = None) -> str:
 class _Worker:
     def __init__(self, ctx, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
         self.fn = fn
+        self.preload = tuple(preload)  # the modules it imports (at start, or sent after)
         self.conn, child = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, preload, os.getpid()), daemon=True)
         with _spawn_env():
@@ -268,18 +300,29 @@ class ProcessExecutor(Executor):
         self._ending: list[_Worker] = []  # told to end by map_unordered, reaped by shutdown()
 
     def start(self, fn, preload=()) -> None:
-        """Spawn the workers now: their start-up (interpreter, imports) overlaps the
-        coordinator's pre-flight instead of following it."""
+        """Spawn the workers now: their start-up (interpreter, imports, numba's start-up)
+        overlaps the coordinator's work instead of following it. It may be called again
+        (the CLI calls it before it resolves the run, pre-flight once the filters are built):
+        workers already started for ``fn`` are sent the ``preload`` modules they lack."""
         ctx = multiprocessing.get_context("spawn")
+        preload = tuple(preload)
+        for w in self._ready:
+            missing = tuple(m for m in preload if m not in w.preload)
+            if w.fn is fn and missing and w.proc.is_alive():
+                try:
+                    w.conn.send((PRELOAD, missing))
+                    w.preload += missing
+                except (OSError, ValueError):
+                    pass  # a dead worker: map_unordered stops it and starts another
         while len(self._ready) < self.jobs:
-            self._ready.append(_Worker(ctx, fn, self.jobs, tuple(preload)))
+            self._ready.append(_Worker(ctx, fn, self.jobs, preload))
 
     def shutdown(self) -> None:
         ready, self._ready = self._ready, []
         ending, self._ending = self._ending, []
-        for w in ready:
-            w.request_stop()
-        for w in ending + ready:
+        for w in ready:  # started, never given a unit (a run refused before it began): they hold nothing
+            w.kill()  # at once: one still starting (numba) would read the request to end only after that
+        for w in ending:
             w.reap()
 
     @staticmethod
