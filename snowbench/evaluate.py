@@ -68,24 +68,22 @@ class BinnedCounts:
 
 
 def binned_counts(pred: np.ndarray, label: np.ndarray | None, range_m: np.ndarray) -> BinnedCounts:
-    """One ``np.bincount`` of (3-D range bin of :data:`~snowbench.results.RANGE_BINS`, label
-    class, prediction) over the scored elements."""
+    """The counts of (3-D range bin of :data:`~snowbench.results.RANGE_BINS`, label class,
+    prediction) over the scored elements, in one pass (:mod:`snowbench._evaluate_kernels`)."""
     pred = np.asarray(pred, dtype=bool)
     rng = np.asarray(range_m)
     if label is not None and np.shape(label) != pred.shape:
         raise ProtocolShapeError(f"mask shape {pred.shape} does not match label shape {np.shape(label)}")
-    bins = np.searchsorted(_EDGES, rng, side="right")
-    bins[~((rng >= 0.0) & (rng < np.inf))] = _NO_BIN  # NaN, negative and infinite ranges
-    if label is None:
-        cls = np.full(pred.shape, 3, dtype=np.intp)
-    else:
-        lab = np.asarray(label)
-        cls = np.full(pred.shape, 3, dtype=np.intp)
-        cls[lab == SNOW] = 0
-        cls[lab == NOT_SNOW] = 1
-        cls[lab == IGNORED] = 2
-    key = (bins * _CLASSES + cls) * 2 + pred
-    table = np.bincount(key.ravel(), minlength=(_N_BINS + 1) * _CLASSES * 2).reshape(_N_BINS + 1, _CLASSES, 2)
+    if rng.shape != pred.shape:
+        raise ProtocolShapeError(f"range shape {rng.shape} does not match mask shape {pred.shape}")
+    from snowbench._evaluate_kernels import binned_table  # numba, on first use
+
+    lab = np.zeros(1, np.int8) if label is None else np.asarray(label)
+    if lab.dtype.kind not in "iub":  # a float label array (NaN never equals a class)
+        lab = lab.astype(np.float64)
+    table = np.zeros((_N_BINS + 1, _CLASSES, 2), dtype=np.int64)
+    # NaN, negative and infinite ranges go to the last slot (_NO_BIN)
+    binned_table(pred.ravel(), lab.ravel(), label is not None, rng.ravel(), _EDGES, SNOW, NOT_SNOW, IGNORED, table)
     return BinnedCounts(table, label is not None)
 
 

@@ -32,12 +32,32 @@ def test_workers_are_told_to_end_after_the_last_result_and_reaped_by_shutdown():
 
 
 @pytest.mark.slow
-def test_a_started_worker_that_ran_nothing_is_stopped_by_shutdown():
+def test_a_started_worker_that_ran_nothing_is_killed_by_shutdown():
+    # A run refused after the CLI started its worker (an unknown filter, say): the worker may
+    # still be importing or warming numba, and holds nothing, so it is killed, not waited for.
+    import signal
+
     ex = ProcessExecutor(jobs=1)
     ex.start(run_unit)
     (w,) = ex._ready
     ex.shutdown()
-    assert not w.proc.is_alive() and w.proc.exitcode == 0
+    assert not w.proc.is_alive() and w.proc.exitcode == -signal.SIGKILL
+    assert ex._ready == []
+
+
+@pytest.mark.slow
+def test_a_second_start_sends_the_missing_modules_to_the_started_worker():
+    ex = ProcessExecutor(jobs=1)
+    ex.start(run_unit)
+    (w,) = ex._ready
+    mods = ("json", "snowbench_no_such_module")  # a module that fails to import is left to the units
+    ex.start(run_unit, preload=mods)
+    assert ex._ready == [w] and w.preload == mods  # sent to the started worker: no second one
+    results = list(ex.map_unordered(run_unit, _units()))  # the worker reads the message, then its units
+    assert len(results) == 2 and all(not r.error for r in results)
+    assert list(ex._ending) == [w]
+    ex.shutdown()
+    assert w.proc.exitcode == 0
 
 
 def _write_then_exit(conn) -> None:
