@@ -145,6 +145,7 @@ def _worker_patches() -> None:
 
 def _coordinator_patches() -> None:
     import snowbench.cli.commands as commands
+    import snowbench.dataset as dataset_mod
     import snowbench.executors.local as local
     import snowbench.plan as plan
     import snowbench.results as results
@@ -153,13 +154,15 @@ def _coordinator_patches() -> None:
 
     wrap(runner, "preflight", "pre-flight (all of it)")
     wrap(plan, "_build_filters", "pre-flight: build filters")
-    wrap(local.ProcessExecutor, "start", "pre-flight: spawn the worker")
+    wrap(local.ProcessExecutor, "start", "spawn the worker (CLI), send it the filters' modules (pre-flight)")
     wrap(plan, "_build_datasets", "pre-flight: datasets, files, data identity")
     wrap(plan, "_prepare_filters", "pre-flight: prepare filters")
     wrap(runner, "new_manifest", "new manifest (versions, git)")
     wrap(store.RunStore, "start", "run store: start")
     wrap(runner, "plan_units", "plan units")
-    wrap(runner, "_execute", "execute: from the first unit sent to the last result stored")
+    wrap(runner, "_fill_cache_while_workers_start", "fill the scan cache while the worker starts")
+    wrap(dataset_mod.Dataset, "load", "scan loads while the worker starts (coordinator)")
+    wrap(runner, "_execute", "execute: from filling the cache to the last result stored")
     wrap(store.RunStore, "write_part", "run store: write a part")
     wrap(local._Worker, "stop", "stop the worker")
     wrap(store.RunStore, "finalize", "run store: finalize")

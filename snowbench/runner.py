@@ -31,7 +31,7 @@ from collections.abc import Callable, Generator, Iterable
 from pathlib import Path
 
 from snowbench.base import check_outputs
-from snowbench.cache import forget_scans, remember_scans, scan_memory_bytes, use_cache
+from snowbench.cache import cache_enabled, forget_scans, remember_scans, scan_memory_bytes, use_cache
 from snowbench.evaluate import SCORE_SAMPLE_TOTAL, ScanOutcome, finish_unit, measure_scan
 from snowbench.executors import (
     DEFAULT_TIMEOUT_S,
@@ -345,6 +345,8 @@ def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progres
         if tracker.on_scan is not None:
             tracker.on_scan(unit_id, scan_index)
 
+    if todo:
+        _fill_cache_while_workers_start(executor, todo[0])
     results = executor.map_unordered(run_unit, todo, on_scan=on_scan)
     count = {"done": n_done, "new": 0}
     discarded = False
@@ -365,6 +367,35 @@ def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progres
             results.close()
         if not discarded:  # a discarded run has no manifest left to record the executor in
             _record_executor(store, executor)
+
+
+def _fill_cache_while_workers_start(executor: Executor, unit: WorkUnit) -> None:
+    """While the executor's workers are still starting (``executor.starting()``: the process
+    executor's interpreter, imports and numba start-up, about 1 s on a 2-core machine), load the
+    first unit's scans here, in its order, so that they are in the scan cache when the worker
+    asks for them (a disk hit instead of decoding and de-duplicating, about 10 against 65 ms a
+    WADS frame). Stops at the first scan after a worker is ready, so no load here overlaps a
+    unit's timed calls. Nothing is kept in this process; a scan that fails to load is left to
+    the unit, which reports it."""
+    starting = getattr(executor, "starting", None)
+    if starting is None or not unit.cache or not starting():
+        return
+    with use_cache(unit.cache):
+        if not cache_enabled():
+            return
+        try:
+            ds = unit.dataset.build()
+        except Exception:  # noqa: BLE001 - the unit reports it
+            return
+        for idx in unit.scan_indices:
+            if not starting():
+                return
+            try:
+                if ds.cache_protocol(int(idx)) is None:
+                    return  # this dataset is not cached: loading here would only duplicate the work
+                ds.load(int(idx))
+            except Exception:  # noqa: BLE001 - the unit reports it
+                return
 
 
 def _store_results(store: RunStore, results, count: dict) -> None:

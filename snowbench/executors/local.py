@@ -317,6 +317,12 @@ class ProcessExecutor(Executor):
         while len(self._ready) < self.jobs:
             self._ready.append(_Worker(ctx, fn, self.jobs, preload))
 
+    def starting(self) -> bool:
+        """True while every worker :meth:`start` spawned is still starting (none has sent a
+        message yet, its "ready" included): the coordinator may use the time (the runner fills
+        the scan cache with the first unit's scans, :func:`snowbench.runner._execute`)."""
+        return bool(self._ready) and not any(w.conn.poll() or not w.proc.is_alive() for w in self._ready)
+
     def shutdown(self) -> None:
         ready, self._ready = self._ready, []
         ending, self._ending = self._ending, []
