@@ -411,3 +411,62 @@ def test_a_run_reads_each_entry_once_per_process_and_counts_are_unchanged(cache_
     with pytest.raises(ValueError, match="SNOWBENCH_SCAN_MEMORY"):
         run_benchmark(specs, data, run_dir=tmp_path / "bad", executor=SerialExecutor())
     assert not (tmp_path / "bad").exists()
+
+
+class _Starting:
+    """An executor stand-in that is 'starting' for its first ``n`` questions."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def starting(self) -> bool:
+        self.n -= 1
+        return self.n >= 0
+
+
+def _first_unit(root, frames, **kw):
+    from snowbench.plan import plan_units, preflight
+    from snowbench.runner import DatasetSpec, FilterSpec
+
+    plan = preflight([FilterSpec.of("none")], [DatasetSpec.of("wads", root=str(root), frames=frames)], max_scans=None)
+    return plan_units(plan.filters, plan.datasets, max_scans=None, keep_arrays=0, warmup=0, scores=False, run_id="t",
+                      filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta, **kw)[0]
+
+
+def test_cache_is_filled_in_unit_order_only_while_workers_start(cache_dir, wads_root, monkeypatch):
+    from snowbench.runner import _fill_cache_while_workers_start
+
+    unit = _first_unit(wads_root, ["042223", "042224", "042225"])
+    _fill_cache_while_workers_start(_Starting(3), unit)  # asked before the build and before each scan
+    assert len(_entries(cache_dir)) == 2  # scans 0 and 1; 'ready' before scan 2
+    built = []
+    real = WADSDataset._load_uncached
+    monkeypatch.setattr(WADSDataset, "_load_uncached", lambda self, i: built.append(i) or real(self, i))
+    ds = WADSDataset(root=wads_root, frames=["042223", "042224", "042225"])
+    [ds.load(i) for i in range(3)]
+    assert built == [2]  # the unit finds the first two in the cache
+    _fill_cache_while_workers_start(object(), unit)  # an executor without starting(): nothing
+    _fill_cache_while_workers_start(_Starting(0), unit)  # workers already ready: nothing
+    no_cache = _first_unit(wads_root, ["042226"], cache=False)
+    _fill_cache_while_workers_start(_Starting(9), no_cache)  # --no-cache: nothing
+    monkeypatch.setenv("SNOWBENCH_NO_CACHE", "1")
+    _fill_cache_while_workers_start(_Starting(9), _first_unit(wads_root, ["042227"]))
+    assert len(_entries(cache_dir)) == 3
+
+
+@pytest.mark.slow
+def test_process_executor_is_starting_until_its_worker_is_ready():
+    import time
+
+    from snowbench.executors.local import ProcessExecutor
+    from snowbench.runner import run_unit
+
+    ex = ProcessExecutor(jobs=1)
+    assert not ex.starting()  # no worker started
+    ex.start(run_unit)
+    assert ex.starting()  # the interpreter and imports take far longer than this line
+    deadline = time.monotonic() + 120
+    while ex.starting() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not ex.starting() and ex._ready[0].conn.recv()[0] == "ready"
+    ex.shutdown()
