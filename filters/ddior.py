@@ -108,6 +108,7 @@ class DDIOR(SnowFilter):
         family="classical",
         notes="T_i = (alpha(r) + 0.1 I_raw255) mu r; inlier iff d_i < T_i; constants unverified",
     )
+    uses_numba = True  # the process executor warms numba in its workers (SnowFilter.uses_numba)
 
     def __init__(self, k_neighbors: int = 5, alpha_base: float = 0.016, alpha_step: float = 0.002,
                  range_bin_m: float = 10.0, alpha_max: float = 0.034, intensity_coefficient: float = 0.1,

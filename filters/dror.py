@@ -130,6 +130,7 @@ class DROR(SnowFilter):
         family="classical",
         notes="radius_formula='code' (official) or 'paper'; neighbour counts include the point itself",
     )
+    uses_numba = True  # the process executor warms numba in its workers (SnowFilter.uses_numba)
 
     def __init__(self, radius_multiplier: float = 3.0, azimuth_resolution_deg: float | None = None,
                  min_neighbors: int = 3, min_search_radius_m: float = 0.04,

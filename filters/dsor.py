@@ -94,6 +94,7 @@ class DSOR(SnowFilter):
         family="classical",
         notes="k includes the point itself; sample std; threshold scaled by 3-D range",
     )
+    uses_numba = True  # the process executor warms numba in its workers (SnowFilter.uses_numba)
 
     def __init__(self, k: int = 5, std_multiplier: float = 0.01, range_multiplier: float = 0.05,
                  range_for_threshold: str = "3d") -> None:

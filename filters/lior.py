@@ -205,6 +205,7 @@ class LIOR(SnowFilter):
         family="classical",
         notes="I_th fixed per intensity scale (default) or range-equation physics form; RIS counts the point itself by default",
     )
+    uses_numba = True  # the process executor warms numba in its workers (SnowFilter.uses_numba)
 
     def __init__(self, intensity_threshold_mode: str = "fixed", intensity_threshold: float | None = None,
                  range_constant: float | None = None, snow_reflectance: float = SNOW_REFLECTANCE_4DENOISENET,

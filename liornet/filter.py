@@ -158,6 +158,7 @@ class LIORNetFilter(SnowFilter):
         version="1",
         notes="self-supervised on Algorithm 1 pseudo-labels; per-point decisions via range-image back-projection",
     )
+    uses_numba = True  # the process executor warms numba in its workers (SnowFilter.uses_numba)
 
     def __init__(self, weights=None, threshold=0.5, postprocess=True, pp_range_m=71.235, ground_margin_m=0.25,
                  ground_z_m=None, reflectivity="auto", width=None, threads=None, device="cpu",

@@ -199,6 +199,13 @@ class SnowFilter:
     #: is a second, untimed pass.
     score_is_free: ClassVar[bool] = False
 
+    #: True when the filter calls numba kernels (its own, or snowbench's kNN and range-image
+    #: projection). A run with such a filter has the process executor's workers load numba's
+    #: one-time start-up (about 1 s on a 2-core machine) before they say they are ready, while
+    #: the coordinator is still busy, instead of in the first unit's warm-up call. A hint for
+    #: speed only: a filter that uses numba without it still works.
+    uses_numba: ClassVar[bool] = False
+
     # ---- parameters (scikit-learn style) -------------------------------------------------
     @classmethod
     def _param_names(cls) -> list[str]:

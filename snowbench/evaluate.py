@@ -17,6 +17,7 @@ counts of :func:`snowbench.metrics.confusion_counts` on the whole view and on ea
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -69,14 +70,18 @@ class BinnedCounts:
 
 def binned_counts(pred: np.ndarray, label: np.ndarray | None, range_m: np.ndarray) -> BinnedCounts:
     """The counts of (3-D range bin of :data:`~snowbench.results.RANGE_BINS`, label class,
-    prediction) over the scored elements, in one pass (:mod:`snowbench._evaluate_kernels`)."""
+    prediction) over the scored elements: in one numba pass (:mod:`snowbench._evaluate_kernels`)
+    when this process has imported numba already (every run with a numba filter), else with
+    numpy (:func:`_binned_counts_numpy`); both give the same table."""
     pred = np.asarray(pred, dtype=bool)
     rng = np.asarray(range_m)
     if label is not None and np.shape(label) != pred.shape:
         raise ProtocolShapeError(f"mask shape {pred.shape} does not match label shape {np.shape(label)}")
     if rng.shape != pred.shape:
         raise ProtocolShapeError(f"range shape {rng.shape} does not match mask shape {pred.shape}")
-    from snowbench._evaluate_kernels import binned_table  # numba, on first use
+    if "numba" not in sys.modules:  # numba's start-up (about 1 s) is not worth it for this alone
+        return _binned_counts_numpy(pred, label, rng)
+    from snowbench._evaluate_kernels import binned_table
 
     lab = np.zeros(1, np.int8) if label is None else np.asarray(label)
     if lab.dtype.kind not in "iub":  # a float label array (NaN never equals a class)
@@ -84,6 +89,22 @@ def binned_counts(pred: np.ndarray, label: np.ndarray | None, range_m: np.ndarra
     table = np.zeros((_N_BINS + 1, _CLASSES, 2), dtype=np.int64)
     # NaN, negative and infinite ranges go to the last slot (_NO_BIN)
     binned_table(pred.ravel(), lab.ravel(), label is not None, rng.ravel(), _EDGES, SNOW, NOT_SNOW, IGNORED, table)
+    return BinnedCounts(table, label is not None)
+
+
+def _binned_counts_numpy(pred: np.ndarray, label: np.ndarray | None, rng: np.ndarray) -> BinnedCounts:
+    """:func:`binned_counts` with numpy alone (a ``searchsorted``, the label classes, one
+    ``bincount``): the same table, for processes that have not imported numba."""
+    bins = np.searchsorted(_EDGES, rng, side="right")
+    bins[~((rng >= 0.0) & (rng < np.inf))] = _NO_BIN  # NaN, negative and infinite ranges
+    cls = np.full(pred.shape, 3, dtype=np.intp)
+    if label is not None:
+        lab = np.asarray(label)
+        cls[lab == SNOW] = 0
+        cls[lab == NOT_SNOW] = 1
+        cls[lab == IGNORED] = 2
+    key = (bins * _CLASSES + cls) * 2 + pred
+    table = np.bincount(key.ravel(), minlength=(_N_BINS + 1) * _CLASSES * 2).reshape(_N_BINS + 1, _CLASSES, 2)
     return BinnedCounts(table, label is not None)
 
 

@@ -264,10 +264,26 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
         executor.check_specs(fspecs, dspecs)  # e.g. a relative data root that remote workers cannot read
     fentries, fmeta, built = _build_filters(fspecs, scores)
     if executor is not None and unit_fn is not None:  # workers start (and import the filters) meanwhile
-        executor.start(unit_fn, preload=sorted({type(f).__module__ for _, f in built}))
+        executor.start(unit_fn, preload=worker_preload(type(f) for _, f in built))
     dentries, dmeta = _build_datasets(dspecs, max_scans)
     _prepare_filters(built, fmeta, prepare)
     return Plan(fentries, fmeta, dentries, dmeta)
+
+
+#: The module whose import in a process executor's worker loads numba's one-time start-up
+#: (:func:`snowbench.executors.local._preload`); preloaded when a filter of the run says
+#: :attr:`~snowbench.SnowFilter.uses_numba`.
+NUMBA_WARM_MODULE = "snowbench._numba_warm"
+
+
+def worker_preload(filter_classes) -> tuple[str, ...]:
+    """The modules an executor's workers import before their first unit: the filters' own
+    modules, and :data:`NUMBA_WARM_MODULE` when any filter class says ``uses_numba``."""
+    classes = list(filter_classes)
+    mods = sorted({c.__module__ for c in classes})
+    if any(getattr(c, "uses_numba", False) for c in classes):
+        mods.append(NUMBA_WARM_MODULE)
+    return tuple(mods)
 
 
 def plan_units(filters: list[tuple[FilterSpec, str]], dsets: list[tuple[DatasetSpec, str, Any]], *,

@@ -40,12 +40,15 @@ def test_binned_counts_equal_confusion_counts_per_bin_and_overall(seed):
     for value in (0.0, 5.0, 10.0, 20.0, 40.0, math.nan, math.inf, -math.inf, -0.5):
         if n:
             rng[g.integers(0, n, 5)] = value
-    bc = E.binned_counts(pred, label, rng)
-    assert E.range_bin_rows(bc) == _brute_bins(pred, label, rng)
-    assert bc.counts(slice(None)) == confusion_counts(pred, label).as_dict()
-    assert bc.n_points(slice(None)) == n and bc.n_pred(slice(None)) == int(pred.sum())
-    unlabelled = E.range_bin_rows(E.binned_counts(pred, None, rng))
-    assert unlabelled == _brute_bins(pred, None, rng)
+    import numba  # noqa: F401 - binned_counts takes its numba kernel once numba is imported
+
+    for count in (E.binned_counts, E._binned_counts_numpy):  # the kernel and the numpy path
+        bc = count(pred, label, rng)
+        assert E.range_bin_rows(bc) == _brute_bins(pred, label, rng)
+        assert bc.counts(slice(None)) == confusion_counts(pred, label).as_dict()
+        assert bc.n_points(slice(None)) == n and bc.n_pred(slice(None)) == int(pred.sum())
+        unlabelled = E.range_bin_rows(count(pred, None, rng))
+        assert unlabelled == _brute_bins(pred, None, rng)
 
 
 def test_binned_counts_refuse_mismatched_labels():

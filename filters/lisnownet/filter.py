@@ -142,6 +142,7 @@ class LiSnowNet(SnowFilter):
         notes=("self-supervised MWCNN (c0 = 8) on the range image; shipped weights trained on wads-mini 36/042223-042230 "
                "(labels never read), epoch and tau (1e-3 for wads64) chosen on 36/042231-042234"),
     )
+    uses_numba = True  # the process executor warms numba in its workers (SnowFilter.uses_numba)
 
     def __init__(self, tau: float | None = None, z_min_m: float = -1.8, intensity_max_unit: float = 2.0 / 255.0,
                  near_range_m: float = 2.5, weights: str | None = None, width: int | None = None,

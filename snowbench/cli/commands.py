@@ -68,9 +68,8 @@ def cmd_run(args) -> int:
     executor = _executor(args)
     try:
         with executor:
-            if executor.kind == "process":  # its workers start while the run is resolved (pre-flight adds the filters' modules)
-                executor.start(run_unit)
             inv = _resolved_invocation(args)
+            _start_workers(executor, inv["filters"], run_unit)
             path = run_benchmark(
                 inv["filters"], inv["datasets"], runs_dir=args.runs_dir, run_dir=args.resume or args.out,
                 resume=bool(args.resume), executor=executor, max_scans=inv["max_scans"],
@@ -87,6 +86,23 @@ def cmd_run(args) -> int:
         print(_error_summary(run, path), file=sys.stderr)
     print(f"\nrun directory: {path}  ({run.manifest.get('status')})", file=sys.stderr if args.format in ("csv", "json") else sys.stdout)
     return EXIT_SCAN_ERRORS if errs and not args.allow_errors else EXIT_OK
+
+
+def _start_workers(executor, filter_specs, unit_fn) -> None:
+    """Start the process executor's workers now, with the filters' modules to preload (and
+    numba's start-up when a filter uses numba: :func:`snowbench.plan.worker_preload`), so that
+    their start-up overlaps the rest of the coordinator's set-up; pre-flight's own ``start``
+    call then finds them started. An unknown or broken filter is left to pre-flight."""
+    if executor.kind != "process":
+        return
+    from snowbench.plan import worker_preload
+    from snowbench.registry import filters
+
+    try:
+        classes = [filters.get(spec.name) for spec in filter_specs]
+    except Exception:  # noqa: BLE001 - pre-flight names it
+        return
+    executor.start(unit_fn, preload=worker_preload(classes))
 
 
 def _error_summary(run, path, limit: int = 8) -> str:

@@ -139,7 +139,6 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
     on_warmup_done(_resume_gc)
     os.environ[WORKERS_ENV] = str(jobs)
     _preload(preload)
-    _warm_numba()
     conn.send(("ready", None, os.getpid()))
     while True:
         try:
@@ -174,10 +173,14 @@ PRELOAD = "preload"  # the message (PRELOAD, modules): import these modules befo
 
 def _preload(modules) -> None:
     """Import the filters' modules (while the coordinator still runs pre-flight); an import
-    error is left to the unit, which reports it."""
+    error is left to the unit, which reports it. :data:`snowbench.plan.NUMBA_WARM_MODULE` among
+    them also loads numba's start-up (:func:`_warm_numba`)."""
     import importlib
 
     for mod in modules:
+        if mod == "snowbench._numba_warm":  # snowbench.plan.NUMBA_WARM_MODULE (plan is not imported here)
+            _warm_numba()
+            continue
         try:
             importlib.import_module(mod)
         except MemoryError:
@@ -300,10 +303,11 @@ class ProcessExecutor(Executor):
         self._ending: list[_Worker] = []  # told to end by map_unordered, reaped by shutdown()
 
     def start(self, fn, preload=()) -> None:
-        """Spawn the workers now: their start-up (interpreter, imports, numba's start-up)
-        overlaps the coordinator's work instead of following it. It may be called again
-        (the CLI calls it before it resolves the run, pre-flight once the filters are built):
-        workers already started for ``fn`` are sent the ``preload`` modules they lack."""
+        """Spawn the workers now: their start-up (interpreter, imports, the ``preload`` modules,
+        numba's start-up when :data:`snowbench.plan.NUMBA_WARM_MODULE` is among them) overlaps
+        the coordinator's work instead of following it. It may be called again (the CLI calls it
+        once it has resolved the run's filters, pre-flight once it has built them): workers
+        already started for ``fn`` are sent the ``preload`` modules they lack."""
         ctx = multiprocessing.get_context("spawn")
         preload = tuple(preload)
         for w in self._ready:

@@ -125,6 +125,7 @@ class OutDet(SnowFilter):
                + ", ".join(OFFICIAL_TRAIN_SEQUENCES) + ", validated on " + ", ".join(OFFICIAL_VALID_SEQUENCES)
                + "; not permutation-equivariant only where neighbours are equidistant (ranked by index)"),
     )
+    uses_numba = True  # the process executor warms numba in its workers (SnowFilter.uses_numba)
 
     def __init__(self, weights: str = "outdet.pt", threads: int | None = None) -> None:
         self.weights = weights
