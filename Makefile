@@ -62,9 +62,17 @@ test-fast: setup
 # Tests whose results depend on the CPU's kernels (marker `kernels`), once with the portable
 # kernels and once capped at AVX2, so an AVX-512 machine sees what an AVX2-only one computes.
 # ATEN_CPU_CAPABILITY caps torch's own kernels, ONEDNN_MAX_CPU_ISA its oneDNN convolutions.
+# On a CPU with nothing above AVX2 (no avx512f, avx_vnni or amx_tile in /proc/cpuinfo) the
+# capped pass would repeat `make test`, which ran these tests on that CPU's AVX2 kernels: it is
+# skipped there, with a line saying so (ISA_AVX2_PASS=1 runs it anyway).
 test-isa: setup
 	ATEN_CPU_CAPABILITY=default ONEDNN_MAX_CPU_ISA=SSE41 $(PYTEST) -m kernels
-	ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 $(PYTEST) -m kernels
+	@if [ "$(ISA_AVX2_PASS)" = 1 ] || [ ! -r /proc/cpuinfo ] || grep -qwE 'avx512f|avx_vnni|amx_tile' /proc/cpuinfo; then \
+		echo "ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 $(PYTEST) -m kernels"; \
+		ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 $(PYTEST) -m kernels; \
+	else \
+		echo "make test-isa: AVX2 pass skipped: this CPU has nothing above AVX2 (no avx512f, avx_vnni or amx_tile in /proc/cpuinfo), so make test ran these tests on its AVX2 kernels; ISA_AVX2_PASS=1 runs it anyway"; \
+	fi
 
 # The suite against the newest releases that pyproject's ranges allow, in a separate venv:
 # drift of a dependency shows up here on purpose, not in `make test` by accident.
