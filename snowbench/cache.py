@@ -139,8 +139,9 @@ def _size_from_env(var: str, default: int, example: str) -> int:
 
 
 DEFAULT_SCAN_MEMORY = 256 << 20
-# The run's scans this process keeps (remember_scans): scope = the run id, scans = {key: Scan}.
-_MEMORY: dict = {"scope": None, "scans": {}, "bytes": 0}
+# The run's scans this process keeps (remember_scans): scope = the run id, scans = {key: Scan},
+# budget = scan_memory_bytes() as the innermost block found it on entry.
+_MEMORY: dict = {"scope": None, "scans": {}, "bytes": 0, "budget": 0}
 _MEMORY_SCOPE: list[str] = []  # the scopes of the remember_scans() blocks this process is inside
 
 
@@ -165,6 +166,7 @@ def remember_scans(scope: str):
     if _MEMORY["scope"] != scope:
         forget_scans()
         _MEMORY["scope"] = scope
+    _MEMORY["budget"] = scan_memory_bytes() if scope else 0
     _MEMORY_SCOPE.append(scope)
     try:
         yield
@@ -174,35 +176,39 @@ def remember_scans(scope: str):
 
 def forget_scans() -> None:
     """Free the scans :func:`remember_scans` kept."""
-    _MEMORY.update(scope=None, scans={}, bytes=0)
+    _MEMORY.update(scope=None, scans={}, bytes=0, budget=0)
+
+
+def _remembering() -> bool:
+    """True inside a :func:`remember_scans` block with a scope."""
+    return bool(_MEMORY_SCOPE and _MEMORY_SCOPE[-1])
+
+
+def _own_meta(scan):
+    """A new Scan with the same fields (a Scan caches nothing) and a ``meta`` dict of its own."""
+    out = copy.copy(scan)
+    object.__setattr__(out, "meta", dict(scan.meta))
+    return out
 
 
 def _remembered(key: str):
     """A new Scan over the arrays kept for ``key``, or None."""
-    if not _MEMORY_SCOPE or not _MEMORY_SCOPE[-1]:
-        return None
-    kept = _MEMORY["scans"].get(key)
-    if kept is None:
-        return None
-    scan = copy.copy(kept)  # the Scan's fields only (it caches nothing), with a meta dict of its own
-    object.__setattr__(scan, "meta", dict(kept.meta))
-    return scan
+    kept = _MEMORY["scans"].get(key) if _remembering() else None
+    return None if kept is None else _own_meta(kept)
 
 
 def _remember(key: str, scan) -> None:
     """Keep ``scan`` for ``key`` when a remember_scans() block is open and the budget has room."""
-    if not _MEMORY_SCOPE or not _MEMORY_SCOPE[-1] or key in _MEMORY["scans"]:
+    if not _remembering() or key in _MEMORY["scans"]:
         return
     arrays = [getattr(scan, f) for f in _SCAN_FIELDS] + list(scan.meta.values())
     arrays = [a for a in arrays if isinstance(a, np.ndarray)]
     size = sum(a.nbytes for a in arrays)
-    if _MEMORY["bytes"] + size > scan_memory_bytes():
+    if _MEMORY["bytes"] + size > _MEMORY["budget"]:
         return
     for a in arrays:
         _seal(a)
-    kept = copy.copy(scan)  # its own meta dict: what the caller does to scan.meta stays out
-    object.__setattr__(kept, "meta", dict(scan.meta))
-    _MEMORY["scans"][key] = kept
+    _MEMORY["scans"][key] = _own_meta(scan)  # what the caller does to scan.meta stays out
     _MEMORY["bytes"] += size
 
 

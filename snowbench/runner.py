@@ -378,24 +378,21 @@ def _fill_cache_while_workers_start(executor: Executor, unit: WorkUnit) -> None:
     unit's timed calls. Nothing is kept in this process; a scan that fails to load is left to
     the unit, which reports it."""
     starting = getattr(executor, "starting", None)
-    if starting is None or not unit.cache or not starting():
+    if starting is None or not unit.cache or not cache_enabled() or not starting():
         return
-    with use_cache(unit.cache):
-        if not cache_enabled():
+    try:
+        ds = unit.dataset.build()
+    except Exception:  # noqa: BLE001 - the unit reports it
+        return
+    for idx in unit.scan_indices:
+        if not starting():
             return
         try:
-            ds = unit.dataset.build()
+            if ds.cache_protocol(int(idx)) is None:
+                return  # this dataset is not cached: loading here would only duplicate the work
+            ds.load(int(idx))
         except Exception:  # noqa: BLE001 - the unit reports it
             return
-        for idx in unit.scan_indices:
-            if not starting():
-                return
-            try:
-                if ds.cache_protocol(int(idx)) is None:
-                    return  # this dataset is not cached: loading here would only duplicate the work
-                ds.load(int(idx))
-            except Exception:  # noqa: BLE001 - the unit reports it
-                return
 
 
 def _store_results(store: RunStore, results, count: dict) -> None:
