@@ -30,6 +30,7 @@ import numpy as np
 
 from snowbench.base import SnowFilter
 from snowbench.errors import SnowbenchError
+from snowbench.executors.base import NUMBA_WARM_MODULE
 from snowbench.registry import datasets as dataset_registry
 from snowbench.registry import filters as filter_registry
 from snowbench.seen import SeenData, filter_seen_records
@@ -268,12 +269,6 @@ def preflight(fspecs: list[FilterSpec], dspecs: list[DatasetSpec], *, max_scans:
     dentries, dmeta = _build_datasets(dspecs, max_scans)
     _prepare_filters(built, fmeta, prepare)
     return Plan(fentries, fmeta, dentries, dmeta)
-
-
-#: The module whose import in a process executor's worker loads numba's one-time start-up
-#: (:func:`snowbench.executors.local._preload`); preloaded when a filter of the run says
-#: :attr:`~snowbench.SnowFilter.uses_numba`.
-NUMBA_WARM_MODULE = "snowbench._numba_warm"
 
 
 def worker_preload(filter_classes) -> tuple[str, ...]:

@@ -15,6 +15,10 @@ __all__ = ["UnitResult", "Executor", "ExecutorConfigError", "ExecutorLostError",
 #: Environment variable that tells a unit how many units run at once on this machine (learned
 #: filters size their thread pools by it). Set by every executor for the code it runs.
 WORKERS_ENV = "SNOWBENCH_WORKERS"
+#: The preload module whose import in a process executor's worker loads numba's one-time
+#: start-up (:func:`snowbench.executors.local._preload`; :func:`snowbench.plan.worker_preload`
+#: adds it when a filter of the run says :attr:`~snowbench.SnowFilter.uses_numba`).
+NUMBA_WARM_MODULE = "snowbench._numba_warm"
 DEFAULT_TIMEOUT_S = 600.0
 
 

@@ -17,7 +17,14 @@ from multiprocessing.connection import wait
 from typing import Any
 
 from snowbench.errors import ConfigError
-from snowbench.executors.base import DEFAULT_TIMEOUT_S, WORKERS_ENV, Executor, describe_exit, failed_result
+from snowbench.executors.base import (
+    DEFAULT_TIMEOUT_S,
+    NUMBA_WARM_MODULE,
+    WORKERS_ENV,
+    Executor,
+    describe_exit,
+    failed_result,
+)
 from snowbench.timing import on_warmup_done
 
 __all__ = ["SerialExecutor", "ProcessExecutor"]
@@ -173,12 +180,12 @@ PRELOAD = "preload"  # the message (PRELOAD, modules): import these modules befo
 
 def _preload(modules) -> None:
     """Import the filters' modules (while the coordinator still runs pre-flight); an import
-    error is left to the unit, which reports it. :data:`snowbench.plan.NUMBA_WARM_MODULE` among
-    them also loads numba's start-up (:func:`_warm_numba`)."""
+    error is left to the unit, which reports it. :data:`~snowbench.executors.base.NUMBA_WARM_MODULE`
+    among them also loads numba's start-up (:func:`_warm_numba`)."""
     import importlib
 
     for mod in modules:
-        if mod == "snowbench._numba_warm":  # snowbench.plan.NUMBA_WARM_MODULE (plan is not imported here)
+        if mod == NUMBA_WARM_MODULE:
             _warm_numba()
             continue
         try:
@@ -304,7 +311,7 @@ class ProcessExecutor(Executor):
 
     def start(self, fn, preload=()) -> None:
         """Spawn the workers now: their start-up (interpreter, imports, the ``preload`` modules,
-        numba's start-up when :data:`snowbench.plan.NUMBA_WARM_MODULE` is among them) overlaps
+        numba's start-up when :data:`~snowbench.executors.base.NUMBA_WARM_MODULE` is among them) overlaps
         the coordinator's work instead of following it. It may be called again (the CLI calls it
         once it has resolved the run's filters, pre-flight once it has built them): workers
         already started for ``fn`` are sent the ``preload`` modules they lack."""
