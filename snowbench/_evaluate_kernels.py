@@ -2,13 +2,13 @@
 prediction) table of a scan in one pass over its points.
 
 The numpy formulation (``searchsorted`` of the ranges, three label comparisons, an index
-array, ``bincount``) took 5-9 ms per WADS frame on the 2-core AMD EPYC VM, for each of the
-run's 60 scans; this loop takes well under 1 ms. Same bins as ``np.searchsorted(edges, range,
+array, ``bincount``) took 9.6 ms per WADS frame on the 2-core AMD EPYC VM, with the test suite
+running beside it, for each of a run's scans; this loop took 0.76 ms there. Same bins as ``np.searchsorted(edges, range,
 side="right")`` (a range equal to an edge goes to the bin above it; the comparisons are in
 float64, as numpy's), NaN, negative and infinite ranges in the last slot; ``tests/test_evaluate.py``
 checks the table against the per-bin confusion counts by brute force. Only
-:mod:`snowbench.evaluate` imports this module, on first use, so ``import snowbench`` never
-imports numba.
+:mod:`snowbench.evaluate` imports this module, and only in a process that has imported numba
+already, so ``import snowbench`` never imports numba.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ the last in point order, keeping the current winner of each pixel:
   ties between two entries go to the lower one, elevations beyond the table to its end ring);
 - column: ``floor((1 - 0.5 * (atan2(y, x) / pi + 1)) * W) mod W`` in float64, as
   :func:`snowbench.projection.azimuth_column`; a polynomial atan2 on SIMD lanes first, the
-  exact formula only where a point lies within 1e-4 columns of a column edge (2.2 of 5.0 ms
+  exact formula only where a point lies within 1e-4 columns of a column edge (2.3 against 5.1 ms
   per WADS frame on that machine);
 - winner of a pixel: a later point replaces the current one only when its range is strictly
   smaller, so equal ranges keep the lower index, which is what the stable sort gave. The ranges
@@ -136,7 +136,7 @@ def _columns_polynomial(xyz, width, col, near):
 def columns_kernel(xyz, width):
     """Column of every point (:func:`snowbench.projection.azimuth_column`, the float64 formula
     with ``atan2``), in two passes: :func:`_columns_polynomial` for every point, then the exact
-    formula for the few points it flags (~2e-4 of a WADS frame). The polynomial's error (< 5e-8
+    formula for the few points it flags (187 of 124,791 points, 1.5e-3, on WADS frame 042231). The polynomial's error (< 5e-8
     rad) is below the flagged margin for widths up to :data:`_POLYNOMIAL_MAX_WIDTH` (wider
     images take the exact formula for every point), so every other point's column is the
     exact one."""
