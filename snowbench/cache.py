@@ -149,10 +149,9 @@ def scan_memory_bytes() -> int:
     """The in-memory budget from ``SNOWBENCH_SCAN_MEMORY`` (bytes, or a K/M/G suffix): default
     256 MiB, but 0 (off) under an address-space limit (``ulimit -v``) when the variable is unset."""
     if not os.environ.get("SNOWBENCH_SCAN_MEMORY", "").strip():
-        import resource
+        from snowbench.executors.local import address_space_limit
 
-        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
-        if soft != resource.RLIM_INFINITY:
+        if address_space_limit() is not None:
             return 0
     return _size_from_env("SNOWBENCH_SCAN_MEMORY", DEFAULT_SCAN_MEMORY, "256M")
 
