@@ -107,6 +107,7 @@ def _worker_patches() -> None:
 
     import snowbench.cli  # noqa: F401 - what the console script, the real worker's __mp_main__, imports
     import snowbench.dataset as dataset
+    import snowbench.executors.local as local
     import snowbench.runner as runner
     import snowbench.sensors as sensors
     from snowbench.base import SnowFilter
@@ -126,6 +127,7 @@ def _worker_patches() -> None:
     wrap(runner, "measure_scan", "measures (counts, range bins, kept arrays, score sample)")
     wrap(runner, "finish_unit", "finish unit")
     wrap(dataset.Dataset, "scored_view", "scored view")
+    wrap(local, "_wait_until_quiet", "wait before timed calls until the coordinator has stored")
     send = mpc.Connection.send
 
     def traced_send(self, obj):

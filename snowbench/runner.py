@@ -60,7 +60,7 @@ from snowbench.progress import ScanProgress, tracker_for
 from snowbench.provenance import machine_info
 from snowbench.results import DEFAULT_RUNS_DIR, RECORD_COLUMNS, RunLockedError
 from snowbench.store import RunStore, new_manifest, new_run_id, read_invocation, read_manifest
-from snowbench.timing import timed_call, warmup_done
+from snowbench.timing import before_timed_calls, timed_call, warmup_done
 
 __all__ = [
     "FilterSpec", "DatasetSpec", "WorkUnit", "UnitResult", "Executor", "SerialExecutor",
@@ -149,6 +149,9 @@ def _run_scan(unit: WorkUnit, filt, ds, idx: int, first: bool, rec: dict, res: U
         # Warm-up must not leak state into the timed pass of a stateful filter.
         filt.reset()
         warmup_done()
+    if not state.get("timed_calls_began"):  # once a unit, also when its first scan failed to load
+        state["timed_calls_began"] = True
+        before_timed_calls(unit.unit_id)
     if one_call:
         (mask, score), ms = timed_call(call, scan, device=device)
     else:

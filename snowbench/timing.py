@@ -12,9 +12,10 @@ import time
 
 import numpy as np
 
-__all__ = ["timed_call", "cuda_sync", "on_warmup_done", "warmup_done"]
+__all__ = ["timed_call", "cuda_sync", "on_warmup_done", "warmup_done", "set_before_timed_calls", "before_timed_calls"]
 
 _WARMUP_DONE: list = []  # one-shot callbacks of this process, run when a unit's warm-up has ended
+_BEFORE_TIMED: list = [None]  # this process's hook before a unit's first timed call (or None)
 
 
 def cuda_sync(device: str) -> None:
@@ -43,6 +44,21 @@ def warmup_done() -> None:
     untimed warm-up calls of a unit's first scan, none included."""
     while _WARMUP_DONE:
         _WARMUP_DONE.pop(0)()
+
+
+def set_before_timed_calls(fn) -> None:
+    """Call ``fn(unit_id)`` before the first timed call of every unit this process runs, from
+    now on (``None``: nothing). The process executor's workers use it to wait until their
+    coordinator has stored the previous unit's result, so that no storage work of the
+    coordinator overlaps a timed call (:mod:`snowbench.executors.local`)."""
+    _BEFORE_TIMED[0] = fn
+
+
+def before_timed_calls(unit_id: str) -> None:
+    """The hook of :func:`set_before_timed_calls`; the runner calls it once a unit, after the
+    warm-up and before the first timed call."""
+    if _BEFORE_TIMED[0] is not None:
+        _BEFORE_TIMED[0](unit_id)
 
 
 def median_ms(latencies_ms) -> float:

@@ -25,7 +25,7 @@ from snowbench.executors.base import (
     describe_exit,
     failed_result,
 )
-from snowbench.timing import on_warmup_done
+from snowbench.timing import on_warmup_done, set_before_timed_calls
 
 __all__ = ["SerialExecutor", "ProcessExecutor"]
 
@@ -146,6 +146,7 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
     on_warmup_done(_resume_gc)
     os.environ[WORKERS_ENV] = str(jobs)
     _preload(preload)
+    set_before_timed_calls(lambda unit_id: _wait_until_quiet(conn, unit_id))
     conn.send(("ready", None, os.getpid()))
     while True:
         try:
@@ -156,6 +157,8 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
             _exit_now(conn)
         if isinstance(unit, tuple) and unit[:1] == (PRELOAD,):  # modules named after the spawn
             _preload(unit[1])
+            continue
+        if isinstance(unit, tuple) and unit[:1] == (QUIET,):  # for a unit that timed nothing
             continue
 
         def on_scan(idx, _uid=unit.unit_id):
@@ -176,6 +179,25 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
 
 
 PRELOAD = "preload"  # the message (PRELOAD, modules): import these modules before the next unit
+QUIET = "quiet"  # the message (QUIET, unit_id): the coordinator has stored what came before that unit
+
+
+def _wait_until_quiet(conn, unit_id: str) -> None:
+    """Before the first timed call of unit ``unit_id``: wait for the coordinator's (QUIET,
+    unit_id). The coordinator gives a worker its next unit before it stores the last one's result
+    (:meth:`ProcessExecutor.map_unordered`), so the unit's set-up, scan loads and warm-up run
+    meanwhile, and says QUIET once it has stored it: no storage work of the coordinator overlaps
+    a timed call. A QUIET of another unit (one that timed nothing) is skipped; a lost
+    coordinator ends the wait (the unit's result then has nowhere to go)."""
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if isinstance(msg, tuple) and msg[:1] == (QUIET,) and msg[1] == unit_id:
+            return
+        if isinstance(msg, tuple) and msg[:1] == (PRELOAD,):
+            _preload(msg[1])
 
 
 def _preload(modules) -> None:
@@ -247,10 +269,21 @@ class _Worker:
         self.unit = None
         self.scan: int | None = None
         self.since = time.monotonic()
+        self.quiet_sent = True  # the coordinator said QUIET for the unit it runs (none yet)
 
     def assign(self, unit) -> None:
         self.unit, self.scan, self.since = unit, None, time.monotonic()
         self.conn.send(unit)
+        self.quiet_sent = False
+
+    def say_quiet(self) -> None:
+        """Tell the worker that the coordinator stores nothing now (:func:`_wait_until_quiet`)."""
+        if not self.quiet_sent:
+            self.quiet_sent = True
+            try:
+                self.conn.send((QUIET, self.unit.unit_id))
+            except (OSError, ValueError):
+                pass  # a dead worker: its sentinel says so
 
     def request_stop(self) -> None:
         """Tell the worker to end (it exits at once, :func:`_exit_now`); :meth:`reap` waits for it."""
@@ -289,6 +322,10 @@ class ProcessExecutor(Executor):
     timeout_s : float or None
         A worker that sends no sign of progress for this long (the setup of a unit, or one scan
         with its warm-up) is killed and its unit recorded as failed. ``None``: no limit.
+
+    A worker is given its next unit before the caller stores the result it just sent, and waits
+    for the caller to ask for more before that unit's first timed call (after its set-up and
+    warm-up; :func:`_wait_until_quiet`): storing overlaps untimed work only.
 
     When ``map_unordered`` has yielded its last result its workers are told to end and end at
     once (:func:`_exit_now`); :meth:`shutdown` waits for them (the runner calls it after the
@@ -391,18 +428,28 @@ class ProcessExecutor(Executor):
         pending: deque = deque(units)
         idle = self._take_ready(fn)
         busy: list[_Worker] = []
+        def assign_pending():
+            while pending and len(busy) < self.jobs:
+                w = idle.pop() if idle else _Worker(ctx, fn, self.jobs)
+                w.assign(pending.popleft())
+                busy.append(w)
+
         try:
             while pending or busy:
-                while pending and len(busy) < self.jobs:
-                    w = idle.pop() if idle else _Worker(ctx, fn, self.jobs)
-                    w.assign(pending.popleft())
-                    busy.append(w)
+                assign_pending()
+                for w in busy:  # the caller has stored what it was given: timed calls may begin
+                    w.say_quiet()
                 ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], self._wait_timeout(busy)))
+                finished = []
                 for w in list(busy):
                     out = self._outcome(w, ready)
                     if out is not None:
                         busy.remove(w)
-                        yield self._settle(w, out, idle)
+                        finished.append(self._settle(w, out, idle))
+                # The next units set up and warm up while the caller stores these results; their
+                # timed calls wait for the QUIET above, sent when the caller asks for more.
+                assign_pending()
+                yield from finished
         finally:
             for w in busy:
                 w.kill()
