@@ -50,6 +50,7 @@ __all__ = [
     "load_run",
     "summarize",
     "summarize_parquet",
+    "summarize_parquet_once",
     "in_sample_columns",
     "DEFAULT_RUNS_DIR",
 ]
@@ -379,6 +380,29 @@ def summarize_parquet(path, metrics=None, zero_division="nan", in_sample: dict |
     return pd.DataFrame(rows)
 
 
+_SUMMARY_MEMO: dict = {}  # (file identity, arguments) -> summary DataFrame (summarize_parquet_once)
+_SUMMARY_MEMO_SIZE = 8
+
+
+def summarize_parquet_once(path, metrics=None, zero_division="nan", in_sample: dict | None = None):
+    """:func:`summarize_parquet`, computed once per process for the same file and arguments:
+    a finished run's summary is written by ``RunStore.finalize`` and then read again by the
+    history and by the CLI's tables. The file is identified by its resolved path, inode,
+    modification time and size (every write of ``records.parquet`` replaces the file), so a
+    rewritten file is summarised again. Returns a copy (callers may change it)."""
+    metrics = M.default_metrics() if metrics is None else tuple(metrics)
+    st = os.stat(path)
+    key = (str(Path(path).resolve()), st.st_ino, st.st_mtime_ns, st.st_size, metrics, str(zero_division),
+           json.dumps(in_sample, sort_keys=True, default=str))
+    summary = _SUMMARY_MEMO.get(key)
+    if summary is None:
+        summary = summarize_parquet(path, metrics, zero_division, in_sample=in_sample)
+        while len(_SUMMARY_MEMO) >= _SUMMARY_MEMO_SIZE:
+            _SUMMARY_MEMO.pop(next(iter(_SUMMARY_MEMO)))
+        _SUMMARY_MEMO[key] = summary
+    return summary.copy()
+
+
 def _label_columns(row: dict, g, metrics, zero_division) -> None:
     if row["labelled"]:
         counts = _counts_rows(g)
@@ -486,11 +510,12 @@ class RunResult:
 
     def summary(self, metrics=None, zero_division="nan"):
         """:func:`summarize` of the records, with the manifest's in-sample columns; streamed from
-        ``records.parquet`` when the run has it (:func:`summarize_parquet`)."""
+        ``records.parquet`` when the run has it (:func:`summarize_parquet`, once per process
+        for the same file: :func:`summarize_parquet_once`)."""
         in_sample = self.manifest.get("in_sample", {})
         pq = self.path / "records.parquet"
         if pq.exists():
-            return summarize_parquet(pq, metrics, zero_division, in_sample=in_sample)
+            return summarize_parquet_once(pq, metrics, zero_division, in_sample=in_sample)
         return summarize(self.records, metrics, zero_division, in_sample=in_sample)
 
     def arrays(self, dataset_key: str, scan_index: int) -> dict:

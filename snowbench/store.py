@@ -53,7 +53,7 @@ from snowbench.results import (
     fsync_file,
     load_run,
     records_csv_text,
-    summarize_parquet,
+    summarize_parquet_once,
     write_json,
 )
 from snowbench.seen import in_sample_from_meta
@@ -478,7 +478,7 @@ class RunStore:
         import pandas as pd
 
         in_sample = self.manifest.get("in_sample", {})
-        summary = summarize_parquet(self.path / "records.parquet", in_sample=in_sample)
+        summary = summarize_parquet_once(self.path / "records.parquet", in_sample=in_sample)
         atomic_write_text(self.path / "summary.csv", (summary if len(summary) else pd.DataFrame()).to_csv(index=False))
         complete = all(u.unit_id in index for u in units)
         failed = {u.unit_id: index[u.unit_id]["error"] for u in units if index.get(u.unit_id, {}).get("error")}

@@ -136,3 +136,29 @@ def test_process_pool_gives_the_serial_results(tmp_path):
     pd.testing.assert_frame_equal(a, b)
     executor = json.loads((pooled / "manifest.json").read_text())["executor"]
     assert executor == {"kind": "process", "jobs": 2, "isolated": True, "timeout_s": 600.0}
+
+
+def test_a_run_summary_is_computed_once_per_file_and_again_when_the_file_changes(tmp_path, monkeypatch):
+    path = run_benchmark(FILTERS, [DatasetSpec.of("toy", n_scans=3)], run_dir=tmp_path / "r",
+                         executor=SerialExecutor(), keep_arrays=0)
+    run = R.load_run(path)
+    pq = path / "records.parquet"
+    in_sample = run.manifest.get("in_sample", {})
+    fresh = R.summarize_parquet(pq, in_sample=in_sample)
+    calls = []
+    real = R.summarize_parquet
+    monkeypatch.setattr(R, "summarize_parquet", lambda *a, **k: calls.append(1) or real(*a, **k))
+    first = run.summary()  # finalize computed it in this process: no new computation
+    pd.testing.assert_frame_equal(first, fresh)
+    assert calls == []
+    first.loc[:, "n_scans"] = -1  # a copy: changing it changes nothing remembered
+    pd.testing.assert_frame_equal(run.summary(), fresh)
+    pd.testing.assert_frame_equal(R.summarize(run.records, in_sample=in_sample), fresh, check_dtype=False)
+    assert calls == []
+    tmp = tmp_path / "rewritten.parquet"
+    tmp.write_bytes(pq.read_bytes())
+    os.replace(tmp, pq)  # the same rows in a new file, as every write of records.parquet makes one
+    pd.testing.assert_frame_equal(run.summary(), fresh)
+    assert calls == [1]
+    run.summary(metrics=("precision", "recall"))  # other arguments: computed for them
+    assert calls == [1, 1]

@@ -78,8 +78,8 @@ def cmd_run(args) -> int:
             )
     except RunInterrupted as exc:
         return interrupted(exc, "run", exc.run_dir)
-    record_history(args, path)  # the run history (snowbench/history/cli.py)
     run = load_run(path)
+    record_history(args, run)  # the run history (snowbench/history/cli.py)
     print(_summary_text(run, args))
     errs = int(run.manifest.get("n_errors", 0))
     if errs:
@@ -193,7 +193,8 @@ def cmd_study(args, rest) -> int:
 
 
 def record_history(args, run_dir) -> None:
-    """Record a finished run in the history unless --no-history (a failure is a warning only)."""
+    """Record a finished run (a path or a loaded RunResult) in the history unless --no-history
+    (a failure is a warning only)."""
     from snowbench.history.cli import record_after_run
 
     record_after_run(args, run_dir)

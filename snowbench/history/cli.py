@@ -28,7 +28,8 @@ def add_history_options(sp) -> None:
 
 
 def record_after_run(args, run_dir) -> None:
-    """Record the finished run at ``run_dir`` unless ``--no-history``. Never fails the run: a
+    """Record the finished run at ``run_dir`` (a path or a loaded
+    :class:`~snowbench.results.RunResult`) unless ``--no-history``. Never fails the run: a
     history that cannot be written is one warning line on stderr."""
     if getattr(args, "no_history", False):
         return

@@ -222,19 +222,23 @@ class History:
     def has_run(self, run_id: str) -> bool:
         return self.con.execute("SELECT 1 FROM runs WHERE run_id = ?", [run_id]).fetchone() is not None
 
-    def add_run(self, run_dir: str | os.PathLike) -> tuple[str, bool]:
-        """Record the run at ``run_dir``; (run id, False) when it was already recorded as it is.
-        A run whose manifest changed since it was recorded (finished again by ``snowbench run
-        --resume RUN --retry-failed``) replaces its earlier entry."""
-        from snowbench.results import load_run, summarize
+    def add_run(self, run_dir) -> tuple[str, bool]:
+        """Record the run at ``run_dir`` (a path, or a :class:`~snowbench.results.RunResult`
+        already loaded); (run id, False) when it was already recorded as it is. A run whose
+        manifest changed since it was recorded (finished again by ``snowbench run --resume RUN
+        --retry-failed``) replaces its earlier entry."""
+        from snowbench.results import RunResult, load_run, summarize
 
-        run = load_run(run_dir)
+        run = run_dir if isinstance(run_dir, RunResult) else load_run(run_dir)
         rid = str(run.run_id)
         row = self.con.execute("SELECT manifest FROM runs WHERE run_id = ?", [rid]).fetchone()
         if row is not None and row[0] == _js(run.manifest):
             return rid, False
         records = run.records
-        summary = summarize(records, in_sample=run.manifest.get("in_sample", {}))  # = run.summary(), records read once
+        if (run.path / "records.parquet").exists():  # the summary finalize computed (summarize_parquet_once)
+            summary = run.summary()
+        else:  # a run of an older snowbench: records read once
+            summary = summarize(records, in_sample=run.manifest.get("in_sample", {}))
         self.con.execute("BEGIN TRANSACTION")
         try:
             if row is not None:
@@ -353,7 +357,8 @@ def open_history(path: str | os.PathLike, write: bool = False, timeout_s: float 
     return History(path, write=write, timeout_s=timeout_s)
 
 
-def record_run(run_dir: str | os.PathLike, path: str | os.PathLike, timeout_s: float = DEFAULT_TIMEOUT_S) -> tuple[str, bool]:
-    """Record the finished run at ``run_dir`` in the history at ``path``: (run id, newly added)."""
+def record_run(run_dir, path: str | os.PathLike, timeout_s: float = DEFAULT_TIMEOUT_S) -> tuple[str, bool]:
+    """Record the finished run at ``run_dir`` (a path or a loaded
+    :class:`~snowbench.results.RunResult`) in the history at ``path``: (run id, newly added)."""
     with open_history(path, write=True, timeout_s=timeout_s) as h:
         return h.add_run(run_dir)
