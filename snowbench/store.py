@@ -472,8 +472,7 @@ class RunStore:
         manifest."""
         self.check_writer()
         index: dict[str, dict] = {}  # unit id -> {"error", "files"} of every stored part
-        self._write_records(units, index)
-        self._write_score_samples(units)
+        self._write_tables(units, index)
         self._sync_arrays(index)
         import pandas as pd
 
@@ -489,6 +488,28 @@ class RunStore:
             # A run with failed scans keeps it: --retry-failed reruns those units from it.
             shutil.rmtree(self.path / "parts", ignore_errors=True)
         return self.manifest
+
+    def _write_tables(self, units: list[WorkUnit], index: dict) -> None:
+        """:meth:`_write_records` and, in a second thread, :meth:`_write_score_samples`: their
+        files are separate and DuckDB releases the GIL while it runs a query, so on two cores
+        they take about the time of the longer one. One thread after the other under an
+        address-space limit (``ulimit -v``), where a thread's stack and malloc arena count."""
+        from snowbench.executors.local import address_space_limit
+
+        if address_space_limit() is not None:
+            self._write_records(units, index)
+            self._write_score_samples(units)
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(1, thread_name_prefix="finalize-scores") as pool:
+            samples = pool.submit(self._write_score_samples, units)
+            try:
+                self._write_records(units, index)
+            finally:
+                exc = samples.exception()
+            if exc is not None:
+                raise exc
 
     def _write_records(self, units: list[WorkUnit], index: dict) -> None:
         """records.parquet / records.csv and range_bins.parquet / range_bins.csv from the parts
