@@ -60,6 +60,36 @@ def test_a_second_start_sends_the_missing_modules_to_the_started_worker():
     assert w.proc.exitcode == 0
 
 
+@pytest.mark.slow
+def test_a_worker_started_before_its_modules_are_known_waits_for_them_then_runs():
+    import time
+
+    ex = ProcessExecutor(jobs=1)
+    ex.start(run_unit, preload=None)  # what the CLI does before it resolves the run's filters
+    (w,) = ex._ready
+    time.sleep(3.0)  # long enough to import everything it imports by itself
+    assert ex.starting() and w.awaits_preload  # it has not said it is ready: it waits for the list
+    ex.start(run_unit, preload=("json",))
+    assert ex._ready == [w] and w.preload == ("json",) and not w.awaits_preload
+    assert w.conn.poll(60)  # now it says it is ready
+    results = list(ex.map_unordered(run_unit, _units()))
+    assert len(results) == 2 and all(not r.error for r in results)
+    ex.shutdown()
+    assert w.proc.exitcode == 0
+
+
+@pytest.mark.slow
+def test_a_worker_waiting_for_its_modules_runs_a_unit_sent_instead():
+    ex = ProcessExecutor(jobs=1)
+    ex.start(run_unit, preload=None)  # the list never comes (no pre-flight start call)
+    (w,) = ex._ready
+    results = list(ex.map_unordered(run_unit, _units()))
+    assert len(results) == 2 and all(not r.error for r in results)
+    assert list(ex._ending) == [w]  # the same worker ran them
+    ex.shutdown()
+    assert w.proc.exitcode == 0
+
+
 def _write_then_exit(conn) -> None:
     import sys
 

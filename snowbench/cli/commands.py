@@ -68,6 +68,8 @@ def cmd_run(args) -> int:
     executor = _executor(args)
     try:
         with executor:
+            if executor.kind == "process":  # its worker starts now; the filters' modules follow
+                executor.start(run_unit, preload=None)
             inv = _resolved_invocation(args)
             _start_workers(executor, inv["filters"], run_unit)
             path = run_benchmark(
@@ -89,10 +91,11 @@ def cmd_run(args) -> int:
 
 
 def _start_workers(executor, filter_specs, unit_fn) -> None:
-    """Start the process executor's workers now, with the filters' modules to preload (and
-    numba's start-up when a filter uses numba: :func:`snowbench.plan.worker_preload`), so that
-    their start-up overlaps the rest of the coordinator's set-up; pre-flight's own ``start``
-    call then finds them started. An unknown or broken filter is left to pre-flight."""
+    """Send the process executor's workers (started before the run was resolved) the filters'
+    modules to preload (and numba's start-up when a filter uses numba:
+    :func:`snowbench.plan.worker_preload`), so that their start-up overlaps the rest of the
+    coordinator's set-up; pre-flight's own ``start`` call then finds them started. An unknown
+    or broken filter is left to pre-flight (whose ``start`` call sends the list then)."""
     if executor.kind != "process":
         return
     from snowbench.plan import worker_preload

@@ -135,7 +135,7 @@ def _resume_gc() -> None:
         gc.enable()
 
 
-def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
+def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...] | None) -> None:
     # The coordinator handles Ctrl-C (it stops the workers and keeps what finished).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # Imports and the first unit's warm-up (numba's first call imports and builds its compiler
@@ -145,12 +145,20 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
     gc.disable()
     on_warmup_done(_resume_gc)
     os.environ[WORKERS_ENV] = str(jobs)
-    _preload(preload)
+    first = _NO_MESSAGE  # a message read before the loop (see below)
+    if preload is None:  # spawned before the run's filters were known: their modules follow
+        try:
+            first = conn.recv()
+        except (EOFError, OSError):
+            return
+        if isinstance(first, tuple) and first[:1] == (PRELOAD,):
+            preload, first = first[1], _NO_MESSAGE
+    _preload(preload or ())
     set_before_timed_calls(lambda unit_id: _wait_until_quiet(conn, unit_id))
     conn.send(("ready", None, os.getpid()))
     while True:
         try:
-            unit = conn.recv()
+            unit, first = (conn.recv() if first is _NO_MESSAGE else first), _NO_MESSAGE
         except (EOFError, OSError):
             return  # the coordinator is gone
         if unit is None:
@@ -179,6 +187,7 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...]) -> None:
 
 
 PRELOAD = "preload"  # the message (PRELOAD, modules): import these modules before the next unit
+_NO_MESSAGE = object()
 QUIET = "quiet"  # the message (QUIET, unit_id): the coordinator has stored what came before that unit
 
 
@@ -257,11 +266,14 @@ def _out_of_memory(exc: BaseException | None = None) -> str:
 
 
 class _Worker:
-    def __init__(self, ctx, fn, jobs: int, preload: tuple[str, ...] = ()) -> None:
+    def __init__(self, ctx, fn, jobs: int, preload: tuple[str, ...] | None = ()) -> None:
         self.fn = fn
-        self.preload = tuple(preload)  # the modules it imports (at start, or sent after)
+        self.awaits_preload = preload is None  # it waits for a PRELOAD message before it is ready
+        preload = () if preload is None else tuple(preload)
+        self.preload = preload  # the modules it imports (at start, or sent after)
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, preload, os.getpid()), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, None if self.awaits_preload else preload,
+                                                           os.getpid()), daemon=True)
         with _spawn_env():
             self.proc.start()
         child.close()  # so that a dead worker reads as EOF here
@@ -350,20 +362,26 @@ class ProcessExecutor(Executor):
         """Spawn the workers now: their start-up (interpreter, imports, the ``preload`` modules,
         numba's start-up when :data:`~snowbench.executors.base.NUMBA_WARM_MODULE` is among them) overlaps
         the coordinator's work instead of following it. It may be called again (the CLI calls it
-        once it has resolved the run's filters, pre-flight once it has built them): workers
-        already started for ``fn`` are sent the ``preload`` modules they lack."""
+        first with ``preload=None``, before it resolves the run's filters, then with their
+        modules; pre-flight once it has built them): workers already started for ``fn`` are sent
+        the ``preload`` modules they lack. A worker started with ``preload=None`` imports its own
+        modules, then waits for that second call before it says it is ready (so that
+        :meth:`starting` stays true until its numba start-up is done too); given a unit instead,
+        it runs it."""
         ctx = multiprocessing.get_context("spawn")
-        preload = tuple(preload)
         for w in self._ready:
+            if w.fn is not fn or not w.proc.is_alive() or preload is None:
+                continue
             missing = tuple(m for m in preload if m not in w.preload)
-            if w.fn is fn and missing and w.proc.is_alive():
+            if missing or w.awaits_preload:
                 try:
                     w.conn.send((PRELOAD, missing))
                     w.preload += missing
+                    w.awaits_preload = False
                 except (OSError, ValueError):
                     pass  # a dead worker: map_unordered stops it and starts another
         while len(self._ready) < self.jobs:
-            self._ready.append(_Worker(ctx, fn, self.jobs, preload))
+            self._ready.append(_Worker(ctx, fn, self.jobs, None if preload is None else tuple(preload)))
 
     def starting(self) -> bool:
         """True while every worker :meth:`start` spawned is still starting (none has sent a
