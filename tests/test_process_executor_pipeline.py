@@ -74,7 +74,7 @@ def test_the_next_unit_sets_up_while_the_result_is_stored_and_times_only_after(t
     for uid, a, b in timed:
         for sid, s0, s1 in stores:
             assert b <= s0 or a >= s1, f"a timed call of {uid} overlapped the storing of {sid}"
-    for prev, unit in zip(stores, units[1:]):
+    for prev, unit in zip(stores[:-1], units[1:], strict=True):
         # each later unit started (set-up, scan loads, warm-up) while the one before was stored
         assert started[unit.unit_id] < prev[2], unit.unit_id
 
