@@ -187,7 +187,7 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...] | None) -> None:
 
 
 PRELOAD = "preload"  # the message (PRELOAD, modules): import these modules before the next unit
-_NO_MESSAGE = object()
+_NO_MESSAGE = object()  # _worker_loop: no message was read ahead of its loop
 QUIET = "quiet"  # the message (QUIET, unit_id): the coordinator has stored what came before that unit
 
 
@@ -446,6 +446,7 @@ class ProcessExecutor(Executor):
         pending: deque = deque(units)
         idle = self._take_ready(fn)
         busy: list[_Worker] = []
+
         def assign_pending():
             while pending and len(busy) < self.jobs:
                 w = idle.pop() if idle else _Worker(ctx, fn, self.jobs)
