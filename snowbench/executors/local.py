@@ -151,7 +151,7 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...] | None) -> None:
             first = conn.recv()
         except (EOFError, OSError):
             return
-        if isinstance(first, tuple) and first[:1] == (PRELOAD,):
+        if _kind(first) == PRELOAD:
             preload, first = first[1], _NO_MESSAGE
     _preload(preload or ())
     set_before_timed_calls(lambda unit_id: _wait_until_quiet(conn, unit_id))
@@ -163,10 +163,10 @@ def _worker_loop(conn, fn, jobs: int, preload: tuple[str, ...] | None) -> None:
             return  # the coordinator is gone
         if unit is None:
             _exit_now(conn)
-        if isinstance(unit, tuple) and unit[:1] == (PRELOAD,):  # modules named after the spawn
+        if _kind(unit) == PRELOAD:  # modules named after the spawn
             _preload(unit[1])
             continue
-        if isinstance(unit, tuple) and unit[:1] == (QUIET,):  # for a unit that timed nothing
+        if _kind(unit) == QUIET:  # for a unit that timed nothing
             continue
 
         def on_scan(idx, _uid=unit.unit_id):
@@ -191,6 +191,11 @@ _NO_MESSAGE = object()  # _worker_loop: no message was read ahead of its loop
 QUIET = "quiet"  # the message (QUIET, unit_id): the coordinator has stored what came before that unit
 
 
+def _kind(msg) -> str | None:
+    """PRELOAD or QUIET for those messages from the coordinator; None for a unit or ``None``."""
+    return msg[0] if isinstance(msg, tuple) and msg else None
+
+
 def _wait_until_quiet(conn, unit_id: str) -> None:
     """Before the first timed call of unit ``unit_id``: wait for the coordinator's (QUIET,
     unit_id). The coordinator gives a worker its next unit before it stores the last one's result
@@ -203,9 +208,9 @@ def _wait_until_quiet(conn, unit_id: str) -> None:
             msg = conn.recv()
         except (EOFError, OSError):
             return
-        if isinstance(msg, tuple) and msg[:1] == (QUIET,) and msg[1] == unit_id:
+        if _kind(msg) == QUIET and msg[1] == unit_id:
             return
-        if isinstance(msg, tuple) and msg[:1] == (PRELOAD,):
+        if _kind(msg) == PRELOAD:
             _preload(msg[1])
 
 
@@ -381,7 +386,7 @@ class ProcessExecutor(Executor):
                 except (OSError, ValueError):
                     pass  # a dead worker: map_unordered stops it and starts another
         while len(self._ready) < self.jobs:
-            self._ready.append(_Worker(ctx, fn, self.jobs, None if preload is None else tuple(preload)))
+            self._ready.append(_Worker(ctx, fn, self.jobs, preload))
 
     def starting(self) -> bool:
         """True while every worker :meth:`start` spawned is still starting (none has sent a
