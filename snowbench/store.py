@@ -502,14 +502,10 @@ class RunStore:
             return
         from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(1, thread_name_prefix="finalize-scores") as pool:
+        with ThreadPoolExecutor(1, thread_name_prefix="finalize-scores") as pool:  # its exit waits for the thread
             samples = pool.submit(self._write_score_samples, units)
-            try:
-                self._write_records(units, index)
-            finally:
-                exc = samples.exception()
-            if exc is not None:
-                raise exc
+            self._write_records(units, index)
+            samples.result()
 
     def _write_records(self, units: list[WorkUnit], index: dict) -> None:
         """records.parquet / records.csv and range_bins.parquet / range_bins.csv from the parts
