@@ -470,3 +470,53 @@ def test_process_executor_is_starting_until_its_worker_is_ready():
         time.sleep(0.05)
     assert not ex.starting() and ex._ready[0].conn.recv()[0] == "ready"
     ex.shutdown()
+
+
+def _jsonable_by_asdict(obj):
+    """The cache key's JSON form as ``dataclasses.asdict`` gives it (the reference)."""
+    from dataclasses import asdict, is_dataclass
+
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return {"__class__": type(obj).__qualname__, **{k: _jsonable_by_asdict(v) for k, v in asdict(obj).items()}}
+    if isinstance(obj, dict):
+        return {str(k): _jsonable_by_asdict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable_by_asdict(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.integer, np.floating, np.bool_)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def test_key_json_equals_the_asdict_form_on_real_and_nested_protocols(wads_root):
+    """The key's JSON form reads dataclass fields instead of deep-copying them (asdict) and
+    gives the same value: on every wads-mini scan's protocol (its sensor profile a dataclass of
+    arrays), and on dataclasses nested in fields, lists, tuples and dicts."""
+    from dataclasses import dataclass, field
+
+    ds = WADSDataset(root=wads_root)
+    protocols = [ds.cache_protocol(i) for i in range(len(ds))]
+    assert any(hasattr(p.get("profile"), "__dataclass_fields__") for p in protocols)
+
+    @dataclass(frozen=True)
+    class Inner:
+        a: np.ndarray
+        b: tuple = (1, 2.5)
+
+    @dataclass
+    class Outer:
+        inner: Inner
+        many: list = field(default_factory=list)
+        by_key: dict = field(default_factory=dict)
+        where: Path = Path("/x")
+        n: np.int64 = np.int64(3)
+
+    nested = {"o": Outer(Inner(np.arange(3.0)), [Inner(np.zeros(2), (np.float32(1.5),))], {7: Inner(np.ones(1))}),
+              "t": (Inner(np.arange(2)), [np.bool_(True)]), 3: Path("/y")}
+    for p in protocols + [nested]:
+        got = cache._jsonable(p)
+        assert got == _jsonable_by_asdict(p)
+        assert json.dumps(got, sort_keys=True) == json.dumps(_jsonable_by_asdict(p), sort_keys=True)
