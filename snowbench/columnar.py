@@ -48,11 +48,15 @@ def sample_manifest_entry() -> dict:
             "key": "uniform [0, 1) per scored point from numpy default_rng([seed, crc32('<filter_key>/<scan_id>')])"}
 
 
-def point_keys(filter_key: str, scan_id: str, n: int, seed: int = SCORE_SAMPLE_SEED) -> np.ndarray:
+def point_keys(filter_key: str, scan_id: str, n: int, seed: int = SCORE_SAMPLE_SEED,
+               out: np.ndarray | None = None) -> np.ndarray:
     """(n,) float64 keys of the scored points of one scan, in point order; the same for the
-    same (seed, filter key, scan id), whichever process or unit computes them."""
+    same (seed, filter key, scan id), whichever process or unit computes them. ``out``: a
+    float64 array of at least n elements to write them into (its first n are returned)."""
     g = np.random.default_rng([int(seed), zlib.crc32(f"{filter_key}/{scan_id}".encode())])
-    return g.random(int(n))
+    if out is None:
+        return g.random(int(n))
+    return g.random(out=out[:int(n)])
 
 
 def _empty() -> dict:

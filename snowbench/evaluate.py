@@ -179,9 +179,20 @@ def _score_sample(o: ScanOutcome, res, state: dict) -> None:
     """Add the scan's scored points whose keys (:mod:`snowbench.columnar`) are below the unit's
     threshold to its candidates; when more than twice SCORE_SAMPLE_TOTAL are held, keep the
     SCORE_SAMPLE_TOTAL smallest and make the largest of them the threshold. A point of the final
-    sample is never dropped (its key is below every threshold), so the unit's sample is exact."""
+    sample is never dropped (its key is below every threshold), so the unit's sample is exact.
+
+    In a process that has imported numba already (as for :func:`binned_counts`), the candidates
+    live in one set of growing columns (:class:`_Candidates`, numba kernels of
+    :mod:`snowbench._evaluate_kernels`); otherwise in a list of per-scan chunks cut with
+    :func:`~snowbench.columnar.bottom_k`. Both keep the same rows in the same order."""
     view = o.view
     if view.score is None or view.label is None:
+        return
+    if "candidates" in state or ("score_sample" not in state and _kernels_loaded()):
+        cand = state.get("candidates")
+        if cand is None:
+            cand = state["candidates"] = _Candidates()
+        cand.add(np.asarray(view.label), np.asarray(view.score), o.unit.filter_key, o.scan.source_id, o.index)
         return
     label = view.label
     scored = np.flatnonzero(label >= 0)
@@ -202,10 +213,80 @@ def _score_sample(o: ScanOutcome, res, state: dict) -> None:
         state["n_held"], state["score_threshold"] = k, float(kept["key"].max())
 
 
+def _kernels_loaded() -> bool:
+    """True when this process has imported numba (numba's start-up, about 1 s, is not worth it
+    for the measures alone)."""
+    return "numba" in sys.modules
+
+
 def _finish_score_sample(res, state: dict) -> None:
+    if "candidates" in state:
+        res.score_sample = state.pop("candidates").sample()
+        return
     chunks = state.get("score_sample")
     if chunks is not None:
         res.score_sample = {**bottom_k(chunks, _columnar.SCORE_SAMPLE_TOTAL), "n_scored": np.int64(state["n_scored"])}
+
+
+class _Candidates:
+    """A unit's score-sample candidates as one set of columns (the SAMPLE_COLUMNS) that grow
+    as scans are added: the numba path of :func:`_score_sample`. Per WADS frame it saves the
+    ``flatnonzero``, comparison, gathers and chunk joins of the numpy path: the 12 wads-mini
+    frames as one unit (random scores, two cuts) took 33-39 ms here against 48-55 ms there, in
+    interleaved rounds on the 2-core AMD EPYC VM; a third of what is left is drawing the keys."""
+
+    def __init__(self) -> None:
+        self.cols = {name: np.empty(0, dt) for name, dt in _columnar.SAMPLE_COLUMNS.items()}
+        self.n = 0               # rows held
+        self.n_scored = 0        # scored points seen
+        self.threshold = np.inf  # keys at or above it cannot be in the sample
+        self.keys = np.empty(0, np.float64)  # scratch: one scan's keys
+
+    def _room(self, rows: int) -> None:
+        if len(self.cols["key"]) < rows:  # grow by half at least, keeping the held rows
+            size = max(rows, len(self.cols["key"]) * 3 // 2)
+            for name, a in self.cols.items():
+                b = np.empty(size, a.dtype)
+                b[:self.n] = a[:self.n]
+                self.cols[name] = b
+
+    def add(self, label: np.ndarray, score: np.ndarray, filter_key: str, scan_id: str, index: int) -> None:
+        from snowbench._evaluate_kernels import append_below
+
+        n_scored = int(np.count_nonzero(label >= 0))
+        self.n_scored += n_scored
+        if len(self.keys) < n_scored:
+            self.keys = np.empty(n_scored, np.float64)
+        keys = point_keys(filter_key, scan_id, n_scored, out=self.keys)
+        self._room(self.n + n_scored)
+        c = self.cols
+        self.n = append_below(label.ravel(), score.ravel(), keys, self.threshold, np.int32(index),
+                              c["score"], c["label"], c["scan_index"], c["key"], self.n)
+        k = _columnar.SCORE_SAMPLE_TOTAL  # read at call time (a test may set a smaller total)
+        if self.n > 2 * k:
+            self._cut(k)
+            self.threshold = float(self.cols["key"][:self.n].max())
+
+    def _cut(self, k: int) -> None:
+        """Keep the rows with the k smallest keys, in their order (bottom_k's rule, ties included)."""
+        from snowbench._evaluate_kernels import keep_at_most
+
+        c, n = self.cols, self.n
+        kth = np.partition(c["key"][:n], k - 1)[k - 1]
+        if np.count_nonzero(c["key"][:n] <= kth) <= k:
+            self.n = keep_at_most(kth, n, c["score"], c["label"], c["scan_index"], c["key"])
+            return
+        kept = bottom_k([{name: a[:n] for name, a in c.items()}], k)  # keys tie at the k-th value
+        for name, a in c.items():
+            a[:k] = kept[name]
+        self.n = k
+
+    def sample(self) -> dict:
+        """The unit's sample: the SAMPLE_COLUMNS of its k smallest keys, and ``n_scored``."""
+        k = _columnar.SCORE_SAMPLE_TOTAL
+        if self.n > k:
+            self._cut(k)
+        return {**{name: a[:self.n].copy() for name, a in self.cols.items()}, "n_scored": np.int64(self.n_scored)}
 
 
 #: The per-scan measures, run in this order after every timed call.

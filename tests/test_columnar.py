@@ -335,3 +335,36 @@ def test_duckdb_out_of_memory_is_a_memory_error(monkeypatch):
     with pytest.raises(ImportError):
         with C.duckdb_memory(loading=True):
             raise ImportError("no duckdb")
+
+
+@pytest.mark.parametrize("total", [700, 1500, 10_000])
+@pytest.mark.parametrize("tied_keys", [False, True])
+def test_numba_candidates_keep_the_same_rows_in_the_same_order_as_the_chunks(monkeypatch, total, tied_keys):
+    """The score sample's two paths (numba kernels in a process that has numba, per-scan chunks
+    otherwise) give the same columns, row for row: with cuts (700, 1500: the units hold several
+    times the total), without (10,000), and with keys rounded to 1/256 so that many tie at the
+    k-th value (bottom_k's rule for ties)."""
+    import snowbench.evaluate as E
+
+    pytest.importorskip("numba")
+    monkeypatch.setattr(C, "SCORE_SAMPLE_TOTAL", total)
+    if tied_keys:
+        real = C.point_keys
+
+        def coarse(*a, **k):
+            out = real(*a, **k)
+            out[:] = np.floor(out * 256) / 256
+            return out
+
+        monkeypatch.setattr(E, "point_keys", coarse)
+    scans = _scans(7, 800, seed=4)
+    scans[2] = (scans[2][0], 2, scans[2][2].astype(np.float64), scans[2][3].astype(np.int32))  # other dtypes
+    monkeypatch.setattr(E, "_kernels_loaded", lambda: False)
+    want = _unit_sample(scans)
+    monkeypatch.setattr(E, "_kernels_loaded", lambda: True)
+    got = _unit_sample(scans)
+    assert set(got) == set(want)
+    for name in want:
+        assert got[name].dtype == want[name].dtype, name
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    assert len(want["key"]) == min(total, int(want["n_scored"]))
