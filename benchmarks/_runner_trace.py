@@ -127,6 +127,7 @@ def _worker_patches() -> None:
     wrap(runner, "measure_scan", "measures (counts, range bins, kept arrays, score sample)")
     wrap(runner, "finish_unit", "finish unit")
     wrap(dataset.Dataset, "scored_view", "scored view")
+    wrap(runner, "_load_ahead", "load the unit's scans ahead of its timed calls")
     wrap(local, "_wait_until_quiet", "wait before timed calls until the coordinator has stored")
     send = mpc.Connection.send
 
@@ -162,8 +163,7 @@ def _coordinator_patches() -> None:
     wrap(runner, "new_manifest", "new manifest (versions, git)")
     wrap(store.RunStore, "start", "run store: start")
     wrap(runner, "plan_units", "plan units")
-    wrap(runner, "_fill_cache_while_workers_start", "fill the scan cache while the worker starts")
-    wrap(dataset_mod.Dataset, "load", "scan loads while the worker starts (coordinator)")
+    wrap(dataset_mod.Dataset, "load", "scan loads before the first timed call (coordinator)")
     wrap(runner, "_execute", "execute: from filling the cache to the last result stored")
     wrap(store.RunStore, "write_part", "run store: write a part")
     wrap(local._Worker, "stop", "stop the worker")

@@ -68,7 +68,7 @@ import numpy as np
 from snowbench.errors import ConfigError
 
 __all__ = ["cache_root", "cache_enabled", "use_cache", "cache_max_bytes", "cached_scan", "scan_key", "source_fingerprint",
-           "clear_cache", "remember_scans", "forget_scans", "scan_memory_bytes", "CACHE_FORMAT"]
+           "clear_cache", "remember_scans", "forget_scans", "scan_memory_bytes", "remember_room", "scan_nbytes", "CACHE_FORMAT"]
 
 log = logging.getLogger("snowbench.cache")
 
@@ -196,12 +196,27 @@ def _remembered(key: str):
     return None if kept is None else _own_meta(kept)
 
 
+def _scan_arrays(scan) -> list[np.ndarray]:
+    arrays = [getattr(scan, f) for f in _SCAN_FIELDS] + list(scan.meta.values())
+    return [a for a in arrays if isinstance(a, np.ndarray)]
+
+
+def scan_nbytes(scan) -> int:
+    """Bytes of ``scan``'s arrays, as :func:`remember_scans`' budget counts them."""
+    return sum(a.nbytes for a in _scan_arrays(scan))
+
+
+def remember_room() -> int:
+    """Bytes left in this process's :func:`remember_scans` budget; 0 outside such a block (or
+    with an empty scope)."""
+    return max(0, _MEMORY["budget"] - _MEMORY["bytes"]) if _remembering() else 0
+
+
 def _remember(key: str, scan) -> None:
     """Keep ``scan`` for ``key`` when a remember_scans() block is open and the budget has room."""
     if not _remembering() or key in _MEMORY["scans"]:
         return
-    arrays = [getattr(scan, f) for f in _SCAN_FIELDS] + list(scan.meta.values())
-    arrays = [a for a in arrays if isinstance(a, np.ndarray)]
+    arrays = _scan_arrays(scan)
     size = sum(a.nbytes for a in arrays)
     if _MEMORY["bytes"] + size > _MEMORY["budget"]:
         return

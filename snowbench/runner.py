@@ -27,11 +27,11 @@ import importlib
 import logging
 import os
 import sys
-from collections.abc import Callable, Generator, Iterable
+from collections.abc import Callable, Generator, Iterable, Iterator
 from pathlib import Path
 
 from snowbench.base import check_outputs
-from snowbench.cache import cache_enabled, forget_scans, remember_scans, scan_memory_bytes, use_cache
+from snowbench.cache import cache_enabled, forget_scans, remember_room, remember_scans, scan_memory_bytes, scan_nbytes, use_cache
 from snowbench.evaluate import SCORE_SAMPLE_TOTAL, ScanOutcome, finish_unit, measure_scan
 from snowbench.executors import (
     DEFAULT_TIMEOUT_S,
@@ -151,6 +151,7 @@ def _run_scan(unit: WorkUnit, filt, ds, idx: int, first: bool, rec: dict, res: U
         warmup_done()
     if not state.get("timed_calls_began"):  # once a unit, also when its first scan failed to load
         state["timed_calls_began"] = True
+        _load_ahead(unit, ds, scan_nbytes(scan))
         before_timed_calls(unit.unit_id)
     if one_call:
         (mask, score), ms = timed_call(call, scan, device=device)
@@ -162,6 +163,24 @@ def _run_scan(unit: WorkUnit, filt, ds, idx: int, first: bool, rec: dict, res: U
     # The dataset's protocol says what is scored (every point, or range-image pixels).
     view = ds.scored_view(scan, mask, score)
     measure_scan(ScanOutcome(unit, idx, scan, mask, score, view, rec), res, state)
+
+
+def _load_ahead(unit: WorkUnit, ds, nbytes: int) -> None:
+    """Before a unit's first timed call, load its scans first to last into this process's memory
+    (:func:`snowbench.cache.remember_scans`) while the budget has room for one more of
+    ``nbytes``: the timed loop then finds them there (a scan's cache miss or disk hit no longer
+    falls between two timed calls), and in the first unit a process executor's coordinator
+    decodes scans from the last one meanwhile (:func:`_cache_fill_steps`). Nothing happens with
+    the cache off. A scan that fails to load here is left to the loop, which records the error."""
+    if not cache_enabled():
+        return
+    for idx in unit.scan_indices:
+        if remember_room() < max(nbytes, 1):
+            return
+        try:
+            ds.load(int(idx))
+        except Exception:  # noqa: BLE001 - the loop loads it again and records why it fails
+            continue
 
 
 # ---- coordination --------------------------------------------------------------------------
@@ -348,9 +367,10 @@ def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progres
         if tracker.on_scan is not None:
             tracker.on_scan(unit_id, scan_index)
 
-    if todo:
-        _fill_cache_while_workers_start(executor, todo[0])
-    results = executor.map_unordered(run_unit, todo, on_scan=on_scan)
+    if todo and getattr(executor, "runs_idle_work", False):
+        results = executor.map_unordered(run_unit, todo, on_scan=on_scan, idle=_cache_fill_steps(todo[0]))
+    else:
+        results = executor.map_unordered(run_unit, todo, on_scan=on_scan)
     count = {"done": n_done, "new": 0}
     discarded = False
     try:
@@ -372,30 +392,29 @@ def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progres
             _record_executor(store, executor)
 
 
-def _fill_cache_while_workers_start(executor: Executor, unit: WorkUnit) -> None:
-    """While the executor's workers are still starting (``executor.starting()``: the process
-    executor's interpreter, imports and numba start-up, about 1 s on a 2-core machine), load the
-    first unit's scans here, in its order, so that they are in the scan cache when the worker
-    asks for them (a disk hit instead of decoding and de-duplicating, about 10 against 65 ms a
-    WADS frame). Stops at the first scan after a worker is ready, so no load here overlaps a
-    unit's timed calls. Nothing is kept in this process; a scan that fails to load is left to
-    the unit, which reports it."""
-    starting = getattr(executor, "starting", None)
-    if starting is None or not unit.cache or not cache_enabled() or not starting():
+def _cache_fill_steps(unit: WorkUnit) -> Iterator[None]:
+    """Load the first unit's scans here, last first, one per step: the idle work of an executor
+    whose workers are separate processes (``runs_idle_work``: the process executor runs the
+    steps until its worker is about to make its first timed call; its interpreter, imports and
+    numba start-up take about 1 s on a 2-core machine). The worker loads the unit's scans first
+    to last before timing (:func:`_load_ahead`), so the two meet in the middle, and each scan
+    decoded here is a disk hit there (about 10 against 65 ms a WADS frame). Nothing is kept in
+    this process; a scan that fails to load ends the steps (the unit reports it)."""
+    if not unit.cache or not cache_enabled():
         return
     try:
         ds = unit.dataset.build()
     except Exception:  # noqa: BLE001 - the unit reports it
         return
-    for idx in unit.scan_indices:
-        if not starting():
-            return
+    yield
+    for idx in reversed(unit.scan_indices):
         try:
             if ds.cache_protocol(int(idx)) is None:
                 return  # this dataset is not cached: loading here would only duplicate the work
             ds.load(int(idx))
         except Exception:  # noqa: BLE001 - the unit reports it
             return
+        yield
 
 
 def _store_results(store: RunStore, results, count: dict) -> None:

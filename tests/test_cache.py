@@ -413,17 +413,6 @@ def test_a_run_reads_each_entry_once_per_process_and_counts_are_unchanged(cache_
     assert not (tmp_path / "bad").exists()
 
 
-class _Starting:
-    """An executor stand-in that is 'starting' for its first ``n`` questions."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-
-    def starting(self) -> bool:
-        self.n -= 1
-        return self.n >= 0
-
-
 def _first_unit(root, frames, **kw):
     from snowbench.plan import plan_units, preflight
     from snowbench.runner import DatasetSpec, FilterSpec
@@ -433,25 +422,69 @@ def _first_unit(root, frames, **kw):
                       filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta, **kw)[0]
 
 
-def test_cache_is_filled_in_unit_order_only_while_workers_start(cache_dir, wads_root, monkeypatch):
-    from snowbench.runner import _fill_cache_while_workers_start
+def test_cache_fill_steps_load_the_first_unit_last_scan_first_one_per_step(cache_dir, wads_root, monkeypatch):
+    from snowbench.runner import _cache_fill_steps
 
-    unit = _first_unit(wads_root, ["042223", "042224", "042225"])
-    _fill_cache_while_workers_start(_Starting(3), unit)  # asked before the build and before each scan
-    assert len(_entries(cache_dir)) == 2  # scans 0 and 1; 'ready' before scan 2
+    frames = ["042223", "042224", "042225"]
     built = []
     real = WADSDataset._load_uncached
     monkeypatch.setattr(WADSDataset, "_load_uncached", lambda self, i: built.append(i) or real(self, i))
-    ds = WADSDataset(root=wads_root, frames=["042223", "042224", "042225"])
+    steps = _cache_fill_steps(_first_unit(wads_root, frames))
+    next(steps)  # the dataset is built: nothing loaded yet
+    assert built == [] and not _entries(cache_dir)
+    next(steps)
+    next(steps)
+    assert built == [2, 1] and len(_entries(cache_dir)) == 2
+    steps.close()  # the executor drops the rest once its worker is about to time
+    assert built == [2, 1]
+    ds = WADSDataset(root=wads_root, frames=frames)
     [ds.load(i) for i in range(3)]
-    assert built == [2]  # the unit finds the first two in the cache
-    _fill_cache_while_workers_start(object(), unit)  # an executor without starting(): nothing
-    _fill_cache_while_workers_start(_Starting(0), unit)  # workers already ready: nothing
-    no_cache = _first_unit(wads_root, ["042226"], cache=False)
-    _fill_cache_while_workers_start(_Starting(9), no_cache)  # --no-cache: nothing
+    assert built == [2, 1, 0]  # the unit finds the last two in the cache
+    assert list(_cache_fill_steps(_first_unit(wads_root, frames))) == [None] * 4  # build, then 3 hits
+    assert built == [2, 1, 0]
+    assert list(_cache_fill_steps(_first_unit(wads_root, ["042226"], cache=False))) == []  # --no-cache: nothing
     monkeypatch.setenv("SNOWBENCH_NO_CACHE", "1")
-    _fill_cache_while_workers_start(_Starting(9), _first_unit(wads_root, ["042227"]))
-    assert len(_entries(cache_dir)) == 3
+    assert list(_cache_fill_steps(_first_unit(wads_root, ["042227"]))) == []
+    assert len(_entries(cache_dir)) == 3 and built == [2, 1, 0]
+
+
+def test_a_unit_loads_its_scans_ahead_of_its_first_timed_call_within_the_budget(cache_dir, wads_root, monkeypatch):
+    """Every scan of the unit is loaded (and kept in memory) before the first timed call when
+    the scan memory budget has room for them, only the first ones when it has room for fewer,
+    and none ahead with the cache off; the counts are the same each time."""
+    import snowbench.runner as runner
+    from snowbench.runner import DatasetSpec, FilterSpec, SerialExecutor, run_benchmark
+
+    frames = ["042223", "042224", "042225", "042226"]
+    events = []
+    real_load, real_timed = WADSDataset.load, runner.timed_call
+    monkeypatch.setattr(WADSDataset, "load", lambda self, i: events.append(("load", i)) or real_load(self, i))
+
+    def timed(fn, *a, **k):
+        events.append(("timed", None))
+        return real_timed(fn, *a, **k)
+
+    monkeypatch.setattr(runner, "timed_call", timed)
+    specs, data = [FilterSpec.of("dror")], [DatasetSpec.of("wads", root=str(wads_root), frames=frames)]
+
+    def loads_before_first_timed(run_dir):
+        events.clear()
+        run = run_benchmark(specs, data, run_dir=run_dir, executor=SerialExecutor(), keep_arrays=0, warmup=1)
+        first = events.index(("timed", None))
+        return [i for kind, i in events[:first] if kind == "load"], pd.read_csv(run / "records.csv")
+
+    ahead, ref = loads_before_first_timed(cache_dir.parent / "r1")
+    assert ahead == [0, 0, 1, 2, 3]  # the warm-up's scan, then every scan first to last
+    one = scan_bytes = cache.scan_nbytes(WADSDataset(root=wads_root, frames=["042223"]).load(0))
+    monkeypatch.setenv("SNOWBENCH_SCAN_MEMORY", str(int(2.5 * one)))  # room for two of them
+    ahead, got = loads_before_first_timed(cache_dir.parent / "r2")
+    assert ahead == [0, 0, 1]  # scans 0 and 1 fill the budget: no room for a third
+    monkeypatch.setenv("SNOWBENCH_NO_CACHE", "1")
+    ahead, off = loads_before_first_timed(cache_dir.parent / "r3")
+    assert ahead == [0] and scan_bytes > 0
+    cols = ["scan_index", "n_points", "tp", "fp", "fn", "tn", "status"]
+    pd.testing.assert_frame_equal(ref[cols], got[cols])
+    pd.testing.assert_frame_equal(ref[cols], off[cols])
 
 
 @pytest.mark.slow

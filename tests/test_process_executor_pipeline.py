@@ -1,5 +1,6 @@
 """The process executor gives a worker its next unit while the caller stores the last result,
-and the unit's timed calls wait until the caller has stored it (no overlap with timed calls)."""
+and the unit's timed calls wait until the caller has stored it (no overlap with timed calls);
+its idle work (the runner's cache fill) runs only until the first unit is about to time."""
 
 from __future__ import annotations
 
@@ -90,3 +91,54 @@ def test_before_timed_calls_runs_the_hook_set_with_the_unit_id():
         timing.set_before_timed_calls(None)
     timing.before_timed_calls("u2")  # no hook: nothing
     assert seen == ["u1"]
+
+
+@pytest.mark.slow
+def test_idle_work_runs_while_the_worker_starts_and_stops_before_its_first_timed_call(tmp_path, monkeypatch):
+    log = tmp_path / "timeline.tsv"
+    monkeypatch.setenv(TIMELINE_ENV, str(log))
+    units = _units(["all", "random"])
+    steps, closed = [], []
+
+    def idle_work():  # endless: only the worker's request for quiet ends it
+        try:
+            while True:
+                t0 = time.monotonic()
+                time.sleep(0.05)
+                steps.append((t0, time.monotonic()))
+                yield
+        finally:
+            closed.append(time.monotonic())
+
+    ex = ProcessExecutor(jobs=1)
+    ex.start(_logged_unit)
+    try:
+        results = list(ex.map_unordered(_logged_unit, units, idle=idle_work()))
+    finally:
+        ex.shutdown()
+    assert sorted(r.unit_id for r in results) == sorted(u.unit_id for u in units) and not any(r.error for r in results)
+    rows = [line.split("\t") for line in log.read_text().splitlines()]
+    timed = sorted(float(a) for kind, _, a, _ in rows if kind == "timed")
+    first_unit = min(float(a) for kind, _, a, _ in rows if kind == "unit")
+    assert len(closed) == 1 and len(timed) == 4
+    assert len(steps) >= 5 and steps[0][0] < first_unit  # it ran while the worker started
+    assert steps[-1][1] <= closed[0] <= timed[0]  # closed before the first timed call, after its last step
+    assert all(end <= timed[0] for _, end in steps), "an idle step overlapped a timed call"
+
+
+@pytest.mark.slow
+def test_idle_work_that_runs_out_or_fails_leaves_the_run_as_it_was(tmp_path, monkeypatch):
+    monkeypatch.setenv(TIMELINE_ENV, str(tmp_path / "timeline.tsv"))
+    units = _units(["all"])
+
+    def failing():
+        yield
+        raise RuntimeError("idle work failed")
+
+    for idle in ([None, None], failing()):
+        ex = ProcessExecutor(jobs=1)
+        try:
+            results = list(ex.map_unordered(_logged_unit, units, idle=idle))
+        finally:
+            ex.shutdown()
+        assert [r.unit_id for r in results] == [units[0].unit_id] and not results[0].error

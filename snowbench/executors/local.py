@@ -198,11 +198,16 @@ def _kind(msg) -> str | None:
 
 def _wait_until_quiet(conn, unit_id: str) -> None:
     """Before the first timed call of unit ``unit_id``: wait for the coordinator's (QUIET,
-    unit_id). The coordinator gives a worker its next unit before it stores the last one's result
-    (:meth:`ProcessExecutor.map_unordered`), so the unit's set-up, scan loads and warm-up run
-    meanwhile, and says QUIET once it has stored it: no storage work of the coordinator overlaps
-    a timed call. A QUIET of another unit (one that timed nothing) is skipped; a lost
+    unit_id), having told it that it waits (``wants_quiet``). The coordinator gives a worker its
+    next unit before it stores the last one's result (:meth:`ProcessExecutor.map_unordered`), so
+    the unit's set-up, scan loads and warm-up run meanwhile, and says QUIET once it has stored
+    it and has stopped its idle work: no storage or idle work of the coordinator overlaps a
+    timed call. A QUIET of another unit (one that timed nothing) is skipped; a lost
     coordinator ends the wait (the unit's result then has nowhere to go)."""
+    try:  # the coordinator stops its idle work (map_unordered's ``idle``) when asked
+        conn.send(("wants_quiet", unit_id, None))
+    except (EOFError, OSError):
+        return
     while True:
         try:
             msg = conn.recv()
@@ -287,11 +292,12 @@ class _Worker:
         self.scan: int | None = None
         self.since = time.monotonic()
         self.quiet_sent = True  # the coordinator said QUIET for the unit it runs (none yet)
+        self.wants_quiet = False  # the worker waits for that QUIET (its unit is about to time)
 
     def assign(self, unit) -> None:
         self.unit, self.scan, self.since = unit, None, time.monotonic()
         self.conn.send(unit)
-        self.quiet_sent = False
+        self.quiet_sent = self.wants_quiet = False
 
     def say_quiet(self) -> None:
         """Tell the worker that the coordinator stores nothing now (:func:`_wait_until_quiet`)."""
@@ -390,8 +396,7 @@ class ProcessExecutor(Executor):
 
     def starting(self) -> bool:
         """True while every worker :meth:`start` spawned is still starting (none has sent a
-        message yet, its "ready" included): the coordinator may use the time (the runner fills
-        the scan cache with the first unit's scans, :func:`snowbench.runner._execute`)."""
+        message yet, its "ready" included)."""
         return bool(self._ready) and not any(w.conn.poll() or not w.proc.is_alive() for w in self._ready)
 
     def shutdown(self) -> None:
@@ -445,41 +450,68 @@ class ProcessExecutor(Executor):
         idle.append(w)
         return out
 
-    def map_unordered(self, fn, units, on_scan=None):
+    #: :meth:`map_unordered` takes ``idle``: work for the coordinator before any timed call.
+    runs_idle_work = True
+
+    def map_unordered(self, fn, units, on_scan=None, idle=None):
+        """Results of ``fn(unit)`` for ``units`` in the order they finish (the Executor protocol).
+
+        ``idle``: an iterable whose steps (each ``next()``, about one scan load: the runner fills
+        the scan cache with them) this coordinator runs between the workers' messages until a
+        worker is about to make its first timed call (it says ``wants_quiet`` and waits for
+        QUIET) or the steps run out; the rest are dropped (a generator is closed). A step that
+        raises ends them too. No step overlaps a timed call."""
         self._on_scan = on_scan  # told by _drain of each scan a worker starts
         ctx = multiprocessing.get_context("spawn")
         pending: deque = deque(units)
-        idle = self._take_ready(fn)
+        idle_workers = self._take_ready(fn)
         busy: list[_Worker] = []
+        steps = None if idle is None else iter(idle)
 
         def assign_pending():
             while pending and len(busy) < self.jobs:
-                w = idle.pop() if idle else _Worker(ctx, fn, self.jobs)
+                w = idle_workers.pop() if idle_workers else _Worker(ctx, fn, self.jobs)
                 w.assign(pending.popleft())
                 busy.append(w)
+
+        def stop_idle():
+            nonlocal steps
+            if steps is not None and hasattr(steps, "close"):
+                steps.close()
+            steps = None
 
         try:
             while pending or busy:
                 assign_pending()
-                for w in busy:  # the caller has stored what it was given: timed calls may begin
-                    w.say_quiet()
-                ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], self._wait_timeout(busy)))
+                if steps is not None and any(w.wants_quiet for w in busy):
+                    stop_idle()
+                if steps is None:
+                    for w in busy:  # the caller has stored what it was given: timed calls may begin
+                        w.say_quiet()
+                conns = [w.conn for w in busy] + [w.proc.sentinel for w in busy]
+                ready = set(wait(conns, 0.0 if steps is not None else self._wait_timeout(busy)))
                 finished = []
                 for w in list(busy):
                     out = self._outcome(w, ready)
                     if out is not None:
                         busy.remove(w)
-                        finished.append(self._settle(w, out, idle))
+                        finished.append(self._settle(w, out, idle_workers))
+                if steps is not None and not ready:  # nothing to read: one step of idle work
+                    try:
+                        next(steps)
+                    except Exception:  # noqa: BLE001 - StopIteration, or idle work that failed: no more
+                        stop_idle()
                 # The next units set up and warm up while the caller stores these results; their
                 # timed calls wait for the QUIET above, sent when the caller asks for more.
                 assign_pending()
                 yield from finished
         finally:
+            stop_idle()
             for w in busy:
                 w.kill()
-            for w in idle:  # they end while the coordinator stores the run; shutdown() reaps them
+            for w in idle_workers:  # they end while the coordinator stores the run; shutdown() reaps them
                 w.request_stop()
-            self._ending.extend(idle)
+            self._ending.extend(idle_workers)
 
     def _why_dead(self, w: _Worker) -> str:
         code = w.proc.exitcode
@@ -507,6 +539,8 @@ class ProcessExecutor(Executor):
                 w.scan, w.since = payload, time.monotonic()
                 if self._on_scan is not None:
                     self._on_scan(_uid, payload)
+            elif kind == "wants_quiet":
+                w.wants_quiet = w.unit is not None and _uid == w.unit.unit_id
             elif kind == "done":
                 return payload
             elif kind == "error":
