@@ -393,13 +393,14 @@ def _execute(store: RunStore, executor: Executor, units: list[WorkUnit], progres
 
 
 def _cache_fill_steps(unit: WorkUnit) -> Iterator[None]:
-    """Load the first unit's scans here, last first, one per step: the idle work of an executor
-    whose workers are separate processes (``runs_idle_work``: the process executor runs the
-    steps until its worker is about to make its first timed call; its interpreter, imports and
-    numba start-up take about 1 s on a 2-core machine). The worker loads the unit's scans first
-    to last before timing (:func:`_load_ahead`), so the two meet in the middle, and each scan
-    decoded here is a disk hit there (about 10 against 65 ms a WADS frame). Nothing is kept in
-    this process; a scan that fails to load ends the steps (the unit reports it)."""
+    """Load the first unit's scans here, one per step: its first scan (the one the worker warms up
+    on), then the others last first. The idle work of an executor whose workers are separate
+    processes (``runs_idle_work``: the process executor runs the steps until its worker is
+    about to make its first timed call; its interpreter, imports and numba start-up take about
+    1 s on a 2-core machine). The worker loads the unit's scans first to last before timing
+    (:func:`_load_ahead`), so the two meet in the middle, and each scan decoded here is a disk
+    hit there (about 10 against 65 ms a WADS frame). Nothing is kept in this process; a scan
+    that fails to load ends the steps (the unit reports it)."""
     if not unit.cache or not cache_enabled():
         return
     try:
@@ -407,7 +408,8 @@ def _cache_fill_steps(unit: WorkUnit) -> Iterator[None]:
     except Exception:  # noqa: BLE001 - the unit reports it
         return
     yield
-    for idx in reversed(unit.scan_indices):
+    order = list(unit.scan_indices)
+    for idx in order[:1] + order[:0:-1]:
         try:
             if ds.cache_protocol(int(idx)) is None:
                 return  # this dataset is not cached: loading here would only duplicate the work

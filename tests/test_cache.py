@@ -422,10 +422,10 @@ def _first_unit(root, frames, **kw):
                       filter_meta=plan.filter_meta, dataset_meta=plan.dataset_meta, **kw)[0]
 
 
-def test_cache_fill_steps_load_the_first_unit_last_scan_first_one_per_step(cache_dir, wads_root, monkeypatch):
+def test_cache_fill_steps_load_the_first_scan_then_the_others_last_first(cache_dir, wads_root, monkeypatch):
     from snowbench.runner import _cache_fill_steps
 
-    frames = ["042223", "042224", "042225"]
+    frames = ["042223", "042224", "042225", "042226"]
     built = []
     real = WADSDataset._load_uncached
     monkeypatch.setattr(WADSDataset, "_load_uncached", lambda self, i: built.append(i) or real(self, i))
@@ -434,18 +434,19 @@ def test_cache_fill_steps_load_the_first_unit_last_scan_first_one_per_step(cache
     assert built == [] and not _entries(cache_dir)
     next(steps)
     next(steps)
-    assert built == [2, 1] and len(_entries(cache_dir)) == 2
+    next(steps)
+    assert built == [0, 3, 2] and len(_entries(cache_dir)) == 3  # one scan per step
     steps.close()  # the executor drops the rest once its worker is about to time
-    assert built == [2, 1]
+    assert built == [0, 3, 2]
     ds = WADSDataset(root=wads_root, frames=frames)
-    [ds.load(i) for i in range(3)]
-    assert built == [2, 1, 0]  # the unit finds the last two in the cache
-    assert list(_cache_fill_steps(_first_unit(wads_root, frames))) == [None] * 4  # build, then 3 hits
-    assert built == [2, 1, 0]
-    assert list(_cache_fill_steps(_first_unit(wads_root, ["042226"], cache=False))) == []  # --no-cache: nothing
+    [ds.load(i) for i in range(4)]
+    assert built == [0, 3, 2, 1]  # the unit finds the other three in the cache
+    assert list(_cache_fill_steps(_first_unit(wads_root, frames))) == [None] * 5  # build, then 4 hits
+    assert built == [0, 3, 2, 1]
+    assert list(_cache_fill_steps(_first_unit(wads_root, ["042227"], cache=False))) == []  # --no-cache: nothing
     monkeypatch.setenv("SNOWBENCH_NO_CACHE", "1")
-    assert list(_cache_fill_steps(_first_unit(wads_root, ["042227"]))) == []
-    assert len(_entries(cache_dir)) == 3 and built == [2, 1, 0]
+    assert list(_cache_fill_steps(_first_unit(wads_root, ["042228"]))) == []
+    assert len(_entries(cache_dir)) == 4 and built == [0, 3, 2, 1]
 
 
 def test_a_unit_loads_its_scans_ahead_of_its_first_timed_call_within_the_budget(cache_dir, wads_root, monkeypatch):
