@@ -2,7 +2,8 @@
 
     SB_TRACE=FILE .venv/bin/python benchmarks/_runner_trace.py run --filters ... (any ``snowbench`` arguments)
 
-What ``benchmarks/bench_runner.py --bound`` uses for its stage split. This runs the CLI
+What ``benchmarks/bench_runner.py --bound`` uses for its stage split. This starts the worker
+first as the ``snowbench`` command does (:mod:`snowbench._launch`), then runs the CLI
 (``snowbench.cli.main``) in this process with timers wrapped around the functions of each
 stage, and the spawned worker process gets the same treatment: ``multiprocessing``'s spawn
 start imports this file as the worker's ``__mp_main__``, which installs the worker's timers
@@ -174,6 +175,12 @@ def _coordinator_patches() -> None:
 
 
 def main() -> int:
+    t0, c0 = time.monotonic(), time.process_time()
+    from snowbench import _launch  # as the snowbench command does first (snowbench._launch.console_main)
+
+    if _launch.wants_worker(sys.argv[1:]):
+        _launch._start_worker()
+        emit("spawn the worker before the CLI's imports (snowbench._launch)", t0, time.monotonic(), time.process_time() - c0)
     t0, c0 = time.monotonic(), time.process_time()
     import snowbench.cli as cli
     import snowbench.cli.commands  # noqa: F401

@@ -135,7 +135,7 @@ def test_process_pool_gives_the_serial_results(tmp_path):
     b = pd.read_csv(pooled / "records.csv")[cols]
     pd.testing.assert_frame_equal(a, b)
     executor = json.loads((pooled / "manifest.json").read_text())["executor"]
-    assert executor == {"kind": "process", "jobs": 2, "isolated": True, "timeout_s": 600.0}
+    assert executor == {"kind": "process", "jobs": 2, "isolated": True, "timeout_s": 600.0, "early_worker": False}
 
 
 def test_a_run_summary_is_computed_once_per_file_and_again_when_the_file_changes(tmp_path, monkeypatch):

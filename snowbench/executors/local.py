@@ -276,17 +276,22 @@ def _out_of_memory(exc: BaseException | None = None) -> str:
 
 
 class _Worker:
-    def __init__(self, ctx, fn, jobs: int, preload: tuple[str, ...] | None = ()) -> None:
+    def __init__(self, ctx, fn, jobs: int, preload: tuple[str, ...] | None = (), spawned=None) -> None:
+        """Spawn a worker for ``fn``; or, with ``spawned`` = (process, connection), take one
+        already started that way (the ``snowbench`` command's, :mod:`snowbench._launch`)."""
         self.fn = fn
         self.awaits_preload = preload is None  # it waits for a PRELOAD message before it is ready
         preload = () if preload is None else tuple(preload)
         self.preload = preload  # the modules it imports (at start, or sent after)
-        self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, None if self.awaits_preload else preload,
-                                                           os.getpid()), daemon=True)
-        with _spawn_env():
-            self.proc.start()
-        child.close()  # so that a dead worker reads as EOF here
+        if spawned is not None:
+            self.proc, self.conn = spawned
+        else:
+            self.conn, child = ctx.Pipe(duplex=True)
+            self.proc = ctx.Process(target=_worker_main, args=(child, fn, jobs, None if self.awaits_preload else preload,
+                                                               os.getpid()), daemon=True)
+            with _spawn_env():
+                self.proc.start()
+            child.close()  # so that a dead worker reads as EOF here
         self.started = False  # True once the worker said it is ready (its imports done)
         self.unit = None
         self.scan: int | None = None
@@ -368,6 +373,12 @@ class ProcessExecutor(Executor):
         self.timeout_s = None if timeout_s is None else float(timeout_s)
         self._ready: list[_Worker] = []  # started by start(), not yet used
         self._ending: list[_Worker] = []  # told to end by map_unordered, reaped by shutdown()
+        self._took_early = False  # start() took the worker the snowbench command started
+
+    def describe(self) -> dict:
+        """The base fields, and ``early_worker``: whether the worker was the one the ``snowbench``
+        command started before its imports (:mod:`snowbench._launch`)."""
+        return {**super().describe(), "early_worker": self._took_early}
 
     def start(self, fn, preload=()) -> None:
         """Spawn the workers now: their start-up (interpreter, imports, the ``preload`` modules,
@@ -378,7 +389,9 @@ class ProcessExecutor(Executor):
         the ``preload`` modules they lack. A worker started with ``preload=None`` imports its own
         modules, then waits for that second call before it says it is ready (so that
         :meth:`starting` stays true until its numba start-up is done too); given a unit instead,
-        it runs it."""
+        it runs it. With one job and ``preload=None``, a worker the ``snowbench`` command started
+        for ``fn`` before its imports (:func:`snowbench._launch.take_worker`) is taken instead
+        of spawning one."""
         ctx = multiprocessing.get_context("spawn")
         for w in self._ready:
             if w.fn is not fn or not w.proc.is_alive() or preload is None:
@@ -391,6 +404,12 @@ class ProcessExecutor(Executor):
                     w.awaits_preload = False
                 except (OSError, ValueError):
                     pass  # a dead worker: map_unordered stops it and starts another
+        if not self._ready and self.jobs == 1 and preload is None:
+            launched = sys.modules.get("snowbench._launch")  # the snowbench command may have one
+            spawned = launched.take_worker(fn) if launched is not None else None
+            if spawned is not None:
+                self._ready.append(_Worker(ctx, fn, self.jobs, None, spawned=spawned))
+                self._took_early = True
         while len(self._ready) < self.jobs:
             self._ready.append(_Worker(ctx, fn, self.jobs, preload))
 
