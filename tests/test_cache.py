@@ -507,22 +507,22 @@ def test_process_executor_is_starting_until_its_worker_is_ready():
 
 
 def _jsonable_by_asdict(obj):
-    """The cache key's JSON form as ``dataclasses.asdict`` gives it (the reference)."""
+    """The cache key's JSON form as ``dataclasses.asdict`` and ``json`` give it (the reference):
+    a dataclass met outside any dataclass carries its class name; arrays, numpy scalars and
+    paths become lists, Python numbers and strings."""
     from dataclasses import asdict, is_dataclass
 
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return {"__class__": type(obj).__qualname__, **{k: _jsonable_by_asdict(v) for k, v in asdict(obj).items()}}
-    if isinstance(obj, dict):
-        return {str(k): _jsonable_by_asdict(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable_by_asdict(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.integer, np.floating, np.bool_)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
+    def walk(o):
+        if is_dataclass(o) and not isinstance(o, type):
+            return {"__class__": type(o).__qualname__, **asdict(o)}
+        if isinstance(o, dict):
+            return {str(k): walk(v) for k, v in o.items()}
+        return [walk(v) for v in o] if isinstance(o, (list, tuple)) else o
+
+    def plain(o):
+        return o.tolist() if isinstance(o, np.ndarray | np.generic) else str(o)
+
+    return json.loads(json.dumps(walk(obj), default=plain))
 
 
 def test_key_json_equals_the_asdict_form_on_real_and_nested_protocols(wads_root):
