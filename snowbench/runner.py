@@ -13,7 +13,8 @@ measures) and :mod:`snowbench.store` (the run directory). This module ties them 
 (:func:`run_benchmark`) and holds the unit function every executor runs (:func:`run_unit`).
 
 Timing protocol (see :mod:`snowbench.timing`): per unit, ``warmup`` untimed calls on the first
-scan, then every scan's call is timed alone with ``perf_counter``: ``predict_with_score`` (mask
+scan, then the unit's scans are loaded into memory as far as the scan memory budget allows
+(:func:`_load_ahead`), then every scan's call is timed alone with ``perf_counter``: ``predict_with_score`` (mask
 and score together) for filters that declare ``score_is_free`` when scores are wanted,
 ``predict_snow`` otherwise (the score then comes from an untimed ``score_snow`` pass), decided
 once by pre-flight (:func:`snowbench.plan.timed_call_of`) and carried by each unit. For
