@@ -79,7 +79,7 @@ def binned_counts(pred: np.ndarray, label: np.ndarray | None, range_m: np.ndarra
         raise ProtocolShapeError(f"mask shape {pred.shape} does not match label shape {np.shape(label)}")
     if rng.shape != pred.shape:
         raise ProtocolShapeError(f"range shape {rng.shape} does not match mask shape {pred.shape}")
-    if "numba" not in sys.modules:  # numba's start-up (about 1 s) is not worth it for this alone
+    if not _kernels_loaded():
         return _binned_counts_numpy(pred, label, rng)
     from snowbench._evaluate_kernels import binned_table
 
@@ -264,22 +264,23 @@ class _Candidates:
                               c["score"], c["label"], c["scan_index"], c["key"], self.n)
         k = _columnar.SCORE_SAMPLE_TOTAL  # read at call time (a test may set a smaller total)
         if self.n > 2 * k:
-            self._cut(k)
-            self.threshold = float(self.cols["key"][:self.n].max())
+            self.threshold = float(self._cut(k))
 
-    def _cut(self, k: int) -> None:
-        """Keep the rows with the k smallest keys, in their order (bottom_k's rule, ties included)."""
+    def _cut(self, k: int):
+        """Keep the rows with the k smallest keys, in their order (bottom_k's rule, ties included);
+        returns the k-th smallest key, the largest one kept."""
         from snowbench._evaluate_kernels import keep_at_most
 
         c, n = self.cols, self.n
         kth = np.partition(c["key"][:n], k - 1)[k - 1]
         if np.count_nonzero(c["key"][:n] <= kth) <= k:
             self.n = keep_at_most(kth, n, c["score"], c["label"], c["scan_index"], c["key"])
-            return
+            return kth
         kept = bottom_k([{name: a[:n] for name, a in c.items()}], k)  # keys tie at the k-th value
         for name, a in c.items():
             a[:k] = kept[name]
         self.n = k
+        return kth
 
     def sample(self) -> dict:
         """The unit's sample: the SAMPLE_COLUMNS of its k smallest keys, and ``n_scored``."""
