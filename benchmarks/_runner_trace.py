@@ -106,14 +106,14 @@ def _worker_patches() -> None:
     import snowbench.datasets._io as io_mod
     import snowbench.datasets.kitti as kitti
 
-    import snowbench.cli  # noqa: F401 - what the console script, the real worker's __mp_main__, imports
+    import snowbench._launch  # noqa: F401 - what the console script, the real worker's __mp_main__, imports
     import snowbench.dataset as dataset
     import snowbench.executors.local as local
     import snowbench.runner as runner
     import snowbench.sensors as sensors
     from snowbench.base import SnowFilter
 
-    emit("imports: snowbench.cli, snowbench.runner (the console script, the unit function)", t0, time.monotonic(),
+    emit("imports: snowbench._launch, snowbench.runner (the console script, the unit function)", t0, time.monotonic(),
          time.process_time() - c0)
     _after_import("numba.core.dispatcher", lambda nd: wrap(nd.Dispatcher, "_compile_for_args", "numba: load (or compile) a kernel"))
     wrap(runner, "run_unit", "unit (all of it)")
